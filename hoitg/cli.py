@@ -1,0 +1,130 @@
+"""The ``hoitg`` command line: one entry point, one sub-command per job.
+
+Sub-commands that need torch (info, export, bench) import it lazily, so the
+serving install (no torch) runs ``objects`` and ``serve``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _objects(args) -> int:
+    from hoitg.core.catalog import load_catalog
+
+    cat = load_catalog(args.catalog)
+    rows = [{"id": i, "name": o.name, "keypoints": int(len(o.keypoints)), "vertices": int(len(o.vertices)),
+             "faces": int(len(o.faces)), "extents_m": [round(e, 4) for e in o.extents]}
+            for i, o in enumerate(cat.objects)]
+    if args.json:
+        print(json.dumps({"catalog": str(cat.root), "objects": rows}, indent=2))
+    else:
+        print(f"catalog: {cat.root}")
+        print(f"{'id':>3}  {'name':<18}{'kps':>4}{'verts':>7}  extents (m)")
+        for r in rows:
+            print(f"{r['id']:>3}  {r['name']:<18}{r['keypoints']:>4}{r['vertices']:>7}  "
+                  + " x ".join(f"{e:.2f}" for e in r["extents_m"]))
+    return 0
+
+
+def _info(args) -> int:
+    from hoitg.model.network import describe
+
+    out = describe(args.config, args.body, args.smplh_dir)
+    print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    return 0
+
+
+def _export(args) -> int:
+    from hoitg.model.export import export_cli
+
+    return export_cli(args)
+
+
+def _bench(args) -> int:
+    from hoitg.model.bench import bench_cli
+
+    return bench_cli(args)
+
+
+def _serve(args) -> int:
+    from hoitg.service.app import serve_cli
+
+    return serve_cli(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="hoitg",
+        description="HOI-TG: 3D human-object interaction from one image. Train, export to ONNX, serve.",
+        epilog="Run 'hoitg COMMAND --help' for the options of each command.")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("objects", help="list the object catalog (names, ids, keypoints, sizes)")
+    p.add_argument("--catalog", help="a folder with _info.json (default: the shipped procedural catalog)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_objects)
+
+    def model_args(p):
+        p.add_argument("--config", default="lite", help="network configuration: paper or lite (default lite)")
+        p.add_argument("--body", default="anny", choices=["anny", "smplh"], help="body model (default anny)")
+        p.add_argument("--smplh-dir", help="folder with SMPLH_NEUTRAL.pkl/.npz (smplh without it: structure-only)")
+
+    p = sub.add_parser("info", help="parameter counts, token counts and GMACs of a configuration")
+    model_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_info)
+
+    p = sub.add_parser("export", help="export a network to an ONNX bundle (model.onnx + manifest.json + assets)")
+    model_args(p)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint", help="a training checkpoint (.pt)")
+    g.add_argument("--random-init", action="store_true", help="export random weights (trained: false)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"])
+    p.add_argument("--catalog", help="object catalog folder to bundle (default: the shipped one)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random-init")
+    p.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch parity check")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("bench", help="time the network on every available runtime")
+    model_args(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--checkpoint")
+    g.add_argument("--random-init", action="store_true", default=True)
+    p.add_argument("--export", help="use this bundle's weights (and its model.onnx for the ORT runtimes)")
+    p.add_argument("--batch", default="1", help="comma-separated batch sizes, e.g. 1,4")
+    p.add_argument("--runs", type=int, default=5, help="timed runs per runtime (median reported)")
+    p.add_argument("--runtimes", help="comma-separated subset of torch-fp32,torch-bf16,ort-fp32,ort-int8,ort-openvino")
+    p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_bench)
+
+    p = sub.add_parser("serve", help="start the HTTP service on an export bundle")
+    p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
+    p.add_argument("--max-batch", type=int)
+    p.add_argument("--max-wait-ms", type=float)
+    p.add_argument("--queue-size", type=int)
+    p.set_defaults(func=_serve)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if not getattr(args, "func", None):
+        ap.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        print(f"hoitg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

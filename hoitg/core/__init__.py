@@ -1,0 +1,1 @@
+"""Torch-free helpers that the model side and the service side share."""

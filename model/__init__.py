@@ -1,0 +1,1 @@
+"""The torch side: body models, the HOI-TG network, losses, data, training and export."""
