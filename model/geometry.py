@@ -109,5 +109,5 @@ def procrustes(source: torch.Tensor, target: torch.Tensor, scale: bool = False, 
         s = (rot.transpose(-1, -2) * s_).sum((-1, -2)) / var_a  # tr(R S^T)... = sum R_ij S_ji
     else:
         s = torch.ones(source.shape[:-2], dtype=source.dtype, device=source.device)
-    t = cb[..., 0, :] - s[..., None] * (ca[..., 0, :] @ rot.transpose(-1, -2))
+    t = cb[..., 0, :] - s[..., None] * (rot @ ca[..., 0, :, None])[..., 0]
     return s, rot, t
