@@ -39,6 +39,8 @@ class HOITGConfig:
     name: str = "paper"
     body_backbone: str = "resnet50"
     hand_backbone: str = "resnet50"
+    body_backbone_width: int = 64
+    hand_backbone_width: int = 64
     num_objects: int = 20
     depth_bins: int = 8
     body_position_joints: int = 25
@@ -59,7 +61,8 @@ class HOITGConfig:
 CONFIGS = {
     "paper": HOITGConfig(),
     # Same architecture and token counts, scaled for training on a 2-core CPU with bf16.
-    "lite": HOITGConfig(name="lite", body_backbone="resnet18", hand_backbone="resnet18", rotation_channels=128,
+    "lite": HOITGConfig(name="lite", body_backbone="resnet18", hand_backbone="resnet18", body_backbone_width=48,
+                        hand_backbone_width=32, rotation_channels=128,
                         box_channels=128, hand_roi_px=128, encoder_dims=(256, 128, 64)),
 }
 
@@ -242,9 +245,10 @@ class InitStage(nn.Module):
     def __init__(self, cfg: HOITGConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = ResNet(cfg.body_backbone, in_channels=5, num_objects=cfg.num_objects)
+        self.backbone = ResNet(cfg.body_backbone, in_channels=5, num_objects=cfg.num_objects,
+                               width=cfg.body_backbone_width)
         self.hand_roi_net = nn.Module()
-        self.hand_roi_net.backbone = ResNet(cfg.hand_backbone, in_channels=3)
+        self.hand_roi_net.backbone = ResNet(cfg.hand_backbone, in_channels=3, width=cfg.hand_backbone_width)
         cb, ch = self.backbone.out_channels, self.hand_roi_net.backbone.out_channels
         self.body_position_net = PositionNet(cb, cfg.body_position_joints, cfg.depth_bins)
         self.box_net = BoxNet(cb + cfg.body_position_joints * cfg.depth_bins, cfg.box_channels)
@@ -298,9 +302,21 @@ class TransformerLayer(nn.Module):
         self.linear2 = nn.Linear(d, d)
         self.norm = nn.LayerNorm(d)
         self.norm2 = nn.LayerNorm(d)
+        self.scale = 1.0 / math.sqrt(d // heads)
+
+    def attention(self, x):
+        # nn.MultiheadAttention's parameters, computed explicitly: its fused eval fast
+        # path has no ONNX export.
+        b, n, d = x.shape
+        h = self.cross_attn.num_heads
+        qkv = F.linear(x, self.cross_attn.in_proj_weight, self.cross_attn.in_proj_bias)
+        q, k, v = qkv.reshape(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # [B,h,N,d/h] each
+        att = torch.softmax(q @ k.transpose(-1, -2) * self.scale, -1)
+        y = (att @ v).transpose(1, 2).reshape(b, n, d)
+        return self.cross_attn.out_proj(y)
 
     def forward(self, x):
-        x = self.norm(x + self.cross_attn(x, x, x, need_weights=False)[0])
+        x = self.norm(x + self.attention(x))
         return self.norm2(x + self.linear2(F.gelu(self.linear1(x))))
 
 

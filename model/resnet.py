@@ -54,25 +54,28 @@ _SPECS = {"resnet18": (BasicBlock, (2, 2, 2, 2)), "resnet34": (BasicBlock, (3, 4
 
 
 class ResNet(nn.Module):
-    """x [B, in_channels, H, W] (+ object_id [B] for the 5-channel body backbone) -> [B, C, H/32, W/32]."""
+    """x [B, in_channels, H, W] (+ object_id [B] for the 5-channel body backbone) -> [B, C, H/32, W/32].
 
-    def __init__(self, depth: str = "resnet50", in_channels: int = 3, num_objects: int = 0):
+    ``width`` is the stem width (torchvision: 64); the stages have 1, 2, 4, 8 times it.
+    """
+
+    def __init__(self, depth: str = "resnet50", in_channels: int = 3, num_objects: int = 0, width: int = 64):
         super().__init__()
         block, layers = _SPECS[depth]
         if in_channels == 3:
-            self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+            self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
         else:
-            self.conv1_mask = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
-        self.obj_id_embed = nn.Embedding(num_objects, 64) if num_objects else None
-        self.bn1 = nn.BatchNorm2d(64)
+            self.conv1_mask = nn.Conv2d(in_channels, width, 7, 2, 3, bias=False)
+        self.obj_id_embed = nn.Embedding(num_objects, width) if num_objects else None
+        self.bn1 = nn.BatchNorm2d(width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.cin = 64
-        self.layer1 = self._make(block, 64, layers[0])
-        self.layer2 = self._make(block, 128, layers[1], 2)
-        self.layer3 = self._make(block, 256, layers[2], 2)
-        self.layer4 = self._make(block, 512, layers[3], 2)
-        self.out_channels = 512 * block.expansion
+        self.cin = width
+        self.layer1 = self._make(block, width, layers[0])
+        self.layer2 = self._make(block, 2 * width, layers[1], 2)
+        self.layer3 = self._make(block, 4 * width, layers[2], 2)
+        self.layer4 = self._make(block, 8 * width, layers[3], 2)
+        self.out_channels = 8 * width * block.expansion
 
     def _make(self, block, planes, n, stride=1):
         down = None

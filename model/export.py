@@ -1,0 +1,198 @@
+"""Export a network to an ONNX bundle (``hoitg export``) and check runtime parity.
+
+The bundle layout and its checks are in ``hoitg.core.bundle`` (torch-free); this
+module writes it: ``model.onnx`` (dynamic batch), the body faces, the object
+catalog, and ``manifest.json`` with preprocessing, camera convention, precision,
+provenance and the SHA-256 of every file.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hoitg.core.bundle import INPUTS, write_manifest
+from hoitg.core.catalog import load_catalog
+
+log = logging.getLogger("hoitg.export")
+OUTPUTS = ["human_vertices", "human_joints", "object_keypoints_refined", "object_rotation", "object_translation",
+           "camera_translation", "hand_boxes_px256", "betas", "pose6d"]
+OPSET = 17
+
+
+class ExportWrapper(nn.Module):
+    """The network with positional inputs and the bundle's named outputs, in order."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image, object_id, object_keypoints, object_adjacency):
+        out = self.net(image, object_id, object_keypoints, object_adjacency)
+        return tuple(out[k] for k in OUTPUTS)
+
+
+def export_onnx(net, path: Path, batch: int = 2) -> Path:
+    from hoitg.model.network import example_inputs
+
+    net = net.eval()
+    wrapper = ExportWrapper(net)
+    inputs = example_inputs(net, batch)
+    axes = {name: {0: "B"} for name in list(INPUTS) + OUTPUTS}
+    with torch.no_grad():
+        torch.onnx.export(wrapper, inputs, str(path), input_names=list(INPUTS), output_names=OUTPUTS,
+                          dynamic_axes=axes, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+    return path
+
+
+def quantize(src: Path, dst: Path, precision: str) -> Path:
+    if precision == "fp32":
+        if src != dst:
+            shutil.copy(src, dst)
+        return dst
+    if precision == "int8":
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+        return dst
+    if precision == "fp16":
+        import onnx
+        from onnxruntime.transformers.float16 import convert_float_to_float16
+
+        model = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True)
+        onnx.save(model, str(dst))
+        return dst
+    raise ValueError(f"unknown precision {precision!r}: fp32, fp16 or int8")
+
+
+def ort_session(path: Path, threads: int = 0, providers=None):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), so, providers=providers or ["CPUExecutionProvider"])
+
+
+def parity(net, onnx_path: Path, batch: int = 2, seed: int = 123, threads: int = 0) -> dict:
+    """ORT vs torch fp32 on fresh random inputs: vertex deviation in mm."""
+    from hoitg.model.network import example_inputs
+
+    inputs = example_inputs(net, batch, seed=seed)
+    with torch.no_grad():
+        ref = net.eval()(*inputs)["human_vertices"].numpy()
+    sess = ort_session(onnx_path, threads)
+    feed = {k: v.numpy() for k, v in zip(INPUTS, inputs)}
+    got = sess.run(["human_vertices"], feed)[0]
+    dev = np.linalg.norm(got.astype(np.float64) - ref, axis=-1) * 1000
+    return {"batch": batch, "mean_vertex_dev_mm": float(dev.mean()), "max_vertex_dev_mm": float(dev.max())}
+
+
+def load_checkpoint_into(net, checkpoint: Path) -> dict:
+    """Load a training checkpoint (``{"model": state_dict, ...}`` or a bare state dict); strict."""
+    try:
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ValueError(f"checkpoint {checkpoint} is unreadable ({e}): truncated or not a torch file") from e
+    state = ckpt.get("model", ckpt) if isinstance(ckpt, dict) else ckpt
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("body.")]
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {checkpoint} does not fit the network: missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]} ({len(missing)} / {len(unexpected)} keys)")
+    return ckpt if isinstance(ckpt, dict) else {}
+
+
+def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, provenance: dict | None = None,
+                 check_parity: bool = True, name: str | None = None, extras: dict | None = None) -> dict:
+    from hoitg.model.network import CAMERA_DEPTH_SCALE, CROP_PX, FOCAL_PX256, INPUT_PX, count_gmacs
+
+    out = Path(out)
+    tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
+    t0 = time.time()
+    try:
+        fp32_path = tmp / "model_fp32.onnx"
+        export_onnx(net, fp32_path)
+        report = {"export_seconds": round(time.time() - t0, 1)}
+        if check_parity:
+            report["parity_fp32"] = parity(net, fp32_path)
+        model_path = tmp / "model.onnx"
+        quantize(fp32_path, model_path, precision)
+        if precision != "fp32" and check_parity:
+            report[f"parity_{precision}"] = parity(net, model_path)
+        fp32_path.unlink()
+        (tmp / "body").mkdir()
+        np.save(tmp / "body" / "faces.npy", net.body.faces.numpy().astype(np.int32))
+        load_catalog(catalog_dir).save(tmp / "objects")
+        for rel, data in (extras or {}).items():
+            p = tmp / rel
+            p.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(p, **data) if rel.endswith(".npz") else p.write_text(json.dumps(data))
+        cfg = net.cfg
+        manifest = {
+            "name": name or out.name,
+            "model_file": "model.onnx",
+            "config": cfg.name,
+            "body": {"model": net.body.name, "vertex_count": net.body.num_vertices, "joint_count": 73,
+                     "faces_file": "body/faces.npy", "frame": "pelvis-relative, metres, camera axes (x right, y down, z forward)"},
+            "inputs": INPUTS,
+            "outputs": _output_spec(net),
+            "preprocessing": {
+                "crop_px": CROP_PX, "body_input_px": INPUT_PX, "box_expansion": 1.3, "box_aspect": 1.0,
+                "normalisation": "RGB / 255, no mean or std", "mask_threshold": 128,
+                "channels": ["R", "G", "B", "human_mask", "object_mask"],
+                "box_default": "union of the two masks' boxes (or the whole image without masks), squared, expanded 1.3x",
+            },
+            "camera": {
+                "focal_px_at_body_input": FOCAL_PX256, "body_input_px": INPUT_PX,
+                "principal_point": "centre of the crop", "depth_scale": CAMERA_DEPTH_SCALE,
+                "projection": "x_px256 = (X + t_x) / (Z + t_z) * 1000 + 128, likewise y",
+                "to_original_image": "with the crop box (x0, y0, side s px): focal = 1000 * s / 256, "
+                                     "principal = (x0 + s / 2, y0 + s / 2); camera-frame points are (X, Y, Z) + t",
+            },
+            "precision": precision,
+            "catalog": {"folder": "objects", "objects": load_catalog(catalog_dir).names},
+            "extras": {k: k for k in (extras or {})},
+            "provenance": dict({"trained": False}, **(provenance or {})),
+            "export": dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__),
+        }
+        write_manifest(tmp, manifest)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return manifest
+
+
+def _output_spec(net) -> dict:
+    v = net.body.num_vertices
+    shapes = {"human_vertices": ["B", v, 3], "human_joints": ["B", 73, 3], "object_keypoints_refined": ["B", 64, 3],
+              "object_rotation": ["B", 3, 3], "object_translation": ["B", 3], "camera_translation": ["B", 3],
+              "hand_boxes_px256": ["B", 2, 4], "betas": ["B", 10], "pose6d": ["B", 52, 6]}
+    return {k: {"shape": shapes[k], "dtype": "float32"} for k in OUTPUTS}
+
+
+def export_cli(args) -> int:
+    from hoitg.model.network import build_network
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.manual_seed(args.seed)
+    net = build_network(args.config, args.body, args.smplh_dir)
+    provenance = {"trained": False, "init": f"random, seed {args.seed}"}
+    if args.checkpoint:
+        ckpt = load_checkpoint_into(net, Path(args.checkpoint))
+        provenance = dict(ckpt.get("provenance", {}), trained=True, checkpoint=str(args.checkpoint))
+    log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)
+    m = write_bundle(net, Path(args.out), args.precision, args.catalog, provenance, check_parity=not args.no_parity)
+    print(json.dumps({"bundle": str(args.out), "precision": args.precision, **m["export"]}, indent=2))
+    return 0

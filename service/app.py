@@ -1,0 +1,285 @@
+"""The FastAPI app: thin routes over a Runtime created once at start-up.
+
+Endpoints: POST /v1/reconstruct, GET /v1/objects, /healthz (alive), /readyz (bundle
+loaded and warmed up), /metrics (Prometheus), /docs (OpenAPI), / (web page).
+Errors are JSON ``{"detail": "..."}`` with a message a person can act on.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from hoitg import __version__
+from hoitg.core.bundle import Bundle
+from hoitg.core.catalog import UnknownObjectError
+from hoitg.service import instances as inst
+from hoitg.service.preprocess import InputError, binarise_mask, decode_image, prepare
+from hoitg.service.results import b64, make_glb, mask_png, to_camera_frame
+from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
+from hoitg.service.settings import Settings
+
+log = logging.getLogger("hoitg.service")
+STATIC = Path(__file__).resolve().parent / "static"
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2, 3, 5, 10, 30)
+
+
+class Metrics:
+    def __init__(self):
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("hoitg_requests", "HTTP requests", ["endpoint", "code"], registry=r)
+        self.latency = Histogram("hoitg_request_latency_seconds", "request latency", ["endpoint"],
+                                 buckets=LATENCY_BUCKETS, registry=r)
+        self.stage = Histogram("hoitg_stage_latency_seconds", "latency of each stage of /v1/reconstruct", ["stage"],
+                               buckets=LATENCY_BUCKETS, registry=r)
+        self.batch = Histogram("hoitg_inference_batch_size", "images per ORT call", buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32),
+                               registry=r)
+        self.queue = Gauge("hoitg_queue_depth", "requests waiting for inference", registry=r)
+        self.errors = Counter("hoitg_errors", "error answers", ["code"], registry=r)
+
+
+class State:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.bundle: Bundle | None = None
+        self.runtime: Runtime | None = None
+        self.batcher: MicroBatcher | None = None
+        self.ready = False
+        self.error: str | None = None
+
+
+class ObjectInfo(BaseModel):
+    name: str
+    id: int
+    keypoints: list[list[float]]
+    extents_m: list[float]
+    vertex_count: int
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    state = State(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        state.bundle = Bundle.load(settings.export_dir)
+        state.runtime = Runtime(state.bundle, settings.threads)
+        m = state.metrics
+
+        def on_batch(n, dt):
+            m.batch.observe(n)
+
+        state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
+                                     on_batch)
+        state.batcher.start()
+        if settings.warmup:
+            dt = await asyncio.get_running_loop().run_in_executor(None, state.runtime.warmup)
+            log.info("warm-up inference: %.0f ms", dt * 1000)
+        state.ready = True
+        log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
+                 len(state.bundle.catalog), state.bundle.root)
+        yield
+        state.ready = False
+        await state.batcher.stop()
+
+    app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan,
+                  description="3D human-object interaction from one image: human mesh, object R and T, GLB.")
+    app.state.hoitg = state
+
+    def get_state() -> State:
+        return state
+
+    @app.middleware("http")
+    async def count(request: Request, call_next):
+        t = time.perf_counter()
+        path = request.url.path
+        endpoint = path if path in ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/") else "other"
+        limit = settings.max_upload_mb * 1024 * 1024
+        cl = request.headers.get("content-length")
+        if endpoint == "/v1/reconstruct" and cl and cl.isdigit() and int(cl) > limit + 64 * 1024:
+            response = _error(413, f"the upload is {int(cl) / 2**20:.1f} MB; the limit is {settings.max_upload_mb:g} MB")
+        else:
+            response = await call_next(request)
+        state.metrics.requests.labels(endpoint, str(response.status_code)).inc()
+        state.metrics.latency.labels(endpoint).observe(time.perf_counter() - t)
+        if response.status_code >= 400:
+            state.metrics.errors.labels(str(response.status_code)).inc()
+        return response
+
+    @app.exception_handler(InputError)
+    async def input_error(request, exc: InputError):
+        return _error(exc.status, exc.message)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request, exc: RequestValidationError):
+        parts = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", []) if x not in ("body", "query"))
+            parts.append(f"{loc}: {e.get('msg')}")
+        return _error(422, "; ".join(parts) or "invalid request")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request, exc: StarletteHTTPException):
+        return _error(exc.status_code, str(exc.detail), exc.headers)
+
+    @app.get("/healthz", summary="liveness: the process answers")
+    async def healthz():
+        return {"status": "alive"}
+
+    @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done")
+    async def readyz(s: State = Depends(get_state)):
+        if not s.ready:
+            return _error(503, "not ready: the bundle is loading or warming up", {"Retry-After": "1"})
+        return {"status": "ready", "model": _model_info(s.bundle), "queue_depth": s.batcher.depth}
+
+    @app.get("/metrics", summary="Prometheus metrics")
+    async def metrics(s: State = Depends(get_state)):
+        s.metrics.queue.set(s.batcher.depth if s.batcher else 0)
+        return Response(generate_latest(s.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/v1/objects", response_model=list[ObjectInfo], summary="the object catalog")
+    async def objects(s: State = Depends(get_state)):
+        return [ObjectInfo(name=o.name, id=i, keypoints=np.round(o.keypoints, 6).tolist(),
+                           extents_m=[round(e, 4) for e in o.extents], vertex_count=len(o.vertices))
+                for i, o in enumerate(s.bundle.catalog.objects)]
+
+    @app.get("/", include_in_schema=False)
+    async def index():
+        return FileResponse(STATIC / "index.html")
+
+    @app.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
+              responses={200: {"content": {"application/json": {}, "model/gltf-binary": {}}}})
+    async def reconstruct(
+        request: Request,
+        image: Annotated[UploadFile, File(description="JPEG or PNG photo")],
+        object: Annotated[str, Form(description="catalog name (e.g. chairblack) or id")],
+        human_mask: Annotated[Optional[UploadFile], File(description="mask of the person, image-sized")] = None,
+        object_mask: Annotated[Optional[UploadFile], File(description="mask of the object, image-sized")] = None,
+        instances: Annotated[Optional[str], Form(description="Detectron2/COCO-style instances JSON")] = None,
+        bbox: Annotated[Optional[str], Form(description="[x, y, w, h] of the interaction region")] = None,
+        format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
+        include: Annotated[Optional[str], Query(description="'glb' embeds the GLB (base64) in the JSON")] = None,
+        return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
+        s: State = Depends(get_state),
+    ):
+        if not s.ready:
+            return _error(503, "not ready yet", {"Retry-After": "1"})
+        t0 = time.perf_counter()
+        st = s.settings
+        limit = int(st.max_upload_mb * 1024 * 1024)
+        data = await _read(image, "image", limit)
+        try:
+            object_id = s.bundle.catalog.index(object)
+        except UnknownObjectError as e:
+            return _error(404, str(e))
+        img = decode_image(data, "image", st.max_megapixels)
+        t_decode = time.perf_counter()
+        masks, source = [None, None], "none"
+        if human_mask is not None or object_mask is not None:
+            for k, (f, what) in enumerate(((human_mask, "human_mask"), (object_mask, "object_mask"))):
+                if f is not None:
+                    raw = decode_image(await _read(f, what, limit), what, st.max_megapixels, grayscale=True)
+                    masks[k] = binarise_mask(raw, img.shape, what)
+            source = "given"
+        elif instances:
+            masks = list(inst.pick_masks(inst.parse_instances(instances), s.bundle.catalog.names[object_id], img.shape))
+            if masks[0] is None and masks[1] is None:
+                raise InputError(422, "instances hold neither a person nor an object mask")
+            source = "instances"
+        box = None
+        if bbox:
+            try:
+                box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
+            except (ValueError, json.JSONDecodeError):
+                raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
+        prep = prepare(img, masks[0], masks[1], box)
+        t_pre = time.perf_counter()
+        try:
+            out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
+        except QueueFull as e:
+            return _error(503, f"{e}; retry shortly", {"Retry-After": "1"})
+        except asyncio.TimeoutError:
+            return _error(503, f"inference took longer than {st.request_timeout_s:g} s; retry later", {"Retry-After": "5"})
+        t_inf = time.perf_counter()
+        template = s.bundle.catalog.objects[object_id]
+        human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
+        focal, principal = prep.intrinsics(s.bundle.manifest["camera"]["focal_px_at_body_input"],
+                                           s.bundle.manifest["camera"]["body_input_px"])
+        camera = {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
+                  "image_size": list(prep.image_size)}
+        answer = {
+            "object": {"name": template.name, "id": object_id, "rotation": rot.tolist(), "translation": trans.tolist()},
+            "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
+            "camera": camera,
+            "masks": {"source": source},
+            "crop_box_px": [float(v) for v in prep.crop_box],
+            "model": _model_info(s.bundle),
+        }
+        want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
+        glb = None
+        if want_glb or include == "glb":
+            glb = make_glb(human_v, s.bundle.faces, obj_v, template.faces,
+                           {"object_rotation": answer["object"]["rotation"], "object_translation": answer["object"]["translation"],
+                            "camera": camera, "object": template.name})
+        if return_masks:
+            answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
+                                    for k, m in zip(("human_png", "object_png"), masks)})
+        t_post = time.perf_counter()
+        timings = {"decode": t_decode - t0, "preprocess": t_pre - t_decode, "inference": t_inf - t_pre,
+                   "postprocess": t_post - t_inf, "total": t_post - t0}
+        for k, v in timings.items():
+            s.metrics.stage.labels(k).observe(v)
+        answer["timings_ms"] = {k: round(v * 1000, 2) for k, v in timings.items()}
+        answer["timings_ms"]["ort_batch"] = out["_batch"]
+        if want_glb:
+            return Response(glb, media_type="model/gltf-binary",
+                            headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
+                                     "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
+        if include == "glb":
+            answer["glb_base64"] = b64(glb)
+        return answer
+
+    return app
+
+
+async def _read(f: UploadFile, what: str, limit: int) -> bytes:
+    data = await f.read(limit + 1)
+    if len(data) > limit:
+        raise InputError(413, f"{what} is larger than {limit / 2**20:g} MB: send a smaller file")
+    return data
+
+
+def _error(code: int, message: str, headers=None) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=code, headers=headers)
+
+
+def _model_info(bundle: Bundle) -> dict:
+    m = bundle.manifest
+    return {"name": bundle.name, "version": m.get("version", __version__), "config": m.get("config"),
+            "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
+
+
+def serve_cli(args) -> int:
+    import uvicorn
+
+    overrides = {"export_dir": args.export, "host": args.host, "port": args.port, "threads": args.threads,
+                 "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size}
+    settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    return 0

@@ -1,0 +1,143 @@
+"""Images and masks in, the network's 5-channel 512 crop out (numpy + OpenCV, no torch).
+
+The reference's preprocessing: the interaction box (given, or the union of the two
+masks' boxes) is made square about its centre and expanded 1.3x, then cropped and
+warped to 512x512; the crop is RGB/255 and the masks binarised at 128.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+CROP_PX = 512
+BOX_EXPANSION = 1.3
+MASK_THRESHOLD = 128
+
+
+class InputError(ValueError):
+    """Bad input; ``status`` is the HTTP code that says why."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+def sniff_image_type(data: bytes) -> str | None:
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return None
+
+
+def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0, grayscale: bool = False) -> np.ndarray:
+    """JPEG/PNG bytes -> RGB uint8 [H,W,3] (or [H,W] with ``grayscale``)."""
+    if not data:
+        raise InputError(400, f"{what} is empty: send a JPEG or PNG file")
+    kind = sniff_image_type(data)
+    if kind is None:
+        raise InputError(415, f"{what} is not a JPEG or PNG file (send image/jpeg or image/png)")
+    try:
+        from PIL import Image
+
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+    except Exception:
+        raise InputError(400, f"{what} could not be read as {kind.upper()}: the file is corrupt or truncated")
+    if w * h > max_megapixels * 1e6:
+        raise InputError(413, f"{what} is {w}x{h} = {w * h / 1e6:.1f} megapixels; the limit is {max_megapixels:g} "
+                              "megapixels: downscale it")
+    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    if img is None:
+        raise InputError(400, f"{what} could not be decoded as {kind.upper()}: the file is corrupt or truncated")
+    return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def binarise_mask(mask: np.ndarray, shape: tuple, what: str) -> np.ndarray:
+    """A decoded mask (gray or RGB) -> bool [H,W]; >= 128 is foreground."""
+    if mask.ndim == 3:
+        mask = mask.max(-1)
+    if mask.shape[:2] != tuple(shape[:2]):
+        raise InputError(422, f"{what} is {mask.shape[1]}x{mask.shape[0]} but the image is {shape[1]}x{shape[0]}: "
+                              "masks must have the image's size")
+    out = mask >= MASK_THRESHOLD
+    if not out.any():
+        raise InputError(422, f"{what} is empty (no pixel >= {MASK_THRESHOLD}); send a mask with the "
+                              "foreground in white, or leave it out")
+    return out
+
+
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """Tight [x, y, w, h] of a bool mask."""
+    ys, xs = np.nonzero(mask)
+    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.float64)
+
+
+def union_box(boxes) -> np.ndarray:
+    b = np.array(boxes, np.float64)
+    x0, y0 = b[:, 0].min(), b[:, 1].min()
+    x1, y1 = (b[:, 0] + b[:, 2]).max(), (b[:, 1] + b[:, 3]).max()
+    return np.array([x0, y0, x1 - x0, y1 - y0])
+
+
+def validate_bbox(bbox, image_shape) -> np.ndarray:
+    try:
+        b = np.asarray(bbox, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(422, f"bbox must be four numbers [x, y, w, h], got {bbox!r}")
+    h, w = image_shape[:2]
+    if b.shape != (4,) or not np.all(np.isfinite(b)):
+        raise InputError(422, f"bbox must be four finite numbers [x, y, w, h], got {bbox!r}")
+    if b[2] <= 1 or b[3] <= 1:
+        raise InputError(422, f"bbox {b.tolist()} has a width or height <= 1 px")
+    if b[0] >= w or b[1] >= h or b[0] + b[2] <= 0 or b[1] + b[3] <= 0:
+        raise InputError(422, f"bbox {b.tolist()} lies outside the {w}x{h} image")
+    return b
+
+
+def square_crop_box(bbox: np.ndarray, expansion: float = BOX_EXPANSION) -> np.ndarray:
+    """[x, y, w, h] -> square [x0, y0, side] about its centre, expanded."""
+    x, y, w, h = bbox
+    cx, cy = x + w / 2, y + h / 2
+    side = max(w, h) * expansion
+    return np.array([cx - side / 2, cy - side / 2, side])
+
+
+@dataclass
+class Prepared:
+    crop: np.ndarray  # [5, 512, 512] float32
+    crop_box: np.ndarray  # [x0, y0, side] in original pixels
+    image_size: tuple  # (w, h)
+
+    def intrinsics(self, focal_px256: float = 1000.0, input_px: int = 256):
+        x0, y0, side = self.crop_box
+        f = focal_px256 * side / input_px
+        return [f, f], [x0 + side / 2, y0 + side / 2]
+
+
+def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
+            bbox=None) -> Prepared:
+    """RGB image and bool masks (or None) -> the network input and the crop box."""
+    h, w = image.shape[:2]
+    if bbox is not None:
+        box = validate_bbox(bbox, image.shape)
+    else:
+        boxes = [mask_box(m) for m in (human_mask, object_mask) if m is not None]
+        box = union_box(boxes) if boxes else np.array([0, 0, w, h], np.float64)
+    x0, y0, side = square_crop_box(box)
+    s = CROP_PX / side
+    warp = np.array([[s, 0, -x0 * s], [0, s, -y0 * s]], np.float64)
+    rgb = cv2.warpAffine(image, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    chans = [rgb.astype(np.float32).transpose(2, 0, 1) / 255.0]
+    for m in (human_mask, object_mask):
+        if m is None:
+            chans.append(np.zeros((1, CROP_PX, CROP_PX), np.float32))
+        else:
+            mw = cv2.warpAffine(m.astype(np.uint8) * 255, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR)
+            chans.append((mw >= MASK_THRESHOLD).astype(np.float32)[None])
+    return Prepared(np.concatenate(chans, 0), np.array([x0, y0, side]), (w, h))

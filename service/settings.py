@@ -1,0 +1,32 @@
+"""Service settings: one pydantic-settings class, read from HOITG_* environment variables
+(CLI flags of ``hoitg serve`` override them)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_export_dir() -> Path:
+    # exports/default at the repository root (editable install), else next to the package
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "exports" / "default", here.parent.parent / "exports" / "default"):
+        if (cand / "manifest.json").is_file():
+            return cand
+    return here.parent / "exports" / "default"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HOITG_")
+
+    export_dir: Path = default_export_dir()
+    host: str = "127.0.0.1"
+    port: int = 8000
+    threads: int = 0  # onnxruntime intra-op threads, 0 = all cores
+    max_batch: int = 4  # micro-batch size of one ORT call
+    max_wait_ms: float = 5.0  # how long the batcher waits to fill a batch
+    queue_size: int = 32  # requests waiting for inference; beyond it: 503
+    max_upload_mb: float = 25.0
+    max_megapixels: float = 20.0
+    request_timeout_s: float = 60.0
+    warmup: bool = True
