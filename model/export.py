@@ -164,7 +164,7 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
             "provenance": dict({"trained": False}, **(provenance or {})),
             "export": dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__),
         }
-        write_manifest(tmp, manifest)
+        manifest = json.loads(write_manifest(tmp, manifest).read_text())
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)

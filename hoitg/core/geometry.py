@@ -72,7 +72,7 @@ def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False):
         s = (d * fix).sum(-1) / var_a
     else:
         s = np.ones(a.shape[:-2])
-    t = cb[..., 0, :] - s[..., None] * (ca[..., 0, :] @ np.swapaxes(rot, -1, -2))
+    t = cb[..., 0, :] - s[..., None] * np.einsum("...ij,...j->...i", rot, ca[..., 0, :])
     return s, rot, t
 
 

@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture(scope="session")
+def anny():
+    from hoitg.model.body import load_body_model
+
+    return load_body_model("anny")
+
+
+@pytest.fixture(scope="session")
+def lite_net():
+    from hoitg.model.network import build_network
+
+    torch.manual_seed(0)
+    return build_network("lite", "anny").eval()
+
+
+@pytest.fixture(scope="session")
+def lite_bundle(tmp_path_factory, lite_net):
+    """A fp32 bundle of the (random) lite network, exported once for the session."""
+    from hoitg.model.export import write_bundle
+
+    out = tmp_path_factory.mktemp("bundles") / "lite"
+    manifest = write_bundle(lite_net, out, "fp32", provenance={"trained": False}, check_parity=False)
+    return out, manifest
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

@@ -1,0 +1,94 @@
+"""The export bundle: ORT runs it, parity with torch, tampering refused."""
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hoitg.core.bundle import Bundle, BundleError
+from hoitg.model.export import export_onnx, ort_session, parity
+from hoitg.model.network import example_inputs
+
+
+def test_bundle_runs_in_onnxruntime(lite_bundle):
+    path, manifest = lite_bundle
+    b = Bundle.load(path)
+    assert manifest["provenance"]["trained"] is False and b.num_vertices == 13718
+    sess = ort_session(b.onnx_path, 2)
+    rng = np.random.default_rng(1)
+    kps, adj = b.catalog.keypoints_array()[:1], b.catalog.graphs_array()[:1]
+    feed = {"image": rng.random((1, 5, 512, 512), dtype=np.float32), "object_id": np.array([0]),
+            "object_keypoints": kps, "object_adjacency": adj}
+    out = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, feed)))
+    assert out["human_vertices"].shape == (1, 13718, 3)
+    r = out["object_rotation"][0]
+    assert np.allclose(r @ r.T, np.eye(3), atol=1e-5) and np.linalg.det(r) == pytest.approx(1, abs=1e-5)
+    assert b.faces.shape == (27420, 3) and b.catalog.names[0] == "backpack"
+    for key in ("preprocessing", "camera", "inputs", "outputs", "files"):
+        assert key in manifest
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_fp32_parity_within_a_tenth_of_a_millimetre(lite_net, lite_bundle, batch):
+    path, _ = lite_bundle
+    p = parity(lite_net, path / "model.onnx", batch=batch, seed=7 + batch)
+    assert p["max_vertex_dev_mm"] <= 0.1
+
+
+def test_paper_smplh_parity(tmp_path):
+    from hoitg.model.network import build_network
+
+    torch.manual_seed(0)
+    net = build_network("paper", "smplh").eval()
+    export_onnx(net, tmp_path / "paper.onnx", batch=1)
+    p = parity(net, tmp_path / "paper.onnx", batch=1, seed=3)
+    assert p["max_vertex_dev_mm"] <= 0.1
+
+
+def test_tampered_file_is_refused_by_name(lite_bundle, tmp_path):
+    src, _ = lite_bundle
+    dst = tmp_path / "b"
+    shutil.copytree(src, dst)
+    with open(dst / "objects" / "yogaball.obj", "a") as f:
+        f.write("v 0 0 0\n")
+    with pytest.raises(BundleError, match="objects/yogaball.obj"):
+        Bundle.load(dst)
+
+
+def test_truncated_model_and_missing_files_are_named(lite_bundle, tmp_path):
+    src, _ = lite_bundle
+    dst = tmp_path / "b"
+    shutil.copytree(src, dst)
+    data = (dst / "model.onnx").read_bytes()
+    (dst / "model.onnx").write_bytes(data[: len(data) // 2])
+    with pytest.raises(BundleError, match="model.onnx"):
+        Bundle.load(dst)
+    (dst / "model.onnx").unlink()
+    with pytest.raises(BundleError, match="model.onnx is missing"):
+        Bundle.load(dst)
+    (dst / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="manifest.json is not valid JSON"):
+        Bundle.load(dst)
+    with pytest.raises(BundleError, match="not found"):
+        Bundle.load(tmp_path / "nowhere")
+
+
+def test_shipped_default_bundle_loads():
+    from hoitg.service.settings import default_export_dir
+
+    b = Bundle.load(default_export_dir())
+    assert b.manifest["config"] == "lite" and b.manifest["body"]["model"] == "anny"
+    assert sum(f["bytes"] for f in b.manifest["files"].values()) < 40e6
+
+
+def test_export_cli(tmp_path):
+    out = tmp_path / "x"
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "export", "--config", "lite", "--body", "anny",
+                        "--random-init", "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["parity_fp32"]["max_vertex_dev_mm"] <= 0.1
+    assert Bundle.load(out).manifest["precision"] == "fp32"

@@ -1,0 +1,78 @@
+"""Rotations and Procrustes, numpy and torch, against known transforms."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from hoitg.core import geometry as gnp
+from hoitg.model import geometry as gt
+
+
+def known_transform(rng, n=50):
+    src = rng.normal(size=(n, 3))
+    rot = Rotation.random(random_state=1).as_matrix()
+    t = np.array([0.3, -1.2, 2.5])
+    return src, rot, t
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.7])
+def test_numpy_procrustes_recovers_known_similarity(rng, scale):
+    src, rot, t = known_transform(rng)
+    dst = scale * src @ rot.T + t
+    s, r, tt = gnp.procrustes(src, dst, scale=scale != 1.0)
+    assert np.allclose(r, rot, atol=1e-5) and np.allclose(tt, t, atol=1e-5)
+    assert abs(s - scale) < 1e-5
+    assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.6])
+def test_torch_procrustes_recovers_known_similarity_without_svd(rng, scale):
+    src, rot, t = known_transform(rng)
+    dst = scale * src @ rot.T + t
+    s, r, tt = gt.procrustes(torch.tensor(src[None]), torch.tensor(dst[None]), scale=True)
+    assert np.allclose(r[0].numpy(), rot, atol=1e-5)
+    assert np.allclose(tt[0].numpy(), t, atol=1e-5)
+    assert abs(float(s[0]) - scale) < 1e-5
+
+
+def test_torch_procrustes_float32_noisy_matches_numpy(rng):
+    src = rng.normal(size=(4, 64, 3))
+    rots = Rotation.random(4, random_state=3).as_matrix()
+    dst = np.einsum("bij,bnj->bni", rots, src) + rng.normal(0, 0.05, size=src.shape)
+    _, r_np, t_np = gnp.procrustes(src, dst)
+    _, r_t, t_t = gt.procrustes(torch.tensor(src, dtype=torch.float32), torch.tensor(dst, dtype=torch.float32))
+    assert np.abs(r_t.numpy() - r_np).max() < 1e-4
+    assert np.abs(t_t.numpy() - t_np).max() < 1e-4
+
+
+def test_reflection_is_fixed_to_a_proper_rotation(rng):
+    src = rng.normal(size=(30, 3))
+    mirror = np.diag([1.0, 1.0, -1.0])
+    dst = src @ mirror.T
+    _, r, _ = gnp.procrustes(src, dst)
+    _, r_t, _ = gt.procrustes(torch.tensor(src[None]), torch.tensor(dst[None]))
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    assert torch.det(r_t[0]).item() == pytest.approx(1.0)
+    assert np.allclose(r, r_t[0].numpy(), atol=1e-5)
+
+
+def test_rotation_conversions_round_trip(rng):
+    rots = Rotation.random(20, random_state=2).as_matrix()
+    aa = Rotation.from_matrix(rots).as_rotvec()
+    assert np.allclose(gnp.axis_angle_to_matrix(aa), rots, atol=1e-10)
+    assert np.allclose(gnp.matrix_to_axis_angle(rots), aa, atol=1e-8)
+    assert np.allclose(gnp.rot6d_to_matrix(gnp.matrix_to_rot6d(rots)), rots, atol=1e-10)
+    r_t = torch.tensor(rots)
+    assert torch.allclose(gt.axis_angle_to_matrix(torch.tensor(aa)), r_t, atol=1e-7)
+    assert torch.allclose(gt.matrix_to_axis_angle(r_t), torch.tensor(aa), atol=1e-6)
+    assert torch.allclose(gt.rot6d_to_matrix(gt.matrix_to_rot6d(r_t)), r_t, atol=1e-10)
+    # the torch and numpy 6D conventions agree on an arbitrary (non-orthonormal) input
+    x = rng.normal(size=(5, 6))
+    assert np.allclose(gt.rot6d_to_matrix(torch.tensor(x)).numpy(), gnp.rot6d_to_matrix(x), atol=1e-10)
+
+
+def test_axis_angle_near_pi_is_stable():
+    aa = np.array([[0, 0, np.pi - 1e-6], [1e-9, 0, 0]])
+    r = torch.tensor(gnp.axis_angle_to_matrix(aa))
+    back = gt.matrix_to_axis_angle(r).numpy()
+    assert np.allclose(gnp.axis_angle_to_matrix(back), r.numpy(), atol=1e-6)
