@@ -3,7 +3,9 @@
 Accepted: a JSON list (or ``{"instances": [...]}``) of
 ``{"label" or "category_id", "score", "bbox": [x, y, w, h], "segmentation": ...}``
 where the segmentation is COCO RLE (``{"size": [h, w], "counts": [...] or "<string>"}``)
-or polygons (``[[x0, y0, x1, y1, ...], ...]``).
+or polygons (``[[x0, y0, x1, y1, ...], ...]``, vertices at pixel centres, boundary
+pixels included: the rectangle through (100, 50) and (199, 119) covers
+``mask[50:120, 100:200]``).
 
 The picking rule (docs/SERVICE.md):
 - person: instances labelled "person" (or ``category_id`` 0, Detectron2's contiguous
@@ -98,8 +100,8 @@ def polygons_to_mask(polys, shape) -> np.ndarray:
     for p in pts:
         if len(p) < 3:
             raise InputError(422, "a polygon needs at least 3 points")
-        # pixel centres: a polygon vertex at x covers pixel x - 0.5 .. x + 0.5
-        cv2.fillPoly(mask, [np.round(p * 8 - 4).astype(np.int32)], 1, shift=3)
+        # vertices are pixel centres (x, y); the boundary pixels are inside (OpenCV's fillPoly)
+        cv2.fillPoly(mask, [np.round(p).astype(np.int32)], 1)
     return mask.astype(bool)
 
 
