@@ -103,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="start the HTTP service on an export bundle")
     p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")
-    p.add_argument("--host")
-    p.add_argument("--port", type=int)
+    p.add_argument("--host", help="bind address (default 127.0.0.1; HOITG_HOST)")
+    p.add_argument("--port", type=int, help="port (default 8000; HOITG_PORT)")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-wait-ms", type=float)

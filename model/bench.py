@@ -1,0 +1,191 @@
+"""``hoitg bench``: time the network on every runtime available here.
+
+Runtimes: torch-fp32, torch-bf16 (autocast), ort-fp32, ort-fp16, ort-int8 (dynamic
+quantization of MatMul/Gemm), ort-openvino (when onnxruntime-openvino is installed) and
+openvino (the OpenVINO runtime on the same ONNX file, when ``openvino`` is installed).
+Each: warm-up excluded, median of N runs, images/s, achieved GFLOP/s, and the vertex
+deviation from torch-fp32 on the same input (mean and max, mm).
+"""
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hoitg.core.bundle import INPUTS
+
+ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16", "ort-int8", "ort-openvino", "openvino"]
+
+
+def machine_info() -> dict:
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = line
+                break
+        model = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
+                      if l.startswith("model name")), platform.processor())
+    except OSError:
+        model = platform.processor()
+    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_int8", "avx512_vnni", "avx_vnni")
+           if f" {f}" in flags]
+    return {"cpu": model, "isa": isa, "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "python": platform.python_version()}
+
+
+def matmul_peak_gflops(dtype=torch.float32, n: int = 1024, runs: int = 3) -> float:
+    a = torch.randn(n, n, dtype=dtype)
+    a @ a
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        a @ a
+        times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / min(times) / 1e9
+
+
+def _timed(fn, runs: int) -> tuple[float, object]:
+    out = fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def _ort(path: Path, threads: int, providers=None):
+    from hoitg.model.export import ort_session
+
+    return ort_session(path, threads, providers)
+
+
+def bench(net, batches=(1,), runs: int = 5, runtimes=None, threads: int = 0, onnx_path: Path | None = None) -> dict:
+    from hoitg.model.export import export_onnx, quantize
+    from hoitg.model.network import count_gmacs, example_inputs
+
+    if threads:
+        torch.set_num_threads(threads)
+    net = net.eval()
+    runtimes = runtimes or ALL_RUNTIMES
+    tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-"))
+    fp32 = onnx_path or export_onnx(net, tmp / "fp32.onnx")
+    paths = {"ort-fp32": fp32}
+    gmacs = count_gmacs(net)
+    results, skipped = [], {}
+    for batch in batches:
+        inputs = example_inputs(net, batch, seed=11)
+        feed = {k: v.numpy() for k, v in zip(INPUTS, inputs)}
+        with torch.no_grad():
+            ref = net(*inputs)["human_vertices"].numpy().astype(np.float64)
+        for rt in runtimes:
+            try:
+                fn = _runner(rt, net, inputs, feed, paths, fp32, tmp, threads)
+            except _Skip as e:
+                skipped[rt] = str(e)
+                continue
+            med, out = _timed(fn, runs)
+            dev = np.linalg.norm(np.asarray(out, np.float64) - ref, axis=-1) * 1000
+            results.append({"runtime": rt, "batch": batch, "median_ms": round(med * 1000, 1),
+                            "images_per_s": round(batch / med, 2),
+                            "gflops": round(2 * gmacs * batch / med, 1),
+                            "mean_vertex_dev_mm": round(float(dev.mean()), 4),
+                            "max_vertex_dev_mm": round(float(dev.max()), 4)})
+    return {"config": net.cfg.name, "body": net.body.name, "gmacs": round(gmacs, 2), "results": results,
+            "skipped": skipped, "machine": dict(machine_info(), matmul_fp32_gflops=round(matmul_peak_gflops(), 1))}
+
+
+class _Skip(Exception):
+    pass
+
+
+def _runner(rt, net, inputs, feed, paths, fp32, tmp, threads):
+    from hoitg.model.export import quantize
+
+    if rt == "torch-fp32":
+        def fn():
+            with torch.no_grad():
+                return net(*inputs)["human_vertices"].numpy()
+        return fn
+    if rt == "torch-bf16":
+        isa = machine_info()["isa"]
+        if not any(f in isa for f in ("avx512_bf16", "amx_bf16", "avx512f")):
+            raise _Skip("no AVX-512/AMX on this CPU: torch's bf16 kernels fall back to scalar code (~1000x slower)")
+
+        def fn():
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                return net(*inputs)["human_vertices"].float().numpy()
+        return fn
+    if rt in ("ort-fp16", "ort-int8"):
+        prec = rt.split("-")[1]
+        if rt not in paths:
+            paths[rt] = quantize(fp32, tmp / f"{prec}.onnx", prec)
+        sess = _ort(paths[rt], threads)
+        return lambda: sess.run(["human_vertices"], feed)[0]
+    if rt == "ort-fp32":
+        sess = _ort(fp32, threads)
+        return lambda: sess.run(["human_vertices"], feed)[0]
+    if rt == "ort-openvino":
+        import onnxruntime as ort
+
+        if "OpenVINOExecutionProvider" not in ort.get_available_providers():
+            raise _Skip("onnxruntime-openvino is not installed (pip install -e '.[openvino]')")
+        sess = _ort(fp32, threads, ["OpenVINOExecutionProvider"])
+        return lambda: sess.run(["human_vertices"], feed)[0]
+    if rt == "openvino":
+        try:
+            import openvino as ov
+        except ImportError:
+            raise _Skip("openvino is not installed (pip install openvino)")
+        core = ov.Core()
+        cfg = {"INFERENCE_NUM_THREADS": threads} if threads else {}
+        compiled = core.compile_model(str(fp32), "CPU", cfg)
+        out_port = compiled.output("human_vertices")
+        req = compiled.create_infer_request()
+        return lambda: req.infer(feed)[out_port]
+    raise _Skip(f"unknown runtime {rt}")
+
+
+def format_table(report: dict) -> str:
+    lines = [f"{report['config']} / {report['body']}: {report['gmacs']} GMAC per image; "
+             f"machine {report['machine']['cpu']} ({', '.join(report['machine']['isa'])}), "
+             f"{report['machine']['threads']} threads, fp32 matmul peak {report['machine']['matmul_fp32_gflops']} GFLOP/s",
+             "| runtime | batch | median ms | images/s | GFLOP/s | mean dev mm | max dev mm |",
+             "|---|---|---|---|---|---|---|"]
+    for r in report["results"]:
+        lines.append(f"| {r['runtime']} | {r['batch']} | {r['median_ms']} | {r['images_per_s']} | {r['gflops']} | "
+                     f"{r['mean_vertex_dev_mm']} | {r['max_vertex_dev_mm']} |")
+    for k, v in report["skipped"].items():
+        lines.append(f"| {k} | skipped: {v} | | | | | |")
+    return "\n".join(lines)
+
+
+def bench_cli(args) -> int:
+    from hoitg.model.export import load_checkpoint_into
+    from hoitg.model.network import build_network
+
+    torch.manual_seed(0)
+    net = build_network(args.config, args.body, args.smplh_dir)
+    onnx_path = None
+    if args.checkpoint:
+        load_checkpoint_into(net, Path(args.checkpoint))
+    if args.export:
+        from hoitg.core.bundle import Bundle
+
+        b = Bundle.load(args.export)
+        onnx_path = b.onnx_path if b.manifest.get("precision") == "fp32" else None
+        ckpt = b.root / "checkpoint.pt"
+        if ckpt.is_file():
+            load_checkpoint_into(net, ckpt)
+    batches = [int(b) for b in str(args.batch).split(",") if b]
+    runtimes = args.runtimes.split(",") if args.runtimes else None
+    report = bench(net, batches, args.runs, runtimes, args.threads, onnx_path)
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    return 0

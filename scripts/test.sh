@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Install everything the tests need on a fresh machine, then run them.
+# torch is the CPU build pinned in pyproject ([train]); installing it first keeps pip
+# from resolving a CUDA build. Debian's chromium is for the web page's browser test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v chromium >/dev/null 2>&1; then
+    (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null 2>&1 \
+        || echo "warning: could not install chromium; the browser test will fail under CI" >&2
+fi
+[ -x .venv/bin/python ] || python3 -m venv .venv
+. .venv/bin/activate
+python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+pip install -q torch==2.13.0
+pip install -q -e ".[dev]"
+exec python -m pytest -q -p no:cacheprovider "$@"

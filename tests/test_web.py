@@ -1,0 +1,56 @@
+"""The web page at / in a real headless Chromium (Debian's), driven by Playwright."""
+import os
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from test_service import start_server
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def web_server(lite_bundle):
+    proc, url = start_server(lite_bundle[0])
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+def test_upload_and_see_the_reconstruction(web_server, tmp_path):
+    if CHROMIUM is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is missing: .ci/run installs Debian's chromium package")
+        pytest.skip("no chromium on this machine (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur((rng.random((480, 640, 3)) * 255).astype(np.uint8), (7, 7), 2)
+    hm = np.zeros((480, 640), np.uint8)
+    hm[100:400, 250:380] = 255
+    cv2.imwrite(str(tmp_path / "photo.jpg"), img)
+    cv2.imwrite(str(tmp_path / "human.png"), hm)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        page = browser.new_page()
+        page.goto(web_server + "/")
+        page.wait_for_function("document.querySelectorAll('#object option').length === 20")
+        page.set_input_files("#image", str(tmp_path / "photo.jpg"))
+        page.set_input_files("#human_mask", str(tmp_path / "human.png"))
+        page.select_option("#object", "yogaball")
+        page.click("#run")
+        page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
+        status = page.inner_text("#status")
+        assert "object yogaball" in status and "masks: given" in status
+        assert page.locator("#masks img").count() == 1  # the human mask it used
+        # the 3D view was drawn: some pixels are not background
+        painted = page.evaluate("""() => { const c = document.getElementById('viewer');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
+        assert painted > 1000
+        page.screenshot(path=str(tmp_path / "page.png"))
+        browser.close()
