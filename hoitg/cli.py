@@ -48,6 +48,30 @@ def _bench(args) -> int:
     return bench_cli(args)
 
 
+def _synth(args) -> int:
+    from hoitg.model.synth import synth_cli
+
+    return synth_cli(args)
+
+
+def _train(args) -> int:
+    from hoitg.model.train import train_cli
+
+    return train_cli(args)
+
+
+def _evaluate(args) -> int:
+    from hoitg.model.evaluate import evaluate_cli
+
+    return evaluate_cli(args)
+
+
+def _score(args) -> int:
+    from hoitg.model.evaluate import score_cli
+
+    return score_cli(args)
+
+
 def _serve(args) -> int:
     from hoitg.service.app import serve_cli
 
@@ -86,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--catalog", help="object catalog folder to bundle (default: the shipped one)")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init")
     p.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch parity check")
+    p.add_argument("--baseline-data", help="training data folder: store its mean human mesh and object poses "
+                                           "(baseline.npz, for 'hoitg evaluate --baseline mean')")
+    p.add_argument("--metrics", help="a JSON file of evaluation metrics to record in the manifest's provenance")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("bench", help="time the network on every available runtime")
@@ -100,6 +127,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_bench)
+
+    p = sub.add_parser("synth", help="render synthetic human-object scenes with ground truth (Anny + catalog)")
+    p.add_argument("--n", type=int, required=True, help="number of samples (existing ones are kept: resumable)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="sample i is made from the seed (S, i)")
+    p.add_argument("--objects", nargs="+", help="restrict to these catalog names")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes")
+    p.add_argument("--catalog", help="object catalog folder (default: the shipped one)")
+    p.set_defaults(func=_synth)
+
+    p = sub.add_parser("train", help="train a configuration on a synthetic data folder")
+    p.add_argument("--config", default="lite", help="paper or lite (default lite)")
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--out", required=True, help="run folder: log.csv, last.pt, best.pt, summary.json")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--val-fraction", type=float, default=0.05, help="held-out share of the folder for validation")
+    p.add_argument("--workers", type=int, default=1, help="data-loading processes")
+    p.add_argument("--resume", help="a checkpoint (last.pt) to continue from, optimizer state included")
+    p.add_argument("--max-steps", type=int)
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="auto: bf16 autocast where the CPU has bf16 kernels, else fp32")
+    p.add_argument("--threads", type=int, default=0)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("evaluate", help="the paper's metrics (CD human/object, contact P/R) on a data folder")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--export", help="a bundle, run with onnxruntime")
+    g.add_argument("--checkpoint", help="a training checkpoint, run with torch (with --config/--body)")
+    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--config", default="lite")
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
+    p.add_argument("--masks", default="gt", choices=["gt", "none"], help="feed ground-truth masks or zero masks")
+    p.add_argument("--limit", type=int, help="only the first N samples")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("score", help="score any method's predictions (npz) against ground truth (npz)")
+    p.add_argument("--pred", required=True, help="npz: human_vertices [N,V,3], object_vertices [N,Vo,3]")
+    p.add_argument("--gt", required=True, help="npz: the same, with human_faces, object_faces, contacts [N,V]")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_score)
 
     p = sub.add_parser("serve", help="start the HTTP service on an export bundle")
     p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")

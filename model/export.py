@@ -190,9 +190,21 @@ def export_cli(args) -> int:
     net = build_network(args.config, args.body, args.smplh_dir)
     provenance = {"trained": False, "init": f"random, seed {args.seed}"}
     if args.checkpoint:
+        from hoitg.core.bundle import sha256_file
+
         ckpt = load_checkpoint_into(net, Path(args.checkpoint))
-        provenance = dict(ckpt.get("provenance", {}), trained=True, checkpoint=str(args.checkpoint))
+        provenance = dict(ckpt.get("provenance", {}), trained=True, checkpoint=Path(args.checkpoint).name,
+                          checkpoint_sha256=sha256_file(Path(args.checkpoint)),
+                          steps=ckpt.get("state", {}).get("step"))
+    if args.metrics:
+        provenance["metrics"] = json.loads(Path(args.metrics).read_text())
+    extras = {}
+    if args.baseline_data:
+        from hoitg.model.evaluate import mean_baseline
+
+        extras["baseline.npz"] = mean_baseline(Path(args.baseline_data), net.body.name)
     log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)
-    m = write_bundle(net, Path(args.out), args.precision, args.catalog, provenance, check_parity=not args.no_parity)
+    m = write_bundle(net, Path(args.out), args.precision, args.catalog, provenance, check_parity=not args.no_parity,
+                     extras=extras)
     print(json.dumps({"bundle": str(args.out), "precision": args.precision, **m["export"]}, indent=2))
     return 0

@@ -74,7 +74,10 @@ class HOITGLoss(nn.Module):
             px = (t["joints_2d"][:, self.hand_idx[h]] + 0.5) * INPUT_PX  # [B,20,2] px256
             x1y1, x2y2 = boxes[:, h, None, :2], boxes[:, h, None, 2:]
             gt_h = (px - x1y1) / (x2y2 - x1y1).clamp(min=1e-3) * hgrid
-            hand_terms.append(l1(out["hand_joints_grid"][:, h, :, :2], gt_h))
+            # joints outside the crop are truncated: not supervised (as Hand4Whole)
+            inside = ((gt_h >= 0) & (gt_h <= hgrid)).all(-1, keepdim=True).float()
+            err = (out["hand_joints_grid"][:, h, :, :2] - gt_h).abs() * inside
+            hand_terms.append(err.sum() / (inside.sum() * 2).clamp(min=1.0))
         terms["heatmap_joints_2d"] = body_term + 0.5 * (hand_terms[0] + hand_terms[1])
         # edge lengths of the full mesh
         e = self.edges

@@ -20,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hoitg import __version__
@@ -186,27 +187,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             object_id = s.bundle.catalog.index(object)
         except UnknownObjectError as e:
             return _error(404, str(e))
-        img = decode_image(data, "image", st.max_megapixels)
-        t_decode = time.perf_counter()
-        masks, source = [None, None], "none"
-        if human_mask is not None or object_mask is not None:
-            for k, (f, what) in enumerate(((human_mask, "human_mask"), (object_mask, "object_mask"))):
-                if f is not None:
-                    raw = decode_image(await _read(f, what, limit), what, st.max_megapixels, grayscale=True)
-                    masks[k] = binarise_mask(raw, img.shape, what)
-            source = "given"
-        elif instances:
-            masks = list(inst.pick_masks(inst.parse_instances(instances), s.bundle.catalog.names[object_id], img.shape))
-            if masks[0] is None and masks[1] is None:
-                raise InputError(422, "instances hold neither a person nor an object mask")
-            source = "instances"
-        box = None
-        if bbox:
-            try:
-                box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
-            except (ValueError, json.JSONDecodeError):
-                raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
-        prep = prepare(img, masks[0], masks[1], box)
+        hm_bytes = await _read(human_mask, "human_mask", limit) if human_mask is not None else None
+        om_bytes = await _read(object_mask, "object_mask", limit) if object_mask is not None else None
+        # decoding and warping take tens of ms on a photo: off the event loop
+        prep, masks, source, t_decode = await run_in_threadpool(
+            _prepare_request, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id], st)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
@@ -254,6 +239,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return answer
 
     return app
+
+
+def _prepare_request(data, hm_bytes, om_bytes, instances, bbox, object_name, st: Settings):
+    img = decode_image(data, "image", st.max_megapixels)
+    t_decode = time.perf_counter()
+    masks, source = [None, None], "none"
+    if hm_bytes is not None or om_bytes is not None:
+        for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
+            if raw is not None:
+                masks[k] = binarise_mask(decode_image(raw, what, st.max_megapixels, grayscale=True), img.shape, what)
+        source = "given"
+    elif instances:
+        masks = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
+        if masks[0] is None and masks[1] is None:
+            raise InputError(422, "instances hold neither a person nor an object mask")
+        source = "instances"
+    box = None
+    if bbox:
+        try:
+            box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
+        except (ValueError, json.JSONDecodeError):
+            raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
+    return prepare(img, masks[0], masks[1], box), masks, source, t_decode
 
 
 async def _read(f: UploadFile, what: str, limit: int) -> bytes:

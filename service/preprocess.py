@@ -120,18 +120,20 @@ class Prepared:
         return [f, f], [x0 + side / 2, y0 + side / 2]
 
 
-def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
-            bbox=None) -> Prepared:
-    """RGB image and bool masks (or None) -> the network input and the crop box."""
-    h, w = image.shape[:2]
-    if bbox is not None:
-        box = validate_bbox(bbox, image.shape)
-    else:
-        boxes = [mask_box(m) for m in (human_mask, object_mask) if m is not None]
-        box = union_box(boxes) if boxes else np.array([0, 0, w, h], np.float64)
-    x0, y0, side = square_crop_box(box)
+def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0) -> np.ndarray:
+    """The 2x3 affine map from image pixels to the 512 crop of ``crop_box`` [x0, y0, side]
+    (optionally rotated about the crop centre, for training augmentation)."""
+    x0, y0, side = crop_box
     s = CROP_PX / side
     warp = np.array([[s, 0, -x0 * s], [0, s, -y0 * s]], np.float64)
+    if rotation_deg:
+        rot = cv2.getRotationMatrix2D((CROP_PX / 2, CROP_PX / 2), rotation_deg, 1.0)
+        warp = rot @ np.vstack([warp, [0, 0, 1]])
+    return warp
+
+
+def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray) -> np.ndarray:
+    """RGB uint8 image and bool masks (or None) -> [5, 512, 512] float32 (RGB/255, masks {0,1})."""
     rgb = cv2.warpAffine(image, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     chans = [rgb.astype(np.float32).transpose(2, 0, 1) / 255.0]
     for m in (human_mask, object_mask):
@@ -140,4 +142,22 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
         else:
             mw = cv2.warpAffine(m.astype(np.uint8) * 255, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR)
             chans.append((mw >= MASK_THRESHOLD).astype(np.float32)[None])
-    return Prepared(np.concatenate(chans, 0), np.array([x0, y0, side]), (w, h))
+    return np.concatenate(chans, 0)
+
+
+def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarray:
+    """The given bbox (validated), else the union of the masks' boxes, else the whole image."""
+    h, w = image_shape[:2]
+    if bbox is not None:
+        return validate_bbox(bbox, image_shape)
+    boxes = [mask_box(m) for m in (human_mask, object_mask) if m is not None]
+    return union_box(boxes) if boxes else np.array([0, 0, w, h], np.float64)
+
+
+def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
+            bbox=None) -> Prepared:
+    """RGB image and bool masks (or None) -> the network input and the crop box."""
+    h, w = image.shape[:2]
+    crop_box = square_crop_box(interaction_box(image.shape, human_mask, object_mask, bbox))
+    crop = warp_to_crop(image, human_mask, object_mask, crop_warp(crop_box))
+    return Prepared(crop, crop_box, (w, h))

@@ -1,0 +1,215 @@
+"""``hoitg evaluate`` and ``hoitg score``: the paper's evaluation protocol.
+
+Per image: the predicted human and object vertices are concatenated and aligned to the
+ground truth by one similarity Procrustes; 6000 points are sampled on each aligned
+surface and on the ground truth's; Chamfer = mean nearest distance both ways, summed,
+in cm, for the human and the object separately. Contact: a human vertex is in contact
+when the object's surface (6000 samples, our analogue of BEHAVE's dense object vertices)
+is within 5 cm, on the predicted meshes before alignment; precision and recall against
+the ground-truth labels, averaged over the images where each is defined.
+
+``--baseline mean`` predicts the bundle's stored mean human mesh and per-object mean
+object pose (``baseline.npz``) through the same code: the floor every number must beat.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hoitg.core.geometry import apply_similarity, procrustes
+
+N_SAMPLES = 6000
+CONTACT_M = 0.05
+
+
+def sample_surface(v: np.ndarray, f: np.ndarray, n: int = N_SAMPLES, seed: int = 0) -> np.ndarray:
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), n, seed=seed)
+    return np.asarray(pts)
+
+
+def chamfer_cm(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean nearest distance a->b plus b->a, in cm (points in metres)."""
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) * 100)
+
+
+def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, seed: int = 0) -> dict:
+    pred = np.concatenate([pred_h, pred_o])
+    gt = np.concatenate([gt_h, gt_o])
+    s, r, t = procrustes(pred, gt, scale=True)
+    al = apply_similarity(pred, s, r, t)
+    al_h, al_o = al[: len(pred_h)], al[len(pred_h):]
+    res = {
+        # the same sampling seed on both sides: a perfect prediction scores exactly 0
+        "cd_human_cm": chamfer_cm(sample_surface(al_h, faces_h, seed=seed), sample_surface(gt_h, faces_h, seed=seed)),
+        "cd_object_cm": chamfer_cm(sample_surface(al_o, faces_o, seed=seed), sample_surface(gt_o, faces_o, seed=seed)),
+    }
+    if gt_contacts is not None:
+        pred_c = cKDTree(sample_surface(pred_o, faces_o, seed=seed + 2)).query(pred_h)[0] < CONTACT_M
+        gt_c = np.asarray(gt_contacts, bool)
+        tp = float((pred_c & gt_c).sum())
+        res["contact_precision"] = tp / pred_c.sum() if pred_c.any() else None
+        res["contact_recall"] = tp / gt_c.sum() if gt_c.any() else None
+    return res
+
+
+def aggregate(rows: list[dict]) -> dict:
+    out = {"n": len(rows)}
+    for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall"):
+        vals = [r[k] for r in rows if r.get(k) is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+        if k.startswith("contact"):
+            out[k + "_images"] = len(vals)
+    return out
+
+
+# ------------------------------------------------------------------ predictions
+def _gt_meshes(body, batch):
+    from hoitg.model.data import targets_from_batch
+
+    t = targets_from_batch(body, batch)
+    kps_r, kps_t = t["object_rotation"].numpy(), t["object_translation"].numpy()
+    return t["vertices"].numpy().astype(np.float64), kps_r.astype(np.float64), kps_t.astype(np.float64)
+
+
+def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
+             body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
+             batch_size: int = 8, threads: int = 0) -> dict:
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from hoitg.core.bundle import Bundle
+    from hoitg.model.body import load_body_model
+    from hoitg.model.data import SynthDataset, list_samples
+
+    body = load_body_model(body_name)
+    n = len(list_samples(data))
+    idx = list(range(min(n, limit))) if limit else None
+    ds = SynthDataset(data, idx, augment=False, num_vertices=body.num_vertices)
+    cat = ds.catalog
+    runtime = net = base = None
+    if export:
+        bundle = Bundle.load(export)
+        if baseline == "mean":
+            p = bundle.path("baseline.npz")
+            if p is None or not p.is_file():
+                raise ValueError(f"{export} stores no baseline.npz (bundles of trained models do); "
+                                 "the mean baseline needs the training data's means")
+            base = dict(np.load(p))
+        else:
+            from hoitg.service.runtime import Runtime
+
+            runtime = Runtime(bundle, threads)
+        faces_h = bundle.faces
+    elif checkpoint:
+        from hoitg.model.export import load_checkpoint_into
+        from hoitg.model.network import build_network
+
+        net = build_network(config, body_name).eval()
+        load_checkpoint_into(net, Path(checkpoint))
+        faces_h = body.faces.numpy()
+    else:
+        raise ValueError("give --export DIR or --checkpoint CKPT")
+    rows = []
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=0)
+    for batch in tqdm(loader, desc="evaluate", unit="batch"):
+        gt_v, gt_r, gt_t = _gt_meshes(body, batch)
+        ids = batch["object_id"].numpy()
+        image = batch["image"].numpy().copy()
+        if masks == "none":
+            image[:, 3:] = 0
+        if base is not None:
+            pv = np.repeat(base["human_vertices"][None], len(ids), 0)
+            pr, pt = base["object_rotation"][ids], base["object_translation"][ids]
+        elif runtime is not None:
+            out = runtime.run(image, ids)
+            pv, pr, pt = out["human_vertices"], out["object_rotation"], out["object_translation"]
+        else:
+            with torch.no_grad():
+                out = net(torch.from_numpy(image), batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
+            pv, pr, pt = (out[k].numpy() for k in ("human_vertices", "object_rotation", "object_translation"))
+        for b in range(len(ids)):
+            o = cat.objects[int(ids[b])]
+            tv = o.vertices
+            rows.append(score_one(np.asarray(pv[b], np.float64), gt_v[b], faces_h, tv @ np.asarray(pr[b]).T + pt[b],
+                                  tv @ gt_r[b].T + gt_t[b], o.faces, batch["contacts"][b].numpy(),
+                                  seed=int(batch["index"][b])))
+    res = aggregate(rows)
+    res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
+                "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, 5 cm contact"})
+    return res
+
+
+def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None) -> dict:
+    """Mean pelvis-relative human mesh and per-object mean pose (R projected to SO(3))."""
+    from torch.utils.data import DataLoader
+
+    from hoitg.model.body import load_body_model
+    from hoitg.model.data import SynthDataset, list_samples
+
+    body = load_body_model(body_name)
+    n = len(list_samples(data))
+    ds = SynthDataset(data, list(range(min(n, limit))) if limit else None, num_vertices=body.num_vertices)
+    n_obj = len(ds.catalog)
+    v_sum = np.zeros((body.num_vertices, 3))
+    r_sum, t_sum, count = np.zeros((n_obj, 3, 3)), np.zeros((n_obj, 3)), np.zeros(n_obj)
+    total = 0
+    for batch in DataLoader(ds, batch_size=32, num_workers=0):
+        gt_v, gt_r, gt_t = _gt_meshes(body, batch)
+        v_sum += gt_v.sum(0)
+        total += len(gt_v)
+        for b, i in enumerate(batch["object_id"].numpy()):
+            r_sum[i] += gt_r[b]
+            t_sum[i] += gt_t[b]
+            count[i] += 1
+    all_r, all_t = r_sum.sum(0) / max(total, 1), t_sum.sum(0) / max(total, 1)
+    rots, trans = [], []
+    for i in range(n_obj):
+        m = r_sum[i] / count[i] if count[i] else all_r
+        u, _, vt = np.linalg.svd(m)
+        d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+        rots.append(u @ d @ vt)
+        trans.append(t_sum[i] / count[i] if count[i] else all_t)
+    return {"human_vertices": (v_sum / max(total, 1)).astype(np.float32), "object_rotation": np.array(rots, np.float32),
+            "object_translation": np.array(trans, np.float32), "samples": np.int64(total)}
+
+
+def score_files(pred: Path, gt: Path) -> dict:
+    """Score any method's predictions (arrays in npz files) with the same code."""
+    p, g = np.load(pred, allow_pickle=True), np.load(gt, allow_pickle=True)
+    for k in ("human_vertices", "object_vertices"):
+        if k not in p.files or k not in g.files:
+            raise ValueError(f"both files need {k!r} (pred has {p.files}, gt has {g.files})")
+    faces_h = (g if "human_faces" in g.files else p)["human_faces"]
+    src = g if "object_faces" in g.files else p
+    faces_o = src["object_faces"]
+    n = len(g["human_vertices"])
+    if len(p["human_vertices"]) != n:
+        raise ValueError(f"pred has {len(p['human_vertices'])} samples, gt has {n}")
+    rows = []
+    for i in range(n):
+        fo = faces_o[i] if faces_o.dtype == object or faces_o.ndim == 3 else faces_o
+        rows.append(score_one(np.asarray(p["human_vertices"][i], np.float64), np.asarray(g["human_vertices"][i], np.float64),
+                              faces_h, np.asarray(p["object_vertices"][i], np.float64),
+                              np.asarray(g["object_vertices"][i], np.float64), np.asarray(fo),
+                              g["contacts"][i] if "contacts" in g.files else None, seed=i))
+    return aggregate(rows)
+
+
+def evaluate_cli(args) -> int:
+    res = evaluate(Path(args.data), Path(args.export) if args.export else None,
+                   Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
+                   args.masks, args.limit, threads=args.threads)
+    print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
+    return 0
+
+
+def score_cli(args) -> int:
+    res = score_files(Path(args.pred), Path(args.gt))
+    print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
+    return 0

@@ -1,0 +1,176 @@
+"""``hoitg train``: the paper's losses and schedule on synthetic (or BEHAVE-like) samples.
+
+Adam (lr 1e-4, betas 0.5/0.999 as the reference), lr x0.1 after 60% of the epochs (the
+paper: epoch 30 of 50), the reference's augmentations (scale, shift, rotation, colour),
+bf16 autocast where the CPU has bf16 kernels (AVX-512/AMX; on AVX2-only CPUs torch's
+bf16 falls back to scalar code, so fp32 is used), checkpoints with optimizer state,
+resume, every loss term logged to ``RUN/log.csv``, a progress bar, periodic validation.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from hoitg.model.data import SynthDataset, list_samples, targets_from_batch
+from hoitg.model.losses import HOITGLoss
+from hoitg.model.network import build_network
+
+log = logging.getLogger("hoitg.train")
+
+
+def bf16_supported() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(f in flags for f in (" avx512_bf16", " amx_bf16"))
+
+
+def split_indices(n: int, val_fraction: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(n)
+    n_val = max(1, int(round(n * val_fraction))) if val_fraction > 0 and n > 1 else 0
+    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
+
+
+def save_checkpoint(path: Path, net, opt, sched, state: dict):
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": {k: v for k, v in net.state_dict().items() if not k.startswith("body.")},
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "state": state,
+                "rng": torch.get_rng_state(), "provenance": state.get("provenance", {})}, tmp)
+    tmp.replace(path)
+
+
+@torch.no_grad()
+def validate(net, loader, body) -> dict:
+    net.eval()
+    errs, obj_errs = [], []
+    for batch in loader:
+        t = targets_from_batch(body, batch)
+        out = net(batch["image"], batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
+        errs.append((out["human_vertices"] - t["vertices"]).norm(dim=-1).mean(1))
+        kps = batch["object_keypoints"]
+        gt_o = kps @ t["object_rotation"].transpose(1, 2) + t["object_translation"][:, None]
+        pr_o = kps @ out["object_rotation"].transpose(1, 2) + out["object_translation"][:, None]
+        obj_errs.append((pr_o - gt_o).norm(dim=-1).mean(1))
+    net.train()
+    return {"val_mpvpe_mm": float(torch.cat(errs).mean() * 1000), "val_object_kp_mm": float(torch.cat(obj_errs).mean() * 1000)}
+
+
+def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch_size: int = 16, lr: float = 1e-4,
+          val_fraction: float = 0.05, workers: int = 1, resume: Path | None = None, max_steps: int | None = None,
+          max_minutes: float | None = None, ckpt_every: int = 200, val_every: int = 500, seed: int = 0,
+          precision: str = "auto", threads: int = 0, loss_weights: dict | None = None, progress: bool = True,
+          augment: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    if threads:
+        torch.set_num_threads(threads)
+    net = build_network(config, body).train()
+    n = len(list_samples(data))
+    tr_idx, va_idx = split_indices(n, val_fraction, seed)
+    train_ds = SynthDataset(data, tr_idx, augment=augment, seed=seed, num_vertices=net.body.num_vertices)
+    val_ds = SynthDataset(data, va_idx, augment=False, num_vertices=net.body.num_vertices)
+    loss_fn = HOITGLoss(net, loss_weights)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr, betas=(0.5, 0.999))
+    steps_per_epoch = max(1, len(train_ds) // batch_size)
+    total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
+    decay_at = int(0.6 * epochs * steps_per_epoch)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[decay_at], gamma=0.1)
+    state = {"step": 0, "epoch": 0, "best_val_mpvpe_mm": math.inf, "config": config, "body": body,
+             "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
+                            "batch_size": batch_size, "lr": lr, "epochs": epochs}}
+    if resume:
+        ck = torch.load(resume, map_location="cpu", weights_only=False)
+        net.load_state_dict(ck["model"], strict=False)
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        state = ck["state"]
+        torch.set_rng_state(ck["rng"])
+        log.info("resumed from %s at step %d", resume, state["step"])
+    use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
+    log.info("training %s/%s on %d samples (%d val), %d steps/epoch, %s", config, body, len(train_ds), len(val_ds),
+             steps_per_epoch, "bf16 autocast" if use_bf16 else "fp32")
+    val_loader = DataLoader(val_ds, batch_size=batch_size, num_workers=0)
+    csv_path = out / "log.csv"
+    fields = None
+    t_start = time.time()
+    bar = tqdm(total=total, initial=state["step"], desc="train", unit="step", disable=not progress)
+    done = state["step"] >= total
+    while not done:
+        train_ds.epoch = state["epoch"]
+        g = torch.Generator().manual_seed(seed * 1000 + state["epoch"])
+        loader = DataLoader(train_ds, batch_size=batch_size, shuffle=True, drop_last=True, num_workers=workers,
+                            generator=g, persistent_workers=False)
+        skip = state["step"] - state["epoch"] * steps_per_epoch  # resuming mid-epoch
+        for k, batch in enumerate(loader):
+            if k < skip:
+                continue
+            t = targets_from_batch(net.body, batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+                res = net(batch["image"], batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
+            res = {k2: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k2, v in res.items()}
+            terms = loss_fn(res, t)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            state["step"] += 1
+            row = {"step": state["step"], "epoch": state["epoch"], "lr": opt.param_groups[0]["lr"],
+                   "seconds": round(time.time() - t_start, 1), **{k2: round(float(v), 5) for k2, v in terms.items()}}
+            if fields is None:
+                fields = list(row) + ["val_mpvpe_mm", "val_object_kp_mm"]
+                new = not csv_path.exists()
+                fh = open(csv_path, "a", newline="")
+                writer = csv.DictWriter(fh, fieldnames=fields)
+                if new:
+                    writer.writeheader()
+            if state["step"] % val_every == 0 or state["step"] == total:
+                if len(val_ds):
+                    row.update(validate(net, val_loader, net.body))
+                    if row["val_mpvpe_mm"] < state["best_val_mpvpe_mm"]:
+                        state["best_val_mpvpe_mm"] = row["val_mpvpe_mm"]
+                        save_checkpoint(out / "best.pt", net, opt, sched, state)
+                    log.info("step %d: val MPVPE %.1f mm, object keypoints %.1f mm", state["step"],
+                             row["val_mpvpe_mm"], row["val_object_kp_mm"])
+            writer.writerow(row)
+            fh.flush()
+            bar.update(1)
+            bar.set_postfix(loss=f"{row['total']:.3f}")
+            if state["step"] % ckpt_every == 0:
+                save_checkpoint(out / "last.pt", net, opt, sched, state)
+            out_of_time = max_minutes is not None and (time.time() - t_start) / 60 > max_minutes
+            if state["step"] >= total or out_of_time:
+                done = True
+                break
+        else:
+            state["epoch"] += 1
+    bar.close()
+    save_checkpoint(out / "last.pt", net, opt, sched, state)
+    if fields is not None:
+        fh.close()
+    summary = {"steps": state["step"], "epochs": state["epoch"], "best_val_mpvpe_mm": state["best_val_mpvpe_mm"],
+               "minutes": round((time.time() - t_start) / 60, 1), "precision": "bf16" if use_bf16 else "fp32"}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def train_cli(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    summary = train(args.config, args.body, Path(args.data), Path(args.out), args.epochs, args.batch_size, args.lr,
+                    args.val_fraction, args.workers, Path(args.resume) if args.resume else None, args.max_steps,
+                    args.max_minutes, args.ckpt_every, args.val_every, args.seed, args.precision, args.threads)
+    print(json.dumps(summary))
+    return 0

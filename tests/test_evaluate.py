@@ -1,0 +1,87 @@
+"""The paper's metrics on hand-made cases with known answers."""
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from hoitg.model.evaluate import aggregate, chamfer_cm, score_one
+
+
+def grid(n=60, z=0.0):
+    xs = np.linspace(0, 1, n)
+    x, y = np.meshgrid(xs, xs)
+    return np.stack([x.ravel(), y.ravel(), np.full(n * n, z)], 1)
+
+
+def test_chamfer_of_an_offset_plane_is_twice_the_offset():
+    a, b = grid(), grid(z=0.03)  # 3 cm apart, identical xy samples
+    assert chamfer_cm(a, b) == pytest.approx(6.0, abs=1e-9)
+
+
+def meshes():
+    human = trimesh.creation.icosphere(3, radius=0.3)
+    obj = trimesh.creation.box(extents=(0.4, 0.2, 0.3))
+    obj.apply_translation([0.6, 0, 0])
+    return human, obj
+
+
+def test_a_similarity_transformed_copy_scores_zero():
+    human, obj = meshes()
+    r = Rotation.random(random_state=4).as_matrix()
+    move = lambda v: 1.3 * v @ r.T + [0.2, -1.0, 3.0]  # noqa: E731
+    res = score_one(move(human.vertices), human.vertices, human.faces, move(obj.vertices), obj.vertices, obj.faces)
+    assert res["cd_human_cm"] < 1e-6 and res["cd_object_cm"] < 1e-6
+
+
+def test_object_error_shows_after_the_joint_alignment():
+    human, obj = meshes()
+    # the object 10 cm off in the prediction: one Procrustes for both cannot hide it
+    res = score_one(human.vertices, human.vertices, human.faces, obj.vertices + [0.1, 0, 0], obj.vertices, obj.faces)
+    assert res["cd_object_cm"] > 5 and res["cd_human_cm"] > 0
+
+
+def test_contact_precision_and_recall_by_hand():
+    human, obj = meshes()
+    v = human.vertices
+    o = obj.vertices - [0.6 - 0.2 - 0.31, 0, 0]  # the box spans x 0.31..0.71: 1 cm from the sphere's pole
+    from scipy.spatial import cKDTree
+
+    from hoitg.model.evaluate import sample_surface
+
+    pred_c = cKDTree(sample_surface(o, obj.faces, seed=2)).query(v)[0] < 0.05
+    gt = pred_c.copy()
+    gt[np.nonzero(pred_c)[0][: pred_c.sum() // 2]] = False  # half of the predicted contacts are wrong
+    extra = np.nonzero(~pred_c)[0][:3]
+    gt[extra] = True  # three contacts missed
+    res = score_one(v, v, human.faces, o, o, obj.faces, gt, seed=0)
+    tp = (pred_c & gt).sum()
+    assert res["contact_precision"] == pytest.approx(tp / pred_c.sum())
+    assert res["contact_recall"] == pytest.approx(tp / gt.sum())
+    assert 0 < res["contact_precision"] < 1 and pred_c.sum() >= 4
+    assert (v[pred_c][:, 0] > 0.25).all()  # only the side facing the box is in contact
+
+
+def test_aggregate_skips_undefined_contacts():
+    rows = [{"cd_human_cm": 1, "cd_object_cm": 2, "contact_precision": None, "contact_recall": 0.5},
+            {"cd_human_cm": 3, "cd_object_cm": 4, "contact_precision": 1.0, "contact_recall": None}]
+    a = aggregate(rows)
+    assert a["cd_human_cm"] == 2 and a["contact_precision"] == 1.0 and a["contact_recall"] == 0.5
+    assert a["contact_precision_images"] == 1
+
+
+def test_score_files(tmp_path):
+    import subprocess
+    import sys
+    import json
+
+    human, obj = meshes()
+    n = 2
+    hv = np.stack([human.vertices] * n)
+    ov = np.stack([obj.vertices] * n)
+    np.savez(tmp_path / "gt.npz", human_vertices=hv, object_vertices=ov, human_faces=human.faces,
+             object_faces=obj.faces, contacts=np.zeros((n, len(human.vertices)), bool))
+    np.savez(tmp_path / "pred.npz", human_vertices=hv + 0.5, object_vertices=ov + 0.5)
+    out = subprocess.run([sys.executable, "-m", "hoitg.cli", "score", "--pred", str(tmp_path / "pred.npz"),
+                          "--gt", str(tmp_path / "gt.npz"), "--json"], capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout)
+    assert res["n"] == 2 and res["cd_human_cm"] < 1e-6  # a pure translation is aligned away

@@ -1,0 +1,76 @@
+"""Synthetic data, the dataset, and a short training run that learns and resumes exactly."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from hoitg.model.synth import synthesize
+
+    out = tmp_path_factory.mktemp("synth")
+    synthesize(6, out, seed=5, workers=1)
+    return out
+
+
+def test_synth_is_reproducible_and_resumable(tiny_data, tmp_path):
+    from hoitg.model.synth import synthesize
+
+    meta = synthesize(3, tmp_path, seed=5, workers=1)
+    assert meta["last_run"]["made"] == 3
+    for i in range(3):
+        a, b = np.load(tiny_data / "samples" / f"{i:06d}.npz"), np.load(tmp_path / "samples" / f"{i:06d}.npz")
+        assert np.array_equal(a["object_translation"], b["object_translation"])
+    assert synthesize(3, tmp_path, seed=5, workers=1)["last_run"]["made"] == 0  # nothing left to do
+    with pytest.raises(ValueError, match="another seed"):
+        synthesize(3, tmp_path, seed=6, workers=1)
+
+
+def test_samples_are_consistent(tiny_data):
+    """Masks are where the projected meshes are; contacts are near the object."""
+    import cv2
+
+    from hoitg.model.body import load_body_model
+    from hoitg.model.data import SynthDataset, targets_from_batch
+
+    body = load_body_model("anny")
+    ds = SynthDataset(tiny_data)
+    for i in range(len(ds)):
+        img, hm, om, gt = ds.load_raw(i)
+        assert img.shape == (480, 640, 3) and gt["joints_cam"].shape == (73, 3)
+        if hm is not None and hm.sum() > 500:
+            j2d = gt["joints_2d"]
+            inside = (j2d[:, 0] >= 0) & (j2d[:, 0] < 640) & (j2d[:, 1] >= 0) & (j2d[:, 1] < 480)
+            u, v = j2d[inside].astype(int).T
+            near = cv2.dilate(hm.astype(np.uint8), np.ones((15, 15), np.uint8))
+            assert near[v, u].mean() > 0.8  # the visible 2D joints lie on the person's mask
+        b = {k: v[None] for k, v in ds[i].items()}
+        t = targets_from_batch(body, b)
+        # the ground-truth mesh is the camera-frame mesh minus the pelvis
+        assert torch.allclose(t["joints"][0] + torch.from_numpy(gt["pelvis_cam"]),
+                              torch.from_numpy(gt["joints_cam"]), atol=2e-3)
+
+
+def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_path):
+    from hoitg.model.train import train
+
+    kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
+              ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False)
+    train(out=tmp_path / "a", max_steps=6, **kw)
+    log = (tmp_path / "a" / "log.csv").read_text().splitlines()
+    header = log[0].split(",")
+    totals = [float(r.split(",")[header.index("total")]) for r in log[1:]]
+    assert len(totals) == 6
+    train(out=tmp_path / "b", max_steps=3, **kw)
+    train(out=tmp_path / "b", max_steps=6, resume=tmp_path / "b" / "last.pt", **kw)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert a["state"]["step"] == b["state"]["step"] == 6
+    for k in a["model"]:
+        assert torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-6), k
+    # the same 3 batches again and again (batch 2, 4 training samples): the loss comes down
+    assert np.mean(totals[3:]) < np.mean(totals[:3])
