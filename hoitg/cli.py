@@ -72,6 +72,26 @@ def _score(args) -> int:
     return score_cli(args)
 
 
+def _bench_service(args) -> int:
+    from hoitg.service.bench import bench_service_cli
+    from hoitg.service.settings import default_export_dir
+
+    args.export = args.export or str(default_export_dir())
+    return bench_service_cli(args)
+
+
+def _batch(args) -> int:
+    from hoitg.service.batch import batch_cli
+
+    return batch_cli(args)
+
+
+def _predict(args) -> int:
+    from hoitg.service.batch import predict_cli
+
+    return predict_cli(args)
+
+
 def _serve(args) -> int:
     from hoitg.service.app import serve_cli
 
@@ -178,6 +198,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_score)
 
+    p = sub.add_parser("bench-service", help="end-to-end latency and throughput of the service vs the bare ORT call")
+    p.add_argument("--export", default=None, help="bundle folder (default: the bundled exports/default)")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--clients", default="1,4,16", help="concurrent clients to measure throughput with")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--max-batch", type=int, default=4)
+    p.add_argument("--max-wait-ms", type=float, default=5.0)
+    p.set_defaults(func=_bench_service)
+
+    p = sub.add_parser("batch", help="reconstruct a folder (demo layout) or a manifest of images",
+                       description="Outputs OUT/<name>.json, OUT/<name>.glb and OUT/summary.json. Re-runs skip "
+                                   "images whose outputs exist (--overwrite redoes them). Exit code 1 if any image "
+                                   "failed, 2 if --strict refused the batch. Ray: --ray for a local Ray, --ray "
+                                   "ADDRESS (e.g. ray://head:10001 or auto) for a cluster.")
+    p.add_argument("--input", required=True, help="a folder with img/ [mask_h/ mask_o/ bbox/ obj_name/], or a .jsonl/.csv "
+                                                  "manifest (columns: image, object, human_mask, object_mask, bbox, instances, name)")
+    p.add_argument("--out", required=True)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--server", help="URL of a running 'hoitg serve'")
+    g.add_argument("--export", help="run this bundle in-process (default: the bundled one)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run on Ray Data (local Ray without ADDRESS) with --export's bundle")
+    p.add_argument("--object", help="object for rows that do not name one")
+    p.add_argument("--concurrency", type=int, default=4, help="parallel requests to the server")
+    p.add_argument("--retries", type=int, default=5, help="retries on 503 / connection errors (not on 4xx)")
+    p.add_argument("--batch-size", type=int, default=4, help="images per ORT call (in-process and Ray)")
+    p.add_argument("--actors", type=int, default=2, help="Ray actors (one ORT session each)")
+    p.add_argument("--threads", type=int, default=0, help="ORT threads in-process")
+    p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
+    p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_batch)
+
+    p = sub.add_parser("predict", help="one image: JSON, GLB and an overlay PNG of both meshes on the photo")
+    p.add_argument("--image", required=True)
+    p.add_argument("--object", required=True)
+    p.add_argument("--human-mask")
+    p.add_argument("--object-mask")
+    p.add_argument("--instances", help="a JSON file of Detectron2/COCO-style instances")
+    p.add_argument("--bbox", help="[x, y, w, h]")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--server")
+    g.add_argument("--export")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_predict)
+
     p = sub.add_parser("serve", help="start the HTTP service on an export bundle")
     p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")
     p.add_argument("--host", help="bind address (default 127.0.0.1; HOITG_HOST)")
@@ -198,7 +265,7 @@ def main(argv=None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except (FileNotFoundError, ValueError, KeyError, ConnectionError) as e:
         print(f"hoitg {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -60,7 +60,14 @@ def quantize(src: Path, dst: Path, precision: str) -> Path:
     if precision == "int8":
         from onnxruntime.quantization import QuantType, quantize_dynamic
 
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+        # only MatMuls with constant weights: quantizing activation-activation products (attention,
+        # skinning, the Procrustes power iteration) would wreck them
+        # and none inside the body model (skinning weights, shape basis: fixed geometry, not weights)
+        import onnx
+
+        body_nodes = [n.name for n in onnx.load(str(src), load_external_data=False).graph.node if "/body/" in n.name]
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                         extra_options={"MatMulConstBOnly": True}, nodes_to_exclude=body_nodes)
         return dst
     if precision == "fp16":
         import onnx

@@ -25,6 +25,7 @@ import numpy as np
 
 from hoitg.core.catalog import load_catalog
 from hoitg.core.geometry import axis_angle_to_matrix
+from hoitg.core.render import Rasteriser
 from hoitg.model.body.joints import JOINT_NAMES, SMPLH_JOINT_NAMES
 
 log = logging.getLogger("hoitg.synth")
@@ -178,34 +179,6 @@ def place_object(kind: str, obj, verts: np.ndarray, joints: np.ndarray, rng, sid
             t[2] = toe[2] - hi[2] - 0.005
             t[1] = toe[1] - (lo[1] + hi[1]) / 2
     return rot, t
-
-
-class Rasteriser:
-    """Painter's algorithm into a face-id buffer (cv2.fillConvexPoly), then shading."""
-
-    def __init__(self, w: int, h: int):
-        self.w, self.h = w, h
-
-    def render(self, verts_cam, faces, face_colors, K):
-        z = verts_cam[:, 2]
-        uv = verts_cam[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        tri = verts_cam[faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        centre = tri.mean(1)
-        facing = (n * centre).sum(1) < 0  # towards the camera
-        ok = facing & (tri[:, :, 2].min(1) > 0.05)
-        idx = np.nonzero(ok)[0]
-        idx = idx[np.argsort(-centre[idx, 2])]  # far to near
-        fid = np.full((self.h, self.w), -1, np.int32)
-        pts = np.round(uv[faces[idx]] * 4).astype(np.int32)  # 2 bits of sub-pixel precision
-        for k, f in enumerate(idx):
-            cv2.fillConvexPoly(fid, pts[k], int(f), lineType=cv2.LINE_8, shift=2)
-        nn = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        light = np.array([0.3, -0.6, -0.75])
-        light /= np.linalg.norm(light)
-        shade = 0.35 + 0.65 * np.clip(-(nn @ light), 0, 1)
-        col = np.clip(face_colors * shade[:, None], 0, 255)
-        return fid, col
 
 
 def background(rng, w, h):

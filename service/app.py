@@ -26,9 +26,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.catalog import UnknownObjectError
-from hoitg.service import instances as inst
-from hoitg.service.preprocess import InputError, binarise_mask, decode_image, prepare
-from hoitg.service.results import b64, make_glb, mask_png, to_camera_frame
+from hoitg.service.preprocess import InputError, prepare_inputs
+from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
 from hoitg.service.settings import Settings
 
@@ -145,7 +144,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
             return _error(503, "not ready: the bundle is loading or warming up", {"Retry-After": "1"})
-        return {"status": "ready", "model": _model_info(s.bundle), "queue_depth": s.batcher.depth}
+        return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth}
 
     @app.get("/metrics", summary="Prometheus metrics")
     async def metrics(s: State = Depends(get_state)):
@@ -191,7 +190,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         om_bytes = await _read(object_mask, "object_mask", limit) if object_mask is not None else None
         # decoding and warping take tens of ms on a photo: off the event loop
         prep, masks, source, t_decode = await run_in_threadpool(
-            _prepare_request, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id], st)
+            prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
+            st.max_megapixels)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
@@ -200,26 +200,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except asyncio.TimeoutError:
             return _error(503, f"inference took longer than {st.request_timeout_s:g} s; retry later", {"Retry-After": "5"})
         t_inf = time.perf_counter()
-        template = s.bundle.catalog.objects[object_id]
-        human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
-        focal, principal = prep.intrinsics(s.bundle.manifest["camera"]["focal_px_at_body_input"],
-                                           s.bundle.manifest["camera"]["body_input_px"])
-        camera = {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
-                  "image_size": list(prep.image_size)}
-        answer = {
-            "object": {"name": template.name, "id": object_id, "rotation": rot.tolist(), "translation": trans.tolist()},
-            "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
-            "camera": camera,
-            "masks": {"source": source},
-            "crop_box_px": [float(v) for v in prep.crop_box],
-            "model": _model_info(s.bundle),
-        }
+        result = build_result(s.bundle, prep, out, object_id, source)
+        answer = result.answer
         want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
         glb = None
         if want_glb or include == "glb":
-            glb = make_glb(human_v, s.bundle.faces, obj_v, template.faces,
-                           {"object_rotation": answer["object"]["rotation"], "object_translation": answer["object"]["translation"],
-                            "camera": camera, "object": template.name})
+            glb = result.glb()
         if return_masks:
             answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
                                     for k, m in zip(("human_png", "object_png"), masks)})
@@ -241,29 +227,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-def _prepare_request(data, hm_bytes, om_bytes, instances, bbox, object_name, st: Settings):
-    img = decode_image(data, "image", st.max_megapixels)
-    t_decode = time.perf_counter()
-    masks, source = [None, None], "none"
-    if hm_bytes is not None or om_bytes is not None:
-        for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
-            if raw is not None:
-                masks[k] = binarise_mask(decode_image(raw, what, st.max_megapixels, grayscale=True), img.shape, what)
-        source = "given"
-    elif instances:
-        masks = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
-        if masks[0] is None and masks[1] is None:
-            raise InputError(422, "instances hold neither a person nor an object mask")
-        source = "instances"
-    box = None
-    if bbox:
-        try:
-            box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
-        except (ValueError, json.JSONDecodeError):
-            raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
-    return prepare(img, masks[0], masks[1], box), masks, source, t_decode
-
-
 async def _read(f: UploadFile, what: str, limit: int) -> bytes:
     data = await f.read(limit + 1)
     if len(data) > limit:
@@ -273,12 +236,6 @@ async def _read(f: UploadFile, what: str, limit: int) -> bytes:
 
 def _error(code: int, message: str, headers=None) -> JSONResponse:
     return JSONResponse({"detail": message}, status_code=code, headers=headers)
-
-
-def _model_info(bundle: Bundle) -> dict:
-    m = bundle.manifest
-    return {"name": bundle.name, "version": m.get("version", __version__), "config": m.get("config"),
-            "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
 
 
 def serve_cli(args) -> int:

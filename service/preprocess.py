@@ -7,6 +7,8 @@ warped to 512x512; the crop is RGB/255 and the masks binarised at 128.
 from __future__ import annotations
 
 import io
+import json
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -161,3 +163,36 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
     crop_box = square_crop_box(interaction_box(image.shape, human_mask, object_mask, bbox))
     crop = warp_to_crop(image, human_mask, object_mask, crop_warp(crop_box))
     return Prepared(crop, crop_box, (w, h))
+
+
+def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
+                   object_name: str, max_megapixels: float = 20.0):
+    """Request bytes -> (Prepared, [human_mask, object_mask], mask source, time after decoding).
+
+    The one path from uploaded files to the network input: the service and the batch
+    CLI both use it. Masks: given masks, else instances, else none (zero masks).
+    """
+    from hoitg.service import instances as inst
+
+    img = decode_image(data, "image", max_megapixels)
+    t_decode = time.perf_counter()
+    masks, source = [None, None], "none"
+    if hm_bytes is not None or om_bytes is not None:
+        for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
+            if raw is not None:
+                masks[k] = binarise_mask(decode_image(raw, what, max_megapixels, grayscale=True), img.shape, what)
+        source = "given"
+    elif instances:
+        masks = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
+        if masks[0] is None and masks[1] is None:
+            raise InputError(422, "instances hold neither a person nor an object mask")
+        source = "instances"
+    box = None
+    if isinstance(bbox, (list, tuple, np.ndarray)):
+        box = list(bbox)
+    elif bbox:
+        try:
+            box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
+        except (ValueError, json.JSONDecodeError):
+            raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
+    return prepare(img, masks[0], masks[1], box), masks, source, t_decode

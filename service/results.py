@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import io
+from dataclasses import dataclass
 
 import numpy as np
 import trimesh
@@ -21,6 +22,49 @@ def to_camera_frame(out: dict, template_vertices: np.ndarray):
     obj = template_vertices @ rot.T + trans
     joints = np.asarray(out["human_joints"], np.float64) + t
     return human, joints, obj, rot, trans
+
+
+@dataclass
+class Result:
+    """One reconstruction in the photo's camera frame, and its JSON answer."""
+
+    answer: dict
+    human_vertices: np.ndarray
+    human_faces: np.ndarray
+    object_vertices: np.ndarray
+    object_faces: np.ndarray
+
+    def glb(self) -> bytes:
+        a = self.answer
+        return make_glb(self.human_vertices, self.human_faces, self.object_vertices, self.object_faces,
+                        {"object_rotation": a["object"]["rotation"], "object_translation": a["object"]["translation"],
+                         "camera": a["camera"], "object": a["object"]["name"]})
+
+
+def model_info(bundle) -> dict:
+    from hoitg import __version__
+
+    m = bundle.manifest
+    return {"name": bundle.name, "version": m.get("version", __version__), "config": m.get("config"),
+            "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
+
+
+def build_result(bundle, prep, out: dict, object_id: int, mask_source: str) -> Result:
+    """Network outputs of one image + its crop -> the answer (the service's and the batch CLI's)."""
+    template = bundle.catalog.objects[object_id]
+    human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
+    cam = bundle.manifest["camera"]
+    focal, principal = prep.intrinsics(cam["focal_px_at_body_input"], cam["body_input_px"])
+    answer = {
+        "object": {"name": template.name, "id": int(object_id), "rotation": rot.tolist(), "translation": trans.tolist()},
+        "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
+        "camera": {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
+                   "image_size": list(prep.image_size)},
+        "masks": {"source": mask_source},
+        "crop_box_px": [float(v) for v in prep.crop_box],
+        "model": model_info(bundle),
+    }
+    return Result(answer, human_v, bundle.faces, obj_v, template.faces)
 
 
 def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:

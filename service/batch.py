@@ -1,0 +1,458 @@
+"""``hoitg batch`` and ``hoitg predict``: offline inference over folders of images.
+
+Three ways to run the same job, with the same preprocessing and the same answers:
+``--export DIR`` (in-process onnxruntime, batched), ``--server URL`` (a running
+``hoitg serve``, concurrent requests with retries) and ``--ray [ADDRESS]`` (Ray Data,
+an actor pool of ORT sessions). Inputs: the reference demo layout (``IN/img``,
+``IN/mask_h``, ``IN/mask_o``, ``IN/bbox``, ``IN/obj_name``) or a JSONL/CSV manifest.
+Outputs: ``OUT/<name>.json`` and ``OUT/<name>.glb`` (written atomically), and
+``OUT/summary.json``. Torch-free.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+
+
+@dataclass
+class Row:
+    name: str
+    image: str
+    object: str | None
+    human_mask: str | None = None
+    object_mask: str | None = None
+    bbox: list | None = None
+    instances: str | None = None  # a JSON string (the contents of the instances file)
+    problems: list = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ inputs
+def _find(folder: Path, stem: str):
+    for ext in IMAGE_EXTS:
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def rows_from_demo_layout(root: Path, default_object: str | None = None) -> list[Row]:
+    rows = []
+    img_dir = root / "img"
+    for p in sorted(img_dir.iterdir()):
+        if p.suffix.lower() not in IMAGE_EXTS:
+            continue
+        name = p.stem
+        row = Row(name, str(p), default_object)
+        for attr, sub in (("human_mask", "mask_h"), ("object_mask", "mask_o")):
+            m = _find(root / sub, name)
+            setattr(row, attr, str(m) if m else None)
+        bb = root / "bbox" / f"{name}.json"
+        if bb.is_file():
+            try:
+                row.bbox = json.loads(bb.read_text())["bbox"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                row.problems.append(f"{bb} is not {{\"bbox\": [x, y, w, h]}}")
+        on = root / "obj_name" / f"{name}.json"
+        if on.is_file():
+            try:
+                v = json.loads(on.read_text())["obj_name"]
+                row.object = v[0] if isinstance(v, list) else v
+            except (json.JSONDecodeError, KeyError, TypeError, IndexError):
+                row.problems.append(f"{on} is not {{\"obj_name\": [\"name\"]}}")
+        rows.append(row)
+    return rows
+
+
+def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Row]:
+    base = path.parent
+    if path.suffix.lower() == ".csv":
+        with open(path, newline="") as f:
+            records = list(csv.DictReader(f))
+    else:
+        records = []
+        for k, line in enumerate(path.read_text().splitlines(), 1):
+            if line.strip():
+                try:
+                    records.append(json.loads(line))
+                except json.JSONDecodeError as e:
+                    records.append({"_problem": f"{path}:{k}: not JSON ({e.msg})"})
+    rows = []
+    for k, r in enumerate(records):
+        rel = lambda v: str((base / v) if v and not Path(v).is_absolute() else v) if v else None  # noqa: E731
+        image = rel(r.get("image"))
+        name = r.get("name") or (Path(image).stem if image else f"row{k}")
+        row = Row(name, image or "", r.get("object") or default_object, rel(r.get("human_mask")),
+                  rel(r.get("object_mask")))
+        if "_problem" in r:
+            row.problems.append(r["_problem"])
+        if not image:
+            row.problems.append("no image path")
+        bbox = r.get("bbox")
+        if isinstance(bbox, str) and bbox.strip():
+            try:
+                bbox = json.loads(bbox)
+            except json.JSONDecodeError:
+                row.problems.append(f"bbox {bbox!r} is not JSON [x, y, w, h]")
+                bbox = None
+        row.bbox = bbox or None
+        inst = r.get("instances")
+        if inst:
+            ip = Path(rel(inst)) if isinstance(inst, str) and not inst.strip().startswith(("[", "{")) else None
+            if ip is not None:
+                if ip.is_file():
+                    row.instances = ip.read_text()
+                else:
+                    row.problems.append(f"instances file {ip} not found")
+            else:
+                row.instances = inst if isinstance(inst, str) else json.dumps(inst)
+        rows.append(row)
+    return rows
+
+
+def load_rows(inp: Path, default_object: str | None = None) -> list[Row]:
+    inp = Path(inp)
+    if inp.is_dir():
+        if not (inp / "img").is_dir():
+            raise FileNotFoundError(f"{inp} has no img/ folder: use the demo layout (img/, mask_h/, mask_o/, "
+                                    "bbox/, obj_name/) or pass a .jsonl/.csv manifest")
+        rows = rows_from_demo_layout(inp, default_object)
+    elif inp.is_file():
+        rows = rows_from_manifest(inp, default_object)
+    else:
+        raise FileNotFoundError(f"input {inp} not found")
+    names = {}
+    for r in rows:
+        names[r.name] = names.get(r.name, 0) + 1
+    for r in rows:
+        if names[r.name] > 1:
+            r.problems.append(f"the output name {r.name!r} is used by {names[r.name]} rows")
+    return rows
+
+
+def validate_rows(rows: list[Row], catalog_names: list[str]) -> None:
+    for r in rows:
+        if r.image and not Path(r.image).is_file():
+            r.problems.append(f"image {r.image} not found")
+        for what in ("human_mask", "object_mask"):
+            p = getattr(r, what)
+            if p and not Path(p).is_file():
+                r.problems.append(f"{what} {p} not found")
+        if not r.object:
+            r.problems.append("no object name (obj_name/<name>.json, an 'object' column, or --object)")
+        elif r.object not in catalog_names and not (r.object.isdigit() and int(r.object) < len(catalog_names)):
+            r.problems.append(f"unknown object {r.object!r} (valid: {', '.join(catalog_names)})")
+
+
+# ------------------------------------------------------------------ outputs
+def atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def outputs_valid(out: Path, name: str) -> bool:
+    j, g = out / f"{name}.json", out / f"{name}.glb"
+    if not (j.is_file() and g.is_file()):
+        return False
+    try:
+        ok = "object" in json.loads(j.read_text())
+        with open(g, "rb") as f:
+            return ok and f.read(4) == b"glTF"
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def write_outputs(out: Path, name: str, answer: dict, glb: bytes) -> None:
+    atomic_write(out / f"{name}.glb", glb)
+    atomic_write(out / f"{name}.json", json.dumps(answer).encode())  # last: marks the image done
+
+
+def _read_row(row: Row):
+    read = lambda p: Path(p).read_bytes() if p else None  # noqa: E731
+    return read(row.image), read(row.human_mask), read(row.object_mask)
+
+
+# ------------------------------------------------------------------ runners
+class LocalRunner:
+    """In-process: the bundle's ORT session, images batched through the service's preprocessing."""
+
+    def __init__(self, export: Path, threads: int = 0, batch_size: int = 4):
+        from hoitg.core.bundle import Bundle
+        from hoitg.service.runtime import Runtime
+
+        self.bundle = Bundle.load(export)
+        self.runtime = Runtime(self.bundle, threads)
+        self.batch_size = batch_size
+        self.catalog_names = self.bundle.catalog.names
+
+    def run(self, rows: list[Row]):
+        """Yields (row, answer | None, glb | None, error | None, seconds) for each row."""
+        from hoitg.service.preprocess import InputError, prepare_inputs
+        from hoitg.service.results import build_result
+
+        for k in range(0, len(rows), self.batch_size):
+            chunk = rows[k:k + self.batch_size]
+            t0 = time.perf_counter()
+            ready = []
+            for r in chunk:
+                try:
+                    img, hm, om = _read_row(r)
+                    oid = self.bundle.catalog.index(r.object)
+                    prep, _, source, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid])
+                    ready.append((r, oid, prep, source))
+                except (InputError, OSError, KeyError) as e:
+                    yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
+            if not ready:
+                continue
+            out = self.runtime.run(np.stack([p.crop for _, _, p, _ in ready]), np.array([o for _, o, _, _ in ready]))
+            dt = (time.perf_counter() - t0) / len(ready)
+            for b, (r, oid, prep, source) in enumerate(ready):
+                res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, source)
+                yield r, res.answer, res.glb(), None, dt
+
+
+class ServerRunner:
+    """Against ``hoitg serve``: concurrent requests, retries with backoff on 503 and connection errors."""
+
+    def __init__(self, url: str, concurrency: int = 4, retries: int = 5, timeout: float = 120.0):
+        import httpx
+
+        self.url = url.rstrip("/")
+        self.concurrency, self.retries, self.timeout = concurrency, retries, timeout
+        try:
+            objs = httpx.get(self.url + "/v1/objects", timeout=10).json()
+        except (httpx.HTTPError, ValueError) as e:
+            raise ConnectionError(f"cannot reach the server at {self.url} ({e}); start it with 'hoitg serve'") from e
+        self.catalog_names = [o["name"] for o in objs]
+
+    def _one(self, client, row: Row):
+        import base64
+
+        import httpx
+
+        t0 = time.perf_counter()
+        files = {"image": (Path(row.image).name, Path(row.image).read_bytes())}
+        for what in ("human_mask", "object_mask"):
+            p = getattr(row, what)
+            if p:
+                files[what] = (Path(p).name, Path(p).read_bytes())
+        data = {"object": row.object}
+        if row.bbox:
+            data["bbox"] = json.dumps(row.bbox)
+        if row.instances:
+            data["instances"] = row.instances
+        delay = 0.5
+        for attempt in range(self.retries + 1):
+            try:
+                r = client.post(self.url + "/v1/reconstruct", params={"include": "glb"}, files=files, data=data,
+                                timeout=self.timeout)
+            except httpx.TransportError as e:
+                err = f"connection error: {e}"
+            else:
+                if r.status_code == 200:
+                    a = r.json()
+                    glb = base64.b64decode(a.pop("glb_base64"))
+                    return row, a, glb, None, time.perf_counter() - t0
+                try:
+                    detail = r.json().get("detail", r.text)
+                except ValueError:
+                    detail = r.text
+                err = f"HTTP {r.status_code}: {detail}"
+                if r.status_code != 503:
+                    return row, None, None, err, time.perf_counter() - t0  # 4xx: retrying will not help
+                delay = max(delay, float(r.headers.get("retry-after", delay)))
+            if attempt < self.retries:
+                time.sleep(delay)
+                delay = min(delay * 2, 10)
+        return row, None, None, f"{err} (after {self.retries} retries)", time.perf_counter() - t0
+
+    def run(self, rows: list[Row]):
+        import httpx
+
+        with httpx.Client() as client, ThreadPoolExecutor(self.concurrency) as ex:
+            futs = [ex.submit(self._one, client, r) for r in rows]
+            try:
+                for f in as_completed(futs):
+                    yield f.result()
+            except BaseException:
+                for f in futs:
+                    f.cancel()
+                raise
+
+
+class _RayPredictor:
+    """One ORT session per Ray actor; a batch of rows in, JSON answers and GLBs out."""
+
+    def __init__(self, export: str, threads: int = 1):
+        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30)
+
+    def __call__(self, batch: dict) -> dict:
+        rows = [Row(**json.loads(s)) for s in batch["row"]]
+        answers, glbs, errors, secs = [], [], [], []
+        for row, answer, glb, err, dt in self.runner.run(rows):
+            answers.append(json.dumps(answer) if answer else "")
+            glbs.append(glb or b"")
+            errors.append(err or "")
+            secs.append(dt)
+        return {"row": batch["row"], "answer": np.array(answers, dtype=object), "glb": np.array(glbs, dtype=object),
+                "error": np.array(errors, dtype=object), "seconds": np.array(secs)}
+
+
+class RayRunner:
+    """Ray Data: ``map_batches`` with an actor pool of ORT sessions (local Ray without an address)."""
+
+    def __init__(self, export: Path, address: str | None = None, actors: int = 2, batch_size: int = 4,
+                 threads: int = 1):
+        try:
+            import ray
+        except ImportError as e:
+            raise RuntimeError("Ray is not installed: pip install -e '.[ray]'") from e
+        from hoitg.core.bundle import Bundle
+
+        self.export = str(Path(export).resolve())
+        self.catalog_names = Bundle.load(export).catalog.names
+        self.actors, self.batch_size, self.threads = actors, batch_size, threads
+        if not ray.is_initialized():
+            ray.init(address=address or None, num_cpus=None if address else max(actors, os.cpu_count() or 1),
+                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+
+    def run(self, rows: list[Row]):
+        import ray
+
+        ds = ray.data.from_items([{"row": json.dumps(asdict(r))} for r in rows])
+        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads), batch_size=self.batch_size,
+                            concurrency=self.actors, num_cpus=1, batch_format="numpy")
+        by_name = {r.name: r for r in rows}
+        for rec in ds.iter_rows():
+            r = by_name[json.loads(rec["row"])["name"]]
+            ans = json.loads(rec["answer"]) if rec["answer"] else None
+            yield r, ans, (bytes(rec["glb"]) or None), (rec["error"] or None), float(rec["seconds"])
+
+
+# ------------------------------------------------------------------ the job
+def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, strict: bool = False,
+              progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    validate_rows(rows, runner.catalog_names)
+    bad = [r for r in rows if r.problems]
+    failures = [{"name": r.name, "reason": "; ".join(r.problems)} for r in bad]
+    if strict and bad:
+        return {"refused": True, "failures": failures, "total": len(rows)}
+    todo, skipped = [], 0
+    for r in rows:
+        if r.problems:
+            continue
+        if not overwrite and outputs_valid(out, r.name):
+            skipped += 1
+        else:
+            todo.append(r)
+    lat, done, interrupted = [], 0, False
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(todo), desc="batch", unit="img", disable=not progress)
+    try:
+        for row, answer, glb, err, dt in runner.run(todo):
+            if err:
+                failures.append({"name": row.name, "reason": err})
+            else:
+                write_outputs(out, row.name, answer, glb)
+                done += 1
+                lat.append(dt)
+            bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    bar.close()
+    wall = time.perf_counter() - t0
+    pct = lambda q: round(float(np.percentile(np.array(lat) * 1000, q)), 1) if lat else None  # noqa: E731
+    summary = {"total": len(rows), "done": done, "skipped": skipped, "failed": len(failures), "failures": failures,
+               "interrupted": interrupted, "latency_ms": {"p50": pct(50), "p95": pct(95), "p99": pct(99)},
+               "images_per_s": round(done / wall, 3) if wall > 0 and done else 0.0, "wall_s": round(wall, 2)}
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2).encode())
+    return summary
+
+
+def make_runner(args):
+    if args.server:
+        return ServerRunner(args.server, args.concurrency, args.retries)
+    if args.ray is not None:
+        return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size)
+    return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size)
+
+
+def _default_export():
+    from hoitg.service.settings import default_export_dir
+
+    return default_export_dir()
+
+
+def batch_cli(args) -> int:
+    rows = load_rows(Path(args.input), args.object)
+    runner = make_runner(args)
+    summary = run_batch(rows, runner, Path(args.out), args.overwrite, args.strict, progress=not args.quiet)
+    if summary.get("refused"):
+        print(f"refused: {len(summary['failures'])} of {summary['total']} rows are invalid (--strict):", file=sys.stderr)
+        for f in summary["failures"]:
+            print(f"  {f['name']}: {f['reason']}", file=sys.stderr)
+        return 2
+    print(f"{summary['done']} done, {summary['skipped']} skipped (outputs exist; --overwrite to redo), "
+          f"{summary['failed']} failed; {summary['images_per_s']} images/s; summary in {Path(args.out) / 'summary.json'}")
+    for f in summary["failures"]:
+        print(f"  failed {f['name']}: {f['reason']}", file=sys.stderr)
+    if summary["interrupted"]:
+        print("interrupted: finished images are kept, re-run to continue", file=sys.stderr)
+        return 130
+    return 1 if summary["failed"] else 0
+
+
+def predict_cli(args) -> int:
+    import cv2
+
+    from hoitg.core.render import overlay
+
+    row = Row(Path(args.image).stem, args.image, args.object, args.human_mask, args.object_mask,
+              json.loads(args.bbox) if args.bbox else None,
+              Path(args.instances).read_text() if args.instances else None)
+    runner = ServerRunner(args.server, 1) if args.server else LocalRunner(Path(args.export or _default_export()), args.threads, 1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    validate_rows([row], runner.catalog_names)
+    if row.problems:
+        print("error: " + "; ".join(row.problems), file=sys.stderr)
+        return 2
+    for r, answer, glb, err, _ in runner.run([row]):
+        if err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        write_outputs(out, r.name, answer, glb)
+        import io
+
+        import trimesh
+
+        scene = trimesh.load(io.BytesIO(glb), file_type="glb")
+        img = cv2.cvtColor(cv2.imread(r.image), cv2.COLOR_BGR2RGB)
+        meshes = [(scene.geometry["human"].vertices, scene.geometry["human"].faces, (90, 140, 230)),
+                  (scene.geometry["object"].vertices, scene.geometry["object"].faces, (230, 140, 60))]
+        ov = overlay(img, meshes, answer["camera"]["focal_px"], answer["camera"]["principal_px"])
+        cv2.imwrite(str(out / f"{r.name}_overlay.png"), cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
+        o = answer["object"]
+        print(json.dumps({"object": o["name"], "rotation": o["rotation"], "translation": o["translation"],
+                          "outputs": [str(out / f"{r.name}{s}") for s in (".json", ".glb", "_overlay.png")]}, indent=2))
+    return 0

@@ -1,0 +1,120 @@
+"""``hoitg bench-service``: the service's overhead and throughput, against the bare ORT call.
+
+Starts ``hoitg serve`` on a bundle (loopback only), then measures
+1. the bare onnxruntime call on one preprocessed crop (batch 1), in this process;
+2. end-to-end latency of POST /v1/reconstruct with one client (a photo-sized JPEG with masks);
+3. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+
+def _pct(xs, q):
+    return float(np.percentile(np.asarray(xs) * 1000, q))
+
+
+def _photo(w=1920, h=1080, seed=0):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
+    hm = np.zeros((h, w), np.uint8)
+    hm[300:900, 800:1100] = 255
+    om = np.zeros((h, w), np.uint8)
+    om[600:900, 1000:1300] = 255
+    enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
+    return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
+
+
+def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int = 0, max_batch: int = 4,
+                  max_wait_ms: float = 5.0) -> dict:
+    from hoitg.core.bundle import Bundle
+    from hoitg.service.preprocess import binarise_mask, decode_image, prepare
+    from hoitg.service.runtime import Runtime
+
+    jpg, hm, om = _photo()
+    bundle = Bundle.load(export)
+    rt = Runtime(bundle, threads)
+    img = decode_image(jpg)
+    prep = prepare(img, binarise_mask(decode_image(hm, grayscale=True), img.shape, "h"),
+                   binarise_mask(decode_image(om, grayscale=True), img.shape, "o"))
+    crop = prep.crop[None]
+    rt.run(crop, np.array([7]))
+    bare = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        rt.run(crop, np.array([7]))
+        bare.append(time.perf_counter() - t)
+    del rt
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, HOITG_MAX_BATCH=str(max_batch), HOITG_MAX_WAIT_MS=str(max_wait_ms), HOITG_QUEUE_SIZE="64")
+    cmd = [sys.executable, "-m", "hoitg.cli", "serve", "--export", str(export), "--port", str(port)]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(600):
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", hm, "image/png"),
+                 "object_mask": ("o.png", om, "image/png")}
+
+        def one(client):
+            t = time.perf_counter()
+            r = client.post(url + "/v1/reconstruct", files=files, data={"object": "chairblack"}, timeout=120)
+            r.raise_for_status()
+            return time.perf_counter() - t, r.json()["timings_ms"]
+
+        with httpx.Client() as c:
+            one(c)
+            e2e = [one(c) for _ in range(runs)]
+        lat = [x[0] for x in e2e]
+        stages = {k: statistics.median(x[1][k] for x in e2e) for k in ("decode", "preprocess", "inference", "postprocess")}
+        tput = []
+        for n in clients:
+            total = max(n * 3, 12)
+            t = time.perf_counter()
+            with ThreadPoolExecutor(n) as ex:
+                def job(_):
+                    with httpx.Client() as c:
+                        return one(c)
+                res = list(ex.map(job, range(total)))
+            dt = time.perf_counter() - t
+            tput.append({"clients": n, "requests": total, "images_per_s": round(total / dt, 2),
+                         "p50_ms": round(_pct([r[0] for r in res], 50), 1), "p95_ms": round(_pct([r[0] for r in res], 95), 1),
+                         "mean_ort_batch": round(float(np.mean([r[1]["ort_batch"] for r in res])), 2)})
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
+    return {"bundle": str(export), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
+            "bare_ort_ms": {"p50": round(p50_bare, 1), "p95": round(_pct(bare, 95), 1)},
+            "end_to_end_ms": {"p50": round(p50_e2e, 1), "p95": round(_pct(lat, 95), 1)},
+            "overhead_p50_percent": round(100 * (p50_e2e - p50_bare) / p50_bare, 1),
+            "stage_median_ms": {k: round(v, 1) for k, v in stages.items()},
+            "throughput": tput, "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
+
+
+def bench_service_cli(args) -> int:
+    res = bench_service(Path(args.export), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,
+                        args.max_batch, args.max_wait_ms)
+    print(json.dumps(res, indent=2))
+    return 0

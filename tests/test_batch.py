@@ -1,0 +1,105 @@
+"""Batch inference: demo layout and manifests, in-process and against a server, resumable."""
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from hoitg.service.batch import LocalRunner, ServerRunner, load_rows, run_batch
+from test_service import start_server
+
+W, H = 1280, 720
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo")
+    for sub in ("img", "mask_h", "mask_o", "bbox", "obj_name"):
+        (root / sub).mkdir()
+    rng = np.random.default_rng(0)
+    for i, obj in enumerate(["chairblack", "yogaball", "boxlarge", "stool"]):
+        img = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (7, 7), 2)
+        cv2.imwrite(str(root / "img" / f"im{i}.jpg"), img)
+        hm = np.zeros((H, W), np.uint8)
+        hm[100 + 20 * i:600, 400:600] = 255
+        cv2.imwrite(str(root / "mask_h" / f"im{i}.jpg"), hm)
+        if i != 1:  # masks are optional per image
+            om = np.zeros((H, W), np.uint8)
+            om[300:650, 550:800] = 255
+            cv2.imwrite(str(root / "mask_o" / f"im{i}.png"), om)
+        (root / "obj_name" / f"im{i}.json").write_text(json.dumps({"obj_name": [obj]}))
+    (root / "bbox" / "im3.json").write_text(json.dumps({"bbox": [350, 80, 500, 600]}))
+    return root
+
+
+def test_in_process_and_server_give_the_same_answers(demo, lite_bundle, tmp_path):
+    rows = load_rows(demo)
+    assert [r.name for r in rows] == ["im0", "im1", "im2", "im3"] and rows[3].bbox == [350, 80, 500, 600]
+    local = run_batch(rows, LocalRunner(lite_bundle[0], 2, batch_size=3), tmp_path / "local", progress=False)
+    assert local["done"] == 4 and local["failed"] == 0
+    proc, url = start_server(lite_bundle[0])
+    try:
+        remote = run_batch(load_rows(demo), ServerRunner(url, concurrency=3), tmp_path / "server", progress=False)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert remote["done"] == 4
+    import trimesh
+
+    for i in range(4):
+        a = json.loads((tmp_path / "local" / f"im{i}.json").read_text())
+        b = json.loads((tmp_path / "server" / f"im{i}.json").read_text())
+        assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=1e-5)
+        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=1e-5)
+        assert a["masks"]["source"] == "given"
+        scene = trimesh.load(tmp_path / "local" / f"im{i}.glb")
+        assert set(scene.geometry) == {"human", "object"}
+    summary = json.loads((tmp_path / "local" / "summary.json").read_text())
+    assert summary["latency_ms"]["p50"] > 0 and summary["images_per_s"] > 0
+
+
+def test_rerun_skips_and_a_corrupt_image_is_one_failure(demo, lite_bundle, tmp_path):
+    (demo / "img" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    (demo / "obj_name" / "broken.json").write_text(json.dumps({"obj_name": ["stool"]}))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hoitg.cli", "batch", "--input", str(demo), "--out", str(out), "--export",
+           str(lite_bundle[0]), "--quiet"]
+    first = subprocess.run(cmd, capture_output=True, text=True)
+    assert first.returncode == 1, first.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["done"] == 4 and s["failed"] == 1 and s["failures"][0]["name"] == "broken"
+    assert "corrupt" in s["failures"][0]["reason"]
+    second = subprocess.run(cmd, capture_output=True, text=True)
+    assert "0 done, 4 skipped" in second.stdout
+    assert not list(out.glob(".*"))  # no temporary files left behind
+    (demo / "img" / "broken.jpg").unlink()
+    (demo / "obj_name" / "broken.json").unlink()
+
+
+def test_manifest_validation_and_strict(tmp_path, demo, lite_bundle):
+    man = tmp_path / "m.jsonl"
+    man.write_text("\n".join([
+        json.dumps({"image": str(demo / "img" / "im0.jpg"), "object": "chairblack"}),
+        json.dumps({"image": str(demo / "img" / "nope.jpg"), "object": "chairblack"}),
+        json.dumps({"image": str(demo / "img" / "im2.jpg"), "object": "sofa"}),
+    ]))
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "batch", "--input", str(man), "--out", str(tmp_path / "o"),
+                        "--export", str(lite_bundle[0]), "--strict", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and "nope.jpg not found" in r.stderr and "unknown object 'sofa'" in r.stderr
+    assert not (tmp_path / "o" / "im0.json").exists()  # nothing ran
+    csv = tmp_path / "m.csv"
+    csv.write_text(f"image,object,bbox\n{demo / 'img' / 'im0.jpg'},yogaball,\"[300, 50, 600, 650]\"\n")
+    rows = load_rows(csv)
+    assert rows[0].object == "yogaball" and rows[0].bbox == [300, 50, 600, 650]
+
+
+def test_predict_writes_an_overlay(demo, lite_bundle, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "predict", "--image", str(demo / "img" / "im0.jpg"),
+                        "--human-mask", str(demo / "mask_h" / "im0.jpg"), "--object", "chairblack",
+                        "--export", str(lite_bundle[0]), "--out", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ov = cv2.imread(str(tmp_path / "im0_overlay.png"))
+    assert ov.shape == (H, W, 3)
+    assert json.loads(r.stdout)["object"] == "chairblack"
