@@ -92,6 +92,12 @@ def _predict(args) -> int:
     return predict_cli(args)
 
 
+def _import_official(args) -> int:
+    from hoitg.model.import_official import import_cli
+
+    return import_cli(args)
+
+
 def _serve(args) -> int:
     from hoitg.service.app import serve_cli
 
@@ -244,6 +250,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(func=_predict)
+
+    p = sub.add_parser("import-official", help="import the released HOI-TG BEHAVE checkpoint into a bundle",
+                       description="Maps every tensor of the reference layout onto the paper configuration "
+                                   "(shapes asserted, never-called layers dropped and listed) and writes a normal "
+                                   "bundle. The files are yours, under their licences; nothing is downloaded.")
+    p.add_argument("--checkpoint", required=True, help="the released .pth.tar (model_state_dict inside, or bare)")
+    p.add_argument("--smplh-dir", required=True, help="folder of SMPLH_NEUTRAL.pkl/.npz (or its parent)")
+    p.add_argument("--base-data", required=True, help="the reference's data/base_data folder")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"])
+    p.add_argument("--no-parity", action="store_true")
+    p.set_defaults(func=_import_official)
 
     p = sub.add_parser("serve", help="start the HTTP service on an export bundle")
     p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")

@@ -103,3 +103,20 @@ def test_predict_writes_an_overlay(demo, lite_bundle, tmp_path):
     ov = cv2.imread(str(tmp_path / "im0_overlay.png"))
     assert ov.shape == (H, W, 3)
     assert json.loads(r.stdout)["object"] == "chairblack"
+
+
+def test_ray_mode_matches_in_process(demo, lite_bundle, tmp_path):
+    pytest.importorskip("ray")
+    from hoitg.service.batch import RayRunner
+
+    rows = load_rows(demo)[:3]
+    local = run_batch(rows, LocalRunner(lite_bundle[0], 1, batch_size=2), tmp_path / "local", progress=False)
+    ray_sum = run_batch(load_rows(demo)[:3], RayRunner(lite_bundle[0], actors=2, batch_size=2), tmp_path / "ray",
+                        progress=False)
+    assert local["done"] == ray_sum["done"] == 3
+    for r in rows:
+        a = json.loads((tmp_path / "local" / f"{r.name}.json").read_text())
+        b = json.loads((tmp_path / "ray" / f"{r.name}.json").read_text())
+        assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=1e-5)
+        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=1e-5)
+        assert (tmp_path / "ray" / f"{r.name}.glb").read_bytes()[:4] == b"glTF"

@@ -1,0 +1,147 @@
+"""Importing the official checkpoint, on made-up files of the reference's layout and shapes."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from hoitg.model.import_official import ImportError_, import_official, map_state_dict, read_checkpoint
+from test_body import make_fake_smplh
+
+# the reference layout lives in shared/, beside the repository (never in it)
+LAYOUT = Path(__file__).resolve().parents[2] / "shared" / "reference" / "hoitg_reference_state_dict.json"
+pytestmark = pytest.mark.skipif(not LAYOUT.is_file(), reason=f"no reference layout at {LAYOUT}")
+
+
+def fake_checkpoint(path, drop=None, reshape=None, extra=None):
+    layout = json.loads(LAYOUT.read_text())
+    g = torch.Generator().manual_seed(0)
+    sd = {}
+    for t in layout["tensors"]:
+        k, shape = t["key"], t["shape"]
+        if k == drop:
+            continue
+        if k == reshape:
+            shape = [shape[0] + 1] + shape[1:]
+        if k.endswith("num_batches_tracked"):
+            sd[k] = torch.tensor(100)
+        elif k.endswith("running_var"):
+            sd[k] = torch.rand(shape, generator=g) + 0.5
+        else:
+            sd[k] = torch.randn(shape, generator=g) * 0.02
+    sd.update(extra or {})
+    torch.save({"epoch": 49, "model_state_dict": {"module." + k: v for k, v in sd.items()}}, path)
+    return sd
+
+
+def fake_base_data(root, rng):
+    from hoitg.core.catalog import load_catalog
+    from hoitg.core.catalog import Catalog
+
+    hm = root / "human_models"
+    hm.mkdir(parents=True)
+
+    def one_hot(n, m):
+        cols = np.sort(rng.choice(m, n, replace=False))
+        return sp.csr_matrix((np.ones(n), (np.arange(n), cols)), shape=(n, m))
+
+    def bary(n, m):
+        idx = rng.integers(0, m, (n, 3))
+        w = rng.random((n, 3))
+        w /= w.sum(1, keepdims=True)
+        return sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), 3), idx.ravel())), shape=(n, m))
+
+    d = np.empty(2, dtype=object)
+    d[0], d[1] = one_hot(1723, 6890), one_hot(431, 1723)
+    u = np.empty(2, dtype=object)
+    u[0], u[1] = bary(6890, 1723), bary(1723, 431)
+    a = np.empty(3, dtype=object)
+    a[0], a[1], a[2] = sp.eye(6890), sp.eye(1723), sp.eye(431)
+    np.savez(hm / "smpl_downsampling.npz", A=a, U=u, D=d)
+    np.savez(hm / "smpl_upsampling.npz", U1=u[1].toarray(), U2=u[0].toarray())
+    g = root / "graph"
+    g.mkdir()
+    adj = (sp.random(431, 431, density=0.01, random_state=1) + sp.eye(431)).tocoo()
+    torch.save(torch.tensor(np.stack([adj.row, adj.col]), dtype=torch.long), g / "smpl_431_adjmat_indices.pt")
+    torch.save(torch.tensor(adj.data, dtype=torch.float32), g / "smpl_431_adjmat_values.pt")
+    torch.save(torch.Size([431, 431]), g / "smpl_431_adjmat_size.pt")
+    Catalog(load_catalog().objects).save(root / "object_models" / "behave")
+    return root
+
+
+@pytest.fixture(scope="module")
+def user_files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("official")
+    rng = np.random.default_rng(0)
+    make_fake_smplh(root / "smplh", rng)
+    fake_base_data(root / "base_data", rng)
+    sd = fake_checkpoint(root / "hoitg_behave.pth.tar")
+    return root, sd
+
+
+def test_import_serves_and_matches_torch(user_files):
+    from hoitg.core.bundle import Bundle
+
+    root, sd = user_files
+    res = import_official(root / "hoitg_behave.pth.tar", root / "smplh", root / "base_data", root / "bundle")
+    rep = res["report"]
+    layout = json.loads(LAYOUT.read_text())
+    # 12 encoder layers x (linear, norm1) x (weight, bias) + 16 graph blocks x skip_conv (W, b)
+    assert rep["never_called"] == 12 * 4 + 16 * 2 == sum(t["kind"] == "unused" for t in layout["tensors"])
+    assert rep["user_smplh_arrays"] == 0
+    assert res["export"]["parity_fp32"]["max_vertex_dev_mm"] <= 0.1
+    b = Bundle.load(root / "bundle")
+    assert b.trained and b.manifest["config"] == "paper" and b.num_vertices == 6890
+    assert b.manifest["provenance"]["import"]["mapped"] > 0
+
+
+def test_parameters_equal_the_checkpoint_one_for_one(user_files):
+    from hoitg.model.body import load_body_model
+    from hoitg.model.import_official import load_base_data, to_reference_key
+    from hoitg.model.network import HOITG, get_config
+
+    root, sd = user_files
+    hier, _ = load_base_data(root / "base_data")
+    net = HOITG(get_config("paper"), load_body_model("smplh", root / "smplh"), hier)
+    mapped, _ = map_state_dict(net, read_checkpoint(root / "hoitg_behave.pth.tar"))
+    net.load_state_dict(mapped, strict=False)
+    n = 0
+    for k, p in net.named_parameters():
+        if k.startswith("body."):
+            continue
+        assert torch.equal(p.detach(), sd[to_reference_key(k)]), k
+        n += p.numel()
+    assert n == 110_724_233
+
+
+def test_missing_or_misshaped_tensor_is_named(tmp_path, user_files):
+    from hoitg.model.body import load_body_model
+    from hoitg.model.import_official import load_base_data
+    from hoitg.model.network import HOITG, get_config
+
+    root, _ = user_files
+    hier, _ = load_base_data(root / "base_data")
+    net = HOITG(get_config("paper"), load_body_model("smplh", root / "smplh"), hier)
+    ok = read_checkpoint(root / "hoitg_behave.pth.tar")
+    bad = dict(ok)
+    del bad["tgformer.graphResBlock2.1.conv.weight"]
+    with pytest.raises(ImportError_, match="tgformer.graphResBlock2.1.conv.weight"):
+        map_state_dict(net, bad)
+    bad = dict(ok)
+    bad["hand4whole.box_net.lhand_size.0.weight"] = torch.zeros(257, 256)
+    with pytest.raises(ImportError_, match=r"hand4whole.box_net.lhand_size.0.weight.*\(257, 256\)"):
+        map_state_dict(net, bad)
+    bad = dict(ok, **{"hand4whole.extra_head.weight": torch.zeros(3)})
+    with pytest.raises(ImportError_, match="extra_head"):
+        map_state_dict(net, bad)
+    # the user's SMPL-H buffers inside the file are ignored, not imported
+    with_smplh = dict(ok, **{"smplh_layer.shapedirs": torch.zeros(6890, 3, 10)})
+    assert map_state_dict(net, with_smplh)[1]["user_smplh_arrays"] == 1
+
+
+def test_missing_base_data_file_is_named(tmp_path, user_files):
+    root, _ = user_files
+    with pytest.raises(ImportError_, match="smpl_downsampling.npz"):
+        import_official(root / "hoitg_behave.pth.tar", root / "smplh", tmp_path, tmp_path / "b")
