@@ -229,3 +229,9 @@ def test_catalog_health_and_docs(server):
     assert httpx.get(server + "/healthz").json() == {"status": "alive"}
     assert httpx.get(server + "/openapi.json").json()["paths"]["/v1/reconstruct"]
     assert "HOI-TG" in httpx.get(server + "/").text
+
+
+def test_the_service_side_never_imports_torch():
+    code = ("import sys, hoitg.service.app, hoitg.service.batch, hoitg.service.bench, hoitg.core.render, hoitg.cli; "
+            "assert 'torch' not in sys.modules, 'torch was imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
