@@ -186,8 +186,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             object_id = s.bundle.catalog.index(object)
         except UnknownObjectError as e:
             return _error(404, str(e))
-        hm_bytes = await _read(human_mask, "human_mask", limit) if human_mask is not None else None
-        om_bytes = await _read(object_mask, "object_mask", limit) if object_mask is not None else None
+        # an empty file part (a form submitted without choosing a mask) means "no mask"
+        hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
+        om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
         # decoding and warping take tens of ms on a photo: off the event loop
         prep, masks, source, t_decode = await run_in_threadpool(
             prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],

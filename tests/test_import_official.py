@@ -145,3 +145,14 @@ def test_missing_base_data_file_is_named(tmp_path, user_files):
     root, _ = user_files
     with pytest.raises(ImportError_, match="smpl_downsampling.npz"):
         import_official(root / "hoitg_behave.pth.tar", root / "smplh", tmp_path, tmp_path / "b")
+
+
+def test_metro_downsampling_file_reads_as_a_hierarchy(user_files):
+    from hoitg.model.mesh_hierarchy import from_metro_npz
+
+    root, _ = user_files
+    h = from_metro_npz(root / "base_data" / "human_models" / "smpl_downsampling.npz")
+    assert h.sizes == [6890, 1723, 431]
+    assert np.allclose(h.adjacency_431, np.eye(431))  # A[2] of the fake file is the identity
+    with pytest.raises(ValueError, match="METRO"):
+        from_metro_npz(root / "base_data" / "human_models" / "smpl_upsampling.npz")
