@@ -132,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--checkpoint", help="a training checkpoint (.pt)")
     g.add_argument("--random-init", action="store_true", help="export random weights (trained: false)")
     p.add_argument("--out", required=True, help="bundle folder to write")
-    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"])
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16w", "fp16", "int8"],
+                   help="fp16w: fp16 weights, fp32 arithmetic (half the size, near-fp32 accuracy)")
     p.add_argument("--catalog", help="object catalog folder to bundle (default: the shipped one)")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init")
     p.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch parity check")

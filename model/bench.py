@@ -1,6 +1,7 @@
 """``hoitg bench``: time the network on every runtime available here.
 
-Runtimes: torch-fp32, torch-bf16 (autocast), ort-fp32, ort-fp16, ort-int8 (dynamic
+Runtimes: torch-fp32, torch-bf16 (autocast), ort-fp32, ort-fp16w (fp16 weights, fp32
+arithmetic), ort-fp16, ort-int8 (dynamic
 quantization of MatMul/Gemm), ort-openvino (when onnxruntime-openvino is installed) and
 openvino (the OpenVINO runtime on the same ONNX file, when ``openvino`` is installed).
 Each: warm-up excluded, median of N runs, images/s, achieved GFLOP/s, and the vertex
@@ -20,7 +21,7 @@ import torch
 
 from hoitg.core.bundle import INPUTS
 
-ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16", "ort-int8", "ort-openvino", "openvino"]
+ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16w", "ort-fp16", "ort-int8", "ort-openvino", "openvino"]
 
 
 def machine_info() -> dict:
@@ -123,7 +124,7 @@ def _runner(rt, net, inputs, feed, paths, fp32, tmp, threads):
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
                 return net(*inputs)["human_vertices"].float().numpy()
         return fn
-    if rt in ("ort-fp16", "ort-int8"):
+    if rt in ("ort-fp16", "ort-fp16w", "ort-int8"):
         prec = rt.split("-")[1]
         if rt not in paths:
             paths[rt] = quantize(fp32, tmp / f"{prec}.onnx", prec)

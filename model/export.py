@@ -69,6 +69,8 @@ def quantize(src: Path, dst: Path, precision: str) -> Path:
         quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
                          extra_options={"MatMulConstBOnly": True}, nodes_to_exclude=body_nodes)
         return dst
+    if precision == "fp16w":
+        return fp16_weights(src, dst)
     if precision == "fp16":
         import onnx
         from onnxruntime.transformers.float16 import convert_float_to_float16
@@ -77,6 +79,32 @@ def quantize(src: Path, dst: Path, precision: str) -> Path:
         onnx.save(model, str(dst))
         return dst
     raise ValueError(f"unknown precision {precision!r}: fp32, fp16 or int8")
+
+
+def fp16_weights(src: Path, dst: Path, min_size: int = 1024) -> Path:
+    """Store the large float initializers as fp16, cast back to fp32 in the graph: half the file,
+    fp32 arithmetic (onnxruntime folds the casts at load), only the weights' rounding as error."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.load(str(src))
+    g = model.graph
+    keep, casts = [], []
+    for init in g.initializer:
+        if init.data_type == onnx.TensorProto.FLOAT and np.prod(init.dims) >= min_size:
+            half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "__fp16")
+            keep.append(half)
+            casts.append(helper.make_node("Cast", [half.name], [init.name], to=onnx.TensorProto.FLOAT,
+                                          name=init.name + "__to_fp32"))
+        else:
+            keep.append(init)
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    nodes = list(g.node)
+    del g.node[:]
+    g.node.extend(casts + nodes)
+    onnx.save(model, str(dst))
+    return dst
 
 
 def ort_session(path: Path, threads: int = 0, providers=None):

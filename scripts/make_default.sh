@@ -21,5 +21,5 @@ keys = ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "n
 json.dump({"held_out": f"{runs}/synth_test (seed 12345)", "model": {k: m[k] for k in keys},
            "mean_baseline": {k: b[k] for k in keys}}, open(f"{runs}/metrics.json", "w"), indent=2)
 PY
-hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp16 --out exports/default \
+hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp16w --out exports/default \
     --baseline-data "$RUNS/synth_train" --metrics "$RUNS/metrics.json"
