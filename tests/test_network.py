@@ -73,11 +73,19 @@ def test_every_parameter_gets_a_gradient():
     pose6d, betas = torch.randn(2, 52, 6), torch.randn(2, 10)
     with torch.no_grad():
         body = net.body(betas, pose6d)
-    targets = dict(vertices=body["vertices"], joints=body["joints"], joints_2d=torch.rand(2, 73, 2) - 0.5,
+    loss_fn = HOITGLoss(net)
+    # hand joints inside the predicted hand boxes (truncated joints are not supervised)
+    with torch.no_grad():
+        boxes = net(image, ids, kps, adj)["hand_boxes_px256"]
+    joints_2d = torch.rand(2, 73, 2) - 0.5
+    for h in range(2):
+        centre = (boxes[:, h, :2] + boxes[:, h, 2:]) / 2 / 256 - 0.5
+        joints_2d[:, loss_fn.hand_idx[h]] = centre[:, None] + 0.01 * torch.randn(2, 20, 2)
+    targets = dict(vertices=body["vertices"], joints=body["joints"], joints_2d=joints_2d,
                    pose6d=pose6d, betas=betas, object_rotation=rot6d_to_matrix(torch.randn(2, 6)),
                    object_translation=torch.randn(2, 3), object_keypoints=kps,
                    hand_boxes_px256=torch.tensor([[[50, 60, 90, 100], [150, 60, 190, 100.0]]]).expand(2, 2, 4))
-    terms = HOITGLoss(net)(net(image, ids, kps, adj), targets)
+    terms = loss_fn(net(image, ids, kps, adj), targets)
     assert set(terms) >= {"vertices_full", "edge_length", "object_vertices", "hand_boxes", "total"}
     terms["total"].backward()
     dead = [n for n, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
