@@ -69,7 +69,7 @@ def _ort(path: Path, threads: int, providers=None):
 
 
 def bench(net, batches=(1,), runs: int = 5, runtimes=None, threads: int = 0, onnx_path: Path | None = None) -> dict:
-    from hoitg.model.export import export_onnx, quantize
+    from hoitg.model.export import export_onnx
     from hoitg.model.network import count_gmacs, example_inputs
 
     if threads:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from hoitg.model.body.joints import (
-    HAND_MCP_INDICES, HAND_POSITION_JOINTS, JOINT_NAMES, NUM_JOINTS, POSITION_NET_BODY_JOINTS,
+    HAND_MCP_INDICES, NUM_JOINTS,
 )
 from hoitg.model.geometry import procrustes, rot6d_to_matrix
 from hoitg.model.resnet import ResNet

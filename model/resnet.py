@@ -6,7 +6,6 @@ before ``bn1``. Without fc/avgpool: the output is the stride-32 feature map.
 """
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 

@@ -14,7 +14,6 @@ kept) and reproducible: sample i uses the seed (S, i).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import time

@@ -10,7 +10,6 @@ import torch
 
 from hoitg.core.bundle import Bundle, BundleError
 from hoitg.model.export import export_onnx, ort_session, parity
-from hoitg.model.network import example_inputs
 
 
 def test_bundle_runs_in_onnxruntime(lite_bundle):

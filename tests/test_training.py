@@ -1,7 +1,4 @@
 """Synthetic data, the dataset, and a short training run that learns and resumes exactly."""
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
