@@ -75,9 +75,9 @@ def binarise_mask(mask: np.ndarray, shape: tuple, what: str) -> np.ndarray:
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
-    """Tight [x, y, w, h] of a bool mask."""
-    ys, xs = np.nonzero(mask)
-    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.float64)
+    """Tight [x, y, w, h] of a bool mask (OpenCV's boundingRect: ~10x faster than np.nonzero)."""
+    m = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    return np.array(cv2.boundingRect(m), np.float64)
 
 
 def union_box(boxes) -> np.ndarray:
