@@ -36,72 +36,28 @@ def _info(args) -> int:
     return 0
 
 
-def _export(args) -> int:
-    from hoitg.model.export import export_cli
+def _lazy(module: str, func: str):
+    """A sub-command whose code (and torch, for the model side) is imported only when it runs."""
 
-    return export_cli(args)
+    def run(args) -> int:
+        import importlib
 
+        return getattr(importlib.import_module(module), func)(args)
 
-def _bench(args) -> int:
-    from hoitg.model.bench import bench_cli
-
-    return bench_cli(args)
-
-
-def _synth(args) -> int:
-    from hoitg.model.synth import synth_cli
-
-    return synth_cli(args)
+    return run
 
 
-def _train(args) -> int:
-    from hoitg.model.train import train_cli
-
-    return train_cli(args)
-
-
-def _evaluate(args) -> int:
-    from hoitg.model.evaluate import evaluate_cli
-
-    return evaluate_cli(args)
-
-
-def _score(args) -> int:
-    from hoitg.model.evaluate import score_cli
-
-    return score_cli(args)
-
-
-def _bench_service(args) -> int:
-    from hoitg.service.bench import bench_service_cli
-    from hoitg.service.settings import default_export_dir
-
-    args.export = args.export or str(default_export_dir())
-    return bench_service_cli(args)
-
-
-def _batch(args) -> int:
-    from hoitg.service.batch import batch_cli
-
-    return batch_cli(args)
-
-
-def _predict(args) -> int:
-    from hoitg.service.batch import predict_cli
-
-    return predict_cli(args)
-
-
-def _import_official(args) -> int:
-    from hoitg.model.import_official import import_cli
-
-    return import_cli(args)
-
-
-def _serve(args) -> int:
-    from hoitg.service.app import serve_cli
-
-    return serve_cli(args)
+_export = _lazy("hoitg.model.export", "export_cli")
+_bench = _lazy("hoitg.model.bench", "bench_cli")
+_synth = _lazy("hoitg.model.synth", "synth_cli")
+_train = _lazy("hoitg.model.train", "train_cli")
+_evaluate = _lazy("hoitg.model.evaluate", "evaluate_cli")
+_score = _lazy("hoitg.model.evaluate", "score_cli")
+_bench_service = _lazy("hoitg.service.bench", "bench_service_cli")
+_batch = _lazy("hoitg.service.batch", "batch_cli")
+_predict = _lazy("hoitg.service.batch", "predict_cli")
+_import_official = _lazy("hoitg.model.import_official", "import_cli")
+_serve = _lazy("hoitg.service.app", "serve_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -166,7 +166,8 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
         fp32_path.unlink()
         (tmp / "body").mkdir()
         np.save(tmp / "body" / "faces.npy", net.body.faces.numpy().astype(np.int32))
-        load_catalog(catalog_dir).save(tmp / "objects")
+        catalog = load_catalog(catalog_dir)
+        catalog.save(tmp / "objects")
         for rel, data in (extras or {}).items():
             p = tmp / rel
             p.parent.mkdir(parents=True, exist_ok=True)
@@ -194,7 +195,7 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
                                      "principal = (x0 + s / 2, y0 + s / 2); camera-frame points are (X, Y, Z) + t",
             },
             "precision": precision,
-            "catalog": {"folder": "objects", "objects": load_catalog(catalog_dir).names},
+            "catalog": {"folder": "objects", "objects": catalog.names},
             "extras": {k: k for k in (extras or {})},
             "provenance": dict({"trained": False}, **(provenance or {})),
             "export": dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__),

@@ -70,13 +70,14 @@ class ObjectInfo(BaseModel):
     vertex_count: int
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -> FastAPI:
+    """The app; ``bundle`` (already loaded and verified) saves loading it again at start-up."""
     settings = settings or Settings()
     state = State(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        state.bundle = Bundle.load(settings.export_dir)
+        state.bundle = bundle or Bundle.load(settings.export_dir)
         state.runtime = Runtime(state.bundle, settings.threads)
         m = state.metrics
 
@@ -246,6 +247,6 @@ def serve_cli(args) -> int:
                  "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size}
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
+    uvicorn.run(create_app(settings, bundle), host=settings.host, port=settings.port, log_level="info")
     return 0

@@ -114,7 +114,9 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
 
 
 def bench_service_cli(args) -> int:
-    res = bench_service(Path(args.export), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,
+    from hoitg.service.settings import default_export_dir
+
+    res = bench_service(Path(args.export or default_export_dir()), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,
                         args.max_batch, args.max_wait_ms)
     print(json.dumps(res, indent=2))
     return 0
