@@ -58,6 +58,9 @@ _batch = _lazy("hoitg.service.batch", "batch_cli")
 _predict = _lazy("hoitg.service.batch", "predict_cli")
 _import_official = _lazy("hoitg.model.import_official", "import_cli")
 _serve = _lazy("hoitg.service.app", "serve_cli")
+_behave = _lazy("hoitg.model.behave", "behave_cli")
+_train_segmenter = _lazy("hoitg.model.segmenter", "train_cli")
+_export_segmenter = _lazy("hoitg.model.segmenter", "export_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,6 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--catalog", help="a folder with _info.json (default: the shipped procedural catalog)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_objects)
+
+    def seg_args(p):
+        g = p.add_argument_group("masks for requests that send none (docs/SERVICE.md)")
+        g.add_argument("--segmenter", help="an external ONNX instance segmenter with Detectron2-style outputs "
+                       "(boxes, classes, scores, masks), tried before the bundle's own (HOITG_SEGMENTER)")
+        g.add_argument("--segmenter-config", help="JSON describing its input and outputs (HOITG_SEGMENTER_CONFIG)")
+        g.add_argument("--no-bundled-segmenter", action="store_true",
+                       help="do not use the bundle's segmenter.onnx: requests without masks get zero masks")
 
     def model_args(p):
         p.add_argument("--config", default="lite", help="network configuration: paper or lite (default lite)")
@@ -120,6 +131,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--catalog", help="object catalog folder (default: the shipped one)")
     p.set_defaults(func=_synth)
 
+    p = sub.add_parser("behave", help="convert a BEHAVE copy into training samples (the 'hoitg synth' format)",
+                       description="Read BEHAVE's release layout (sequences/, calibs/, split.json; masks "
+                                   "k*.person_mask.jpg / k*.obj_rend_mask.jpg; SMPL-H and object fits) and write "
+                                   "samples that 'hoitg train' and 'hoitg evaluate' read (docs/DATA.md).")
+    p.add_argument("--root", required=True, help="the BEHAVE folder")
+    p.add_argument("--smplh", required=True, help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--split", help="train or test: the sequences of split.json")
+    p.add_argument("--kinects", default="1", help="cameras to use, e.g. 0,1,2,3 (default 1)")
+    p.add_argument("--every", type=int, default=1, help="every Nth frame")
+    p.add_argument("--limit", type=int, help="at most N samples")
+    p.add_argument("--catalog", help="object templates (_info.json folder), BEHAVE's for real fits")
+    p.add_argument("--image-long-side", type=int, default=640, help="downscale photos to this (0: keep)")
+    p.set_defaults(func=_behave)
+
     p = sub.add_parser("train", help="train a configuration on a synthetic data folder")
     p.add_argument("--config", default="lite", help="paper or lite (default lite)")
     p.add_argument("--body", default="anny", choices=["anny", "smplh"])
@@ -131,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=0.05, help="held-out share of the folder for validation")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
     p.add_argument("--resume", help="a checkpoint (last.pt) to continue from, optimizer state included")
+    p.add_argument("--init", help="start from the weights of this checkpoint (fine-tune) with a new optimizer and "
+                   "schedule; ignored with --resume")
     p.add_argument("--max-steps", type=int)
     p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
     p.add_argument("--ckpt-every", type=int, default=200)
@@ -141,6 +169,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=_train)
 
+    p = sub.add_parser("train-segmenter", help="train the bundled segmenter (photo + object -> human/object masks)",
+                       description="Train the small U-Net segmenter on a 'hoitg synth' folder for a time budget "
+                                   "(or --max-steps); writes OUT/segmenter.pt, log.csv, summary.json (mask IoU "
+                                   "on --val-data). Add it to a bundle with 'hoitg export-segmenter'.")
+    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--val-data", help="a held-out 'hoitg synth' folder: mask IoU on its first 200 samples")
+    p.add_argument("--minutes", type=float, default=20.0, help="training time budget (cosine schedule over it)")
+    p.add_argument("--max-steps", type=int, help="a step budget instead of --minutes")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_train_segmenter)
+
+    p = sub.add_parser("export-segmenter", help="add a trained segmenter to an export bundle (segmenter.onnx)")
+    p.add_argument("--checkpoint", required=True, help="segmenter.pt from 'hoitg train-segmenter'")
+    p.add_argument("--export", required=True, help="the bundle folder; its manifest is re-written")
+    p.set_defaults(func=_export_segmenter)
+
     p = sub.add_parser("evaluate", help="the paper's metrics (CD human/object, contact P/R) on a data folder")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--export", help="a bundle, run with onnxruntime")
@@ -149,10 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="lite")
     p.add_argument("--body", default="anny", choices=["anny", "smplh"])
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
-    p.add_argument("--masks", default="gt", choices=["gt", "none"], help="feed ground-truth masks or zero masks")
+    p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
+                   help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
+                        "the image goes the service's way (crop from the masks used, whole image without)")
     p.add_argument("--limit", type=int, help="only the first N samples")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--json", action="store_true")
+    seg_args(p)
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("score", help="score any method's predictions (npz) against ground truth (npz)")
@@ -192,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
     p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    seg_args(p)
     p.set_defaults(func=_batch)
 
     p = sub.add_parser("predict", help="one image: JSON, GLB and an overlay PNG of both meshes on the photo")
@@ -206,6 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--export")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", required=True)
+    seg_args(p)
     p.set_defaults(func=_predict)
 
     p = sub.add_parser("import-official", help="import the released HOI-TG BEHAVE checkpoint into a bundle",
@@ -228,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-wait-ms", type=float)
     p.add_argument("--queue-size", type=int)
+    seg_args(p)
     p.set_defaults(func=_serve)
     return ap
 

@@ -78,11 +78,7 @@ def _gt_meshes(body, batch):
 
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
-             batch_size: int = 8, threads: int = 0) -> dict:
-    import torch
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
+             batch_size: int = 8, threads: int = 0, seg_options: dict | None = None) -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
@@ -115,9 +111,28 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         faces_h = body.faces.numpy()
     else:
         raise ValueError("give --export DIR or --checkpoint CKPT")
+    if runtime is not None:
+        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options)
+    else:
+        rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size), {}
+    res = aggregate(rows)
+    res.update(extra)
+    res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
+                "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, 5 cm contact"})
+    return res
+
+
+def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size) -> list[dict]:
+    """The baseline and torch checkpoints: pelvis-relative meshes, the crops of the ground-truth masks
+    (``masks == "none"`` zeroes the mask channels; ``predicted`` needs a bundle's segmenter)."""
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    if masks == "predicted":
+        raise ValueError("--masks predicted runs a bundle's segmenter: use --export")
     rows = []
-    loader = DataLoader(ds, batch_size=batch_size, num_workers=0)
-    for batch in tqdm(loader, desc="evaluate", unit="batch"):
+    for batch in tqdm(DataLoader(ds, batch_size=batch_size, num_workers=0), desc="evaluate", unit="batch"):
         gt_v, gt_r, gt_t = _gt_meshes(body, batch)
         ids = batch["object_id"].numpy()
         image = batch["image"].numpy().copy()
@@ -126,9 +141,6 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         if base is not None:
             pv = np.repeat(base["human_vertices"][None], len(ids), 0)
             pr, pt = base["object_rotation"][ids], base["object_translation"][ids]
-        elif runtime is not None:
-            out = runtime.run(image, ids)
-            pv, pr, pt = out["human_vertices"], out["object_rotation"], out["object_translation"]
         else:
             with torch.no_grad():
                 out = net(torch.from_numpy(image), batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
@@ -139,10 +151,76 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
             rows.append(score_one(np.asarray(pv[b], np.float64), gt_v[b], faces_h, tv @ np.asarray(pr[b]).T + pt[b],
                                   tv @ gt_r[b].T + gt_t[b], o.faces, batch["contacts"][b].numpy(),
                                   seed=int(batch["index"][b])))
-    res = aggregate(rows)
-    res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
-                "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, 5 cm contact"})
-    return res
+    return rows
+
+
+def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
+    c = (np.trace(np.asarray(r1).T @ np.asarray(r2)) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None):
+    """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
+    the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
+    and translation errors, the segmenter's mask IoU and the time of each stage."""
+    import time
+
+    import torch
+    from tqdm import tqdm
+
+    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.model.segmenter import iou
+    from hoitg.service.preprocess import prepare
+    from hoitg.service.results import build_result
+    from hoitg.service.segment import MaskChain, build_chain
+
+    chain = MaskChain()
+    if masks == "predicted":
+        opts = dict(seg_options or {})
+        chain = build_chain(bundle, threads=threads, **opts)
+        if not chain:
+            raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
+                             "and no external segmenter was given")
+    rows, r_err, t_err, ious, t_seg, t_net = [], [], [], {"human": [], "object": []}, [], []
+    for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
+        img, hm, om, gt = ds.load_raw(i)
+        oid = int(gt["object_id"])
+        name = bundle.catalog.names[oid]
+        if masks == "predicted":
+            got, src = [None, None], ["none", "none"]
+            t_seg.append(chain.fill(img, got, src, oid, name))
+            for k, (p, g) in enumerate(zip(got, (hm, om))):
+                if g is not None:
+                    ious[("human", "object")[k]].append(iou(p if p is not None else np.zeros_like(g), g))
+            hm, om = got
+        elif masks == "none":
+            hm = om = None
+        prep = prepare(img, hm, om)
+        t = time.perf_counter()
+        out = runtime.run(prep.crop[None], np.array([oid]))
+        t_net.append(time.perf_counter() - t)
+        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, masks)
+        a = res.answer["object"]
+        pr, pt = np.asarray(a["rotation"]), np.asarray(a["translation"])
+        r_err.append(rotation_error_deg(pr, gt["object_rotation"]))
+        t_err.append(float(np.linalg.norm(pt - gt["object_translation"]) * 100))
+        with torch.no_grad():
+            gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
+                      torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
+        gv = gv.numpy().astype(np.float64)
+        gv = gv + gt["pelvis_cam"]
+        tmpl = bundle.catalog.objects[oid]
+        go = tmpl.vertices @ gt["object_rotation"].T + gt["object_translation"]
+        contacts = np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
+        rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
+                              res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i))
+    extra = {"object_rotation_error_deg": float(np.mean(r_err)), "object_translation_error_cm": float(np.mean(t_err)),
+             "hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1}
+    if masks == "predicted":
+        extra.update({"segmenter_ms": float(np.mean(t_seg) * 1000), "segmenters": chain.names,
+                      "mask_iou_human": float(np.mean(ious["human"])) if ious["human"] else None,
+                      "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
+    return rows, extra
 
 
 def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None) -> dict:
@@ -202,9 +280,11 @@ def score_files(pred: Path, gt: Path) -> dict:
 
 
 def evaluate_cli(args) -> int:
+    from hoitg.service.batch import seg_options
+
     res = evaluate(Path(args.data), Path(args.export) if args.export else None,
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
-                   args.masks, args.limit, threads=args.threads)
+                   args.masks, args.limit, threads=args.threads, seg_options=seg_options(args))
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 

@@ -260,20 +260,7 @@ def make_sample(i: int, seed: int, body, catalog, objects=None) -> dict:
     img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
     human_mask = drawn & (fid < len(faces_h))
     object_mask = drawn & (fid >= len(faces_h))
-    # ground truth: contacts, 2D joints, hand boxes
-    from scipy.spatial import cKDTree
-    import trimesh
-
-    surf, _ = trimesh.sample.sample_surface(trimesh.Trimesh(ov, obj.faces, process=False), 6000,
-                                            seed=int(rng.integers(1 << 30)))
-    contacts = cKDTree(surf).query(hv, distance_upper_bound=CONTACT_M)[0] < CONTACT_M
-    j2d = jv[:, :2] / jv[:, 2:] * focal + k[:2, 2]
-    hand_boxes = []
-    for side in ("left", "right"):
-        idx = [JOINT_NAMES.index(n) for n in JOINT_NAMES if n.startswith(f"{side}_") and
-               any(f in n for f in ("thumb", "index", "middle", "ring", "pinky", "wrist"))]
-        p = j2d[idx]
-        hand_boxes.append([*p.min(0), *p.max(0)])
+    contacts, j2d, hand_boxes = contacts_and_hands(hv, jv, ov, obj.faces, k, int(rng.integers(1 << 30)))
     return dict(image=img, human_mask=human_mask, object_mask=object_mask, gt=dict(
         object_id=np.int64(catalog.index(obj_name)), interaction=kind, betas=betas.astype(np.float32),
         pose=pose_cam.astype(np.float32), joints_cam=jv.astype(np.float32), pelvis_cam=jv[0].astype(np.float32),
@@ -281,6 +268,24 @@ def make_sample(i: int, seed: int, body, catalog, objects=None) -> dict:
         object_translation=t_cam.astype(np.float32), K=k.astype(np.float32),
         contacts=np.packbits(contacts), hand_boxes=np.array(hand_boxes, np.float32),
         human_visible_px=np.int64(human_mask.sum()), object_visible_px=np.int64(object_mask.sum())))
+
+
+def contacts_and_hands(hv, jv, ov, faces_o, k, seed: int):
+    """Camera-frame human vertices, joints and object vertices -> per-vertex contacts (within
+    5 cm of 6000 samples of the object's surface), 2D joints (px) and the two hand boxes (xyxy px)."""
+    from scipy.spatial import cKDTree
+    import trimesh
+
+    surf, _ = trimesh.sample.sample_surface(trimesh.Trimesh(ov, faces_o, process=False), 6000, seed=seed)
+    contacts = cKDTree(surf).query(hv, distance_upper_bound=CONTACT_M)[0] < CONTACT_M
+    j2d = jv[:, :2] / jv[:, 2:] * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
+    hand_boxes = []
+    for side in ("left", "right"):
+        idx = [JOINT_NAMES.index(n) for n in JOINT_NAMES if n.startswith(f"{side}_") and
+               any(f in n for f in ("thumb", "index", "middle", "ring", "pinky", "wrist"))]
+        p = j2d[idx]
+        hand_boxes.append([*p.min(0), *p.max(0)])
+    return contacts, j2d, np.array(hand_boxes)
 
 
 def write_sample(out: Path, i: int, s: dict):

@@ -69,7 +69,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
           val_fraction: float = 0.05, workers: int = 1, resume: Path | None = None, max_steps: int | None = None,
           max_minutes: float | None = None, ckpt_every: int = 200, val_every: int = 500, seed: int = 0,
           precision: str = "auto", threads: int = 0, loss_weights: dict | None = None, progress: bool = True,
-          augment: bool = True) -> dict:
+          augment: bool = True, init: Path | None = None) -> dict:
     from tqdm import tqdm
 
     out = Path(out)
@@ -91,6 +91,13 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     state = {"step": 0, "epoch": 0, "best_val_mpvpe_mm": math.inf, "config": config, "body": body,
              "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
                             "batch_size": batch_size, "lr": lr, "epochs": epochs}}
+    if init and not resume:
+        ck = torch.load(init, map_location="cpu", weights_only=False)
+        net.load_state_dict(ck["model"], strict=False)
+        prev = ck.get("state", {})
+        state["provenance"]["init"] = {"checkpoint": str(init), "steps": prev.get("step"),
+                                       "earlier": prev.get("provenance", {}).get("init")}
+        log.info("initialised from the weights of %s (%s steps); new optimizer and schedule", init, prev.get("step"))
     if resume:
         ck = torch.load(resume, map_location="cpu", weights_only=False)
         net.load_state_dict(ck["model"], strict=False)
@@ -171,6 +178,7 @@ def train_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     summary = train(args.config, args.body, Path(args.data), Path(args.out), args.epochs, args.batch_size, args.lr,
                     args.val_fraction, args.workers, Path(args.resume) if args.resume else None, args.max_steps,
-                    args.max_minutes, args.ckpt_every, args.val_every, args.seed, args.precision, args.threads)
+                    args.max_minutes, args.ckpt_every, args.val_every, args.seed, args.precision, args.threads,
+                    init=Path(args.init) if args.init else None)
     print(json.dumps(summary))
     return 0

@@ -27,6 +27,7 @@ from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.service.preprocess import InputError, prepare_inputs
+from hoitg.service.segment import SegmenterError, build_chain
 from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
 from hoitg.service.settings import Settings
@@ -58,6 +59,7 @@ class State:
         self.bundle: Bundle | None = None
         self.runtime: Runtime | None = None
         self.batcher: MicroBatcher | None = None
+        self.segmenter = None  # a hoitg.service.segment.MaskChain
         self.ready = False
         self.error: str | None = None
 
@@ -79,6 +81,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
     async def lifespan(app: FastAPI):
         state.bundle = bundle or Bundle.load(settings.export_dir)
         state.runtime = Runtime(state.bundle, settings.threads)
+        state.segmenter = build_chain(state.bundle, settings.segmenter, settings.segmenter_config,
+                                      settings.bundled_segmenter, settings.threads)
         m = state.metrics
 
         def on_batch(n, dt):
@@ -145,7 +149,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
             return _error(503, "not ready: the bundle is loading or warming up", {"Retry-After": "1"})
-        return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth}
+        return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth,
+                "segmenters": s.segmenter.names if s.segmenter else []}
 
     @app.get("/metrics", summary="Prometheus metrics")
     async def metrics(s: State = Depends(get_state)):
@@ -191,9 +196,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
         hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
         om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
         # decoding and warping take tens of ms on a photo: off the event loop
-        prep, masks, source, t_decode = await run_in_threadpool(
+        prep, masks, mask_info, t_decode = await run_in_threadpool(
             prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-            st.max_megapixels)
+            st.max_megapixels, object_id, s.segmenter)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
@@ -202,7 +207,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
         except asyncio.TimeoutError:
             return _error(503, f"inference took longer than {st.request_timeout_s:g} s; retry later", {"Retry-After": "5"})
         t_inf = time.perf_counter()
-        result = build_result(s.bundle, prep, out, object_id, source)
+        result = build_result(s.bundle, prep, out, object_id, mask_info)
         answer = result.answer
         want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
         glb = None
@@ -212,7 +217,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
             answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
                                     for k, m in zip(("human_png", "object_png"), masks)})
         t_post = time.perf_counter()
-        timings = {"decode": t_decode - t0, "preprocess": t_pre - t_decode, "inference": t_inf - t_pre,
+        timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
+                   "preprocess": t_pre - t_decode - mask_info["segment_ms"] / 1000, "inference": t_inf - t_pre,
                    "postprocess": t_post - t_inf, "total": t_post - t0}
         for k, v in timings.items():
             s.metrics.stage.labels(k).observe(v)
@@ -244,9 +250,16 @@ def serve_cli(args) -> int:
     import uvicorn
 
     overrides = {"export_dir": args.export, "host": args.host, "port": args.port, "threads": args.threads,
-                 "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size}
+                 "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size,
+                 "segmenter": args.segmenter, "segmenter_config": args.segmenter_config}
+    if args.no_bundled_segmenter:
+        overrides["bundled_segmenter"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
+    try:
+        build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, 1)
+    except SegmenterError as e:
+        raise SystemExit(f"hoitg serve: {e}")
     uvicorn.run(create_app(settings, bundle), host=settings.host, port=settings.port, log_level="info")
     return 0

@@ -193,12 +193,14 @@ def _read_row(row: Row):
 class LocalRunner:
     """In-process: the bundle's ORT session, images batched through the service's preprocessing."""
 
-    def __init__(self, export: Path, threads: int = 0, batch_size: int = 4):
+    def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None):
         from hoitg.core.bundle import Bundle
         from hoitg.service.runtime import Runtime
+        from hoitg.service.segment import build_chain
 
         self.bundle = Bundle.load(export)
         self.runtime = Runtime(self.bundle, threads)
+        self.segmenter = build_chain(self.bundle, threads=threads, **(seg or {}))
         self.batch_size = batch_size
         self.catalog_names = self.bundle.catalog.names
 
@@ -215,7 +217,8 @@ class LocalRunner:
                 try:
                     img, hm, om = _read_row(r)
                     oid = self.bundle.catalog.index(r.object)
-                    prep, _, source, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid])
+                    prep, _, source, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid],
+                                                        object_id=oid, segmenter=self.segmenter)
                     ready.append((r, oid, prep, source))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
@@ -300,8 +303,8 @@ class ServerRunner:
 class _RayPredictor:
     """One ORT session per Ray actor; a batch of rows in, JSON answers and GLBs out."""
 
-    def __init__(self, export: str, threads: int = 1):
-        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30)
+    def __init__(self, export: str, threads: int = 1, seg: dict | None = None):
+        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30, seg=seg)
 
     def __call__(self, batch: dict) -> dict:
         rows = [Row(**json.loads(s)) for s in batch["row"]]
@@ -319,7 +322,7 @@ class RayRunner:
     """Ray Data: ``map_batches`` with an actor pool of ORT sessions (local Ray without an address)."""
 
     def __init__(self, export: Path, address: str | None = None, actors: int = 2, batch_size: int = 4,
-                 threads: int = 1):
+                 threads: int = 1, seg: dict | None = None):
         try:
             import ray
         except ImportError as e:
@@ -328,7 +331,7 @@ class RayRunner:
 
         self.export = str(Path(export).resolve())
         self.catalog_names = Bundle.load(export).catalog.names
-        self.actors, self.batch_size, self.threads = actors, batch_size, threads
+        self.actors, self.batch_size, self.threads, self.seg = actors, batch_size, threads, seg
         if not ray.is_initialized():
             ray.init(address=address or None, num_cpus=None if address else max(actors, os.cpu_count() or 1),
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
@@ -337,7 +340,7 @@ class RayRunner:
         import ray
 
         ds = ray.data.from_items([{"row": json.dumps(asdict(r))} for r in rows])
-        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads), batch_size=self.batch_size,
+        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads, self.seg), batch_size=self.batch_size,
                             concurrency=self.actors, num_cpus=1, batch_format="numpy")
         by_name = {r.name: r for r in rows}
         for rec in ds.iter_rows():
@@ -389,12 +392,19 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
     return summary
 
 
+def seg_options(args) -> dict:
+    """The CLI's segmenter flags -> keyword arguments of ``hoitg.service.segment.build_chain``."""
+    return {"external": getattr(args, "segmenter", None), "external_config": getattr(args, "segmenter_config", None),
+            "use_bundled": not getattr(args, "no_bundled_segmenter", False)}
+
+
 def make_runner(args):
     if args.server:
         return ServerRunner(args.server, args.concurrency, args.retries)
     if args.ray is not None:
-        return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size)
-    return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size)
+        return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size,
+                         seg=seg_options(args))
+    return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size, seg_options(args))
 
 
 def _default_export():
@@ -430,7 +440,8 @@ def predict_cli(args) -> int:
     row = Row(Path(args.image).stem, args.image, args.object, args.human_mask, args.object_mask,
               json.loads(args.bbox) if args.bbox else None,
               Path(args.instances).read_text() if args.instances else None)
-    runner = ServerRunner(args.server, 1) if args.server else LocalRunner(Path(args.export or _default_export()), args.threads, 1)
+    runner = ServerRunner(args.server, 1) if args.server else LocalRunner(Path(args.export or _default_export()), args.threads, 1,
+                                                                                  seg_options(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     validate_rows([row], runner.catalog_names)

@@ -123,6 +123,8 @@ def parse_instances(text: str) -> list[dict]:
 
 
 def instance_mask(inst: dict, shape) -> np.ndarray:
+    if "mask" in inst:  # already decoded (an external segmenter's instances)
+        return np.asarray(inst["mask"], bool)
     seg = inst["segmentation"]
     if isinstance(seg, dict):
         m = rle_decode(seg)

@@ -165,28 +165,42 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
     return Prepared(crop, crop_box, (w, h))
 
 
+def combine_sources(sources) -> str:
+    """Per-mask sources -> one ``masks.source``: the shared one, else both joined by '+'."""
+    found = [s for s in sources if s != "none"]
+    if not found:
+        return "none"
+    return found[0] if len(set(found)) == 1 else "+".join(dict.fromkeys(found))
+
+
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
-                   object_name: str, max_megapixels: float = 20.0):
-    """Request bytes -> (Prepared, [human_mask, object_mask], mask source, time after decoding).
+                   object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None):
+    """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     The one path from uploaded files to the network input: the service and the batch
-    CLI both use it. Masks: given masks, else instances, else none (zero masks).
+    CLI both use it. Masks, in this order: given masks, given instances, the segmenters
+    of ``segmenter`` (a ``hoitg.service.segment.MaskChain``: the configured external one,
+    then the bundled one) for the masks still missing, else none (a zero mask channel).
+    Mask info: ``{"source", "human", "object", "segment_ms"}``.
     """
     from hoitg.service import instances as inst
 
     img = decode_image(data, "image", max_megapixels)
     t_decode = time.perf_counter()
-    masks, source = [None, None], "none"
+    masks, sources = [None, None], ["none", "none"]
     if hm_bytes is not None or om_bytes is not None:
         for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
             if raw is not None:
                 masks[k] = binarise_mask(decode_image(raw, what, max_megapixels, grayscale=True), img.shape, what)
-        source = "given"
+                sources[k] = "given"
     elif instances:
         masks = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
         if masks[0] is None and masks[1] is None:
             raise InputError(422, "instances hold neither a person nor an object mask")
-        source = "instances"
+        sources = ["instances" if m is not None else "none" for m in masks]
+    seg_s = 0.0
+    if segmenter and any(m is None for m in masks):
+        seg_s = segmenter.fill(img, masks, sources, object_id, object_name)
     box = None
     if isinstance(bbox, (list, tuple, np.ndarray)):
         box = list(bbox)
@@ -195,4 +209,6 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
             box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
         except (ValueError, json.JSONDecodeError):
             raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
-    return prepare(img, masks[0], masks[1], box), masks, source, t_decode
+    info = {"source": combine_sources(sources), "human": sources[0], "object": sources[1],
+            "segment_ms": round(seg_s * 1000, 2)}
+    return prepare(img, masks[0], masks[1], box), masks, info, t_decode

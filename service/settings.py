@@ -30,3 +30,8 @@ class Settings(BaseSettings):
     max_megapixels: float = 20.0
     request_timeout_s: float = 60.0
     warmup: bool = True
+    # masks when a request has none (docs/SERVICE.md, "Masks"): an external Detectron-style
+    # ONNX instance segmenter (with its JSON description), then the bundle's segmenter.onnx
+    segmenter: Path | None = None
+    segmenter_config: Path | None = None
+    bundled_segmenter: bool = True

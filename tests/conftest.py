@@ -28,6 +28,16 @@ def lite_bundle(tmp_path_factory, lite_net):
     return out, manifest
 
 
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """Six synthetic scenes (seed 5), made once for the session."""
+    from hoitg.model.synth import synthesize
+
+    out = tmp_path_factory.mktemp("synth")
+    synthesize(6, out, seed=5, workers=1)
+    return out
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -5,15 +5,6 @@ import pytest
 import torch
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    from hoitg.model.synth import synthesize
-
-    out = tmp_path_factory.mktemp("synth")
-    synthesize(6, out, seed=5, workers=1)
-    return out
-
-
 def test_synth_is_reproducible_and_resumable(tiny_data, tmp_path):
     from hoitg.model.synth import synthesize
 
