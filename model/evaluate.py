@@ -59,8 +59,11 @@ def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, se
 
 def aggregate(rows: list[dict]) -> dict:
     out = {"n": len(rows)}
-    for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall"):
+    for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
+              "object_translation_error_cm"):
         vals = [r[k] for r in rows if r.get(k) is not None]
+        if not vals and k.startswith("object_"):
+            continue
         out[k] = float(np.mean(vals)) if vals else None
         if k.startswith("contact"):
             out[k + "_images"] = len(vals)
@@ -117,6 +120,7 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size), {}
     res = aggregate(rows)
     res.update(extra)
+    res["object_errors"] = "rotation: geodesic angle; translation: of the object relative to the pelvis"
     res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
                 "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, 5 cm contact"})
     return res
@@ -151,6 +155,8 @@ def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size) -> l
             rows.append(score_one(np.asarray(pv[b], np.float64), gt_v[b], faces_h, tv @ np.asarray(pr[b]).T + pt[b],
                                   tv @ gt_r[b].T + gt_t[b], o.faces, batch["contacts"][b].numpy(),
                                   seed=int(batch["index"][b])))
+            rows[-1]["object_rotation_error_deg"] = rotation_error_deg(pr[b], gt_r[b])
+            rows[-1]["object_translation_error_cm"] = float(np.linalg.norm(pt[b] - gt_t[b]) * 100)
     return rows
 
 
@@ -181,7 +187,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
         if not chain:
             raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
                              "and no external segmenter was given")
-    rows, r_err, t_err, ious, t_seg, t_net = [], [], [], {"human": [], "object": []}, [], []
+    rows, ious, t_seg, t_net = [], {"human": [], "object": []}, [], []
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
         img, hm, om, gt = ds.load_raw(i)
         oid = int(gt["object_id"])
@@ -202,8 +208,12 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
         res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, masks)
         a = res.answer["object"]
         pr, pt = np.asarray(a["rotation"]), np.asarray(a["translation"])
-        r_err.append(rotation_error_deg(pr, gt["object_rotation"]))
-        t_err.append(float(np.linalg.norm(pt - gt["object_translation"]) * 100))
+        r_err = rotation_error_deg(pr, gt["object_rotation"])
+        # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
+        # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
+        # (the network's own pelvis-relative translation is T minus its camera translation)
+        rel = pt - np.asarray(out["camera_translation"][0], np.float64)
+        t_err = float(np.linalg.norm(rel - (gt["object_translation"] - gt["pelvis_cam"])) * 100)
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
                       torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
@@ -214,8 +224,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
         contacts = np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
         rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
                               res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i))
-    extra = {"object_rotation_error_deg": float(np.mean(r_err)), "object_translation_error_cm": float(np.mean(t_err)),
-             "hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1}
+        rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err)
+    extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1}
     if masks == "predicted":
         extra.update({"segmenter_ms": float(np.mean(t_seg) * 1000), "segmenters": chain.names,
                       "mask_iou_human": float(np.mean(ious["human"])) if ious["human"] else None,

@@ -3,7 +3,9 @@
 Starts ``hoitg serve`` on a bundle (loopback only), then measures
 1. the bare onnxruntime call on one preprocessed crop (batch 1), in this process;
 2. end-to-end latency of POST /v1/reconstruct with one client (a photo-sized JPEG with masks);
-3. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
+3. end-to-end latency of a request with only the photo (the segmenter makes the masks), and
+   what the segment stage adds to the rest of that request;
+4. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
 """
 from __future__ import annotations
 
@@ -37,6 +39,38 @@ def _photo(w=1920, h=1080, seed=0):
     return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeout_s: float = 60.0, quiet_stderr=False):
+    """Start ``hoitg serve`` on a free loopback port; -> (process, url) once /readyz answers 200.
+    ``env``: settings as HOITG_* variables (``{"max_batch": 4}`` -> HOITG_MAX_BATCH=4). A server
+    that exits early raises RuntimeError with its stderr."""
+    port = free_port()
+    e = dict(os.environ, **{f"HOITG_{k.upper()}": str(v) for k, v in (env or {}).items()})
+    cmd = [sys.executable, "-m", "hoitg.cli", "serve", "--export", str(export), "--port", str(port)]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL if quiet_stderr else subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError(proc.stderr.read().decode() if proc.stderr else f"server exited with {proc.returncode}")
+        time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError("server did not become ready")
+
+
 def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int = 0, max_batch: int = 4,
                   max_wait_ms: float = 5.0) -> dict:
     from hoitg.core.bundle import Bundle
@@ -58,34 +92,25 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         bare.append(time.perf_counter() - t)
     del rt
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = dict(os.environ, HOITG_MAX_BATCH=str(max_batch), HOITG_MAX_WAIT_MS=str(max_wait_ms), HOITG_QUEUE_SIZE="64")
-    cmd = [sys.executable, "-m", "hoitg.cli", "serve", "--export", str(export), "--port", str(port)]
-    if threads:
-        cmd += ["--threads", str(threads)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
+    proc, url = spawn_server(export, {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": 64}, threads,
+                             quiet_stderr=True)
     try:
-        for _ in range(600):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
         files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", hm, "image/png"),
                  "object_mask": ("o.png", om, "image/png")}
 
-        def one(client):
+        def one(client, f=files):
             t = time.perf_counter()
-            r = client.post(url + "/v1/reconstruct", files=files, data={"object": "chairblack"}, timeout=120)
+            r = client.post(url + "/v1/reconstruct", files=f, data={"object": "chairblack"}, timeout=120)
             r.raise_for_status()
-            return time.perf_counter() - t, r.json()["timings_ms"]
+            return time.perf_counter() - t, r.json()["timings_ms"], r.json()["masks"]["source"]
 
         with httpx.Client() as c:
             one(c)
             e2e = [one(c) for _ in range(runs)]
+            # only the photo: the masks come from the segmenter (or are zero without one)
+            image_only = {"image": files["image"]}
+            one(c, image_only)
+            seg = [one(c, image_only) for _ in range(runs)]
         lat = [x[0] for x in e2e]
         stages = {k: statistics.median(x[1][k] for x in e2e) for k in ("decode", "preprocess", "inference", "postprocess")}
         tput = []
@@ -105,12 +130,16 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         proc.terminate()
         proc.wait(10)
     p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
+    seg_lat = _pct([x[0] for x in seg], 50)
+    seg_stage = statistics.median(x[1]["segment"] for x in seg)
+    segmenter = {"mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1), "segment_stage_ms_median": round(seg_stage, 1),
+                 "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1)}
     return {"bundle": str(export), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
             "bare_ort_ms": {"p50": round(p50_bare, 1), "p95": round(_pct(bare, 95), 1)},
             "end_to_end_ms": {"p50": round(p50_e2e, 1), "p95": round(_pct(lat, 95), 1)},
             "overhead_p50_percent": round(100 * (p50_e2e - p50_bare) / p50_bare, 1),
             "stage_median_ms": {k: round(v, 1) for k, v in stages.items()},
-            "throughput": tput, "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
+            "image_only": segmenter, "throughput": tput, "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
 
 
 def bench_service_cli(args) -> int:

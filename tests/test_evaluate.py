@@ -85,3 +85,12 @@ def test_score_files(tmp_path):
                           "--gt", str(tmp_path / "gt.npz"), "--json"], capture_output=True, text=True, check=True)
     res = json.loads(out.stdout)
     assert res["n"] == 2 and res["cd_human_cm"] < 1e-6  # a pure translation is aligned away
+
+
+def test_rotation_error_of_a_known_rotation():
+    from hoitg.model.evaluate import rotation_error_deg
+
+    r = Rotation.random(random_state=1).as_matrix()
+    turn = Rotation.from_rotvec(np.radians(30) * np.array([0.6, 0, 0.8])).as_matrix()
+    assert rotation_error_deg(r, turn @ r) == pytest.approx(30, abs=1e-6)
+    assert rotation_error_deg(r, r) == pytest.approx(0, abs=1e-5)

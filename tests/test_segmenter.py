@@ -211,3 +211,21 @@ def test_service_mask_order(seg_bundle, tmp_path, scene):
 def test_serve_refuses_a_bad_segmenter(seg_bundle, tmp_path):
     with pytest.raises(RuntimeError, match="external segmenter .*missing.onnx not found"):
         start_server(seg_bundle, segmenter=tmp_path / "missing.onnx")
+
+
+def test_evaluate_through_the_service_path_matches_torch(tiny_data, lite_bundle, lite_net, seg_bundle, tmp_path):
+    """``evaluate --export`` (camera frame, the service's crop and answer) and ``--checkpoint``
+    (torch, pelvis-relative) score the same weights alike; predicted masks report their IoU."""
+    from hoitg.model.evaluate import evaluate
+
+    torch.save({"model": lite_net.state_dict()}, tmp_path / "net.pt")
+    a = evaluate(tiny_data, export=lite_bundle[0], masks="gt")
+    b = evaluate(tiny_data, checkpoint=tmp_path / "net.pt", masks="gt")
+    assert a["n"] == b["n"] == 6
+    for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
+              "object_translation_error_cm"):
+        assert a[k] == pytest.approx(b[k], abs=0.05 if k.startswith(("cd", "object")) else 0.02), k
+    p = evaluate(tiny_data, export=seg_bundle, masks="predicted")
+    assert p["segmenters"] == ["bundled_segmenter"] and 0 <= p["mask_iou_human"] <= 1 and p["segmenter_ms"] > 0
+    with pytest.raises(ValueError, match="no segmenter.onnx"):
+        evaluate(tiny_data, export=lite_bundle[0], masks="predicted")

@@ -2,11 +2,8 @@
 import base64
 import io
 import json
-import os
-import socket
 import subprocess
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
@@ -15,34 +12,14 @@ import numpy as np
 import pytest
 import trimesh
 
+from hoitg.service.bench import spawn_server
 from hoitg.service.instances import rle_counts_to_string, rle_decode, rle_encode
 
 W, H = 1920, 1080
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_server(bundle, **env):
-    port = free_port()
-    e = dict(os.environ, **{f"HOITG_{k.upper()}": str(v) for k, v in env.items()})
-    proc = subprocess.Popen([sys.executable, "-m", "hoitg.cli", "serve", "--export", str(bundle), "--port", str(port),
-                             "--threads", "2"], env=e, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            raise RuntimeError(proc.stderr.read().decode())
-        time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError("server did not become ready")
+    return spawn_server(bundle, env, threads=2)
 
 
 @pytest.fixture(scope="module")
