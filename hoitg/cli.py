@@ -107,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-data", help="training data folder: store its mean human mesh and object poses "
                                            "(baseline.npz, for 'hoitg evaluate --baseline mean')")
     p.add_argument("--metrics", help="a JSON file of evaluation metrics to record in the manifest's provenance")
+    p.add_argument("--segmenter", help="a segmenter checkpoint ('hoitg train-segmenter') to add as segmenter.onnx")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("bench", help="time the network on every available runtime")

@@ -242,5 +242,11 @@ def export_cli(args) -> int:
     log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)
     m = write_bundle(net, Path(args.out), args.precision, args.catalog, provenance, check_parity=not args.no_parity,
                      extras=extras)
-    print(json.dumps({"bundle": str(args.out), "precision": args.precision, **m["export"]}, indent=2))
+    res = {"bundle": str(args.out), "precision": args.precision, **m["export"]}
+    if args.segmenter:
+        from hoitg.model.segmenter import export_segmenter
+
+        res["segmenter"] = {k: v for k, v in export_segmenter(Path(args.segmenter), Path(args.out)).items()
+                            if k in ("input_size", "parity_max_abs_logit")}
+    print(json.dumps(res, indent=2))
     return 0

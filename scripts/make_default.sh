@@ -1,25 +1,28 @@
 #!/usr/bin/env bash
 # Rebuild the bundled default model (exports/default) from scratch, as it was made:
-#   synthetic data -> training -> evaluation -> export with metrics and the mean baseline.
-# About 2 hours on 2 CPU cores. Run from the repository root with the [train] extra installed.
+#   synthetic data -> HOI training (two runs) -> segmenter training -> evaluation -> export
+#   with the metrics, the mean baseline and the segmenter.
+# About 4 hours on 2 CPU cores. Run from the repository root with the [train] extra installed.
 set -euo pipefail
 RUNS=${RUNS:-runs}
 hoitg synth --n 4000 --out "$RUNS/synth_train" --seed 0 --workers 2
 hoitg synth --n 200 --out "$RUNS/synth_test" --seed 12345 --workers 2
+# run 1: from scratch (813 steps in its 78 minutes)
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny" \
     --epochs 2 --batch-size 8 --lr 2e-4 --max-minutes 78 --ckpt-every 50 --val-every 150 --workers 0
-CKPT="$RUNS/lite_anny/last.pt"
+# run 2: the weights of run 1, a new optimizer and schedule (lr 2e-4, x0.1 at step 855)
+hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny2" \
+    --init "$RUNS/lite_anny/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --max-minutes 115 \
+    --ckpt-every 50 --val-every 150 --workers 0
+# the segmenter (16 minutes)
+hoitg train-segmenter --data "$RUNS/synth_train" --val-data "$RUNS/synth_test" --out "$RUNS/seg" --minutes 16
+CKPT="$RUNS/lite_anny2/last.pt"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp32 --out "$RUNS/cand_fp32" \
-    --baseline-data "$RUNS/synth_train"
-hoitg evaluate --export "$RUNS/cand_fp32" --data "$RUNS/synth_test" --json > "$RUNS/eval_model.json"
+    --baseline-data "$RUNS/synth_train" --segmenter "$RUNS/seg/segmenter.pt"
+for m in gt predicted none; do
+    hoitg evaluate --export "$RUNS/cand_fp32" --data "$RUNS/synth_test" --masks $m --json > "$RUNS/eval_model_$m.json"
+done
 hoitg evaluate --export "$RUNS/cand_fp32" --data "$RUNS/synth_test" --baseline mean --json > "$RUNS/eval_baseline.json"
-python - "$RUNS" <<'PY'
-import json, sys
-runs = sys.argv[1]
-m, b = (json.load(open(f"{runs}/eval_{k}.json")) for k in ("model", "baseline"))
-keys = ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "n")
-json.dump({"held_out": f"{runs}/synth_test (seed 12345)", "model": {k: m[k] for k in keys},
-           "mean_baseline": {k: b[k] for k in keys}}, open(f"{runs}/metrics.json", "w"), indent=2)
-PY
+python scripts/default_metrics.py "$RUNS" > "$RUNS/metrics.json"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp16w --out exports/default \
-    --baseline-data "$RUNS/synth_train" --metrics "$RUNS/metrics.json"
+    --baseline-data "$RUNS/synth_train" --metrics "$RUNS/metrics.json" --segmenter "$RUNS/seg/segmenter.pt"
