@@ -229,3 +229,41 @@ def test_evaluate_through_the_service_path_matches_torch(tiny_data, lite_bundle,
     assert p["segmenters"] == ["bundled_segmenter"] and 0 <= p["mask_iou_human"] <= 1 and p["segmenter_ms"] > 0
     with pytest.raises(ValueError, match="no segmenter.onnx"):
         evaluate(tiny_data, export=lite_bundle[0], masks="predicted")
+
+
+def test_batch_cli_uses_the_segmenter_chain(seg_bundle, tmp_path, scene):
+    from hoitg.service.batch import LocalRunner, Row
+
+    img, _ = scene
+    cv2.imwrite(str(tmp_path / "s.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    fake = export_fake(tmp_path / "mrcnn.onnx")
+    row = Row("s", str(tmp_path / "s.png"), "backpack")
+    got = {}
+    for name, seg in (("bundled", None), ("external", {"external": fake}), ("off", {"use_bundled": False})):
+        runner = LocalRunner(seg_bundle, threads=1, batch_size=1, seg=seg)
+        (_, answer, _, err, _), = list(runner.run([row]))
+        assert err is None
+        got[name] = answer["masks"]["source"]
+    assert got == {"bundled": "bundled_segmenter", "external": "external_segmenter", "off": "none"}
+
+
+def test_the_bundled_default_segments_unseen_scenes(tiny_data):
+    """The shipped segmenter on scenes of a seed it was not trained on (seed 5; training used 0)."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.model.data import list_samples
+    from hoitg.model.segmenter import iou
+    from hoitg.service.segment import BundledSegmenter
+    from hoitg.service.settings import default_export_dir
+
+    bundle = Bundle.load(default_export_dir())
+    assert bundle.path("segmenter") is not None, "the default bundle ships segmenter.onnx"
+    seg = BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"])
+    ious = []
+    for f in list_samples(tiny_data):
+        base = str(f)[:-4]
+        img = cv2.cvtColor(cv2.imread(base + ".jpg"), cv2.COLOR_BGR2RGB)
+        gt = [cv2.imread(base + s, 0) >= 128 for s in ("_human.png", "_object.png")]
+        got = seg(img, int(np.load(f)["object_id"]))
+        ious.append([iou(g if g is not None else np.zeros_like(t), t) for g, t in zip(got, gt)])
+    ious = np.array(ious).mean(0)
+    assert ious[0] > 0.7 and ious[1] > 0.5, ious
