@@ -27,11 +27,10 @@ log = logging.getLogger("hoitg.train")
 
 
 def bf16_supported() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return any(f in flags for f in (" avx512_bf16", " amx_bf16"))
+    """bf16 matrix instructions (AVX-512 BF16 or AMX): the CPU flags that ``hoitg bench`` reports."""
+    from hoitg.model.bench import machine_info
+
+    return any(f in machine_info()["isa"] for f in ("avx512_bf16", "amx_bf16"))
 
 
 def split_indices(n: int, val_fraction: float, seed: int = 0):
