@@ -19,11 +19,21 @@ def web_server(lite_bundle):
     proc.wait(10)
 
 
-def test_upload_and_see_the_reconstruction(web_server, tmp_path):
+def need_chromium():
     if CHROMIUM is None:
         if os.environ.get("CI"):
             pytest.fail("chromium is missing: .ci/run installs Debian's chromium package")
         pytest.skip("no chromium on this machine (apt-get install chromium)")
+
+
+def launch(p):
+    return p.chromium.launch(executable_path=CHROMIUM, args=[
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+
+
+def test_upload_and_see_the_reconstruction(web_server, tmp_path):
+    need_chromium()
     from playwright.sync_api import sync_playwright
 
     rng = np.random.default_rng(0)
@@ -33,9 +43,7 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
     cv2.imwrite(str(tmp_path / "photo.jpg"), img)
     cv2.imwrite(str(tmp_path / "human.png"), hm)
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        browser = launch(p)
         page = browser.new_page()
         page.goto(web_server + "/")
         page.wait_for_function("document.querySelectorAll('#object option').length === 20")
@@ -54,3 +62,33 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
         assert painted > 1000
         page.screenshot(path=str(tmp_path / "page.png"))
         browser.close()
+
+
+def test_photo_only_shows_the_segmenter_masks(tiny_data):
+    """The bundled default on an unseen synthetic photo: the page shows the two masks the
+    segmenter made, labelled with their source."""
+    need_chromium()
+    from playwright.sync_api import sync_playwright
+
+    from hoitg.core.catalog import load_catalog
+    from hoitg.service.settings import default_export_dir
+
+    name = load_catalog().names[int(np.load(tiny_data / "samples" / "000000.npz")["object_id"])]
+    proc, url = start_server(default_export_dir())
+    try:
+        with sync_playwright() as p:
+            browser = launch(p)
+            page = browser.new_page()
+            page.goto(url + "/")
+            page.wait_for_function("document.querySelectorAll('#object option').length === 20")
+            page.set_input_files("#image", str(tiny_data / "samples" / "000000.jpg"))
+            page.select_option("#object", name)
+            page.click("#run")
+            page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
+            assert "masks: bundled_segmenter" in page.inner_text("#status")
+            alts = [page.locator("#masks img").nth(k).get_attribute("alt") for k in range(2)]
+            assert alts == ["human mask (bundled_segmenter)", "object mask (bundled_segmenter)"]
+            browser.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
