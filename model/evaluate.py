@@ -205,7 +205,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
         t = time.perf_counter()
         out = runtime.run(prep.crop[None], np.array([oid]))
         t_net.append(time.perf_counter() - t)
-        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, masks)
+        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, {"source": masks})
         a = res.answer["object"]
         pr, pt = np.asarray(a["rotation"]), np.asarray(a["translation"])
         r_err = rotation_error_deg(pr, gt["object_rotation"])

@@ -72,8 +72,9 @@ class ObjectInfo(BaseModel):
     vertex_count: int
 
 
-def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -> FastAPI:
-    """The app; ``bundle`` (already loaded and verified) saves loading it again at start-up."""
+def create_app(settings: Settings | None = None, bundle: Bundle | None = None, segmenter=None) -> FastAPI:
+    """The app; ``bundle`` (already loaded and verified) and ``segmenter`` (its MaskChain, already
+    built from the settings) save loading them again at start-up."""
     settings = settings or Settings()
     state = State(settings)
 
@@ -81,8 +82,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None) -
     async def lifespan(app: FastAPI):
         state.bundle = bundle or Bundle.load(settings.export_dir)
         state.runtime = Runtime(state.bundle, settings.threads)
-        state.segmenter = build_chain(state.bundle, settings.segmenter, settings.segmenter_config,
-                                      settings.bundled_segmenter, settings.threads)
+        state.segmenter = segmenter if segmenter is not None else build_chain(
+            state.bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, settings.threads)
         m = state.metrics
 
         def on_batch(n, dt):
@@ -257,9 +258,10 @@ def serve_cli(args) -> int:
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
-    try:
-        build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, 1)
+    try:  # fail fast on a bad segmenter too; the app uses this chain
+        chain = build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter,
+                            settings.threads)
     except SegmenterError as e:
         raise SystemExit(f"hoitg serve: {e}")
-    uvicorn.run(create_app(settings, bundle), host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(create_app(settings, bundle, chain), host=settings.host, port=settings.port, log_level="info")
     return 0

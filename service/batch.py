@@ -217,17 +217,17 @@ class LocalRunner:
                 try:
                     img, hm, om = _read_row(r)
                     oid = self.bundle.catalog.index(r.object)
-                    prep, _, source, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid],
+                    prep, _, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid],
                                                         object_id=oid, segmenter=self.segmenter)
-                    ready.append((r, oid, prep, source))
+                    ready.append((r, oid, prep, mask_info))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
             if not ready:
                 continue
             out = self.runtime.run(np.stack([p.crop for _, _, p, _ in ready]), np.array([o for _, o, _, _ in ready]))
             dt = (time.perf_counter() - t0) / len(ready)
-            for b, (r, oid, prep, source) in enumerate(ready):
-                res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, source)
+            for b, (r, oid, prep, mask_info) in enumerate(ready):
+                res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, mask_info)
                 yield r, res.answer, res.glb(), None, dt
 
 

@@ -167,10 +167,7 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
 
 def combine_sources(sources) -> str:
     """Per-mask sources -> one ``masks.source``: the shared one, else both joined by '+'."""
-    found = [s for s in sources if s != "none"]
-    if not found:
-        return "none"
-    return found[0] if len(set(found)) == 1 else "+".join(dict.fromkeys(found))
+    return "+".join(dict.fromkeys(s for s in sources if s != "none")) or "none"
 
 
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,

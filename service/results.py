@@ -49,7 +49,7 @@ def model_info(bundle) -> dict:
             "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
 
 
-def build_result(bundle, prep, out: dict, object_id: int, mask_info) -> Result:
+def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Result:
     """Network outputs of one image + its crop -> the answer (the service's and the batch CLI's)."""
     template = bundle.catalog.objects[object_id]
     human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
@@ -60,7 +60,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info) -> Result:
         "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
         "camera": {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
                    "image_size": list(prep.image_size)},
-        "masks": dict(mask_info) if isinstance(mask_info, dict) else {"source": mask_info},
+        "masks": dict(mask_info),
         "crop_box_px": [float(v) for v in prep.crop_box],
         "model": model_info(bundle),
     }

@@ -1,5 +1,6 @@
 """Masks when a request has none: the bundled segmenter, external Detectron-style ONNX
 instance segmenters, and the order the service tries them in."""
+import base64
 import json
 import shutil
 
@@ -184,7 +185,7 @@ def test_service_mask_order(seg_bundle, tmp_path, scene):
         assert ext["masks"]["source"] == "external_segmenter" and ext["timings_ms"]["segment"] > 0
         assert np.allclose(ext["object"]["rotation"], given["object"]["rotation"], atol=1e-5)
         assert np.allclose(ext["object"]["translation"], given["object"]["translation"], atol=1e-5)
-        got = cv2.imdecode(np.frombuffer(__import__("base64").b64decode(ext["masks"]["object_png"]), np.uint8), 0)
+        got = cv2.imdecode(np.frombuffer(base64.b64decode(ext["masks"]["object_png"]), np.uint8), 0)
         assert np.array_equal(got > 127, om)
         # only the human mask given: the object's comes from the segmenter
         part = post(url, {**image, "human_mask": masks["human_mask"]}, {"object": "backpack"}).json()
