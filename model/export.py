@@ -138,6 +138,14 @@ def load_checkpoint_into(net, checkpoint: Path) -> dict:
     except Exception as e:
         raise ValueError(f"checkpoint {checkpoint} is unreadable ({e}): truncated or not a torch file") from e
     state = ckpt.get("model", ckpt) if isinstance(ckpt, dict) else ckpt
+    trained = ckpt.get("state") if isinstance(ckpt, dict) else None
+    if isinstance(trained, dict) and "config" in trained:
+        residual = bool(trained.get("refine_residual", False))
+        if residual != net.cfg.refine_residual:
+            raise ValueError(
+                f"checkpoint {checkpoint} was trained with refine_residual={residual}, but configuration "
+                f"{net.cfg.name!r} has refine_residual={net.cfg.refine_residual}: its encoder's outputs would mean "
+                f"something else. Fine-tune it into this configuration with 'hoitg train --init {checkpoint}'")
     missing, unexpected = net.load_state_dict(state, strict=False)
     missing = [k for k in missing if not k.startswith("body.")]
     if missing or unexpected:

@@ -55,6 +55,10 @@ class HOITGConfig:
     num_joints: int = NUM_JOINTS
     num_coarse_vertices: int = 431
     num_object_keypoints: int = 64
+    # The reference's encoder outputs the refined coordinates themselves. ``True`` adds them to the
+    # init coordinates the tokens carry (the last linear starts at zero, so an untrained encoder
+    # returns the init stage's meshes): what lets a CPU-trained network's refinement help from step 0.
+    refine_residual: bool = False
 
 
 CONFIGS = {
@@ -62,7 +66,7 @@ CONFIGS = {
     # Same architecture and token counts, scaled for training on a 2-core CPU with bf16.
     "lite": HOITGConfig(name="lite", body_backbone="resnet18", hand_backbone="resnet18", body_backbone_width=48,
                         hand_backbone_width=32, rotation_channels=128,
-                        box_channels=64, hand_roi_px=128, encoder_dims=(256, 128, 64)),
+                        box_channels=64, hand_roi_px=128, encoder_dims=(256, 128, 64), refine_residual=True),
 }
 
 
@@ -384,6 +388,14 @@ class TGEncoder(nn.Module):
             if i in cfg.object_graph_blocks:
                 setattr(self, f"ographResBlock{i}", nn.ModuleList(GraphResBlock(d) for _ in range(cfg.encoder_layers)))
         setattr(self, f"trans_linear{len(dims) + 1}", nn.Linear(dims[-1], 3))
+        if cfg.refine_residual:
+            self.zero_output()
+
+    def zero_output(self):
+        """Zero the last linear: a residual encoder then returns its input coordinates unchanged."""
+        head = getattr(self, f"trans_linear{len(self.cfg.encoder_dims) + 1}")
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
 
     def forward(self, tokens, human_adjacency, object_adjacency):
         j, v = self.cfg.num_joints, self.cfg.num_coarse_vertices
@@ -452,6 +464,8 @@ class HOITG(nn.Module):
         xy = (project_to_crop(points, init["camera_translation"].detach()) + 0.5) * grid
         feats = sample_features(init["features"], xy)  # [B,568,C]
         out = self.tgformer(torch.cat([feats, points], -1), self.human_adjacency, object_adjacency)
+        if self.cfg.refine_residual:
+            out = points + out
         j, v = self.cfg.num_joints, self.cfg.num_coarse_vertices
         joints, v431, kps = out[:, :j], out[:, j:j + v], out[:, j + v:]
         v1723 = self.up_1723(v431)

@@ -88,6 +88,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     decay_at = int(0.6 * epochs * steps_per_epoch)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[decay_at], gamma=0.1)
     state = {"step": 0, "epoch": 0, "best_val_mpvpe_mm": math.inf, "config": config, "body": body,
+             "refine_residual": net.cfg.refine_residual,
              "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
                             "batch_size": batch_size, "lr": lr, "epochs": epochs}}
     if init and not resume:
@@ -97,6 +98,12 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
         state["provenance"]["init"] = {"checkpoint": str(init), "steps": prev.get("step"),
                                        "earlier": prev.get("provenance", {}).get("init")}
         log.info("initialised from the weights of %s (%s steps); new optimizer and schedule", init, prev.get("step"))
+        if net.cfg.refine_residual and not prev.get("refine_residual", False):
+            # its encoder outputs absolute coordinates: restart the last linear at zero, so the
+            # refined meshes begin as the init stage's and the rest of the encoder is kept
+            net.tgformer.zero_output()
+            state["provenance"]["init"]["encoder_head_reset"] = True
+            log.info("%s was trained without the residual refinement: its encoder's last linear starts at zero", init)
     if resume:
         ck = torch.load(resume, map_location="cpu", weights_only=False)
         net.load_state_dict(ck["model"], strict=False)

@@ -15,7 +15,18 @@ def lite_net():
     from hoitg.model.network import build_network
 
     torch.manual_seed(0)
-    return build_network("lite", "anny").eval()
+    return randomise_encoder_head(build_network("lite", "anny")).eval()
+
+
+def randomise_encoder_head(net):
+    """A fresh residual encoder's last linear is zero (it returns the init meshes); give it small
+    random weights so that tests of a random network exercise the whole encoder."""
+    from torch import nn
+
+    head = getattr(net.tgformer, f"trans_linear{len(net.cfg.encoder_dims) + 1}")
+    nn.init.normal_(head.weight, std=0.05)
+    nn.init.normal_(head.bias, std=0.05)
+    return net
 
 
 @pytest.fixture(scope="session")

@@ -67,8 +67,10 @@ def test_every_parameter_gets_a_gradient():
     from hoitg.model.geometry import rot6d_to_matrix
     from hoitg.model.losses import HOITGLoss
 
+    from conftest import randomise_encoder_head
+
     torch.manual_seed(0)
-    net = build_network("lite", "anny").train()
+    net = randomise_encoder_head(build_network("lite", "anny")).train()
     image, ids, kps, adj = example_inputs(net, 2)
     pose6d, betas = torch.randn(2, 52, 6), torch.randn(2, 10)
     with torch.no_grad():
@@ -109,3 +111,17 @@ def test_object_graph_block_placement(blocks):
     # graph block params: LN(d) + lin1 + LN(d/2) + conv + LN(d/2) + lin2, four layers a block
     expected = sum(per_block[b] for b in blocks) - per_block[2]
     assert count_params(moved) - count_params(base) == expected
+
+
+def test_untrained_residual_encoder_returns_the_init_meshes():
+    """lite refines by residual: before training, the refined joints and object keypoints are the
+    init stage's, and the 431 vertices are the init mesh downsampled; the paper's encoder is not."""
+    torch.manual_seed(0)
+    net = build_network("lite", "anny").eval()
+    x = example_inputs(net, 2)
+    with torch.no_grad():
+        out = net(*x)
+    assert torch.equal(out["human_joints"], out["init_joints"])
+    assert torch.equal(out["object_keypoints_refined"], out["object_keypoints_init"])
+    assert torch.allclose(out["human_vertices_431"], net.down_431(net.down_1723(out["init_vertices"])), atol=1e-6)
+    assert not get_config("paper").refine_residual

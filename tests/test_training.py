@@ -62,3 +62,31 @@ def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_p
         assert torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-6), k
     # the same 3 batches again and again (batch 2, 4 training samples): the loss comes down
     assert np.mean(totals[3:]) < np.mean(totals[:3])
+
+
+def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_data, tmp_path):
+    """A checkpoint of the reference's absolute-output encoder, fine-tuned into the residual lite:
+    its encoder head restarts at zero (one Adam step of lr 1e-4 moves it at most ~1e-4), the rest
+    is kept; exporting such a checkpoint as lite is refused with what to do."""
+    from hoitg.model.export import load_checkpoint_into
+    from hoitg.model.network import build_network
+    from hoitg.model.train import train
+
+    kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
+              ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False, lr=1e-4)
+    train(out=tmp_path / "a", max_steps=1, **kw)
+    old = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    head = "tgformer.trans_linear4.weight"
+    old["model"][head] = torch.ones_like(old["model"][head])
+    old["model"]["tgformer.trans_linear1.bias"] = torch.full_like(old["model"]["tgformer.trans_linear1.bias"], 0.5)
+    del old["state"]["refine_residual"]  # as checkpoints made before the residual refinement
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="refine_residual=False.*hoitg train --init"):
+        load_checkpoint_into(build_network("lite", "anny"), tmp_path / "old.pt")
+    train(out=tmp_path / "b", max_steps=1, init=tmp_path / "old.pt", **kw)
+    new = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert new["state"]["provenance"]["init"]["encoder_head_reset"] is True
+    assert float(new["model"][head].abs().max()) < 1e-3
+    kept = new["model"]["tgformer.trans_linear1.bias"]
+    assert float((kept - 0.5).abs().max()) < 1e-3
+    load_checkpoint_into(build_network("lite", "anny"), tmp_path / "b" / "last.pt")  # fits now
