@@ -24,6 +24,7 @@ from hoitg.model.losses import HOITGLoss
 from hoitg.model.network import build_network
 
 log = logging.getLogger("hoitg.train")
+VAL_COLUMNS = ("val_mpvpe_mm", "val_object_kp_mm", "val_pa_mpvpe_mm", "val_init_pa_mpvpe_mm")
 
 
 def bf16_supported() -> bool:
@@ -48,20 +49,34 @@ def save_checkpoint(path: Path, net, opt, sched, state: dict):
     tmp.replace(path)
 
 
+def pa_vertex_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean vertex distance [B] after one similarity Procrustes of each predicted mesh to its
+    ground truth (PA-MPVPE, metres)."""
+    from hoitg.model.geometry import procrustes
+
+    p, g = pred.double(), gt.double()
+    s, r, t = procrustes(p, g, scale=True)
+    return (s[:, None, None] * p @ r.transpose(1, 2) + t[:, None] - g).norm(dim=-1).mean(1)
+
+
 @torch.no_grad()
 def validate(net, loader, body) -> dict:
     net.eval()
-    errs, obj_errs = [], []
+    errs, obj_errs, pa, pa_init = [], [], [], []
     for batch in loader:
         t = targets_from_batch(body, batch)
         out = net(batch["image"], batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
         errs.append((out["human_vertices"] - t["vertices"]).norm(dim=-1).mean(1))
+        pa.append(pa_vertex_error(out["human_vertices"], t["vertices"]))
+        pa_init.append(pa_vertex_error(out["init_vertices"], t["vertices"]))
         kps = batch["object_keypoints"]
         gt_o = kps @ t["object_rotation"].transpose(1, 2) + t["object_translation"][:, None]
         pr_o = kps @ out["object_rotation"].transpose(1, 2) + out["object_translation"][:, None]
         obj_errs.append((pr_o - gt_o).norm(dim=-1).mean(1))
     net.train()
-    return {"val_mpvpe_mm": float(torch.cat(errs).mean() * 1000), "val_object_kp_mm": float(torch.cat(obj_errs).mean() * 1000)}
+    mm = lambda x: float(torch.cat(x).mean() * 1000)  # noqa: E731
+    return {"val_mpvpe_mm": mm(errs), "val_object_kp_mm": mm(obj_errs), "val_pa_mpvpe_mm": mm(pa),
+            "val_init_pa_mpvpe_mm": mm(pa_init)}
 
 
 def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch_size: int = 16, lr: float = 1e-4,
@@ -144,10 +159,13 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
             row = {"step": state["step"], "epoch": state["epoch"], "lr": opt.param_groups[0]["lr"],
                    "seconds": round(time.time() - t_start, 1), **{k2: round(float(v), 5) for k2, v in terms.items()}}
             if fields is None:
-                fields = list(row) + ["val_mpvpe_mm", "val_object_kp_mm"]
+                fields = list(row) + list(VAL_COLUMNS)
                 new = not csv_path.exists()
+                if not new:  # resuming: keep the columns the log already has
+                    with open(csv_path, newline="") as old_fh:
+                        fields = next(csv.reader(old_fh), fields)
                 fh = open(csv_path, "a", newline="")
-                writer = csv.DictWriter(fh, fieldnames=fields)
+                writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
                 if new:
                     writer.writeheader()
             if state["step"] % val_every == 0 or state["step"] == total:
@@ -156,8 +174,9 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
                     if row["val_mpvpe_mm"] < state["best_val_mpvpe_mm"]:
                         state["best_val_mpvpe_mm"] = row["val_mpvpe_mm"]
                         save_checkpoint(out / "best.pt", net, opt, sched, state)
-                    log.info("step %d: val MPVPE %.1f mm, object keypoints %.1f mm", state["step"],
-                             row["val_mpvpe_mm"], row["val_object_kp_mm"])
+                    log.info("step %d: val MPVPE %.1f mm, object keypoints %.1f mm, PA-MPVPE %.1f mm "
+                             "(init stage %.1f mm)", state["step"], row["val_mpvpe_mm"], row["val_object_kp_mm"],
+                             row["val_pa_mpvpe_mm"], row["val_init_pa_mpvpe_mm"])
             writer.writerow(row)
             fh.flush()
             bar.update(1)

@@ -18,15 +18,17 @@ ap.add_argument("--every", type=int, default=50, help="steps per row of the curv
 args = ap.parse_intermixed_args()
 rows = list(csv.DictReader(open(Path(args.run) / "log.csv")))
 cols = ["vertices_full", "joints_3d", "joints_2d", "init_pose", "object_vertices", "init_object_translation", "total"]
-print("| steps | lr | " + " | ".join(cols) + " | val MPVPE mm | val object keypoints mm |")
-print("|---" * (len(cols) + 4) + "|")
+val_cols = [("val_mpvpe_mm", "val MPVPE mm"), ("val_object_kp_mm", "val object keypoints mm"),
+            ("val_pa_mpvpe_mm", "val PA-MPVPE mm"), ("val_init_pa_mpvpe_mm", "val init-stage PA-MPVPE mm")]
+val_cols = [(k, name) for k, name in val_cols if k in rows[0]]  # older logs lack the PA columns
+print("| steps | lr | " + " | ".join(cols + [name for _, name in val_cols]) + " |")
+print("|---" * (len(cols) + len(val_cols) + 2) + "|")
 for a in range(0, len(rows), args.every):
     sel = rows[a:a + args.every]
     vals = [r for r in sel if r.get("val_mpvpe_mm")]
-    v = f"{float(vals[-1]['val_mpvpe_mm']):.0f}" if vals else ""
-    o = f"{float(vals[-1]['val_object_kp_mm']):.0f}" if vals else ""
+    v = [f"{float(vals[-1][k]):.0f}" if vals and vals[-1].get(k) else "" for k, _ in val_cols]
     print(f"| {sel[0]['step']}-{sel[-1]['step']} | {float(sel[-1]['lr']):.0e} | "
-          + " | ".join(f"{statistics.mean(float(r[c]) for r in sel):.3f}" for c in cols) + f" | {v} | {o} |")
+          + " | ".join([f"{statistics.mean(float(r[c]) for r in sel):.3f}" for c in cols] + v) + " |")
 if args.evals:
     print()
     print("| | CD human cm | CD object cm | contact precision | contact recall | object R error deg | "

@@ -90,3 +90,17 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
     kept = new["model"]["tgformer.trans_linear1.bias"]
     assert float((kept - 0.5).abs().max()) < 1e-3
     load_checkpoint_into(build_network("lite", "anny"), tmp_path / "b" / "last.pt")  # fits now
+
+
+def test_pa_vertex_error_ignores_similarity_and_measures_the_rest():
+    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.model.train import pa_vertex_error
+
+    g = torch.Generator().manual_seed(0)
+    gt = torch.randn(2, 500, 3, generator=g, dtype=torch.float64)
+    r = torch.from_numpy(axis_angle_to_matrix(np.array([0.3, -1.1, 0.7])))
+    moved = 1.7 * gt @ r.T + torch.tensor([0.5, -2.0, 3.0], dtype=torch.float64)
+    assert float(pa_vertex_error(moved, gt).max()) < 1e-6
+    noise = 0.01 * torch.randn(2, 500, 3, generator=g, dtype=torch.float64)
+    # small noise: the alignment barely moves, the error is the noise's mean length (0.01 * 1.596)
+    assert torch.allclose(pa_vertex_error(gt + noise, gt), noise.norm(dim=-1).mean(1), rtol=0.05)
