@@ -14,9 +14,17 @@ hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/li
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny2" \
     --init "$RUNS/lite_anny/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --max-minutes 115 \
     --ckpt-every 50 --val-every 150 --workers 0
+# run 2 continued to step 1,100 at lr 2e-5 (runs/lite_anny2b, the --resume of run 2; a session's last minutes)
+hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny2b" \
+    --resume "$RUNS/lite_anny2/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --max-steps 1100 \
+    --ckpt-every 25 --val-every 150 --workers 0
+# run 3: the residual refinement (lite's refine_residual): runs 1-2 trained the reference's
+# absolute-output encoder; --init restarts its last linear at zero, keeps everything else
+hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_res" \
+    --init "$RUNS/lite_anny2b/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --ckpt-every 25 --val-every 150 --workers 0
 # the segmenter (16 minutes)
 hoitg train-segmenter --data "$RUNS/synth_train" --val-data "$RUNS/synth_test" --out "$RUNS/seg" --minutes 16
-CKPT="$RUNS/lite_anny2/last.pt"
+CKPT="$RUNS/lite_res/last.pt"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp32 --out "$RUNS/cand_fp32" \
     --baseline-data "$RUNS/synth_train" --segmenter "$RUNS/seg/segmenter.pt"
 for m in gt predicted none; do
