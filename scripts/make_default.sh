@@ -18,8 +18,10 @@ hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/li
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny2b" \
     --resume "$RUNS/lite_anny2/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --max-steps 1100 \
     --ckpt-every 25 --val-every 150 --workers 0
-# run 3: the residual refinement (lite's refine_residual): runs 1-2 trained the reference's
-# absolute-output encoder; --init restarts its last linear at zero, keeps everything else
+# run 3: the residual refinement (lite's refine_residual). The shipped runs 1-2 trained the
+# reference's absolute-output encoder (lite before refine_residual), and run 3's --init restarted
+# its last linear at zero; rebuilt today, runs 1-2 are residual already (nothing to restart), so
+# the result is close to, not bit-equal with, the shipped weights.
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_res" \
     --init "$RUNS/lite_anny2b/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --ckpt-every 25 --val-every 150 --workers 0
 # the segmenter (16 minutes)
