@@ -55,9 +55,10 @@ class HOITGConfig:
     num_joints: int = NUM_JOINTS
     num_coarse_vertices: int = 431
     num_object_keypoints: int = 64
-    # The reference's encoder outputs the refined coordinates themselves. ``True`` adds them to the
-    # init coordinates the tokens carry (the last linear starts at zero, so an untrained encoder
-    # returns the init stage's meshes): what lets a CPU-trained network's refinement help from step 0.
+    # The reference's encoder outputs the refined coordinates themselves. ``True`` makes them
+    # corrections: to the init coordinates the tokens carry, and, upsampled, to the init mesh at
+    # 1723 and full resolution (the last linear starts at zero, so an untrained encoder returns
+    # the init stage's meshes): what lets a CPU-trained network's refinement help from step 0.
     refine_residual: bool = False
 
 
@@ -464,12 +465,19 @@ class HOITG(nn.Module):
         xy = (project_to_crop(points, init["camera_translation"].detach()) + 0.5) * grid
         feats = sample_features(init["features"], xy)  # [B,568,C]
         out = self.tgformer(torch.cat([feats, points], -1), self.human_adjacency, object_adjacency)
-        if self.cfg.refine_residual:
-            out = points + out
         j, v = self.cfg.num_joints, self.cfg.num_coarse_vertices
-        joints, v431, kps = out[:, :j], out[:, j:j + v], out[:, j + v:]
-        v1723 = self.up_1723(v431)
-        vfull = self.up_full(v1723)
+        if self.cfg.refine_residual:
+            # corrections to the init coordinates at every mesh level: the full mesh keeps the
+            # init mesh's detail that the 431 -> 1723 -> full upsampling alone would smooth away
+            init_1723 = self.down_1723(verts_full).detach()
+            d431 = out[:, j:j + v]
+            d1723 = self.up_1723(d431)
+            joints, kps = points[:, :j] + out[:, :j], points[:, j + v:] + out[:, j + v:]
+            v431, v1723, vfull = points[:, j:j + v] + d431, init_1723 + d1723, verts_full.detach() + self.up_full(d1723)
+        else:
+            joints, v431, kps = out[:, :j], out[:, j:j + v], out[:, j + v:]
+            v1723 = self.up_1723(v431)
+            vfull = self.up_full(v1723)
         s, rot, t = procrustes(object_keypoints, kps, scale=True)
         init.pop("features")
         return dict(

@@ -114,8 +114,8 @@ def test_object_graph_block_placement(blocks):
 
 
 def test_untrained_residual_encoder_returns_the_init_meshes():
-    """lite refines by residual: before training, the refined joints and object keypoints are the
-    init stage's, and the 431 vertices are the init mesh downsampled; the paper's encoder is not."""
+    """lite refines by residual: before training, the refined joints, object keypoints and meshes
+    (full, 1723 and 431 vertices) are the init stage's; the paper's encoder is not residual."""
     torch.manual_seed(0)
     net = build_network("lite", "anny").eval()
     x = example_inputs(net, 2)
@@ -123,5 +123,7 @@ def test_untrained_residual_encoder_returns_the_init_meshes():
         out = net(*x)
     assert torch.equal(out["human_joints"], out["init_joints"])
     assert torch.equal(out["object_keypoints_refined"], out["object_keypoints_init"])
+    assert torch.equal(out["human_vertices"], out["init_vertices"])
+    assert torch.allclose(out["human_vertices_1723"], net.down_1723(out["init_vertices"]), atol=1e-6)
     assert torch.allclose(out["human_vertices_431"], net.down_431(net.down_1723(out["init_vertices"])), atol=1e-6)
     assert not get_config("paper").refine_residual
