@@ -64,7 +64,8 @@ class HOITGConfig:
 
 CONFIGS = {
     "paper": HOITGConfig(),
-    # Same architecture and token counts, scaled for training on a 2-core CPU with bf16.
+    # Same architecture and token counts, scaled for training on a 2-core CPU; the encoder refines
+    # by residual (refine_residual, docs/NETWORK.md).
     "lite": HOITGConfig(name="lite", body_backbone="resnet18", hand_backbone="resnet18", body_backbone_width=48,
                         hand_backbone_width=32, rotation_channels=128,
                         box_channels=64, hand_roi_px=128, encoder_dims=(256, 128, 64), refine_residual=True),
