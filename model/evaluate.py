@@ -150,14 +150,21 @@ def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size) -> l
                 out = net(torch.from_numpy(image), batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
             pv, pr, pt = (out[k].numpy() for k in ("human_vertices", "object_rotation", "object_translation"))
         for b in range(len(ids)):
-            o = cat.objects[int(ids[b])]
-            tv = o.vertices
-            rows.append(score_one(np.asarray(pv[b], np.float64), gt_v[b], faces_h, tv @ np.asarray(pr[b]).T + pt[b],
-                                  tv @ gt_r[b].T + gt_t[b], o.faces, batch["contacts"][b].numpy(),
-                                  seed=int(batch["index"][b])))
-            rows[-1]["object_rotation_error_deg"] = rotation_error_deg(pr[b], gt_r[b])
-            rows[-1]["object_translation_error_cm"] = float(np.linalg.norm(pt[b] - gt_t[b]) * 100)
+            rows.append(score_pelvis_relative(cat.objects[int(ids[b])], pv[b], pr[b], pt[b], gt_v[b], gt_r[b], gt_t[b],
+                                              faces_h, batch["contacts"][b].numpy(), seed=int(batch["index"][b])))
     return rows
+
+
+def score_pelvis_relative(obj, pred_v, pred_r, pred_t, gt_v, gt_r, gt_t, faces_h, gt_contacts=None,
+                          seed: int = 0) -> dict:
+    """``score_one`` on pelvis-relative meshes and object poses (the template ``obj`` posed by R, T
+    on both sides), plus the object's rotation and translation errors."""
+    tv = obj.vertices
+    row = score_one(np.asarray(pred_v, np.float64), gt_v, faces_h, tv @ np.asarray(pred_r).T + pred_t,
+                    tv @ gt_r.T + gt_t, obj.faces, gt_contacts, seed=seed)
+    row["object_rotation_error_deg"] = rotation_error_deg(pred_r, gt_r)
+    row["object_translation_error_cm"] = float(np.linalg.norm(pred_t - gt_t) * 100)
+    return row
 
 
 def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:

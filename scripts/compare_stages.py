@@ -15,8 +15,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from hoitg.model.body import load_body_model
-from hoitg.model.data import SynthDataset, targets_from_batch
-from hoitg.model.evaluate import rotation_error_deg, score_one
+from hoitg.model.data import SynthDataset, list_samples, targets_from_batch
+from hoitg.model.evaluate import score_pelvis_relative
 from hoitg.model.export import load_checkpoint_into
 from hoitg.model.network import build_network
 from hoitg.model.train import pa_vertex_error
@@ -33,28 +33,24 @@ state = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get(
 body = load_body_model("anny")
 net = build_network(args.config, "anny", refine_residual=bool(state.get("refine_residual", False))).eval()
 load_checkpoint_into(net, args.checkpoint)
-ds = SynthDataset(args.data, list(range(0, len(SynthDataset(args.data)), args.every)), num_vertices=body.num_vertices)
+ds = SynthDataset(args.data, list(range(0, len(list_samples(args.data)), args.every)), num_vertices=body.num_vertices)
 faces = body.faces.numpy()
+stages = {"init": ("init_vertices", "object_rotation_init", "object_translation_init"),
+          "refined": ("human_vertices", "object_rotation", "object_translation")}
+keys = ("cd_human_cm", "cd_object_cm", "object_rotation_error_deg")
 res = {}
 for b in DataLoader(ds, batch_size=8):
     t = targets_from_batch(body, b)
     with torch.no_grad():
         out = net(b["image"], b["object_id"], b["object_keypoints"], b["object_adjacency"])
-    pa = {k: pa_vertex_error(out[v], t["vertices"]) for k, v in (("init", "init_vertices"), ("refined", "human_vertices"))}
-    for k in range(len(b["index"])):
-        o = ds.catalog.objects[int(b["object_id"][k])]
-        gt_r = t["object_rotation"][k].numpy()
-        gt_o = o.vertices @ gt_r.T + t["object_translation"][k].numpy()
-        gv = t["vertices"][k].numpy().astype(np.float64)
-        stages = {"init": ("init_vertices", "object_rotation_init", "object_translation_init"),
-                  "refined": ("human_vertices", "object_rotation", "object_translation")}
-        for stage, (kv, kr, kt) in stages.items():
-            r = out[kr][k].numpy()
-            po = o.vertices @ r.T + out[kt][k].numpy()
-            s = score_one(out[kv][k].numpy().astype(np.float64), gv, faces, po, gt_o, o.faces, seed=int(b["index"][k]))
-            row = {"cd_human_cm": s["cd_human_cm"], "cd_object_cm": s["cd_object_cm"],
-                   "pa_mpvpe_mm": float(pa[stage][k]) * 1000, "object_rotation_error_deg": rotation_error_deg(r, gt_r)}
-            for key, v in row.items():
+    gv = t["vertices"].numpy().astype(np.float64)
+    gt_r, gt_t = t["object_rotation"].numpy(), t["object_translation"].numpy()
+    for stage, (kv, kr, kt) in stages.items():
+        pa = pa_vertex_error(out[kv], t["vertices"]).numpy() * 1000
+        for k in range(len(b["index"])):
+            s = score_pelvis_relative(ds.catalog.objects[int(b["object_id"][k])], out[kv][k].numpy(), out[kr][k].numpy(),
+                                      out[kt][k].numpy(), gv[k], gt_r[k], gt_t[k], faces, seed=int(b["index"][k]))
+            for key, v in {**{x: s[x] for x in keys}, "pa_mpvpe_mm": float(pa[k])}.items():
                 res.setdefault(stage, {}).setdefault(key, []).append(v)
 print(json.dumps({"checkpoint": args.checkpoint, "step": state.get("step"), "refine_residual": net.cfg.refine_residual,
                   "samples": len(ds), **{st: {k: round(float(np.mean(v)), 2) for k, v in d.items()}

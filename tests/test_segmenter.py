@@ -251,7 +251,7 @@ def test_batch_cli_uses_the_segmenter_chain(seg_bundle, tmp_path, scene):
 def test_the_bundled_default_segments_unseen_scenes(tiny_data):
     """The shipped segmenter on scenes of a seed it was not trained on (seed 5; training used 0)."""
     from hoitg.core.bundle import Bundle
-    from hoitg.model.data import list_samples
+    from hoitg.model.data import SynthDataset
     from hoitg.model.segmenter import iou
     from hoitg.service.segment import BundledSegmenter
     from hoitg.service.settings import default_export_dir
@@ -259,12 +259,12 @@ def test_the_bundled_default_segments_unseen_scenes(tiny_data):
     bundle = Bundle.load(default_export_dir())
     assert bundle.path("segmenter") is not None, "the default bundle ships segmenter.onnx"
     seg = BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"])
+    ds = SynthDataset(tiny_data)
     ious = []
-    for f in list_samples(tiny_data):
-        base = str(f)[:-4]
-        img = cv2.cvtColor(cv2.imread(base + ".jpg"), cv2.COLOR_BGR2RGB)
-        gt = [cv2.imread(base + s, 0) >= 128 for s in ("_human.png", "_object.png")]
-        got = seg(img, int(np.load(f)["object_id"]))
+    for i in range(len(ds)):
+        img, hm, om, meta = ds.load_raw(i)
+        gt = [m if m is not None else np.zeros(img.shape[:2], bool) for m in (hm, om)]  # load_raw: None = empty
+        got = seg(img, int(meta["object_id"]))
         ious.append([iou(g if g is not None else np.zeros_like(t), t) for g, t in zip(got, gt)])
     ious = np.array(ious).mean(0)
     assert ious[0] > 0.7 and ious[1] > 0.5, ious
