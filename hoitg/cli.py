@@ -29,6 +29,12 @@ def _objects(args) -> int:
 
 
 def _info(args) -> int:
+    if args.export:
+        from hoitg.core.bundle import Bundle, describe_bundle
+
+        out = describe_bundle(Bundle.load(args.export))
+        print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+        return 0
     from hoitg.model.network import describe
 
     out = describe(args.config, args.body, args.smplh_dir)
@@ -59,6 +65,7 @@ _predict = _lazy("hoitg.service.batch", "predict_cli")
 _import_official = _lazy("hoitg.model.import_official", "import_cli")
 _serve = _lazy("hoitg.service.app", "serve_cli")
 _behave = _lazy("hoitg.model.behave", "behave_cli")
+_intercap = _lazy("hoitg.model.annotations", "intercap_cli")
 _train_segmenter = _lazy("hoitg.model.segmenter", "train_cli")
 _export_segmenter = _lazy("hoitg.model.segmenter", "export_cli")
 
@@ -88,8 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--body", default="anny", choices=["anny", "smplh"], help="body model (default anny)")
         p.add_argument("--smplh-dir", help="folder with SMPLH_NEUTRAL.pkl/.npz (smplh without it: structure-only)")
 
-    p = sub.add_parser("info", help="parameter counts, token counts and GMACs of a configuration")
+    p = sub.add_parser("info", help="parameter counts, token counts and GMACs of a configuration, or what a bundle "
+                       "was made from (--export)")
     model_args(p)
+    p.add_argument("--export", help="a bundle folder: print its configuration, body (arrays' SHA-256), catalog, "
+                   "preprocessing, precision and provenance instead (no torch needed)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_info)
 
@@ -136,8 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Read BEHAVE's release layout (sequences/, calibs/, split.json; masks "
                                    "k*.person_mask.jpg / k*.obj_rend_mask.jpg; SMPL-H and object fits) and write "
                                    "samples that 'hoitg train' and 'hoitg evaluate' read (docs/DATA.md).")
-    p.add_argument("--root", required=True, help="the BEHAVE folder")
-    p.add_argument("--smplh", required=True, help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
+    p.add_argument("--root", required=True, help="the BEHAVE folder (with --annotations: the folder the annotation "
+                   "file's file_name entries are relative to)")
+    p.add_argument("--smplh-dir", "--smplh", dest="smplh_dir", required=True,
+                   help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
+    p.add_argument("--annotations", help="a CONTHO-style COCO annotation file (data/base_data/annotations/"
+                   "behave_{train,test}.json) to read instead of the raw release layout")
     p.add_argument("--out", required=True)
     p.add_argument("--split", help="train or test: the sequences of split.json")
     p.add_argument("--kinects", default="1", help="cameras to use, e.g. 0,1,2,3 (default 1)")
@@ -147,9 +161,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-long-side", type=int, default=640, help="downscale photos to this (0: keep)")
     p.set_defaults(func=_behave)
 
+    p = sub.add_parser("intercap", help="convert InterCap (CONTHO-style annotation file) into training samples",
+                       description="Read a CONTHO-style COCO annotation file (data/base_data/annotations/"
+                                   "intercap_{train,test}.json: images with cam_param, annotations with smpl_param "
+                                   "and obj_param) and its photos (color/<n>.jpg, masks mask/<n>_human.png and "
+                                   "mask/<n>_object.png) and write 'hoitg synth'-format samples (docs/DATA.md).")
+    p.add_argument("--root", required=True, help="the folder the annotation file's file_name entries are relative to")
+    p.add_argument("--annotations", required=True, help="intercap_train.json or intercap_test.json")
+    p.add_argument("--smplh-dir", required=True, help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--catalog", help="InterCap's object templates (_info.json folder); required for its objects")
+    p.add_argument("--limit", type=int, help="at most N samples")
+    p.add_argument("--image-long-side", type=int, default=640, help="downscale photos to this (0: keep)")
+    p.set_defaults(func=_intercap)
+
     p = sub.add_parser("train", help="train a configuration on a synthetic data folder")
     p.add_argument("--config", default="lite", help="paper or lite (default lite)")
     p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
+    p.add_argument("--catalog", help="object templates (_info.json folder): BEHAVE's or InterCap's for converted "
+                   "data (default: the shipped procedural catalog)")
     p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
     p.add_argument("--out", required=True, help="run folder: log.csv, last.pt, best.pt, summary.json")
     p.add_argument("--epochs", type=int, default=10)
@@ -197,6 +228,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
     p.add_argument("--config", default="lite")
     p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
+    p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
+                   help="contact to the predicted object's vertices (the reference's protocol) or to 6000 "
+                        "samples of its surface (for coarse object meshes)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
@@ -210,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("score", help="score any method's predictions (npz) against ground truth (npz)")
     p.add_argument("--pred", required=True, help="npz: human_vertices [N,V,3], object_vertices [N,Vo,3]")
     p.add_argument("--gt", required=True, help="npz: the same, with human_faces, object_faces, contacts [N,V]")
+    p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
+                   help="contact to the predicted object's vertices (the reference's protocol) or to its surface")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_score)
 

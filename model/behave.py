@@ -101,10 +101,7 @@ def list_frames(root: Path, split: str | None = None, kinects=(1,), every: int =
 
 def convert_frame(root: Path, seq: Path, frame: Path, k: int, body, catalog, image_long_side: int | None = 640):
     """One BEHAVE frame seen by camera k -> a sample dict for ``synth.write_sample``."""
-    import torch
-
-    from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_axis_angle
-    from hoitg.model.synth import contacts_and_hands
+    from hoitg.core.geometry import axis_angle_to_matrix
 
     info = _json(seq / "info.json")
     cat = info.get("cat") or seq.name.split("_")[2]
@@ -122,50 +119,71 @@ def convert_frame(root: Path, seq: Path, frame: Path, k: int, body, catalog, ima
         om = cv2.imread(str(frame / f"k{k}.obj_mask.jpg"), cv2.IMREAD_GRAYSCALE)
     if hm is None or om is None:
         raise BehaveError(f"{frame}: k{k}.person_mask.jpg or k{k}.obj_rend_mask.jpg is missing")
+    person = _pickle(_one(frame, "SMPL-H fit", "person/fit*/person_fit.pkl"))
+    objfit = _pickle(_one(frame, "object fit", f"{cat}/fit*/{cat}_fit.pkl"))
+    r_w = axis_angle_to_matrix(np.asarray(objfit["angle"], np.float64).reshape(3))
+    # BEHAVE's object fits move the template centred on its vertex mean
+    t_w = np.asarray(objfit["trans"], np.float64).reshape(3) - r_w @ catalog.objects[oid].vertices.mean(0)
+    r_c = r_ext.T  # camera k -> world given; world -> camera k is its inverse
+    return sample_from_fits(img, hm, om, kk, body, catalog, oid, person["pose"], person["betas"], person["trans"],
+                            r_c, -r_c @ t_ext, r_w, t_w, image_long_side, where=str(frame),
+                            source=f"{seq.name}/{frame.name}/k{k}", interaction=str(seq.name.split("_", 3)[-1]),
+                            gender=str(info.get("gender", "")))
+
+
+def sample_from_fits(img, hm, om, kk, body, catalog, oid, pose, betas, trans, r_c, t_c, r_w, t_w,
+                     image_long_side: int | None, where: str, source: str, interaction: str = "",
+                     gender: str = "") -> dict:
+    """World-frame fits and a camera -> a sample dict for ``synth.write_sample``.
+
+    img BGR [H,W,3], hm/om uint8 masks of its size, kk [3,3] intrinsics; SMPL-H pose [52*3] axis-angle,
+    betas [>=10], trans [3]; the camera maps world to camera as ``x_c = r_c x_w + t_c``; the object is
+    the catalog's template moved by ``v_w = r_w v + t_w``. The body's root is turned into the camera
+    (SMPL rotates about the pelvis, so the posed pelvis is the rest pelvis + trans, moved to the camera)."""
+    import torch
+
+    from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_axis_angle
+    from hoitg.model.synth import contacts_and_hands
+
     h, w = img.shape[:2]
     if hm.shape != (h, w) or om.shape != (h, w):
-        raise BehaveError(f"{frame}: the masks of camera {k} do not have the photo's size {w}x{h}")
-    scale = 1.0
+        raise BehaveError(f"{where}: the masks ({hm.shape[1]}x{hm.shape[0]}, {om.shape[1]}x{om.shape[0]}) do not "
+                          f"have the photo's size {w}x{h}")
     if image_long_side and max(h, w) > image_long_side:
         scale = image_long_side / max(h, w)
         size = (round(w * scale), round(h * scale))
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
         hm, om = (cv2.resize(m, size, interpolation=cv2.INTER_AREA) for m in (hm, om))
-        kk = kk.copy()
+        kk = np.asarray(kk, np.float64).copy()
         kk[:2] *= scale
-    person = _pickle(_one(frame, "SMPL-H fit", "person/fit*/person_fit.pkl"))
-    objfit = _pickle(_one(frame, "object fit", f"{cat}/fit*/{cat}_fit.pkl"))
-    pose = np.asarray(person["pose"], np.float64).reshape(52, 3)
-    betas = np.asarray(person["betas"], np.float64).reshape(-1)[:10]
-    trans = np.asarray(person["trans"], np.float64).reshape(3)
-    r_c = r_ext.T  # world -> camera k
+    pose = np.asarray(pose, np.float64).reshape(-1)
+    if pose.size != 156:
+        raise BehaveError(f"{where}: SMPL-H pose has {pose.size} values, expected 156 (52 joints x 3)")
+    pose = pose.reshape(52, 3)
+    betas = np.asarray(betas, np.float64).reshape(-1)[:10]
+    trans = np.asarray(trans, np.float64).reshape(3)
+    r_c, t_c = np.asarray(r_c, np.float64).reshape(3, 3), np.asarray(t_c, np.float64).reshape(3)
     pose_cam = pose.copy()
     pose_cam[0] = matrix_to_axis_angle(r_c @ axis_angle_to_matrix(pose[0]))
     with torch.no_grad():
         out = body(torch.tensor(betas[None], dtype=torch.float32), torch.tensor(pose_cam[None], dtype=torch.float32))
         rest = body(torch.tensor(betas[None], dtype=torch.float32), torch.zeros(1, 52, 3), pelvis_relative=False)
-    # SMPL rotates about the pelvis joint: the posed pelvis is the rest pelvis + trans, in world
-    pelvis_world = rest["joints"][0, 0].double().numpy() + trans
-    pelvis_cam = r_c @ (pelvis_world - t_ext)
+    pelvis_cam = r_c @ (rest["joints"][0, 0].double().numpy() + trans) + t_c
     hv = out["vertices"][0].double().numpy() + pelvis_cam
     jv = out["joints"][0].double().numpy() + pelvis_cam
-    tmpl = catalog[cat]
-    centre = tmpl.vertices.mean(0)
-    r_w = axis_angle_to_matrix(np.asarray(objfit["angle"], np.float64).reshape(3))
-    t_w = np.asarray(objfit["trans"], np.float64).reshape(3)
-    r_obj = r_c @ r_w
-    t_obj = r_c @ (t_w - r_w @ centre - t_ext)
+    tmpl = catalog.objects[oid]
+    r_obj = r_c @ np.asarray(r_w, np.float64)
+    t_obj = r_c @ np.asarray(t_w, np.float64) + t_c
     ov = tmpl.vertices @ r_obj.T + t_obj
     contacts, j2d, hand_boxes = contacts_and_hands(hv, jv, ov, tmpl.faces, kk, seed=0)
     human_mask, object_mask = hm >= 128, om >= 128
     return dict(image=cv2.cvtColor(img, cv2.COLOR_BGR2RGB), human_mask=human_mask, object_mask=object_mask, gt=dict(
-        object_id=np.int64(oid), interaction=str(seq.name.split("_", 3)[-1]), betas=betas.astype(np.float32),
+        object_id=np.int64(oid), interaction=interaction, betas=betas.astype(np.float32),
         pose=pose_cam.astype(np.float32), joints_cam=jv.astype(np.float32), pelvis_cam=jv[0].astype(np.float32),
         joints_2d=j2d.astype(np.float32), object_rotation=r_obj.astype(np.float32),
-        object_translation=t_obj.astype(np.float32), K=kk.astype(np.float32), contacts=np.packbits(contacts),
+        object_translation=t_obj.astype(np.float32), K=np.asarray(kk, np.float32), contacts=np.packbits(contacts),
         hand_boxes=hand_boxes.astype(np.float32), human_visible_px=np.int64(human_mask.sum()),
-        object_visible_px=np.int64(object_mask.sum()), source=f"{seq.name}/{frame.name}/k{k}",
-        gender=str(info.get("gender", ""))))
+        object_visible_px=np.int64(object_mask.sum()), source=source, gender=gender))
 
 
 def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, kinects=(1,), every: int = 1,
@@ -181,7 +199,7 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
     frames = list_frames(root, split, kinects, every, sequences)[:limit]
     if not frames:
         raise BehaveError(f"no frames found under {root / 'sequences'} (split {split!r}, kinects {list(kinects)})")
-    body = load_body_model("smplh", smplh_dir)
+    body = load_body_model("smplh", smplh_dir, real=True)
     catalog = load_catalog(catalog_dir)
     (out / "samples").mkdir(parents=True, exist_ok=True)
     meta = {"format": "hoitg-synth-1", "source": "BEHAVE", "root": str(root), "split": split, "kinects": list(kinects),
@@ -204,7 +222,11 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
 
 def behave_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    meta = convert(Path(args.root), Path(args.out), Path(args.smplh), args.split,
+    if args.annotations:
+        from hoitg.model.annotations import annotations_cli
+
+        return annotations_cli(args, "behave")
+    meta = convert(Path(args.root), Path(args.out), Path(args.smplh_dir), args.split,
                    tuple(int(k) for k in args.kinects.split(",")), args.every, args.limit,
                    Path(args.catalog) if args.catalog else None, args.image_long_side or None)
     print(json.dumps(meta["last_run"]))

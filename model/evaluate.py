@@ -3,10 +3,12 @@
 Per image: the predicted human and object vertices are concatenated and aligned to the
 ground truth by one similarity Procrustes; 6000 points are sampled on each aligned
 surface and on the ground truth's; Chamfer = mean nearest distance both ways, summed,
-in cm, for the human and the object separately. Contact: a human vertex is in contact
-when the object's surface (6000 samples, our analogue of BEHAVE's dense object vertices)
-is within 5 cm, on the predicted meshes before alignment; precision and recall against
-the ground-truth labels, averaged over the images where each is defined.
+in cm, for the human and the object separately. Contact (the reference's
+``eval_contact_score``): a predicted human vertex is in contact when the nearest vertex of
+the predicted object mesh is within 5 cm, on the pelvis-relative predicted meshes before
+alignment; precision is averaged over the images with predicted contacts, recall over those
+with true contacts. ``contact_on="surface"`` measures to 6000 samples of the object's surface
+instead, for coarse object meshes whose vertices are far apart (a box of 8 corners).
 
 ``--baseline mean`` predicts the bundle's stored mean human mesh and per-object mean
 object pose (``baseline.npz``) through the same code: the floor every number must beat.
@@ -37,7 +39,20 @@ def chamfer_cm(a: np.ndarray, b: np.ndarray) -> float:
     return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) * 100)
 
 
-def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, seed: int = 0) -> dict:
+CONTACT_ON = ("vertices", "surface")
+
+
+def predicted_contacts(pred_h: np.ndarray, pred_o: np.ndarray, faces_o, contact_on: str = "vertices",
+                       seed: int = 0) -> np.ndarray:
+    """[V] bool: human vertices within 5 cm of the object's vertices (or of its surface samples)."""
+    if contact_on not in CONTACT_ON:
+        raise ValueError(f"contact_on must be one of {CONTACT_ON}, not {contact_on!r}")
+    target = pred_o if contact_on == "vertices" else sample_surface(pred_o, faces_o, seed=seed + 2)
+    return cKDTree(target).query(pred_h)[0] < CONTACT_M
+
+
+def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, seed: int = 0,
+              contact_on: str = "vertices") -> dict:
     pred = np.concatenate([pred_h, pred_o])
     gt = np.concatenate([gt_h, gt_o])
     s, r, t = procrustes(pred, gt, scale=True)
@@ -49,7 +64,7 @@ def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, se
         "cd_object_cm": chamfer_cm(sample_surface(al_o, faces_o, seed=seed), sample_surface(gt_o, faces_o, seed=seed)),
     }
     if gt_contacts is not None:
-        pred_c = cKDTree(sample_surface(pred_o, faces_o, seed=seed + 2)).query(pred_h)[0] < CONTACT_M
+        pred_c = predicted_contacts(pred_h, pred_o, faces_o, contact_on, seed)
         gt_c = np.asarray(gt_contacts, bool)
         tp = float((pred_c & gt_c).sum())
         res["contact_precision"] = tp / pred_c.sum() if pred_c.any() else None
@@ -81,12 +96,16 @@ def _gt_meshes(body, batch):
 
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
-             batch_size: int = 8, threads: int = 0, seg_options: dict | None = None) -> dict:
+             batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
+             contact_on: str = "vertices") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
+    from hoitg.model.export import check_body_matches
 
-    body = load_body_model(body_name)
+    if contact_on not in CONTACT_ON:
+        raise ValueError(f"contact_on must be one of {CONTACT_ON}, not {contact_on!r}")
+    body = load_body_model(body_name, smplh_dir, real=True)
     n = len(list_samples(data))
     idx = list(range(min(n, limit))) if limit else None
     ds = SynthDataset(data, idx, augment=False, num_vertices=body.num_vertices)
@@ -94,6 +113,10 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     runtime = net = base = None
     if export:
         bundle = Bundle.load(export)
+        if bundle.manifest["body"]["model"].split("-")[0] != body.name.split("-")[0]:
+            raise ValueError(f"{export} holds a {bundle.manifest['body']['model']!r} network; evaluate it with "
+                             f"--body {bundle.manifest['body']['model'].split('-')[0]}")
+        check_body_matches(body, bundle.manifest["body"].get("arrays_sha256"), f"bundle {export}")
         if baseline == "mean":
             p = bundle.path("baseline.npz")
             if p is None or not p.is_file():
@@ -109,24 +132,25 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         from hoitg.model.export import load_checkpoint_into
         from hoitg.model.network import build_network
 
-        net = build_network(config, body_name).eval()
+        net = build_network(config, body).eval()
         load_checkpoint_into(net, Path(checkpoint))
         faces_h = body.faces.numpy()
     else:
         raise ValueError("give --export DIR or --checkpoint CKPT")
     if runtime is not None:
-        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options)
+        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on)
     else:
-        rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size), {}
+        rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on), {}
     res = aggregate(rows)
     res.update(extra)
     res["object_errors"] = "rotation: geodesic angle; translation: of the object relative to the pelvis"
     res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
-                "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, 5 cm contact"})
+                "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, "
+                                    f"5 cm contact to the object's {contact_on}", "contact_on": contact_on})
     return res
 
 
-def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size) -> list[dict]:
+def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on="vertices") -> list[dict]:
     """The baseline and torch checkpoints: pelvis-relative meshes, the crops of the ground-truth masks
     (``masks == "none"`` zeroes the mask channels; ``predicted`` needs a bundle's segmenter)."""
     import torch
@@ -151,17 +175,18 @@ def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size) -> l
             pv, pr, pt = (out[k].numpy() for k in ("human_vertices", "object_rotation", "object_translation"))
         for b in range(len(ids)):
             rows.append(score_pelvis_relative(cat.objects[int(ids[b])], pv[b], pr[b], pt[b], gt_v[b], gt_r[b], gt_t[b],
-                                              faces_h, batch["contacts"][b].numpy(), seed=int(batch["index"][b])))
+                                              faces_h, batch["contacts"][b].numpy(), seed=int(batch["index"][b]),
+                                              contact_on=contact_on))
     return rows
 
 
 def score_pelvis_relative(obj, pred_v, pred_r, pred_t, gt_v, gt_r, gt_t, faces_h, gt_contacts=None,
-                          seed: int = 0) -> dict:
+                          seed: int = 0, contact_on: str = "vertices") -> dict:
     """``score_one`` on pelvis-relative meshes and object poses (the template ``obj`` posed by R, T
     on both sides), plus the object's rotation and translation errors."""
     tv = obj.vertices
     row = score_one(np.asarray(pred_v, np.float64), gt_v, faces_h, tv @ np.asarray(pred_r).T + pred_t,
-                    tv @ gt_r.T + gt_t, obj.faces, gt_contacts, seed=seed)
+                    tv @ gt_r.T + gt_t, obj.faces, gt_contacts, seed=seed, contact_on=contact_on)
     row["object_rotation_error_deg"] = rotation_error_deg(pred_r, gt_r)
     row["object_translation_error_cm"] = float(np.linalg.norm(pred_t - gt_t) * 100)
     return row
@@ -172,7 +197,7 @@ def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None):
+def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
     the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
     and translation errors, the segmenter's mask IoU and the time of each stage."""
@@ -230,7 +255,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
         go = tmpl.vertices @ gt["object_rotation"].T + gt["object_translation"]
         contacts = np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
         rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
-                              res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i))
+                              res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
+                              contact_on=contact_on))
         rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err)
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1}
     if masks == "predicted":
@@ -240,14 +266,14 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None)
     return rows, extra
 
 
-def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None) -> dict:
+def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None, body=None) -> dict:
     """Mean pelvis-relative human mesh and per-object mean pose (R projected to SO(3))."""
     from torch.utils.data import DataLoader
 
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
 
-    body = load_body_model(body_name)
+    body = body if body is not None else load_body_model(body_name, real=True)
     n = len(list_samples(data))
     ds = SynthDataset(data, list(range(min(n, limit))) if limit else None, num_vertices=body.num_vertices)
     n_obj = len(ds.catalog)
@@ -274,7 +300,7 @@ def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None)
             "object_translation": np.array(trans, np.float32), "samples": np.int64(total)}
 
 
-def score_files(pred: Path, gt: Path) -> dict:
+def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:
     """Score any method's predictions (arrays in npz files) with the same code."""
     p, g = np.load(pred, allow_pickle=True), np.load(gt, allow_pickle=True)
     for k in ("human_vertices", "object_vertices"):
@@ -292,8 +318,8 @@ def score_files(pred: Path, gt: Path) -> dict:
         rows.append(score_one(np.asarray(p["human_vertices"][i], np.float64), np.asarray(g["human_vertices"][i], np.float64),
                               faces_h, np.asarray(p["object_vertices"][i], np.float64),
                               np.asarray(g["object_vertices"][i], np.float64), np.asarray(fo),
-                              g["contacts"][i] if "contacts" in g.files else None, seed=i))
-    return aggregate(rows)
+                              g["contacts"][i] if "contacts" in g.files else None, seed=i, contact_on=contact_on))
+    return dict(aggregate(rows), contact_on=contact_on)
 
 
 def evaluate_cli(args) -> int:
@@ -301,12 +327,13 @@ def evaluate_cli(args) -> int:
 
     res = evaluate(Path(args.data), Path(args.export) if args.export else None,
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
-                   args.masks, args.limit, threads=args.threads, seg_options=seg_options(args))
+                   args.masks, args.limit, threads=args.threads, seg_options=seg_options(args),
+                   smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 
 
 def score_cli(args) -> int:
-    res = score_files(Path(args.pred), Path(args.gt))
+    res = score_files(Path(args.pred), Path(args.gt), args.contact_on)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0

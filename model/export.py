@@ -7,6 +7,8 @@ provenance and the SHA-256 of every file.
 """
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import json
 import logging
 import shutil
@@ -131,6 +133,17 @@ def parity(net, onnx_path: Path, batch: int = 2, seed: int = 123, threads: int =
     return {"batch": batch, "mean_vertex_dev_mm": float(dev.mean()), "max_vertex_dev_mm": float(dev.max())}
 
 
+def check_body_matches(body, recorded_sha256: str | None, what: str) -> None:
+    """Refuse weights (a checkpoint, a bundle) made with other body arrays than ``body``'s."""
+    from hoitg.model.body.lbs import body_arrays_sha256
+
+    if recorded_sha256 and recorded_sha256 != body_arrays_sha256(body):
+        raise ValueError(
+            f"{what} was made with other body-model arrays than the {body.name!r} model loaded here "
+            f"(SHA-256 {recorded_sha256[:12]}... vs {body_arrays_sha256(body)[:12]}...): pass the same "
+            "--body and, for SMPL-H, the same --smplh-dir as in training")
+
+
 def load_checkpoint_into(net, checkpoint: Path) -> dict:
     """Load a training checkpoint (``{"model": state_dict, ...}`` or a bare state dict); strict."""
     try:
@@ -146,6 +159,7 @@ def load_checkpoint_into(net, checkpoint: Path) -> dict:
                 f"checkpoint {checkpoint} was trained with refine_residual={residual}, but configuration "
                 f"{net.cfg.name!r} has refine_residual={net.cfg.refine_residual}: its encoder's outputs would mean "
                 f"something else. Fine-tune it into this configuration with 'hoitg train --init {checkpoint}'")
+        check_body_matches(net.body, trained.get("body_sha256"), f"checkpoint {checkpoint}")
     missing, unexpected = net.load_state_dict(state, strict=False)
     missing = [k for k in missing if not k.startswith("body.")]
     if missing or unexpected:
@@ -156,6 +170,7 @@ def load_checkpoint_into(net, checkpoint: Path) -> dict:
 
 def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, provenance: dict | None = None,
                  check_parity: bool = True, name: str | None = None, extras: dict | None = None) -> dict:
+    from hoitg.model.body.lbs import body_arrays_sha256
     from hoitg.model.network import CAMERA_DEPTH_SCALE, CROP_PX, FOCAL_PX256, INPUT_PX, count_gmacs
 
     out = Path(out)
@@ -185,7 +200,9 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
             "name": name or out.name,
             "model_file": "model.onnx",
             "config": cfg.name,
+            "configuration": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
             "body": {"model": net.body.name, "vertex_count": net.body.num_vertices, "joint_count": 73,
+                     "arrays_sha256": body_arrays_sha256(net.body),
                      "faces_file": "body/faces.npy", "frame": "pelvis-relative, metres, camera axes (x right, y down, z forward)"},
             "inputs": INPUTS,
             "outputs": _output_spec(net),
@@ -203,7 +220,8 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
                                      "principal = (x0 + s / 2, y0 + s / 2); camera-frame points are (X, Y, Z) + t",
             },
             "precision": precision,
-            "catalog": {"folder": "objects", "objects": catalog.names},
+            "catalog": {"folder": "objects", "objects": catalog.names, "sha256": catalog.sha256(),
+                        "source": str(catalog_dir) if catalog_dir else "shipped procedural catalog"},
             "extras": {k: k for k in (extras or {})},
             "provenance": dict({"trained": False}, **(provenance or {})),
             "export": dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__),
@@ -246,7 +264,7 @@ def export_cli(args) -> int:
     if args.baseline_data:
         from hoitg.model.evaluate import mean_baseline
 
-        extras["baseline.npz"] = mean_baseline(Path(args.baseline_data), net.body.name)
+        extras["baseline.npz"] = mean_baseline(Path(args.baseline_data), body=net.body)
     log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)
     m = write_bundle(net, Path(args.out), args.precision, args.catalog, provenance, check_parity=not args.no_parity,
                      extras=extras)

@@ -60,6 +60,10 @@ class HOITGConfig:
     # 1723 and full resolution (the last linear starts at zero, so an untrained encoder returns
     # the init stage's meshes): what lets a CPU-trained network's refinement help from step 0.
     refine_residual: bool = False
+    # The reference restores hand boxes from the BoxNet's signed sizes (a negative size gives a
+    # box with x2 < x1, which RoIAlign reads as a 1-pixel RoI at x1, y1). ``paper`` keeps that so
+    # the official weights reproduce exactly; ``lite`` takes the sizes' magnitudes.
+    hand_box_signed_sizes: bool = True
 
 
 CONFIGS = {
@@ -68,7 +72,8 @@ CONFIGS = {
     # by residual (refine_residual, docs/NETWORK.md).
     "lite": HOITGConfig(name="lite", body_backbone="resnet18", hand_backbone="resnet18", body_backbone_width=48,
                         hand_backbone_width=32, rotation_channels=128,
-                        box_channels=64, hand_roi_px=128, encoder_dims=(256, 128, 64), refine_residual=True),
+                        box_channels=64, hand_roi_px=128, encoder_dims=(256, 128, 64), refine_residual=True,
+                        hand_box_signed_sizes=False),
 }
 
 
@@ -148,11 +153,17 @@ def conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 1), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
-def hand_box_from_centre_size(centre: torch.Tensor, size: torch.Tensor, grid: int, extension: float) -> torch.Tensor:
-    """Centre and size in grid units -> square box extended ``extension`` x, xyxy in px256."""
+def hand_box_from_centre_size(centre: torch.Tensor, size: torch.Tensor, grid: int, extension: float,
+                              signed: bool = True) -> torch.Tensor:
+    """Centre and size in grid units -> square box extended ``extension`` x, xyxy in px256.
+
+    ``signed``: the reference's rule, which squares the box on the signed width and height
+    (both become the larger signed value), so a negative size yields x2 < x1; otherwise the
+    sizes' magnitudes are used.
+    """
     scale = INPUT_PX / grid
     c = centre * scale
-    s = size.abs() * scale
+    s = (size if signed else size.abs()) * scale
     side = torch.maximum(s[..., 0], s[..., 1]) * extension
     half = side[..., None] / 2
     return torch.cat([c - half, c + half], -1)
@@ -269,8 +280,10 @@ class InitStage(nn.Module):
         grid = f.shape[-1]
         body_joints, heatmaps = self.body_position_net(f)  # [B,25,3] grid units
         centres, sizes = self.box_net(f, heatmaps)
-        lbox = hand_box_from_centre_size(centres[:, 0], sizes[:, 0], grid, self.cfg.hand_box_extension)
-        rbox = hand_box_from_centre_size(centres[:, 1], sizes[:, 1], grid, self.cfg.hand_box_extension)
+        lbox = hand_box_from_centre_size(centres[:, 0], sizes[:, 0], grid, self.cfg.hand_box_extension,
+                                         self.cfg.hand_box_signed_sizes)
+        rbox = hand_box_from_centre_size(centres[:, 1], sizes[:, 1], grid, self.cfg.hand_box_extension,
+                                         self.cfg.hand_box_signed_sizes)
         scale = CROP_PX / INPUT_PX
         rgb = image[:, :3]
         lcrop = roi_align(rgb, lbox.detach() * scale, self.cfg.hand_roi_px).flip(3)
@@ -489,12 +502,13 @@ class HOITG(nn.Module):
 
 
 # ------------------------------------------------------------------------ building and describing
-def build_network(config: str | HOITGConfig = "lite", body: str = "anny", smplh_dir=None, **overrides) -> HOITG:
+def build_network(config: str | HOITGConfig = "lite", body="anny", smplh_dir=None, **overrides) -> HOITG:
+    """``body``: a name ('anny', 'smplh' with ``smplh_dir``) or a loaded body model."""
     from hoitg.model.body import load_body_model
     from hoitg.model.mesh_hierarchy import hierarchy_for
 
     cfg = config if isinstance(config, HOITGConfig) else get_config(config, **overrides)
-    body_model = load_body_model(body, smplh_dir)
+    body_model = load_body_model(body, smplh_dir) if isinstance(body, str) else body
     return HOITG(cfg, body_model, hierarchy_for(body_model))
 
 

@@ -19,9 +19,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from hoitg.core.catalog import load_catalog
+from hoitg.model.body.lbs import body_arrays_sha256, load_body_model
 from hoitg.model.data import SynthDataset, list_samples, targets_from_batch
 from hoitg.model.losses import HOITGLoss
-from hoitg.model.network import build_network
+from hoitg.model.network import build_network, get_config
 
 log = logging.getLogger("hoitg.train")
 VAL_COLUMNS = ("val_mpvpe_mm", "val_object_kp_mm", "val_pa_mpvpe_mm", "val_init_pa_mpvpe_mm")
@@ -83,7 +85,8 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
           val_fraction: float = 0.05, workers: int = 1, resume: Path | None = None, max_steps: int | None = None,
           max_minutes: float | None = None, ckpt_every: int = 200, val_every: int = 500, seed: int = 0,
           precision: str = "auto", threads: int = 0, loss_weights: dict | None = None, progress: bool = True,
-          augment: bool = True, init: Path | None = None) -> dict:
+          augment: bool = True, init: Path | None = None, smplh_dir: Path | None = None,
+          catalog_dir: Path | None = None) -> dict:
     from tqdm import tqdm
 
     out = Path(out)
@@ -91,11 +94,14 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     torch.manual_seed(seed)
     if threads:
         torch.set_num_threads(threads)
-    net = build_network(config, body).train()
+    body_model = load_body_model(body, smplh_dir, real=True)
+    catalog = load_catalog(catalog_dir)
+    net = build_network(get_config(config, num_objects=len(catalog)), body_model).train()
     n = len(list_samples(data))
     tr_idx, va_idx = split_indices(n, val_fraction, seed)
-    train_ds = SynthDataset(data, tr_idx, augment=augment, seed=seed, num_vertices=net.body.num_vertices)
-    val_ds = SynthDataset(data, va_idx, augment=False, num_vertices=net.body.num_vertices)
+    train_ds = SynthDataset(data, tr_idx, augment=augment, seed=seed, num_vertices=net.body.num_vertices,
+                            catalog_dir=catalog_dir)
+    val_ds = SynthDataset(data, va_idx, augment=False, num_vertices=net.body.num_vertices, catalog_dir=catalog_dir)
     loss_fn = HOITGLoss(net, loss_weights)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr, betas=(0.5, 0.999))
     steps_per_epoch = max(1, len(train_ds) // batch_size)
@@ -104,6 +110,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[decay_at], gamma=0.1)
     state = {"step": 0, "epoch": 0, "best_val_mpvpe_mm": math.inf, "config": config, "body": body,
              "refine_residual": net.cfg.refine_residual,
+             "body_sha256": body_arrays_sha256(net.body), "catalog_sha256": catalog.sha256(),
              "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
                             "batch_size": batch_size, "lr": lr, "epochs": epochs}}
     if init and not resume:
@@ -204,6 +211,8 @@ def train_cli(args) -> int:
     summary = train(args.config, args.body, Path(args.data), Path(args.out), args.epochs, args.batch_size, args.lr,
                     args.val_fraction, args.workers, Path(args.resume) if args.resume else None, args.max_steps,
                     args.max_minutes, args.ckpt_every, args.val_every, args.seed, args.precision, args.threads,
-                    init=Path(args.init) if args.init else None)
+                    init=Path(args.init) if args.init else None,
+                    smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None,
+                    catalog_dir=Path(args.catalog) if args.catalog else None)
     print(json.dumps(summary))
     return 0

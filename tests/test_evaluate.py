@@ -53,12 +53,30 @@ def test_contact_precision_and_recall_by_hand():
     gt[np.nonzero(pred_c)[0][: pred_c.sum() // 2]] = False  # half of the predicted contacts are wrong
     extra = np.nonzero(~pred_c)[0][:3]
     gt[extra] = True  # three contacts missed
-    res = score_one(v, v, human.faces, o, o, obj.faces, gt, seed=0)
+    res = score_one(v, v, human.faces, o, o, obj.faces, gt, seed=0, contact_on="surface")
     tp = (pred_c & gt).sum()
     assert res["contact_precision"] == pytest.approx(tp / pred_c.sum())
     assert res["contact_recall"] == pytest.approx(tp / gt.sum())
     assert 0 < res["contact_precision"] < 1 and pred_c.sum() >= 4
     assert (v[pred_c][:, 0] > 0.25).all()  # only the side facing the box is in contact
+
+
+def test_contacts_to_the_object_vertices_as_the_reference():
+    """Four human vertices at known distances from a one-triangle object: 1, 4, 50 and 30 cm from
+    the nearest object vertex, but all on or near its edge, which surface sampling sees."""
+    o = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.5, 1.0, 0]])
+    faces_o = np.array([[0, 1, 2]])
+    h = np.array([[-0.01, 0, 0], [1.04, 0, 0], [0.5, 0.0, 0.0], [0.3, 0.0, 0.0]])
+    faces_h = np.array([[0, 1, 2], [1, 2, 3]])
+    gt = np.array([True, False, True, False])
+    res = score_one(h, h, faces_h, o, o, faces_o, gt, seed=0)
+    # in contact by vertices: h0 (1 cm), h1 (4 cm); h2 is 50 cm from the nearest vertex, h3 30 cm
+    assert res["contact_precision"] == pytest.approx(1 / 2)  # h0 right, h1 wrong
+    assert res["contact_recall"] == pytest.approx(1 / 2)  # h0 found, h2 missed
+    surf = score_one(h, h, faces_h, o, o, faces_o, gt, seed=0, contact_on="surface")
+    assert surf["contact_precision"] == pytest.approx(2 / 4) and surf["contact_recall"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="contact_on"):
+        score_one(h, h, faces_h, o, o, faces_o, gt, contact_on="faces")
 
 
 def test_aggregate_skips_undefined_contacts():
@@ -85,6 +103,7 @@ def test_score_files(tmp_path):
                           "--gt", str(tmp_path / "gt.npz"), "--json"], capture_output=True, text=True, check=True)
     res = json.loads(out.stdout)
     assert res["n"] == 2 and res["cd_human_cm"] < 1e-6  # a pure translation is aligned away
+    assert res["contact_on"] == "vertices"
 
 
 def test_rotation_error_of_a_known_rotation():

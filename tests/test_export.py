@@ -91,3 +91,16 @@ def test_export_cli(tmp_path):
     report = json.loads(r.stdout)
     assert report["parity_fp32"]["max_vertex_dev_mm"] <= 0.1
     assert Bundle.load(out).manifest["precision"] == "fp32"
+    # what the bundle can reproduce: configuration, body arrays, catalog, preprocessing
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.body import load_body_model
+    from hoitg.model.body.lbs import body_arrays_sha256
+
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "info", "--export", str(out), "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["body"]["arrays_sha256"] == body_arrays_sha256(load_body_model("anny"))
+    assert info["catalog"]["sha256"] == load_catalog().sha256() and info["catalog"]["objects"] == 20
+    assert info["configuration"]["name"] == "lite" and info["configuration"]["hand_box_signed_sizes"] is False
+    assert info["preprocessing"]["box_expansion"] == 1.3 and info["trained"] is False

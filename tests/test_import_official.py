@@ -77,8 +77,28 @@ def user_files(tmp_path_factory):
     rng = np.random.default_rng(0)
     make_fake_smplh(root / "smplh", rng)
     fake_base_data(root / "base_data", rng)
-    sd = fake_checkpoint(root / "hoitg_behave.pth.tar")
+    # BoxNet biases that force negative hand sizes (left: both, right: height only), the case
+    # where the reference's signed box restoration differs from taking magnitudes
+    sd = fake_checkpoint(root / "hoitg_behave.pth.tar", extra={
+        "hand4whole.box_net.lhand_size.2.bias": torch.tensor([-3.0, -1.5]),
+        "hand4whole.box_net.rhand_size.2.bias": torch.tensor([2.0, -4.0])})
     return root, sd
+
+
+def reference_hand_box(centre, size, extension=2.0):
+    """The reference's restoration as shared/reference/ARCHITECTURE.md states it, per box:
+    corners c -/+ s/2 in 8-units scaled to px256; square on the signed sizes (where w > h, h takes
+    w; where w < h, w takes h, both compared before the change); extended about the centre."""
+    x1, y1 = (centre[0] - size[0] / 2) / 8 * 256, (centre[1] - size[1] / 2) / 8 * 256
+    x2, y2 = (centre[0] + size[0] / 2) / 8 * 256, (centre[1] + size[1] / 2) / 8 * 256
+    w, h = x2 - x1, y2 - y1
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    if w > h:
+        h = w
+    elif w < h:
+        w = h
+    w, h = w * extension, h * extension
+    return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
 
 
 def test_import_serves_and_matches_torch(user_files):
@@ -156,3 +176,33 @@ def test_metro_downsampling_file_reads_as_a_hierarchy(user_files):
     assert np.allclose(h.adjacency_431, np.eye(431))  # A[2] of the fake file is the identity
     with pytest.raises(ValueError, match="METRO"):
         from_metro_npz(root / "base_data" / "human_models" / "smpl_upsampling.npz")
+
+
+def test_paper_hand_boxes_follow_the_reference_rule_in_torch_and_onnx(user_files, tmp_path):
+    """Negative BoxNet sizes: torch and the exported ONNX restore the boxes exactly as the
+    reference does (x2 < x1 where the reference's rule gives it), not from magnitudes."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.model.body import load_body_model
+    from hoitg.model.import_official import load_base_data
+    from hoitg.model.network import HOITG, example_inputs, get_config
+    from hoitg.service.runtime import Runtime
+
+    root, _ = user_files
+    hier, _ = load_base_data(root / "base_data")
+    net = HOITG(get_config("paper"), load_body_model("smplh", root / "smplh"), hier).eval()
+    net.load_state_dict(map_state_dict(net, read_checkpoint(root / "hoitg_behave.pth.tar"))[0], strict=False)
+    image, ids, kps, adj = example_inputs(net, 2, seed=3)
+    with torch.no_grad():
+        out = net(image, ids, kps, adj)
+    centres, sizes = out["hand_centres_grid"].numpy(), out["hand_sizes_grid"].numpy()
+    assert (sizes[:, 0] < 0).all() and (sizes[:, 1, 1] < 0).all()  # the biases did their job
+    expected = np.array([[reference_hand_box(centres[b, h], sizes[b, h]) for h in range(2)] for b in range(2)])
+    assert (expected[:, 0, 2] < expected[:, 0, 0]).all()  # the left box is inverted, as the reference's
+    np.testing.assert_allclose(out["hand_boxes_px256"].numpy(), expected, atol=1e-3)
+
+    bundle_dir = root / "bundle"
+    if not (bundle_dir / "manifest.json").is_file():
+        import_official(root / "hoitg_behave.pth.tar", root / "smplh", root / "base_data", bundle_dir)
+    rt = Runtime(Bundle.load(bundle_dir), threads=2)
+    onnx_boxes = rt.run(image.numpy(), ids.numpy())["hand_boxes_px256"]
+    np.testing.assert_allclose(onnx_boxes, expected, atol=2e-3)

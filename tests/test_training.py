@@ -58,6 +58,13 @@ def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_p
     a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
     assert a["state"]["step"] == b["state"]["step"] == 6
+    # the checkpoint records the body arrays and the catalog it was trained with
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.body import load_body_model
+    from hoitg.model.body.lbs import body_arrays_sha256
+
+    assert a["state"]["body_sha256"] == body_arrays_sha256(load_body_model("anny"))
+    assert a["state"]["catalog_sha256"] == load_catalog().sha256()
     for k in a["model"]:
         assert torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-6), k
     # the same 3 batches again and again (batch 2, 4 training samples): the loss comes down
@@ -104,3 +111,26 @@ def test_pa_vertex_error_ignores_similarity_and_measures_the_rest():
     noise = 0.01 * torch.randn(2, 500, 3, generator=g, dtype=torch.float64)
     # small noise: the alignment barely moves, the error is the noise's mean length (0.01 * 1.596)
     assert torch.allclose(pa_vertex_error(gt + noise, gt), noise.norm(dim=-1).mean(1), rtol=0.05)
+
+
+def test_smplh_without_its_files_is_refused_naming_the_flag(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "train", "--body", "smplh", "--data", str(tmp_path),
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert r.returncode != 0 and "--smplh-dir" in r.stderr
+    for cmd, flags in (("train", ["--smplh-dir", "--catalog"]), ("evaluate", ["--smplh-dir", "--contact-on"]),
+                       ("behave", ["--smplh-dir", "--annotations"]), ("intercap", ["--smplh-dir", "--annotations"])):
+        h = subprocess.run([sys.executable, "-m", "hoitg.cli", cmd, "--help"], capture_output=True, text=True)
+        assert h.returncode == 0 and all(f in h.stdout for f in flags), (cmd, h.stdout)
+
+
+def test_checkpoint_of_other_body_arrays_is_refused(lite_net, tmp_path):
+    from hoitg.model.export import load_checkpoint_into
+
+    ck = tmp_path / "other_body.pt"
+    torch.save({"model": {k: v for k, v in lite_net.state_dict().items() if not k.startswith("body.")},
+                "state": {"config": "lite", "refine_residual": True, "body_sha256": "ab" * 32}}, ck)
+    with pytest.raises(ValueError, match="other body-model arrays.*--smplh-dir"):
+        load_checkpoint_into(lite_net, ck)

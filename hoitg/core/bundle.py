@@ -120,3 +120,24 @@ class Bundle:
         if faces.ndim != 2 or faces.shape[1] != 3 or faces.max() >= manifest["body"]["vertex_count"]:
             raise BundleError(f"{root / 'body' / 'faces.npy'}: not triangles of a {manifest['body']['vertex_count']}-vertex mesh")
         return cls(root, manifest, catalog, faces)
+
+
+def describe_bundle(bundle: Bundle) -> dict:
+    """What a bundle can reproduce: what it was made from and how its inputs are prepared."""
+    m = bundle.manifest
+    body = m["body"]
+    prov = m.get("provenance", {})
+    return {
+        "bundle": str(bundle.root), "name": bundle.name, "config": m.get("config"),
+        "configuration": m.get("configuration", "not recorded (exported before configurations were recorded)"),
+        "body": {"model": body["model"], "vertex_count": body["vertex_count"],
+                 "arrays_sha256": body.get("arrays_sha256", "not recorded")},
+        "catalog": {"objects": len(bundle.catalog), "sha256": m.get("catalog", {}).get("sha256", bundle.catalog.sha256()),
+                    "source": m.get("catalog", {}).get("source", "not recorded")},
+        "preprocessing": m["preprocessing"], "precision": m.get("precision"),
+        "segmenter": "segmenter.onnx" in m["files"],
+        "trained": bool(prov.get("trained", False)),
+        "provenance": {k: v for k, v in prov.items() if k != "metrics"},
+        "metrics": prov.get("metrics"),
+        "export": m.get("export", {}),
+    }

@@ -109,6 +109,20 @@ class Catalog:
     def graphs_array(self) -> np.ndarray:
         return np.stack([o.graph for o in self.objects]).astype(np.float32)
 
+    def sha256(self) -> str:
+        """SHA-256 of what the network and the evaluation read: names in order, keypoints,
+        adjacency and template meshes (float32/int64), independent of file layout."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for o in self.objects:
+            h.update(o.name.encode() + b"\0")
+            for a in (o.keypoints.astype("<f4"), o.graph.astype("<f4"), o.vertices.astype("<f4"),
+                      o.faces.astype("<i8")):
+                h.update(str(a.shape).encode())
+                h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
     # --------------------------------------------------------------- _info.json
     @classmethod
     def load(cls, folder: str | Path) -> "Catalog":

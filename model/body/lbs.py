@@ -9,6 +9,7 @@ camera. See docs/CONVENTIONS.md.
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -218,10 +219,34 @@ def smplh_from_dir(model_dir: str | Path) -> LBSBodyModel:
     )
 
 
-def load_body_model(name: str, smplh_dir: str | Path | None = None) -> LBSBodyModel:
-    """'anny' (shipped), 'smplh' (from ``smplh_dir``, or structure-only without it)."""
+def body_arrays_sha256(body: LBSBodyModel) -> str:
+    """SHA-256 of a body model's arrays (every buffer, by name, as little-endian float32/int64).
+
+    What a checkpoint and a bundle record, so that weights trained on one body's arrays are never
+    run, exported or evaluated with another's (e.g. SMPL-H's structure-only stand-in)."""
+    h = hashlib.sha256(body.name.split("-")[0].encode())
+    for k, v in sorted(body.state_dict().items()):
+        if v is None:
+            continue
+        a = v.detach().cpu().contiguous().numpy()
+        h.update(k.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.astype(a.dtype.newbyteorder("<")).tobytes())
+    return h.hexdigest()
+
+
+def load_body_model(name: str, smplh_dir: str | Path | None = None, real: bool = False) -> LBSBodyModel:
+    """'anny' (shipped), 'smplh' (from ``smplh_dir``, or structure-only without it).
+
+    ``real``: the caller trains or evaluates with the body (its arrays become ground truth or the
+    network's output), so SMPL-H's structure-only stand-in is refused with what to pass."""
     if name == "anny":
         return LBSBodyModel.from_npz(_anny_path(), name="anny")
     if name == "smplh":
+        if not smplh_dir and real:
+            raise ValueError(
+                "--body smplh needs the SMPL-H model files: pass --smplh-dir DIR, the folder holding "
+                "SMPLH_NEUTRAL.pkl or .npz (from SMPL-H's website). Without it SMPL-H is a structure-only "
+                "stand-in with made-up arrays, for parameter counts and tests only")
         return smplh_from_dir(smplh_dir) if smplh_dir else smplh_structure_only()
     raise ValueError(f"unknown body model {name!r}: choose 'anny' or 'smplh'")
