@@ -88,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "(boxes, classes, scores, masks), tried before the bundle's own (HOITG_SEGMENTER)")
         g.add_argument("--segmenter-config", help="JSON describing its input and outputs (HOITG_SEGMENTER_CONFIG)")
         g.add_argument("--no-bundled-segmenter", action="store_true",
-                       help="do not use the bundle's segmenter.onnx: requests without masks get zero masks")
+                       help="do not use the bundle's segmenter.onnx (the object's U-Net)")
+        g.add_argument("--no-person-model", action="store_true",
+                       help="do not use the bundle's person model (BlazePose): without it the U-Net, trained on "
+                            "renders only, makes the person's mask and a photo without a person is not refused")
 
     def model_args(p):
         p.add_argument("--config", default="lite", help="network configuration: paper or lite (default lite)")
@@ -140,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", help="restrict to these catalog names")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")
     p.add_argument("--catalog", help="object catalog folder (default: the shipped one)")
+    p.add_argument("--appearance", default="on", choices=["on", "off"],
+                   help="on (default): textured/photo backgrounds and floors, skin/cloth/object colours and "
+                        "textures, lighting, blur, noise, white balance, JPEG quality vary; off: the flat renders "
+                        "of earlier data. The geometry of a seed is the same either way")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("behave", help="convert a BEHAVE copy into training samples (the 'hoitg synth' format)",
@@ -291,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object-mask")
     p.add_argument("--instances", help="a JSON file of Detectron2/COCO-style instances")
     p.add_argument("--bbox", help="[x, y, w, h]")
+    p.add_argument("--object-box", help="[x, y, w, h] around the object: its mask is cut out by GrabCut "
+                   "when no object mask is given")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--server")
     g.add_argument("--export")

@@ -39,10 +39,14 @@ def conv_bn(cin, cout, stride=1):
 
 
 class Segmenter(nn.Module):
-    def __init__(self, num_objects: int = 20, widths=WIDTHS, embed: int = 32):
+    """``person_input``: a fourth input channel holds the person's mask when it is known (the person
+    model's, or the user's; zeros when not), so that the object is found next to that person."""
+
+    def __init__(self, num_objects: int = 20, widths=WIDTHS, embed: int = 32, person_input: bool = False):
         super().__init__()
         w = widths
-        self.stem = nn.Sequential(conv_bn(3, w[0], 2), conv_bn(w[0], w[0]))  # 1/2
+        self.person_input = person_input
+        self.stem = nn.Sequential(conv_bn(4 if person_input else 3, w[0], 2), conv_bn(w[0], w[0]))  # 1/2
         self.down = nn.ModuleList([nn.Sequential(conv_bn(w[i], w[i + 1], 2), conv_bn(w[i + 1], w[i + 1]))
                                    for i in range(len(w) - 1)])  # 1/4 .. 1/32
         self.embed = nn.Embedding(num_objects, embed)
@@ -55,8 +59,12 @@ class Segmenter(nn.Module):
         g, b = lin(e).chunk(2, -1)
         return x * (1 + g[..., None, None]) + b[..., None, None]
 
-    def forward(self, image, object_id):
+    def forward(self, image, object_id, human_mask=None):
         e = self.embed(object_id)
+        if self.person_input:
+            if human_mask is None:
+                human_mask = torch.zeros_like(image[:, :1])
+            image = torch.cat([image, human_mask], 1)
         feats = [self.stem(image)]
         for d in self.down:
             feats.append(d(feats[-1]))
@@ -120,6 +128,28 @@ def augment_batch(x: torch.Tensor, m: torch.Tensor, gen: torch.Generator):
     return x, (m > 0.5).float()
 
 
+def person_hint(m: torch.Tensor, gen: torch.Generator, drop: float = 0.2) -> torch.Tensor:
+    """The true person masks [B,1,S,S] made to look like a person model's: grown or shrunk a few
+    pixels, edges blurred and re-thresholded, shifted; some dropped (zeros: person unknown)."""
+    b = m.shape[0]
+    out = []
+    for k in range(b):
+        x = m[k:k + 1]
+        r = int(torch.randint(-3, 4, (1,), generator=gen))
+        if r > 0:
+            x = F.max_pool2d(x, 2 * r + 1, 1, r)
+        elif r < 0:
+            x = 1 - F.max_pool2d(1 - x, -2 * r + 1, 1, -r)
+        if torch.rand(1, generator=gen) < 0.5:
+            x = (F.avg_pool2d(x, 5, 1, 2) > torch.rand(1, generator=gen) * 0.6 + 0.2).float()
+        dx, dy = (int(v) for v in torch.randint(-3, 4, (2,), generator=gen))
+        x = torch.roll(x, (dy, dx), (2, 3))
+        if torch.rand(1, generator=gen) < drop:
+            x = torch.zeros_like(x)
+        out.append(x)
+    return torch.cat(out)
+
+
 def seg_loss(logits, target):
     bce = F.binary_cross_entropy_with_logits(logits, target)
     p = torch.sigmoid(logits)
@@ -134,12 +164,18 @@ def iou(pred: np.ndarray, gt: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def predict_cached(net, data: dict, batch: int = 32) -> np.ndarray:
+def predict_cached(net, data: dict, batch: int = 32, person: np.ndarray | None = None) -> np.ndarray:
+    """Masks of cached samples; ``person`` [N,S,S] the person masks given to a person-input net
+    (default: the true ones)."""
     net.eval()
     outs = []
     for s in range(0, len(data["images"]), batch):
         x = torch.from_numpy(data["images"][s:s + batch]).permute(0, 3, 1, 2).float() / 255
-        outs.append((net(x, torch.from_numpy(data["object_ids"][s:s + batch])) > 0).numpy())
+        hm = None
+        if net.person_input:
+            src = person if person is not None else data["masks"][:, 0]
+            hm = torch.from_numpy(src[s:s + batch].astype(np.float32))[:, None]
+        outs.append((net(x, torch.from_numpy(data["object_ids"][s:s + batch]), hm) > 0).numpy())
     net.train()
     return np.concatenate(outs)
 
@@ -152,7 +188,7 @@ def mean_ious(pred: np.ndarray, masks: np.ndarray) -> dict:
 
 def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: int = 16, lr: float = 2e-3,
                     max_steps: int | None = None, val_data: Path | None = None, threads: int = 0, seed: int = 0,
-                    val_every: int = 200, progress: bool = True) -> dict:
+                    val_every: int = 200, progress: bool = True, person_input: bool = True) -> dict:
     from tqdm import tqdm
 
     from hoitg.core.catalog import load_catalog
@@ -165,7 +201,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
     d = build_cache(data)
     val = build_cache(val_data, limit=200) if val_data else None
     n = len(d["images"])
-    net = Segmenter(len(load_catalog().names)).train()
+    net = Segmenter(len(load_catalog().names), person_input=person_input).train()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     # the step budget is unknown when training for a time budget: cosine over an estimate, refined as we go
     planned = max_steps or 10 ** 9
@@ -185,7 +221,8 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
         x = torch.from_numpy(d["images"][idx]).permute(0, 3, 1, 2).float() / 255
         m = torch.from_numpy(d["masks"][idx]).float()
         x, m = augment_batch(x, m, gen)
-        loss = seg_loss(net(x, torch.from_numpy(d["object_ids"][idx])), m)
+        hint = person_hint(m[:, :1], gen) if net.person_input else None
+        loss = seg_loss(net(x, torch.from_numpy(d["object_ids"][idx]), hint), m)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -201,11 +238,13 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
             break
     bar.close()
     summary = {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "train_samples": n,
-               "input_size": INPUT_SIZE, "batch_size": batch_size}
+               "input_size": INPUT_SIZE, "batch_size": batch_size, "person_input": net.person_input,
+               "data": str(data)}
     if val is not None:
         summary.update(mean_ious(predict_cached(net, val), val["masks"]))
         summary["val_data"] = str(val_data)
-    torch.save({"model": net.state_dict(), "num_objects": net.embed.num_embeddings, "summary": summary}, out / "segmenter.pt")
+    torch.save({"model": net.state_dict(), "num_objects": net.embed.num_embeddings, "person_input": net.person_input,
+                "summary": summary}, out / "segmenter.pt")
     with open(out / "log.csv", "w") as fh:
         keys = ["step", "seconds", "loss", "iou_human", "iou_object"]
         fh.write(",".join(keys) + "\n")
@@ -217,7 +256,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
 
 def load_segmenter(path: Path) -> Segmenter:
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    net = Segmenter(ck["num_objects"])
+    net = Segmenter(ck["num_objects"], person_input=bool(ck.get("person_input", False)))
     net.load_state_dict(ck["model"])
     return net.eval()
 
@@ -236,21 +275,24 @@ def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
     path = bundle_dir / "segmenter.onnx"
     x = torch.rand(1, 3, INPUT_SIZE, INPUT_SIZE)
     oid = torch.zeros(1, dtype=torch.long)
-    torch.onnx.export(net, (x, oid), str(path), input_names=["image", "object_id"], output_names=["logits"],
-                      dynamic_axes={"image": {0: "B"}, "object_id": {0: "B"}, "logits": {0: "B"}},
+    hm = (torch.rand(1, 1, INPUT_SIZE, INPUT_SIZE) > 0.5).float()
+    args, names = ((x, oid, hm), ["image", "object_id", "human_mask"]) if net.person_input else ((x, oid), ["image", "object_id"])
+    torch.onnx.export(net, args, str(path), input_names=names, output_names=["logits"],
+                      dynamic_axes={**{n: {0: "B"} for n in names}, "logits": {0: "B"}},
                       opset_version=17, dynamo=False)
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     with torch.no_grad():
-        ref = net(x, oid).numpy()
-    got = sess.run(None, {"image": x.numpy(), "object_id": oid.numpy()})[0]
+        ref = net(*args).numpy()
+    got = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})[0]
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     manifest = dict(bundle.manifest)
     manifest.setdefault("extras", {})["segmenter"] = "segmenter.onnx"
     manifest["segmenter"] = {"input_size": INPUT_SIZE, "letterbox": "top-left, zero padding", "channels": "rgb/255",
                              "outputs": {"logits": ["B", 2, INPUT_SIZE, INPUT_SIZE]}, "classes": ["human", "object"],
                              "parity_max_abs_logit": float(np.abs(ref - got).max()),
+                             "person_mask_input": bool(net.person_input),
                              "training": ck.get("summary", {})}
     manifest.pop("files", None)
     write_manifest(bundle_dir, manifest)

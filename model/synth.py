@@ -210,7 +210,9 @@ def body_vertex_colors(rng, verts_rest: np.ndarray, joints_rest: np.ndarray) -> 
     return col
 
 
-def make_sample(i: int, seed: int, body, catalog, objects=None) -> dict:
+def make_sample(i: int, seed: int, body, catalog, objects=None, appearance: bool = False) -> dict:
+    """Sample i of seed S. ``appearance`` varies the look (``hoitg.model.appearance``) from its own
+    random stream: the geometry, masks and ground truth are the same either way."""
     import torch
 
     rng = np.random.default_rng([seed, i])
@@ -252,14 +254,33 @@ def make_sample(i: int, seed: int, body, catalog, objects=None) -> dict:
     colors_v = body_vertex_colors(rng, rest["vertices"][0].numpy(), rest["joints"][0].numpy())
     face_col_h = colors_v[faces_h].mean(1)
     face_col_o = np.tile(rng.uniform(30, 240, 3), (len(obj.faces), 1))
+    rng_app = np.random.default_rng([seed, i, 1]) if appearance else None
+    if appearance:
+        from hoitg.model import appearance as app
+
+        skin = rng_app.uniform(0, 1)
+        colors_v = _recolour(rng_app, colors_v, skin, rest["vertices"][0, :, 1].numpy())
+        face_col_h = colors_v[faces_h].mean(1)
+        face_col_o = np.tile(rng_app.uniform(10, 250, 3), (len(obj.faces), 1))
     fid, col = Rasteriser(IMAGE_W, IMAGE_H).render(np.concatenate([hv, ov]), np.concatenate([faces_h, faces_o]),
-                                                   np.concatenate([face_col_h, face_col_o]), k)
+                                                   np.concatenate([face_col_h, face_col_o]), k,
+                                                   app.light(rng_app) if appearance else None)
     img = background(rng, IMAGE_W, IMAGE_H).astype(np.float64)
     drawn = fid >= 0
-    img[drawn] = col[fid[drawn]]
-    img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
     human_mask = drawn & (fid < len(faces_h))
     object_mask = drawn & (fid >= len(faces_h))
+    img[drawn] = col[fid[drawn]]
+    noise = rng.normal(0, 3, img.shape)  # drawn in both modes: the rest of the sample's draws stay the same
+    if appearance:
+        img = app.backdrop(rng_app, IMAGE_H, IMAGE_W)
+        shaded = np.zeros_like(img)
+        shaded[drawn] = col[fid[drawn]]
+        for m, strength in ((human_mask, rng_app.uniform(0.0, 0.5)), (object_mask, rng_app.uniform(0.0, 0.8))):
+            tex = app.surface_texture(rng_app, IMAGE_H, IMAGE_W, strength)
+            img[m] = (shaded * tex)[m]
+        img = app.finish(rng_app, img)
+    else:
+        img = np.clip(img + noise, 0, 255).astype(np.uint8)
     contacts, j2d, hand_boxes = contacts_and_hands(hv, jv, ov, obj.faces, k, int(rng.integers(1 << 30)))
     return dict(image=img, human_mask=human_mask, object_mask=object_mask, gt=dict(
         object_id=np.int64(catalog.index(obj_name)), interaction=kind, betas=betas.astype(np.float32),
@@ -288,6 +309,21 @@ def contacts_and_hands(hv, jv, ov, faces_o, k, seed: int):
     return contacts, j2d, np.array(hand_boxes)
 
 
+def _recolour(rng, colors_v: np.ndarray, skin: float, rest_y: np.ndarray) -> np.ndarray:
+    """Per-vertex colours with photo-like skin tones (dark to light) and fresh cloth colours; the
+    regions (skin, shirt, trousers, shoes) are those of ``body_vertex_colors``."""
+    out = colors_v.copy()
+    groups = {tuple(c) for c in np.round(colors_v, 6)}
+    tones = np.array([[70, 45, 30], [140, 95, 70], [200, 150, 120], [235, 200, 175]], np.float64)
+    k = skin * (len(tones) - 1)
+    tone = tones[int(np.floor(k))] * (1 - k % 1) + tones[min(int(np.floor(k)) + 1, len(tones) - 1)] * (k % 1)
+    first = np.round(colors_v[int(np.argmin(rest_y))], 6)  # the top of the head (y down) is skin
+    for g in groups:
+        m = np.all(np.round(colors_v, 6) == g, axis=1)
+        out[m] = tone if np.allclose(g, first) else rng.uniform(5, 250, 3)
+    return out
+
+
 def write_sample(out: Path, i: int, s: dict):
     base = out / "samples" / f"{i:06d}"
     cv2.imwrite(str(base) + ".jpg", cv2.cvtColor(s["image"], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
@@ -312,13 +348,14 @@ def _init_worker(catalog_dir):
 
 
 def _work(args):
-    i, seed, out, objects = args
-    s = make_sample(i, seed, _WORKER["body"], _WORKER["catalog"], objects)
+    i, seed, out, objects, appearance = args
+    s = make_sample(i, seed, _WORKER["body"], _WORKER["catalog"], objects, appearance)
     write_sample(Path(out), i, s)
     return i
 
 
-def synthesize(n: int, out: Path, seed: int = 0, objects=None, workers: int = 2, catalog_dir=None) -> dict:
+def synthesize(n: int, out: Path, seed: int = 0, objects=None, workers: int = 2, catalog_dir=None,
+               appearance: bool = True) -> dict:
     from multiprocessing import get_context
 
     from tqdm import tqdm
@@ -331,17 +368,21 @@ def synthesize(n: int, out: Path, seed: int = 0, objects=None, workers: int = 2,
             cat.index(o)
     meta_path = out / "meta.json"
     meta = {"format": "hoitg-synth-1", "seed": seed, "n": n, "body": "anny", "catalog": cat.names,
-            "objects": objects or cat.names, "image_size": [IMAGE_W, IMAGE_H], "contact_m": CONTACT_M}
+            "objects": objects or cat.names, "image_size": [IMAGE_W, IMAGE_H], "contact_m": CONTACT_M,
+            "appearance": bool(appearance)}
     if meta_path.is_file():
         old = json.loads(meta_path.read_text())
-        if old.get("seed") != seed or old.get("objects") != meta["objects"]:
-            raise ValueError(f"{out} holds samples of another seed/object set ({old.get('seed')}); use a new folder")
+        if old.get("seed") != seed or old.get("objects") != meta["objects"] or \
+                bool(old.get("appearance", False)) != bool(appearance):
+            raise ValueError(f"{out} holds samples of another seed/object set/appearance setting (seed "
+                             f"{old.get('seed')}, appearance {'on' if old.get('appearance') else 'off'}); "
+                             "use a new folder")
         meta["n"] = max(n, old.get("n", 0))
     meta_path.write_text(json.dumps(meta, indent=2))
     todo = [i for i in range(n) if not (out / "samples" / f"{i:06d}.npz").is_file()]
     log.info("%d samples to make (%d already there)", len(todo), n - len(todo))
     t0 = time.time()
-    jobs = [(i, seed, str(out), objects) for i in todo]
+    jobs = [(i, seed, str(out), objects, bool(appearance)) for i in todo]
     if workers <= 1:
         _init_worker(catalog_dir)
         for j in tqdm(jobs, desc="synth", unit="sample"):
@@ -359,6 +400,7 @@ def synthesize(n: int, out: Path, seed: int = 0, objects=None, workers: int = 2,
 
 def synth_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    meta = synthesize(args.n, Path(args.out), args.seed, args.objects, args.workers, args.catalog)
+    meta = synthesize(args.n, Path(args.out), args.seed, args.objects, args.workers, args.catalog,
+                      appearance=args.appearance == "on")
     print(json.dumps(meta["last_run"]))
     return 0

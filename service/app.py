@@ -83,7 +83,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         state.bundle = bundle or Bundle.load(settings.export_dir)
         state.runtime = Runtime(state.bundle, settings.threads)
         state.segmenter = segmenter if segmenter is not None else build_chain(
-            state.bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, settings.threads)
+            state.bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, settings.threads,
+            settings.person_model)
         m = state.metrics
 
         def on_batch(n, dt):
@@ -150,8 +151,12 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
             return _error(503, "not ready: the bundle is loading or warming up", {"Retry-After": "1"})
+        pm = s.bundle.manifest.get("person_model") if (s.segmenter and s.segmenter.person_model) else None
         return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth,
-                "segmenters": s.segmenter.names if s.segmenter else []}
+                "segmenters": s.segmenter.names if s.segmenter else [],
+                "person_model": None if pm is None else {
+                    "kind": pm["kind"], "mediapipe_version": pm["mediapipe_version"], "licence": pm["licence"],
+                    "files": pm["files"]}}
 
     @app.get("/metrics", summary="Prometheus metrics")
     async def metrics(s: State = Depends(get_state)):
@@ -178,6 +183,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         object_mask: Annotated[Optional[UploadFile], File(description="mask of the object, image-sized")] = None,
         instances: Annotated[Optional[str], Form(description="Detectron2/COCO-style instances JSON")] = None,
         bbox: Annotated[Optional[str], Form(description="[x, y, w, h] of the interaction region")] = None,
+        object_box: Annotated[Optional[str], Form(description="[x, y, w, h] around the object: its mask is cut "
+                                                              "out of the box by GrabCut when no object mask is sent")] = None,
         format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
         include: Annotated[Optional[str], Query(description="'glb' embeds the GLB (base64) in the JSON")] = None,
         return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
@@ -199,7 +206,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         # decoding and warping take tens of ms on a photo: off the event loop
         prep, masks, mask_info, t_decode = await run_in_threadpool(
             prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-            st.max_megapixels, object_id, s.segmenter)
+            st.max_megapixels, object_id, s.segmenter, object_box)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
@@ -255,12 +262,14 @@ def serve_cli(args) -> int:
                  "segmenter": args.segmenter, "segmenter_config": args.segmenter_config}
     if args.no_bundled_segmenter:
         overrides["bundled_segmenter"] = False
+    if getattr(args, "no_person_model", False):
+        overrides["person_model"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
     try:  # fail fast on a bad segmenter too; the app uses this chain
         chain = build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter,
-                            settings.threads)
+                            settings.threads, settings.person_model)
     except SegmenterError as e:
         raise SystemExit(f"hoitg serve: {e}")
     uvicorn.run(create_app(settings, bundle, chain), host=settings.host, port=settings.port, log_level="info")

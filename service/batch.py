@@ -35,6 +35,7 @@ class Row:
     bbox: list | None = None
     instances: str | None = None  # a JSON string (the contents of the instances file)
     problems: list = field(default_factory=list)
+    object_box: list | None = None  # [x, y, w, h] around the object: GrabCut cuts its mask out
 
 
 # ------------------------------------------------------------------ inputs
@@ -106,6 +107,14 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
                 row.problems.append(f"bbox {bbox!r} is not JSON [x, y, w, h]")
                 bbox = None
         row.bbox = bbox or None
+        obox = r.get("object_box")
+        if isinstance(obox, str) and obox.strip():
+            try:
+                obox = json.loads(obox)
+            except json.JSONDecodeError:
+                row.problems.append(f"object_box {obox!r} is not JSON [x, y, w, h]")
+                obox = None
+        row.object_box = obox or None
         inst = r.get("instances")
         if inst:
             ip = Path(rel(inst)) if isinstance(inst, str) and not inst.strip().startswith(("[", "{")) else None
@@ -218,7 +227,8 @@ class LocalRunner:
                     img, hm, om = _read_row(r)
                     oid = self.bundle.catalog.index(r.object)
                     prep, _, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid],
-                                                        object_id=oid, segmenter=self.segmenter)
+                                                           object_id=oid, segmenter=self.segmenter,
+                                                           object_box=r.object_box)
                     ready.append((r, oid, prep, mask_info))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
@@ -259,6 +269,8 @@ class ServerRunner:
         data = {"object": row.object}
         if row.bbox:
             data["bbox"] = json.dumps(row.bbox)
+        if row.object_box:
+            data["object_box"] = json.dumps(row.object_box)
         if row.instances:
             data["instances"] = row.instances
         delay = 0.5
@@ -395,7 +407,8 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
 def seg_options(args) -> dict:
     """The CLI's segmenter flags -> keyword arguments of ``hoitg.service.segment.build_chain``."""
     return {"external": getattr(args, "segmenter", None), "external_config": getattr(args, "segmenter_config", None),
-            "use_bundled": not getattr(args, "no_bundled_segmenter", False)}
+            "use_bundled": not getattr(args, "no_bundled_segmenter", False),
+            "use_person_model": not getattr(args, "no_person_model", False)}
 
 
 def make_runner(args):
@@ -439,7 +452,8 @@ def predict_cli(args) -> int:
 
     row = Row(Path(args.image).stem, args.image, args.object, args.human_mask, args.object_mask,
               json.loads(args.bbox) if args.bbox else None,
-              Path(args.instances).read_text() if args.instances else None)
+              Path(args.instances).read_text() if args.instances else None,
+              object_box=json.loads(args.object_box) if getattr(args, "object_box", None) else None)
     runner = ServerRunner(args.server, 1) if args.server else LocalRunner(Path(args.export or _default_export()), args.threads, 1,
                                                                                   seg_options(args))
     out = Path(args.out)
@@ -464,6 +478,8 @@ def predict_cli(args) -> int:
         ov = overlay(img, meshes, answer["camera"]["focal_px"], answer["camera"]["principal_px"])
         cv2.imwrite(str(out / f"{r.name}_overlay.png"), cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
         o = answer["object"]
+        for w in answer.get("warnings", []):
+            print(f"warning: {w}", file=sys.stderr)
         print(json.dumps({"object": o["name"], "rotation": o["rotation"], "translation": o["translation"],
                           "outputs": [str(out / f"{r.name}{s}") for s in (".json", ".glb", "_overlay.png")]}, indent=2))
     return 0

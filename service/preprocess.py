@@ -170,42 +170,123 @@ def combine_sources(sources) -> str:
     return "+".join(dict.fromkeys(s for s in sources if s != "none")) or "none"
 
 
+def parse_box(value, what: str, image_shape):
+    """A box form value ([x, y, w, h] JSON, "x,y,w,h", or a sequence) -> validated array, or None."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    if isinstance(value, (list, tuple, np.ndarray)):
+        box = list(value)
+    else:
+        try:
+            box = json.loads(value) if value.strip().startswith("[") else [float(v) for v in value.split(",")]
+        except (ValueError, json.JSONDecodeError):
+            raise InputError(422, f"{what} must be [x, y, w, h] (JSON) or x,y,w,h, got {value!r}")
+    try:
+        return validate_bbox(box, image_shape)
+    except InputError as e:
+        raise InputError(422, e.message.replace("bbox", what, 1)) from None
+
+
+# warnings about the masks an answer was made from (docs/SERVICE.md, "Masks")
+TINY_MASK_FRACTION = 0.002  # of the photo's pixels
+APART_FRACTION = 0.03  # of the photo's diagonal: masks farther apart "barely touch"
+LOW_PERSON_SCORE = 0.6
+
+
+def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
+    h, w = image_shape[:2]
+    out = []
+    names = ("human", "object")
+    for k in range(2):
+        m = masks[k]
+        if m is None:
+            out.append(f"no {names[k]} mask: the network saw a zero {names[k]} channel, and the answer is a "
+                       f"guess; send {names[k]}_mask" + (" or object_box" if k == 1 else "") + " (or instances)")
+            continue
+        if sources[k] == "bundled_segmenter":
+            out.append(f"the {names[k]} mask comes from the bundled segmenter, which was trained on synthetic "
+                       "renders only: on a real photo check it (return_masks=1) and send "
+                       + ("object_mask or object_box" if k == 1 else "human_mask") + " where it is wrong")
+        frac = float(m.sum()) / (h * w)
+        if frac < TINY_MASK_FRACTION:
+            out.append(f"the {names[k]} mask is tiny ({int(m.sum())} px, {100 * frac:.2f}% of the photo): "
+                       "the crop and the answer may be unreliable")
+    if sources[0] == "person_model" and confidence[0] is not None and confidence[0] < LOW_PERSON_SCORE:
+        out.append(f"the person model is unsure of the person (score {confidence[0]:.2f})")
+    if masks[0] is not None and masks[1] is not None:
+        d = int(max(3, APART_FRACTION * np.hypot(h, w)))
+        near = cv2.dilate(masks[0].astype(np.uint8), np.ones((2 * d + 1, 2 * d + 1), np.uint8))
+        if not (near.astype(bool) & masks[1]).any():
+            out.append(f"the human and object masks barely touch (more than {d} px apart): is this the object "
+                       "the person is using?")
+    return out
+
+
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
-                   object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None):
+                   object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
+                   object_box=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
-    The one path from uploaded files to the network input: the service and the batch
-    CLI both use it. Masks, in this order: given masks, given instances, the segmenters
-    of ``segmenter`` (a ``hoitg.service.segment.MaskChain``: the configured external one,
-    then the bundled one) for the masks still missing, else none (a zero mask channel).
-    Mask info: ``{"source", "human", "object", "segment_ms"}``.
+    The one path from uploaded files to the network input: the service, the batch CLI and
+    ``hoitg evaluate`` use it. Masks, in this order: given masks, given instances, then for the
+    masks still missing the chain of ``segmenter`` (a ``hoitg.service.segment.MaskChain``: the
+    external segmenter, the person model, GrabCut in ``object_box``, the bundled U-Net), else
+    none (a zero mask channel). Mask info: ``{"source", "human", "object", "confidence",
+    "segment_ms", "warnings", "person"}``. A photo-only request in which the person model finds
+    no person is refused (422): the answer would have nothing to do with the photo.
     """
     from hoitg.service import instances as inst
+    from hoitg.service.segment import MaskState
 
     img = decode_image(data, "image", max_megapixels)
     t_decode = time.perf_counter()
-    masks, sources = [None, None], ["none", "none"]
+    obox = parse_box(object_box, "object_box", img.shape)
+    st = MaskState()
     if hm_bytes is not None or om_bytes is not None:
         for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
             if raw is not None:
-                masks[k] = binarise_mask(decode_image(raw, what, max_megapixels, grayscale=True), img.shape, what)
-                sources[k] = "given"
+                st.set(k, binarise_mask(decode_image(raw, what, max_megapixels, grayscale=True), img.shape, what),
+                       "given", 1.0)
     elif instances:
-        masks = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
-        if masks[0] is None and masks[1] is None:
+        found = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
+        if found[0] is None and found[1] is None:
             raise InputError(422, "instances hold neither a person nor an object mask")
-        sources = ["instances" if m is not None else "none" for m in masks]
+        for k in range(2):
+            if found[k] is not None:
+                st.set(k, found[k], "instances", 1.0)
     seg_s = 0.0
-    if segmenter and any(m is None for m in masks):
-        seg_s = segmenter.fill(img, masks, sources, object_id, object_name)
-    box = None
-    if isinstance(bbox, (list, tuple, np.ndarray)):
-        box = list(bbox)
-    elif bbox:
-        try:
-            box = json.loads(bbox) if bbox.strip().startswith("[") else [float(v) for v in bbox.split(",")]
-        except (ValueError, json.JSONDecodeError):
-            raise InputError(422, f"bbox must be [x, y, w, h] (JSON) or x,y,w,h, got {bbox!r}")
-    info = {"source": combine_sources(sources), "human": sources[0], "object": sources[1],
-            "segment_ms": round(seg_s * 1000, 2)}
-    return prepare(img, masks[0], masks[1], box), masks, info, t_decode
+    if segmenter and any(m is None for m in st.masks):
+        seg_s = segmenter.run(img, st, object_id, object_name, obox)
+    elif obox is not None and st.masks[1] is None:
+        from hoitg.service.segment import grabcut_object
+
+        t = time.perf_counter()
+        m = grabcut_object(img, obox, st.masks[0])
+        if m is not None:
+            st.set(1, m, "object_box", 1.0)
+        seg_s = time.perf_counter() - t
+    if st.masks[0] is None and st.person_model_ran:
+        raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
+                              "(human_mask) or instances with a person, or a photo in which the person is visible")
+    box = parse_box(bbox, "bbox", img.shape)
+    info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
+            "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
+            "segment_ms": round(seg_s * 1000, 2),
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, img.shape)}
+    if st.person_fallback:
+        info["warnings"].insert(0, "the person model found no person; the person's mask comes from the bundled "
+                                   "segmenter instead: check it (return_masks=1) or send human_mask")
+    if st.person is not None:
+        info["person"] = person_summary(st.person)
+    return prepare(img, st.masks[0], st.masks[1], box), st.masks, info, t_decode
+
+
+def person_summary(p) -> dict:
+    """The person model's answer in JSON terms (33 BlazePose landmarks, photo px)."""
+    from hoitg.service.person import LANDMARK_NAMES
+
+    return {"model": "mediapipe-blazepose", "score": round(p.score, 4), "presence": round(p.presence, 4),
+            "box_xyxy": [round(float(v), 2) for v in p.box_xyxy], "landmark_names": LANDMARK_NAMES,
+            "landmarks_px": [[round(float(x), 2), round(float(y), 2), round(float(v), 4)]
+                             for (x, y, _), v in zip(p.landmarks_px, p.visibility)],
+            "world_landmarks_m": np.round(p.world_m.astype(np.float64), 4).tolist()}

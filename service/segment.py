@@ -56,34 +56,65 @@ def unletterbox(logits: np.ndarray, inner: tuple, shape: tuple) -> np.ndarray:
 
 
 def _session(path: Path, threads: int):
-    import onnxruntime as ort
+    from hoitg.core.onnx_session import open_session
 
-    so = ort.SessionOptions()
-    if threads:
-        so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    try:
-        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own exception types
-        raise SegmenterError(f"{path} could not be loaded as an ONNX model ({str(e).splitlines()[0][:200]}); "
-                             "check the file or export it again") from e
+    return open_session(path, threads, SegmenterError)
 
 
 class BundledSegmenter:
-    """The bundle's ``segmenter.onnx``: (image, object id) -> (human mask, object mask)."""
+    """The bundle's ``segmenter.onnx``: (image, object id[, person mask]) -> (human mask, object mask).
+
+    A segmenter exported with ``person_mask_input`` also takes the person's mask when it is known
+    (zeros when not), so that it only has to find the object next to that person."""
 
     source = "bundled_segmenter"
 
     def __init__(self, path: Path, meta: dict, threads: int = 0):
         self.meta = meta
         self.size = int(meta["input_size"])
+        self.person_input = bool(meta.get("person_mask_input", False))
         self.session = _session(path, threads)
 
-    def __call__(self, image: np.ndarray, object_id: int, object_name: str = ""):
+    def run(self, image: np.ndarray, object_id: int, human_mask: np.ndarray | None = None):
+        """-> ([human, object] bool masks or None, [mean probability inside each mask or None])."""
         x, inner = letterbox(image, self.size)
-        logits = self.session.run(None, {"image": x[None], "object_id": np.array([object_id], np.int64)})[0][0]
-        masks = [unletterbox(logits[k], inner, image.shape) for k in range(2)]
-        return [m if m.any() else None for m in masks]
+        feed = {"image": x[None], "object_id": np.array([object_id], np.int64)}
+        if self.person_input:
+            hm = np.zeros((1, 1, self.size, self.size), np.float32)
+            if human_mask is not None:
+                nh, nw = inner
+                hm[0, 0, :nh, :nw] = cv2.resize(human_mask.astype(np.uint8), (nw, nh),
+                                                interpolation=cv2.INTER_NEAREST)
+            feed["human_mask"] = hm
+        logits = self.session.run(None, feed)[0][0]
+        masks, conf = [], []
+        for k in range(2):
+            m = unletterbox(logits[k], inner, image.shape)
+            nh, nw = inner
+            p = 1 / (1 + np.exp(-np.clip(logits[k, :nh, :nw], -30, 30)))
+            inside = p > 0.5
+            masks.append(m if m.any() else None)
+            conf.append(float(p[inside].mean()) if inside.any() else None)
+        return masks, conf
+
+    def __call__(self, image: np.ndarray, object_id: int, object_name: str = ""):
+        return self.run(image, object_id)[0]
+
+
+class PersonSegmenter:
+    """The bundle's person model (MediaPipe BlazePose on ONNX, ``hoitg.service.person``): the
+    person's mask, its 33 landmarks and the detector's score."""
+
+    source = "person_model"
+
+    def __init__(self, detector: Path, landmarks: Path, threads: int = 0):
+        from hoitg.service.person import PersonModel
+
+        self.model = PersonModel(detector, landmarks, threads)
+
+    def run(self, image: np.ndarray):
+        """-> PersonResult or None (no person in the photo)."""
+        return self.model.run(image)
 
 
 @dataclass
@@ -213,8 +244,63 @@ class ExternalSegmenter:
         return list(pick_masks(insts, object_name, image.shape))
 
 
+@dataclass
+class MaskState:
+    """The two masks of a request as the chain fills them: mask (bool [H,W] or None), where it
+    came from, how sure that source is (0..1), and the person model's landmarks when it ran."""
+
+    masks: list = field(default_factory=lambda: [None, None])
+    sources: list = field(default_factory=lambda: ["none", "none"])
+    confidence: list = field(default_factory=lambda: [None, None])
+    person: object = None  # hoitg.service.person.PersonResult
+    person_model_ran: bool = False
+    person_fallback: bool = False  # the person model saw no one; the U-Net's person mask was used
+
+    def set(self, k: int, mask, source: str, confidence):
+        self.masks[k], self.sources[k] = mask, source
+        self.confidence[k] = None if confidence is None else round(float(confidence), 4)
+
+
+def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterations: int = 5,
+                   max_side: int = 640) -> np.ndarray | None:
+    """The object inside ``box`` ([x, y, w, h], photo px) by OpenCV's GrabCut: outside the box is
+    sure background, and so is the person where the person does not overlap the box's centre
+    region; run at most ``max_side`` px on the longer side (masks are mapped back)."""
+    h, w = image.shape[:2]
+    x, y, bw, bh = (float(v) for v in box)
+    s = min(1.0, max_side / max(h, w))
+    img = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else image
+    sh, sw = img.shape[:2]
+    x0, y0 = int(np.clip(np.floor(x * s), 0, sw - 1)), int(np.clip(np.floor(y * s), 0, sh - 1))
+    x1, y1 = int(np.clip(np.ceil((x + bw) * s), x0 + 1, sw)), int(np.clip(np.ceil((y + bh) * s), y0 + 1, sh))
+    mask = np.full((sh, sw), cv2.GC_BGD, np.uint8)
+    mask[y0:y1, x0:x1] = cv2.GC_PR_FGD
+    if human_mask is not None:
+        hm = cv2.resize(human_mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST).astype(bool)
+        mask[hm] = cv2.GC_BGD  # the person is never the object
+    if not (mask == cv2.GC_PR_FGD).any():
+        return None
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None  # a box GrabCut cannot model (e.g. one colour only): the caller falls back
+    fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    if s < 1:
+        fg = cv2.resize(fg.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    return fg if fg.any() else None
+
+
+UNET_PERSON_FALLBACK = 0.9  # mean probability inside the U-Net's person mask needed without the person model
+
+
 class MaskChain:
-    """The segmenters to try, in order (the configured external one, then the bundled one)."""
+    """The segmenters to try for the masks a request did not send (docs/SERVICE.md, "Masks").
+
+    Person: the configured external segmenter, then the person model, then the bundled U-Net
+    (where the person model saw no one, only when the U-Net is sure: it has seen renders only). Object: the external
+    segmenter, then GrabCut in the request's ``object_box``, then the bundled U-Net (given the
+    person's mask as an extra input)."""
 
     def __init__(self, segmenters=()):
         self.segmenters = list(segmenters)
@@ -226,24 +312,62 @@ class MaskChain:
     def names(self) -> list[str]:
         return [s.source for s in self.segmenters]
 
-    def fill(self, image: np.ndarray, masks: list, sources: list, object_id: int, object_name: str) -> float:
-        """Fill the missing masks (None) from the first segmenter that finds them; returns seconds spent."""
+    def _get(self, cls):
+        return next((s for s in self.segmenters if isinstance(s, cls)), None)
+
+    @property
+    def person_model(self):
+        return self._get(PersonSegmenter)
+
+    def run(self, image: np.ndarray, state: MaskState, object_id: int, object_name: str,
+            object_box=None) -> float:
+        """Fill ``state``'s missing masks; returns the seconds spent."""
         t = time.perf_counter()
-        for seg in self.segmenters:
-            if all(m is not None for m in masks):
-                break
-            found = seg(image, object_id, object_name)
+        ext = self._get(ExternalSegmenter)
+        if ext is not None and any(m is None for m in state.masks):
+            found = ext(image, object_id, object_name)
             for k in range(2):
-                if masks[k] is None and found[k] is not None:
-                    masks[k], sources[k] = found[k], seg.source
+                if state.masks[k] is None and found[k] is not None:
+                    state.set(k, found[k], ext.source, None)
+        person = self.person_model
+        if person is not None and state.masks[0] is None:
+            res = person.run(image)
+            state.person_model_ran = True
+            if res is not None and res.mask.any():
+                state.person = res
+                state.set(0, res.mask, person.source, res.score)
+        if state.masks[1] is None and object_box is not None:
+            m = grabcut_object(image, object_box, state.masks[0])
+            if m is not None:
+                state.set(1, m, "object_box", 1.0)
+        unet = self._get(BundledSegmenter)
+        if unet is not None and any(m is None for m in state.masks):
+            masks, conf = unet.run(image, object_id, state.masks[0])
+            if state.masks[0] is None and masks[0] is not None:
+                # where the person model saw no one, the U-Net's person counts only when it is sure
+                # (it has seen renders only: on photos it fires on dark furniture and shadows)
+                if person is None or (conf[0] or 0) >= UNET_PERSON_FALLBACK:
+                    state.set(0, masks[0], unet.source, conf[0])
+                    if person is not None:
+                        state.person_fallback = True
+            if state.masks[1] is None and masks[1] is not None:
+                state.set(1, masks[1], unet.source, conf[1])
         return time.perf_counter() - t
+
+    def fill(self, image: np.ndarray, masks: list, sources: list, object_id: int, object_name: str) -> float:
+        """The chain on plain lists (kept for callers that need only the masks): fills in place."""
+        st = MaskState(masks, sources)
+        return self.run(image, st, object_id, object_name)
 
 
 def build_chain(bundle=None, external: Path | None = None, external_config: Path | None = None,
-                use_bundled: bool = True, threads: int = 0) -> MaskChain:
+                use_bundled: bool = True, threads: int = 0, use_person_model: bool = True) -> MaskChain:
     segs = []
     if external:
         segs.append(ExternalSegmenter(Path(external), ExternalConfig.load(external_config), threads))
+    if use_person_model and bundle is not None and bundle.manifest.get("person_model"):
+        files = bundle.manifest["person_model"]["files"]
+        segs.append(PersonSegmenter(bundle.root / files["detector"], bundle.root / files["landmarks"], threads))
     if use_bundled and bundle is not None and bundle.path("segmenter") is not None:
         segs.append(BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"], threads))
     return MaskChain(segs)

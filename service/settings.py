@@ -35,3 +35,5 @@ class Settings(BaseSettings):
     segmenter: Path | None = None
     segmenter_config: Path | None = None
     bundled_segmenter: bool = True
+    # the bundle's person model (MediaPipe BlazePose on ONNX): the person's mask and landmarks
+    person_model: bool = True

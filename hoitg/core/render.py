@@ -12,7 +12,9 @@ class Rasteriser:
     def __init__(self, w: int, h: int):
         self.w, self.h = w, h
 
-    def render(self, verts_cam, faces, face_colors, K):
+    def render(self, verts_cam, faces, face_colors, K, light: dict | None = None):
+        """-> (face id per pixel, -1 where empty; shaded colour per face). ``light``: direction
+        (towards the scene, camera frame), ambient share, intensity, RGB colour gains."""
         z = verts_cam[:, 2]
         uv = verts_cam[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
         tri = verts_cam[faces]
@@ -27,10 +29,12 @@ class Rasteriser:
         for k, f in enumerate(idx):
             cv2.fillConvexPoly(fid, pts[k], int(f), lineType=cv2.LINE_8, shift=2)
         nn = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        light = np.array([0.3, -0.6, -0.75])
-        light /= np.linalg.norm(light)
-        shade = 0.35 + 0.65 * np.clip(-(nn @ light), 0, 1)
-        col = np.clip(face_colors * shade[:, None], 0, 255)
+        lt = dict({"direction": np.array([0.3, -0.6, -0.75]), "ambient": 0.35, "intensity": 1.0,
+                   "colour": np.ones(3)}, **(light or {}))
+        d = np.asarray(lt["direction"], np.float64)
+        d = d / np.linalg.norm(d)
+        shade = (lt["ambient"] + (1 - lt["ambient"]) * np.clip(-(nn @ d), 0, 1)) * lt["intensity"]
+        col = np.clip(face_colors * shade[:, None] * np.asarray(lt["colour"])[None], 0, 255)
         return fid, col
 
 

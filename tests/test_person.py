@@ -1,0 +1,226 @@
+"""The person model (MediaPipe BlazePose converted to ONNX), photo-only requests on a real photo,
+object boxes cut out by GrabCut, and the warnings an answer carries."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from test_service import start_server
+
+ROOT = Path(__file__).resolve().parents[1]
+MP_PYTHON = os.environ.get("HOITG_MEDIAPIPE_PYTHON", str(ROOT / ".venv-mediapipe" / "bin" / "python"))
+
+
+def astronaut():
+    from skimage import data
+
+    return data.astronaut()
+
+
+@pytest.fixture(scope="module")
+def person_model():
+    from hoitg.core.bundle import Bundle
+    from hoitg.service.person import PersonModel
+    from hoitg.service.settings import default_export_dir
+
+    b = Bundle.load(default_export_dir())
+    files = b.manifest["person_model"]["files"]
+    return PersonModel(b.root / files["detector"], b.root / files["landmarks"], threads=2)
+
+
+def mediapipe_answer(tmp_path, photo="astronaut"):
+    ok = Path(MP_PYTHON).is_file() and subprocess.run(
+        [MP_PYTHON, "-c", "import mediapipe, skimage"], capture_output=True).returncode == 0
+    if not ok:
+        pytest.skip(f"mediapipe==0.10.14 is not installed at {MP_PYTHON} (scripts/test.sh makes .venv-mediapipe; "
+                    "set HOITG_MEDIAPIPE_PYTHON to another one)")
+    out = tmp_path / "mp.npz"
+    r = subprocess.run([MP_PYTHON, str(ROOT / "tests" / "mediapipe_ref.py"), photo, str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return np.load(out)
+
+
+def test_ssd_anchor_layout():
+    from hoitg.service.person import ssd_anchors
+
+    a = ssd_anchors()
+    # 28x28 cells x 2 (stride 8) + 14x14 x 2 (16) + 7x7 x 6 (three stride-32 layers)
+    assert a.shape == (28 * 28 * 2 + 14 * 14 * 2 + 7 * 7 * 6, 2) == (2254, 2)
+    np.testing.assert_allclose(a[0], [0.5 / 28, 0.5 / 28])
+    np.testing.assert_allclose(a[1], a[0])  # two anchors per cell
+    np.testing.assert_allclose(a[2], [1.5 / 28, 0.5 / 28])
+    np.testing.assert_allclose(a[1568], [0.5 / 14, 0.5 / 14])
+    np.testing.assert_allclose(a[-1], [6.5 / 7, 6.5 / 7])
+
+
+def test_region_turns_the_body_upright():
+    """Keypoint 1 straight above keypoint 0 (an upright person): no rotation, side 2.5x the distance;
+    lying to the right: a quarter turn."""
+    from hoitg.service.person import PersonModel
+
+    r = PersonModel.region_from_keypoints(np.array([[0.5, 0.6], [0.5, 0.4]]), 200, 100)
+    assert r.cx == pytest.approx(100) and r.cy == pytest.approx(60) and r.rotation == pytest.approx(0, abs=1e-6)
+    assert r.w == pytest.approx(2 * 20 * 1.25, rel=1e-5) and r.h == r.w
+    r = PersonModel.region_from_keypoints(np.array([[0.5, 0.5], [0.6, 0.5]]), 200, 100)
+    assert r.rotation == pytest.approx(np.pi / 2, abs=1e-5) and r.w == pytest.approx(2 * 20 * 1.25, rel=1e-5)
+
+
+def test_onnx_person_path_equals_mediapipe_on_the_astronaut(person_model, tmp_path):
+    ref = mediapipe_answer(tmp_path)
+    assert bool(ref["found"])
+    ours = person_model.run(astronaut())
+    assert ours is not None
+    m, mref = ours.mask, ref["mask"] > 0.5
+    assert (m & mref).sum() / (m | mref).sum() >= 0.98
+    dev = np.linalg.norm(ours.landmarks_px[:, :2] - ref["landmarks"][:, :2], axis=1)
+    visible = ref["landmarks"][:, 2] >= 0.9  # her face and shoulders (13 landmarks)
+    assert visible.sum() >= 11
+    assert dev[visible].max() <= 2.0, dev[visible]
+    # landmarks MediaPipe itself barely sees (the elbow behind the helmet, the legs below the frame)
+    # move with sub-pixel differences of the resampled detector input; they stay within a few px
+    assert dev.mean() <= 3.5, dev
+    np.testing.assert_allclose(ours.visibility[visible], ref["landmarks"][visible, 2], atol=0.02)
+
+
+def test_no_person_in_noise(person_model):
+    noise = (np.random.default_rng(0).random((480, 640, 3)) * 255).astype(np.uint8)
+    assert person_model.run(noise) is None
+
+
+@pytest.fixture(scope="module")
+def default_server():
+    from hoitg.service.settings import default_export_dir
+
+    proc, url = start_server(default_export_dir())
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+def post(url, photo: np.ndarray, data, params=None):
+    import httpx
+
+    files = {"image": ("p.jpg", cv2.imencode(".jpg", cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))[1].tobytes())}
+    return httpx.post(url + "/v1/reconstruct", files=files, data=data, params=params, timeout=120)
+
+
+def test_photo_only_request_on_a_real_photo(default_server):
+    import base64
+
+    import httpx
+
+    ready = httpx.get(default_server + "/readyz").json()
+    assert ready["person_model"]["kind"] == "mediapipe-blazepose" and ready["person_model"]["licence"] == "Apache-2.0"
+    assert ready["segmenters"][0] == "person_model"
+    r = post(default_server, astronaut(), {"object": "backpack"}, {"return_masks": "1"})
+    assert r.status_code == 200, r.text
+    a = r.json()
+    assert a["masks"]["human"] == "person_model" and 0.5 < a["masks"]["confidence"]["human"] <= 1
+    m = cv2.imdecode(np.frombuffer(base64.b64decode(a["masks"]["human_png"]), np.uint8), 0) > 127
+    # by eye on the photo (512x512): her face and her suit are in, the backdrop is not
+    assert m[90:150, 190:250].mean() > 0.98  # face
+    assert m[300:420, 80:300].mean() > 0.95  # suit
+    assert m[0:120, 0:50].mean() < 0.02 and m[0:180, 390:450].mean() < 0.02 and m[0:50, 300:370].mean() < 0.02
+    assert len(a["person"]["landmarks_px"]) == 33 and a["person"]["landmark_names"][0] == "nose"
+    nose = a["person"]["landmarks_px"][0]
+    assert 200 < nose[0] < 245 and 110 < nose[1] < 150 and nose[2] > 0.9
+    # the object came from the synthetic-trained U-Net: the answer says so
+    if a["masks"]["object"] == "bundled_segmenter":
+        assert any("trained on synthetic" in w for w in a["warnings"])
+
+
+def test_photo_without_a_person_is_refused(default_server):
+    noise = (np.random.default_rng(1).random((480, 640, 3)) * 255).astype(np.uint8)
+    r = post(default_server, noise, {"object": "backpack"})
+    assert r.status_code == 422
+    assert "no person found" in r.json()["detail"] and "human_mask" in r.json()["detail"]
+
+
+def test_noise_photo_fails_in_batch_with_the_reason(tmp_path):
+    from hoitg.service.settings import default_export_dir
+
+    (tmp_path / "in").mkdir()
+    noise = (np.random.default_rng(2).random((240, 320, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "in" / "noise.png"), noise)
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": str(tmp_path / "in" / "noise.png"), "object": "stool"}))
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "batch", "--input", str(tmp_path / "m.jsonl"), "--out",
+                        str(tmp_path / "out"), "--export", str(default_export_dir())], capture_output=True, text=True)
+    assert r.returncode == 1
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["failed"] == 1 and "no person found" in summary["failures"][0]["reason"]
+
+
+def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
+    """A box around the object (its true box, 10% margin) and the true person mask: GrabCut finds the
+    object with IoU >= 0.8 on synthetic scenes."""
+    from hoitg.model.data import SynthDataset
+    from hoitg.model.segmenter import iou
+    from hoitg.service.preprocess import mask_box
+    from hoitg.service.segment import grabcut_object
+
+    ds = SynthDataset(tiny_data)
+    ious = []
+    for i in range(len(ds)):
+        img, hm, om, _ = ds.load_raw(i)
+        if om is None or om.sum() < 1500:
+            continue
+        x, y, w, h = mask_box(om)
+        box = [x - 0.1 * w, y - 0.1 * h, 1.2 * w, 1.2 * h]
+        got = grabcut_object(img, box, hm)
+        ious.append(iou(got if got is not None else np.zeros_like(om), om))
+    assert len(ious) >= 3 and np.mean(ious) >= 0.8, ious
+
+
+def test_object_box_in_a_request(default_server, tiny_data):
+    """The service takes object_box: the object mask then comes from GrabCut in it."""
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.data import SynthDataset
+    from hoitg.model.segmenter import iou
+    from hoitg.service.preprocess import mask_box
+    import base64
+
+    ds = SynthDataset(tiny_data)
+    areas = [0 if ds.load_raw(k)[2] is None else int(ds.load_raw(k)[2].sum()) for k in range(len(ds))]
+    img, hm, om, meta = ds.load_raw(int(np.argmax(areas)))
+    x, y, w, h = mask_box(om)
+    box = [x - 0.1 * w, y - 0.1 * h, 1.2 * w, 1.2 * h]
+    files = {"image": ("p.png", cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()),
+             "human_mask": ("h.png", cv2.imencode(".png", hm.astype(np.uint8) * 255)[1].tobytes())}
+    import httpx
+
+    name = load_catalog().names[int(meta["object_id"])]
+    a = httpx.post(default_server + "/v1/reconstruct", files=files, params={"return_masks": "1"}, timeout=120,
+                   data={"object": name, "object_box": json.dumps(box)}).json()
+    assert a["masks"]["object"] == "object_box" and a["masks"]["confidence"]["object"] == 1.0
+    got = cv2.imdecode(np.frombuffer(base64.b64decode(a["masks"]["object_png"]), np.uint8), 0) > 127
+    assert iou(got, om) >= 0.7
+    bad = httpx.post(default_server + "/v1/reconstruct", files=files, timeout=60,
+                     data={"object": name, "object_box": "[10, 10, 0, 5]"})
+    assert bad.status_code == 422 and "object_box" in bad.json()["detail"]
+
+
+def test_warnings_for_tiny_and_distant_masks():
+    from hoitg.service.preprocess import mask_warnings
+
+    shape = (400, 600, 3)
+    hm = np.zeros(shape[:2], bool)
+    hm[50:350, 50:150] = True
+    om = np.zeros(shape[:2], bool)
+    om[300:310, 500:510] = True  # 100 px, 0.04% of the photo, 350 px from the person
+    w = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], shape)
+    assert any("object mask is tiny" in s for s in w) and any("barely touch" in s for s in w)
+    assert not any("human mask is tiny" in s for s in w)
+    near = np.zeros(shape[:2], bool)
+    near[200:300, 152:260] = True  # 2 px from the person
+    assert mask_warnings([hm, near], ["given", "given"], [1.0, 1.0], shape) == []
+    w = mask_warnings([hm, near], ["person_model", "bundled_segmenter"], [0.4, 0.8], shape)
+    assert any("trained on synthetic renders" in s and "object" in s for s in w)
+    assert any("unsure of the person" in s for s in w)
+    w = mask_warnings([hm, None], ["given", "none"], [1.0, None], shape)
+    assert any("no object mask" in s for s in w)
