@@ -25,19 +25,10 @@ ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16w", "ort-fp16",
 
 
 def machine_info() -> dict:
-    flags = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = line
-                break
-        model = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
-                      if l.startswith("model name")), platform.processor())
-    except OSError:
-        model = platform.processor()
-    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_int8", "avx512_vnni", "avx_vnni")
-           if f" {f}" in flags]
-    return {"cpu": model, "isa": isa, "threads": torch.get_num_threads(), "torch": torch.__version__,
+    from hoitg.core.machine import cpu_info
+
+    info = cpu_info()
+    return {"cpu": info["cpu"], "isa": info["isa"], "threads": torch.get_num_threads(), "torch": torch.__version__,
             "python": platform.python_version()}
 
 

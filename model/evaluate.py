@@ -75,9 +75,10 @@ def score_one(pred_h, gt_h, faces_h, pred_o, gt_o, faces_o, gt_contacts=None, se
 def aggregate(rows: list[dict]) -> dict:
     out = {"n": len(rows)}
     for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
-              "object_translation_error_cm"):
+              "object_translation_error_cm", "silhouette_iou_human", "silhouette_iou_object",
+              "silhouette_iou_human_network", "silhouette_iou_object_network"):
         vals = [r[k] for r in rows if r.get(k) is not None]
-        if not vals and k.startswith("object_"):
+        if not vals and k.startswith(("object_", "silhouette_")):
             continue
         out[k] = float(np.mean(vals)) if vals else None
         if k.startswith("contact"):
@@ -97,7 +98,7 @@ def _gt_meshes(body, batch):
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
              batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
-             contact_on: str = "vertices") -> dict:
+             contact_on: str = "vertices", refine: str = "none") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
@@ -137,8 +138,10 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         faces_h = body.faces.numpy()
     else:
         raise ValueError("give --export DIR or --checkpoint CKPT")
+    if refine != "none" and runtime is None:
+        raise ValueError("--refine runs the service's refinement: evaluate a bundle (--export)")
     if runtime is not None:
-        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on)
+        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on, refine)
     else:
         rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on), {}
     res = aggregate(rows)
@@ -197,7 +200,8 @@ def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices"):
+def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices",
+                    refine: str = "none"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
     the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
     and translation errors, the segmenter's mask IoU and the time of each stage."""
@@ -208,9 +212,10 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import prepare
+    from hoitg.service.preprocess import person_summary, prepare
+    from hoitg.service.refine import landmarks_for_fit, refine_result
     from hoitg.service.results import build_result
-    from hoitg.service.segment import MaskChain, build_chain
+    from hoitg.service.segment import MaskChain, MaskState, build_chain
 
     chain = MaskChain()
     if masks == "predicted":
@@ -219,14 +224,16 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         if not chain:
             raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
                              "and no external segmenter was given")
-    rows, ious, t_seg, t_net = [], {"human": [], "object": []}, [], []
+    rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
         img, hm, om, gt = ds.load_raw(i)
         oid = int(gt["object_id"])
         name = bundle.catalog.names[oid]
+        person = None
         if masks == "predicted":
-            got, src = [None, None], ["none", "none"]
-            t_seg.append(chain.fill(img, got, src, oid, name))
+            st = MaskState()
+            t_seg.append(chain.run(img, st, oid, name))
+            got, person = st.masks, st.person
             for k, (p, g) in enumerate(zip(got, (hm, om))):
                 if g is not None:
                     ious[("human", "object")[k]].append(iou(p if p is not None else np.zeros_like(g), g))
@@ -238,13 +245,17 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         out = runtime.run(prep.crop[None], np.array([oid]))
         t_net.append(time.perf_counter() - t)
         res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, {"source": masks})
-        a = res.answer["object"]
-        pr, pt = np.asarray(a["rotation"]), np.asarray(a["translation"])
+        t = time.perf_counter()
+        refine_result(res, prep, [hm, om], refine,
+                      landmarks_for_fit(None, person_summary(person) if person is not None else None))
+        t_ref.append(time.perf_counter() - t)
+        ans = res.answer
+        pr, pt = np.asarray(ans["object"]["rotation"]), np.asarray(ans["object"]["translation"])
         r_err = rotation_error_deg(pr, gt["object_rotation"])
         # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
         # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
         # (the network's own pelvis-relative translation is T minus its camera translation)
-        rel = pt - np.asarray(out["camera_translation"][0], np.float64)
+        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + ans["human"]["refine_translation_m"])
         t_err = float(np.linalg.norm(rel - (gt["object_translation"] - gt["pelvis_cam"])) * 100)
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
@@ -257,8 +268,13 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
                               res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
                               contact_on=contact_on))
-        rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err)
-    extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1}
+        rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
+                        silhouette_iou_human=ans["agreement"]["human_mask_iou"],
+                        silhouette_iou_object=ans["agreement"]["object_mask_iou"],
+                        silhouette_iou_human_network=ans["agreement_network"]["human_mask_iou"],
+                        silhouette_iou_object_network=ans["agreement_network"]["object_mask_iou"])
+    extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
+             "refine_ms_median": float(np.median(t_ref) * 1000)}
     if masks == "predicted":
         extra.update({"segmenter_ms": float(np.mean(t_seg) * 1000), "segmenters": chain.names,
                       "mask_iou_human": float(np.mean(ious["human"])) if ious["human"] else None,
@@ -328,7 +344,8 @@ def evaluate_cli(args) -> int:
     res = evaluate(Path(args.data), Path(args.export) if args.export else None,
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
                    args.masks, args.limit, threads=args.threads, seg_options=seg_options(args),
-                   smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on)
+                   smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on,
+                   refine=args.refine)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 

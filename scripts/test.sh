@@ -8,6 +8,12 @@ if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null 2>&1 \
         || echo "warning: could not install chromium; the browser test will fail under CI" >&2
 fi
+# mediapipe (the person model's reference answers) in a venv of its own: it drags jax and a
+# second OpenCV that would clash with the project's opencv-python-headless
+if [ ! -x .venv-mediapipe/bin/python ] || ! .venv-mediapipe/bin/python -c "import mediapipe, skimage" 2>/dev/null; then
+    (python3 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install -q "mediapipe==0.10.14" scikit-image) \
+        >/dev/null 2>&1 || echo "warning: mediapipe 0.10.14 could not be installed; its comparison test will skip" >&2
+fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 . .venv/bin/activate
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true

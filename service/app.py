@@ -27,6 +27,7 @@ from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.service.preprocess import InputError, prepare_inputs
+from hoitg.service.refine import MODES, landmarks_for_fit, parse_keypoints, refine_result
 from hoitg.service.segment import SegmenterError, build_chain
 from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
@@ -185,6 +186,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         bbox: Annotated[Optional[str], Form(description="[x, y, w, h] of the interaction region")] = None,
         object_box: Annotated[Optional[str], Form(description="[x, y, w, h] around the object: its mask is cut "
                                                               "out of the box by GrabCut when no object mask is sent")] = None,
+        keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
+                                                             "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
+        refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|all")] = None,
+        refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
+                                                           "none|object|human|all (default: the server's)")] = None,
         format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
         include: Annotated[Optional[str], Query(description="'glb' embeds the GLB (base64) in the JSON")] = None,
         return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
@@ -204,9 +210,16 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
         om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
         # decoding and warping take tens of ms on a photo: off the event loop
+        mode = (refine or refine_form or st.refine).strip().lower()
+        if mode not in MODES:
+            return _error(422, f"refine must be one of {'|'.join(MODES)}, got {mode!r}")
         prep, masks, mask_info, t_decode = await run_in_threadpool(
             prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
             st.max_megapixels, object_id, s.segmenter, object_box)
+        try:
+            kps = parse_keypoints(keypoints, (prep.image_size[1], prep.image_size[0]))
+        except ValueError as e:
+            return _error(422, str(e))
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
@@ -216,6 +229,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(503, f"inference took longer than {st.request_timeout_s:g} s; retry later", {"Retry-After": "5"})
         t_inf = time.perf_counter()
         result = build_result(s.bundle, prep, out, object_id, mask_info)
+        await run_in_threadpool(refine_result, result, prep, masks, mode,
+                                landmarks_for_fit(kps, mask_info.get("person")))
+        t_ref = time.perf_counter()
         answer = result.answer
         want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
         glb = None
@@ -227,7 +243,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         t_post = time.perf_counter()
         timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
                    "preprocess": t_pre - t_decode - mask_info["segment_ms"] / 1000, "inference": t_inf - t_pre,
-                   "postprocess": t_post - t_inf, "total": t_post - t0}
+                   "refine": t_ref - t_inf, "postprocess": t_post - t_ref, "total": t_post - t0}
         for k, v in timings.items():
             s.metrics.stage.labels(k).observe(v)
         answer["timings_ms"] = {k: round(v * 1000, 2) for k, v in timings.items()}
@@ -259,7 +275,8 @@ def serve_cli(args) -> int:
 
     overrides = {"export_dir": args.export, "host": args.host, "port": args.port, "threads": args.threads,
                  "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size,
-                 "segmenter": args.segmenter, "segmenter_config": args.segmenter_config}
+                 "segmenter": args.segmenter, "segmenter_config": args.segmenter_config,
+                 "refine": getattr(args, "refine", None)}
     if args.no_bundled_segmenter:
         overrides["bundled_segmenter"] = False
     if getattr(args, "no_person_model", False):

@@ -202,7 +202,8 @@ def _read_row(row: Row):
 class LocalRunner:
     """In-process: the bundle's ORT session, images batched through the service's preprocessing."""
 
-    def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None):
+    def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None,
+                 refine: str = "all"):
         from hoitg.core.bundle import Bundle
         from hoitg.service.runtime import Runtime
         from hoitg.service.segment import build_chain
@@ -211,11 +212,13 @@ class LocalRunner:
         self.runtime = Runtime(self.bundle, threads)
         self.segmenter = build_chain(self.bundle, threads=threads, **(seg or {}))
         self.batch_size = batch_size
+        self.refine = refine
         self.catalog_names = self.bundle.catalog.names
 
     def run(self, rows: list[Row]):
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row."""
         from hoitg.service.preprocess import InputError, prepare_inputs
+        from hoitg.service.refine import landmarks_for_fit, refine_result
         from hoitg.service.results import build_result
 
         for k in range(0, len(rows), self.batch_size):
@@ -226,29 +229,32 @@ class LocalRunner:
                 try:
                     img, hm, om = _read_row(r)
                     oid = self.bundle.catalog.index(r.object)
-                    prep, _, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox, self.catalog_names[oid],
-                                                           object_id=oid, segmenter=self.segmenter,
-                                                           object_box=r.object_box)
-                    ready.append((r, oid, prep, mask_info))
+                    prep, masks, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox,
+                                                               self.catalog_names[oid], object_id=oid,
+                                                               segmenter=self.segmenter, object_box=r.object_box)
+                    ready.append((r, oid, prep, mask_info, masks))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
             if not ready:
                 continue
-            out = self.runtime.run(np.stack([p.crop for _, _, p, _ in ready]), np.array([o for _, o, _, _ in ready]))
+            out = self.runtime.run(np.stack([x[2].crop for x in ready]), np.array([x[1] for x in ready]))
             dt = (time.perf_counter() - t0) / len(ready)
-            for b, (r, oid, prep, mask_info) in enumerate(ready):
+            for b, (r, oid, prep, mask_info, masks) in enumerate(ready):
+                t1 = time.perf_counter()
                 res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, mask_info)
-                yield r, res.answer, res.glb(), None, dt
+                refine_result(res, prep, masks, self.refine, landmarks_for_fit(None, mask_info.get("person")))
+                yield r, res.answer, res.glb(), None, dt + time.perf_counter() - t1
 
 
 class ServerRunner:
     """Against ``hoitg serve``: concurrent requests, retries with backoff on 503 and connection errors."""
 
-    def __init__(self, url: str, concurrency: int = 4, retries: int = 5, timeout: float = 120.0):
+    def __init__(self, url: str, concurrency: int = 4, retries: int = 5, timeout: float = 120.0,
+                 refine: str | None = None):
         import httpx
 
         self.url = url.rstrip("/")
-        self.concurrency, self.retries, self.timeout = concurrency, retries, timeout
+        self.concurrency, self.retries, self.timeout, self.refine = concurrency, retries, timeout, refine
         try:
             objs = httpx.get(self.url + "/v1/objects", timeout=10).json()
         except (httpx.HTTPError, ValueError) as e:
@@ -271,6 +277,8 @@ class ServerRunner:
             data["bbox"] = json.dumps(row.bbox)
         if row.object_box:
             data["object_box"] = json.dumps(row.object_box)
+        if self.refine:
+            data["refine"] = self.refine
         if row.instances:
             data["instances"] = row.instances
         delay = 0.5
@@ -315,8 +323,8 @@ class ServerRunner:
 class _RayPredictor:
     """One ORT session per Ray actor; a batch of rows in, JSON answers and GLBs out."""
 
-    def __init__(self, export: str, threads: int = 1, seg: dict | None = None):
-        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30, seg=seg)
+    def __init__(self, export: str, threads: int = 1, seg: dict | None = None, refine: str = "all"):
+        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30, seg=seg, refine=refine)
 
     def __call__(self, batch: dict) -> dict:
         rows = [Row(**json.loads(s)) for s in batch["row"]]
@@ -334,7 +342,7 @@ class RayRunner:
     """Ray Data: ``map_batches`` with an actor pool of ORT sessions (local Ray without an address)."""
 
     def __init__(self, export: Path, address: str | None = None, actors: int = 2, batch_size: int = 4,
-                 threads: int = 1, seg: dict | None = None):
+                 threads: int = 1, seg: dict | None = None, refine: str = "all"):
         try:
             import ray
         except ImportError as e:
@@ -343,7 +351,7 @@ class RayRunner:
 
         self.export = str(Path(export).resolve())
         self.catalog_names = Bundle.load(export).catalog.names
-        self.actors, self.batch_size, self.threads, self.seg = actors, batch_size, threads, seg
+        self.actors, self.batch_size, self.threads, self.seg, self.refine = actors, batch_size, threads, seg, refine
         if not ray.is_initialized():
             ray.init(address=address or None, num_cpus=None if address else max(actors, os.cpu_count() or 1),
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
@@ -352,7 +360,7 @@ class RayRunner:
         import ray
 
         ds = ray.data.from_items([{"row": json.dumps(asdict(r))} for r in rows])
-        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads, self.seg), batch_size=self.batch_size,
+        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads, self.seg, self.refine), batch_size=self.batch_size,
                             concurrency=self.actors, num_cpus=1, batch_format="numpy")
         by_name = {r.name: r for r in rows}
         for rec in ds.iter_rows():
@@ -413,11 +421,12 @@ def seg_options(args) -> dict:
 
 def make_runner(args):
     if args.server:
-        return ServerRunner(args.server, args.concurrency, args.retries)
+        return ServerRunner(args.server, args.concurrency, args.retries, refine=args.refine)
     if args.ray is not None:
         return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size,
-                         seg=seg_options(args))
-    return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size, seg_options(args))
+                         seg=seg_options(args), refine=args.refine or "all")
+    return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size, seg_options(args),
+                       refine=args.refine or "all")
 
 
 def _default_export():
@@ -454,8 +463,9 @@ def predict_cli(args) -> int:
               json.loads(args.bbox) if args.bbox else None,
               Path(args.instances).read_text() if args.instances else None,
               object_box=json.loads(args.object_box) if getattr(args, "object_box", None) else None)
-    runner = ServerRunner(args.server, 1) if args.server else LocalRunner(Path(args.export or _default_export()), args.threads, 1,
-                                                                                  seg_options(args))
+    runner = (ServerRunner(args.server, 1, refine=args.refine) if args.server else
+              LocalRunner(Path(args.export or _default_export()), args.threads, 1, seg_options(args),
+                          refine=args.refine or "all"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     validate_rows([row], runner.catalog_names)

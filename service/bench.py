@@ -39,6 +39,21 @@ def _photo(w=1920, h=1080, seed=0):
     return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
 
 
+def _person_photo(w=1920, h=1080):
+    """A 1080p JPEG with a real person in it (scikit-image's astronaut, scaled to the height, on a
+    blurred copy of itself), or None without scikit-image (it comes with the train/dev extras)."""
+    try:
+        from skimage import data
+    except ImportError:
+        return None
+    a = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    canvas = cv2.GaussianBlur(cv2.resize(a, (w, h)), (0, 0), 25)
+    side = min(w, h)
+    x0 = (w - side) // 2
+    canvas[:, x0:x0 + side] = cv2.resize(a, (side, side), interpolation=cv2.INTER_CUBIC)
+    return cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -91,6 +106,23 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         rt.run(crop, np.array([7]))
         bare.append(time.perf_counter() - t)
     del rt
+    person_jpg = _person_photo()
+    person_ms = None
+    pm_entry = bundle.manifest.get("person_model")
+    if pm_entry and person_jpg is not None:
+        from hoitg.service.person import PersonModel
+
+        pm = PersonModel(bundle.root / pm_entry["files"]["detector"], bundle.root / pm_entry["files"]["landmarks"],
+                         threads)
+        pimg = decode_image(person_jpg)
+        pm.run(pimg)
+        times = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            pm.run(pimg)
+            times.append(time.perf_counter() - t)
+        person_ms = {"p50": round(_pct(times, 50), 1), "p95": round(_pct(times, 95), 1)}
+        del pm
 
     proc, url = spawn_server(export, {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": 64}, threads,
                              quiet_stderr=True)
@@ -107,8 +139,10 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         with httpx.Client() as c:
             one(c)
             e2e = [one(c) for _ in range(runs)]
-            # only the photo: the masks come from the segmenter (or are zero without one)
-            image_only = {"image": files["image"]}
+            # only the photo: the masks come from the person model and the segmenter (a photo with a
+            # person in it; the noise photo without scikit-image, where a bundle without a person model)
+            photo = person_jpg if person_jpg is not None else jpg
+            image_only = {"image": ("p.jpg", photo, "image/jpeg")}
             one(c, image_only)
             seg = [one(c, image_only) for _ in range(runs)]
         lat = [x[0] for x in e2e]
@@ -132,9 +166,14 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
     seg_lat = _pct([x[0] for x in seg], 50)
     seg_stage = statistics.median(x[1]["segment"] for x in seg)
-    segmenter = {"mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1), "segment_stage_ms_median": round(seg_stage, 1),
-                 "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1)}
-    return {"bundle": str(export), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
+    segmenter = {"photo": "1920x1080 JPEG of a person (scikit-image's astronaut)" if person_jpg is not None
+                 else "1920x1080 noise JPEG", "mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1),
+                 "segment_stage_ms_median": round(seg_stage, 1),
+                 "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1),
+                 "person_model_ms": person_ms}
+    from hoitg.core.machine import cpu_info
+
+    return {"bundle": str(export), "cpu": cpu_info(), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
             "bare_ort_ms": {"p50": round(p50_bare, 1), "p95": round(_pct(bare, 95), 1)},
             "end_to_end_ms": {"p50": round(p50_e2e, 1), "p95": round(_pct(lat, 95), 1)},
             "overhead_p50_percent": round(100 * (p50_e2e - p50_bare) / p50_bare, 1),

@@ -30,6 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hoitg.core.joints import BLAZEPOSE_NAMES as LANDMARK_NAMES  # BlazePose's 33, in its order
+
 DETECTOR_PX = 224
 LANDMARK_PX = 256
 NUM_LANDMARKS = 33
@@ -41,15 +43,6 @@ HEATMAP_KERNEL = 7
 HEATMAP_MIN_CONFIDENCE = 0.5
 MASK_THRESHOLD = 0.5
 LANDMARK_BORDER = cv2.BORDER_REPLICATE
-
-# BlazePose's 33 landmarks, in its order
-LANDMARK_NAMES = [
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
-    "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder", "right_shoulder", "left_elbow",
-    "right_elbow", "left_wrist", "right_wrist", "left_pinky", "right_pinky", "left_index", "right_index",
-    "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
-    "left_heel", "right_heel", "left_foot_index", "right_foot_index",
-]
 
 
 def ssd_anchors() -> np.ndarray:

@@ -33,6 +33,7 @@ class Result:
     human_faces: np.ndarray
     object_vertices: np.ndarray
     object_faces: np.ndarray
+    object_template_vertices: np.ndarray | None = None
 
     def glb(self) -> bytes:
         a = self.answer
@@ -67,7 +68,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
     }
     if mask_info.get("person") is not None:
         answer["person"] = mask_info["person"]
-    return Result(answer, human_v, bundle.faces, obj_v, template.faces)
+    return Result(answer, human_v, bundle.faces, obj_v, template.faces, template.vertices)
 
 
 def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:

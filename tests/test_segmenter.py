@@ -190,7 +190,8 @@ def test_service_mask_order(seg_bundle, tmp_path, scene):
         # only the human mask given: the object's comes from the segmenter
         part = post(url, {**image, "human_mask": masks["human_mask"]}, {"object": "backpack"}).json()
         assert part["masks"] == {"source": "given+external_segmenter", "human": "given",
-                                 "object": "external_segmenter", "segment_ms": part["masks"]["segment_ms"]}
+                                 "object": "external_segmenter", "segment_ms": part["masks"]["segment_ms"],
+                                 "confidence": {"human": 1.0, "object": None}}
     finally:
         proc.terminate()
         proc.wait(10)

@@ -134,3 +134,22 @@ def test_checkpoint_of_other_body_arrays_is_refused(lite_net, tmp_path):
                 "state": {"config": "lite", "refine_residual": True, "body_sha256": "ab" * 32}}, ck)
     with pytest.raises(ValueError, match="other body-model arrays.*--smplh-dir"):
         load_checkpoint_into(lite_net, ck)
+
+
+def test_appearance_changes_the_look_not_the_geometry(anny, tmp_path):
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.synth import make_sample, synthesize
+
+    cat = load_catalog()
+    for i in (0, 1):
+        a = make_sample(i, 9, anny, cat, appearance=True)
+        b = make_sample(i, 9, anny, cat, appearance=False)
+        assert np.array_equal(a["human_mask"], b["human_mask"]) and np.array_equal(a["object_mask"], b["object_mask"])
+        for k in ("pose", "betas", "object_rotation", "object_translation", "joints_2d", "contacts"):
+            assert np.array_equal(a["gt"][k], b["gt"][k]), k
+        # the look differs: the background (outside both masks) is another image
+        bg = ~(a["human_mask"] | a["object_mask"])
+        assert np.abs(a["image"].astype(int) - b["image"].astype(int))[bg].mean() > 20
+    synthesize(1, tmp_path / "s", seed=3, workers=1, appearance=False)
+    with pytest.raises(ValueError, match="appearance"):
+        synthesize(2, tmp_path / "s", seed=3, workers=1, appearance=True)

@@ -64,16 +64,67 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
         browser.close()
 
 
-def test_photo_only_shows_the_segmenter_masks(tiny_data):
-    """The bundled default on an unseen synthetic photo: the page shows the two masks the
-    segmenter made, labelled with their source."""
+def test_drag_an_object_box_on_the_photo(web_server, tmp_path):
+    """Dragging on the photo draws the object box; the request sends it and the object mask is cut
+    out of it (GrabCut), next to the given human mask."""
     need_chromium()
     from playwright.sync_api import sync_playwright
 
+    img = np.full((480, 640, 3), 200, np.uint8)
+    img[220:380, 420:540] = (30, 30, 220)  # the object: a red block (BGR)
+    img[100:420, 250:360] = (90, 120, 60)
+    hm = np.zeros((480, 640), np.uint8)
+    hm[100:420, 250:360] = 255
+    cv2.imwrite(str(tmp_path / "photo.png"), img)
+    cv2.imwrite(str(tmp_path / "human.png"), hm)
+    with sync_playwright() as p:
+        browser = launch(p)
+        page = browser.new_page()
+        page.goto(web_server + "/")
+        page.wait_for_function("document.querySelectorAll('#object option').length === 20")
+        page.set_input_files("#image", str(tmp_path / "photo.png"))
+        page.set_input_files("#human_mask", str(tmp_path / "human.png"))
+        page.wait_for_function("document.getElementById('overlay').getContext('2d')"
+                               ".getImageData(10, 10, 1, 1).data[3] > 0")  # the photo is drawn
+        box = page.locator("#overlay").bounding_box()
+        # the 640x480 photo is shown at 0.75 in the 480x360 canvas: photo (400, 200) -> (560, 400)
+        page.mouse.move(box["x"] + 300, box["y"] + 150)
+        page.mouse.down()
+        page.mouse.move(box["x"] + 360, box["y"] + 220, steps=5)
+        page.mouse.move(box["x"] + 420, box["y"] + 300, steps=5)
+        page.mouse.up()
+        got = [float(v) for v in page.input_value("#object_box").split(",")]
+        assert np.allclose(got, [400, 200, 160, 200], atol=1.5), got  # the canvas sits at a fractional pixel
+        page.select_option("#object", "boxmedium")
+        page.click("#run")
+        page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
+        assert "masks: given+object_box" in page.inner_text("#status")
+        alts = [page.locator("#masks img").nth(k).get_attribute("alt") for k in range(2)]
+        assert alts == ["human mask (given)", "object mask (object_box)"]
+        browser.close()
+
+
+def test_photo_only_shows_the_segmenter_masks(tiny_data):
+    """The bundled default on an unseen synthetic photo in which the person model finds the
+    person: the page shows the two masks it used, labelled with their source, and the warning
+    that the object's mask comes from the synthetic-trained segmenter."""
+    need_chromium()
+    from playwright.sync_api import sync_playwright
+
+    from hoitg.core.bundle import Bundle
     from hoitg.core.catalog import load_catalog
+    from hoitg.model.data import SynthDataset
+    from hoitg.service.person import PersonModel
     from hoitg.service.settings import default_export_dir
 
-    name = load_catalog().names[int(np.load(tiny_data / "samples" / "000000.npz")["object_id"])]
+    b = Bundle.load(default_export_dir())
+    files = b.manifest["person_model"]["files"]
+    pm = PersonModel(b.root / files["detector"], b.root / files["landmarks"], threads=2)
+    ds = SynthDataset(tiny_data)
+    seen = [k for k in range(len(ds)) if pm.run(ds.load_raw(k)[0]) is not None]
+    assert seen, "the person model finds no person in any of the six scenes"
+    k = seen[0]
+    name = load_catalog().names[int(np.load(tiny_data / "samples" / f"{k:06d}.npz")["object_id"])]
     proc, url = start_server(default_export_dir())
     try:
         with sync_playwright() as p:
@@ -81,13 +132,16 @@ def test_photo_only_shows_the_segmenter_masks(tiny_data):
             page = browser.new_page()
             page.goto(url + "/")
             page.wait_for_function("document.querySelectorAll('#object option').length === 20")
-            page.set_input_files("#image", str(tiny_data / "samples" / "000000.jpg"))
+            page.set_input_files("#image", str(tiny_data / "samples" / f"{k:06d}.jpg"))
             page.select_option("#object", name)
             page.click("#run")
             page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
-            assert "masks: bundled_segmenter" in page.inner_text("#status")
+            assert "masks: person_model+bundled_segmenter" in page.inner_text("#status")
             alts = [page.locator("#masks img").nth(k).get_attribute("alt") for k in range(2)]
-            assert alts == ["human mask (bundled_segmenter)", "object mask (bundled_segmenter)"]
+            assert alts == ["human mask (person_model)", "object mask (bundled_segmenter)"]
+            warnings = page.locator("#warnings li").all_inner_texts()
+            assert any("trained on synthetic renders" in w for w in warnings)
+            assert page.locator("#warnings").is_visible()
             browser.close()
     finally:
         proc.terminate()

@@ -3,29 +3,12 @@
 Torch-free; shared by every body model. Camera frame (OpenCV): x right, y down,
 z forward, metres, relative to the pelvis (joint 0).
 """
-SMPLH_JOINT_NAMES = [
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck",
-    "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
-    "left_elbow", "right_elbow", "left_wrist", "right_wrist",
-] + [
-    f"{side}_{finger}{k}"
-    for side in ("left", "right")
-    for finger in ("index", "middle", "pinky", "ring", "thumb")
-    for k in (1, 2, 3)
-]
+from hoitg.core.joints import JOINT_NAMES, KEYPOINT_NAMES, SMPLH_JOINT_NAMES  # noqa: F401
+
 SMPLH_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19] + [
     p for wrist in (20, 21) for f in range(5)
     for p in (wrist, 22 + (wrist - 20) * 15 + 3 * f, 23 + (wrist - 20) * 15 + 3 * f)
 ]
-KEYPOINT_NAMES = [
-    "nose", "right_eye", "left_eye", "right_ear", "left_ear",
-    "left_big_toe", "left_small_toe", "left_heel",
-    "right_big_toe", "right_small_toe", "right_heel",
-    "left_thumb_tip", "left_index_tip", "left_middle_tip", "left_ring_tip", "left_pinky_tip",
-    "right_thumb_tip", "right_index_tip", "right_middle_tip", "right_ring_tip", "right_pinky_tip",
-]
-JOINT_NAMES = SMPLH_JOINT_NAMES + KEYPOINT_NAMES
 NUM_BODY_JOINTS = 52
 NUM_JOINTS = 73
 assert len(SMPLH_JOINT_NAMES) == 52 and len(KEYPOINT_NAMES) == 21 and len(SMPLH_PARENTS) == 52

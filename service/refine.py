@@ -1,0 +1,453 @@
+"""Refinement after the network: the answer fitted to the evidence in the photo. Torch-free.
+
+The network's answer is the start; the masks it was given (and the person's 2D landmarks, from the
+person model or the request) are the evidence:
+
+1. human, rigid: a translation ``d`` of the whole mesh (its depth moves it along the viewing ray and
+   so scales its silhouette) that brings the projected silhouette's contour onto the person mask's
+   (chamfer on distance transforms, both ways) and, with landmarks, the projected joints onto them;
+   the pose stays the network's;
+2. object, 6 DoF: R and T (the template keeps its metric size) such that every projected surface
+   point lands in the object mask or where the person hides it (occlusion-aware: the person's pixels
+   neither reward nor penalise) and every object-mask pixel is near a projected point; a prior
+   toward the network's pose; 180-degree flips about the object's axes as restarts (symmetric
+   objects); the human-object contact the network predicted is kept (hand vertices within 5 cm of
+   the object may not drift away) and the object may not sink into the moved human;
+3. each fit is kept only where it raises the agreement (mask IoU) of its mesh; else the network's.
+
+Everything runs on a 192x192 grid over the crop box (the interaction region), so the cost does not
+depend on the photo's size. Agreement (``agreement`` in the answer) is the IoU of each projected
+mesh with its mask, leaving out the pixels of the other mask, where either may hide the other.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+WORK_PX = 192
+MODES = ("none", "object", "human", "all")
+CONTACT_M = 0.05
+
+
+@dataclass
+class View:
+    """The work grid over the crop box: photo px -> work px ``w = (u - x0) * k``; the answer's camera."""
+
+    x0: float
+    y0: float
+    k: float
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    size: int = WORK_PX
+
+    @classmethod
+    def from_answer(cls, crop_box, focal, principal, size: int = WORK_PX) -> "View":
+        x0, y0, side = (float(v) for v in crop_box)
+        k = size / side
+        return cls(x0, y0, k, focal[0] * k, focal[1] * k, (principal[0] - x0) * k, (principal[1] - y0) * k, size)
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        z = np.maximum(p[:, 2], 1e-3)
+        return np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], 1)
+
+    def to_work(self, mask: np.ndarray | None) -> np.ndarray | None:
+        """A photo-sized bool mask -> the work grid (area-averaged, > 0.5)."""
+        if mask is None:
+            return None
+        a = np.array([[self.k, 0, -self.x0 * self.k], [0, self.k, -self.y0 * self.k]], np.float32)
+        src = mask.astype(np.uint8) * 255
+        if self.k < 0.5:  # shrink first, so that the warp does not skip pixels
+            s = max(self.k * 2, 1e-3)
+            src = cv2.resize(src, (max(1, round(src.shape[1] * s)), max(1, round(src.shape[0] * s))),
+                             interpolation=cv2.INTER_AREA)
+            a[:, :2] /= s
+        return cv2.warpAffine(src, a, (self.size, self.size), flags=cv2.INTER_LINEAR) > 127
+
+    def valid(self, image_hw) -> np.ndarray:
+        """Work pixels that lie inside the photo."""
+        h, w = image_hw
+        ys, xs = np.mgrid[0:self.size, 0:self.size]
+        u, v = xs / self.k + self.x0, ys / self.k + self.y0
+        return (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+def silhouette(verts: np.ndarray, faces: np.ndarray, view: View) -> np.ndarray:
+    """Bool [size, size]: the mesh's projection (front-facing triangles in front of the camera)."""
+    tri = verts[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    keep = ((n * tri.mean(1)).sum(1) < 0) & (tri[:, :, 2].min(1) > 0.05)
+    out = np.zeros((view.size, view.size), np.uint8)
+    if not keep.any():
+        return out.astype(bool)
+    uv = view.project(verts)
+    pts = np.round(uv[faces[keep]] * 4).astype(np.int32)
+    lim = 4 * view.size * 8
+    pts = np.clip(pts, -lim, lim)
+    for t in pts:
+        cv2.fillConvexPoly(out, t, 1, lineType=cv2.LINE_8, shift=2)
+    return out.astype(bool)
+
+
+def masked_iou(sil: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None, valid: np.ndarray) -> float | None:
+    region = valid if ignore is None else valid & ~ignore
+    union = ((sil | mask) & region).sum()
+    return float(((sil & mask) & region).sum() / union) if union else None
+
+
+def agreement(h_sil, o_sil, hm, om, valid) -> dict:
+    """IoU of each projected mesh with its mask, leaving out the other mask's pixels."""
+    return {"human_mask_iou": None if hm is None else masked_iou(h_sil, hm, om, valid),
+            "object_mask_iou": None if om is None else masked_iou(o_sil, om, hm, valid)}
+
+
+def _contour(mask: np.ndarray, max_n: int, rng) -> np.ndarray:
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return np.zeros((0, 2))
+    p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
+    if len(p) > max_n:
+        p = p[rng.choice(len(p), max_n, replace=False)]
+    return p
+
+
+def _dt_to(mask: np.ndarray) -> np.ndarray:
+    """Distance (work px) of every pixel to the nearest pixel of ``mask`` (0 inside it)."""
+    if not mask.any():
+        return np.full(mask.shape, float(mask.shape[0]), np.float32)
+    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def _boundary(mask: np.ndarray) -> np.ndarray:
+    m = mask.astype(np.uint8)
+    return (m - cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
+
+
+def _sample(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of a distance map at float points (outside: distance to the border added)."""
+    s = dt.shape[0]
+    q = np.clip(p, 0, s - 1.001)
+    x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
+    fx, fy = q[:, 0] - x0, q[:, 1] - y0
+    v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
+         + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
+    return v + np.linalg.norm(p - q, axis=1)
+
+
+# ------------------------------------------------------------------ human
+def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, rng=None) -> np.ndarray:
+    """The translation d [3] (metres) of the human mesh that best matches the person mask (and the
+    landmarks: [(joint index, x_work, y_work, weight)]); zeros where nothing improves."""
+    rng = rng or np.random.default_rng(0)
+    s0 = silhouette(verts, faces, view)
+    z = float(np.median(verts[:, 2]))
+    c = np.array([view.cx, view.cy])
+    f = np.array([view.fx, view.fy])
+    have_mask = hm is not None and hm.any() and s0.any()
+    lm = [(j, np.array([x, y]), w) for j, x, y, w in (landmarks or []) if w > 0.3]
+    if not have_mask and len(lm) < 3:
+        return np.zeros(3)
+    res_parts = []
+    if have_mask:
+        p_s = _contour(s0, 300, rng)
+        dt_m = _dt_to(_boundary(hm))
+        near_obj = cv2.dilate(om.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) if om is not None else None
+        p_m = _contour(hm, 300, rng)
+        keep = valid[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
+        if near_obj is not None:  # the person's contour against the object is the object's, not the person's
+            keep &= ~near_obj[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
+        p_m = p_m[keep]
+        # points of the rendered contour where the object hides the person do not count either
+        if near_obj is not None:
+            p_s = p_s[~near_obj[p_s[:, 1].astype(int), p_s[:, 0].astype(int)]]
+        dt_s = _dt_to(_boundary(s0))
+    jz = np.array([joints[j] for j, _, _ in lm]) if lm else np.zeros((0, 3))
+
+    def fun(d):
+        scale = z / (z + d[2])
+        shift = f * d[:2] / z
+        r = []
+        if have_mask:
+            if len(p_s):
+                r.append(_sample(dt_m, c + (p_s - c + shift) * scale) / math.sqrt(len(p_s)))
+            if len(p_m):
+                back = c + (p_m - c) / scale - shift
+                r.append(_sample(dt_s, back) * scale / math.sqrt(len(p_m)))
+        if lm:
+            proj = view.project(jz + d)
+            w = np.array([math.sqrt(w) for _, _, w in lm])[:, None]
+            r.append(((proj - np.array([p for _, p, _ in lm])) * w).ravel() / math.sqrt(len(lm)) * 0.7)
+        r.append(0.05 * f[0] * d / z)  # a weak pull toward the network's placement
+        return np.concatenate(r)
+
+    sol = least_squares(fun, np.zeros(3), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=60,
+                        bounds=([-2, -2, -0.7 * z], [2, 2, 3 * z]))
+    d = sol.x
+    if have_mask:
+        before = masked_iou(s0, hm, om, valid) or 0.0
+        after = masked_iou(silhouette(verts + d, faces, view), hm, om, valid) or 0.0
+        if after < before and not lm:
+            return np.zeros(3)
+    return d
+
+
+# ------------------------------------------------------------------ object
+def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0, normals: bool = False):
+    """Area-uniform points on the mesh [n, 3] (and their faces' unit normals with ``normals``)."""
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(faces), n, p=area / area.sum())
+    a, b = rng.random((2, n))
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[idx]
+    p = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+    if not normals:
+        return p
+    return p, cross[idx] / np.maximum(2 * area[idx, None], 1e-12)
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    tri = verts[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def _dist_to_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of points [N,2] to a closed polygon's outline [M,2]."""
+    a, b = poly, np.roll(poly, -1, 0)
+    ab = b - a
+    t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(p[:, None, :] - q, axis=-1).min(1)
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle of a rotation matrix (small-angle safe), without scipy's object overhead."""
+    c = np.clip((np.trace(r) - 1) / 2, -1, 1)
+    a = math.acos(c)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w * (0.5 if a < 1e-6 else a / (2 * math.sin(a))) if a < math.pi - 1e-4 else w * 0 + a * _axis_pi(r)
+
+
+def _axis_pi(r: np.ndarray) -> np.ndarray:
+    k = int(np.argmax(np.diag(r)))
+    v = r[:, k] + np.eye(3)[k]
+    return v / np.linalg.norm(v)
+
+
+def _rot(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle -> matrix."""
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = w / a
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, human_verts=None,
+               human_normals=None, contact_idx=None, contact_d0=None, rng=None):
+    """R, T of the object that best match its mask (``occluder``: pixels where the person may hide it)."""
+    rng = rng or np.random.default_rng(0)
+    pts = np.concatenate([surface_samples(tmpl_verts, tmpl_faces, 300), tmpl_verts[:: max(1, len(tmpl_verts) // 300)]])
+    allowed = om | (occluder if occluder is not None else False) | ~valid
+    dt_allowed = _dt_to(allowed)
+    ys, xs = np.nonzero(om & valid)
+    if len(xs) == 0:
+        return r0, t0
+    # coverage: the mask's outline where nothing hides it (the points of its contour on its convex
+    # hull, away from the person) must lie on the outline of the projected object (the convex hull
+    # of its projected points): both hulls, so a silhouette neither too large nor too small wins
+    edge = _contour(om, 600, rng)
+    if len(edge) >= 3:
+        hull_m = cv2.convexHull(edge.astype(np.float32))[:, 0, :].astype(np.float64)
+        edge = edge[_dist_to_polygon(edge, hull_m) < 1.5]
+    if occluder is not None and len(edge):
+        near = cv2.dilate(occluder.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
+    if len(edge):
+        edge = edge[valid[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
+    if len(edge) > 150:
+        edge = edge[rng.choice(len(edge), 150, replace=False)]
+    m_pts = edge + 0.5
+    z = max(float(t0[2]), 0.2)
+    px_per_m = view.fx / z
+    tree_h, near_h = None, None
+    if human_verts is not None and human_normals is not None:
+        # only the human near the object can be sunk into: a small tree
+        centre = tmpl_verts.mean(0) @ r0.T + t0
+        radius = np.linalg.norm(tmpl_verts - tmpl_verts.mean(0), axis=1).max() + 0.3
+        near_h = np.nonzero(np.linalg.norm(human_verts - centre, axis=1) < radius)[0]
+        tree_h = cKDTree(human_verts[near_h]) if len(near_h) else None
+    contact_idx = np.asarray(contact_idx if contact_idx is not None else [], int)
+
+    def pose(x, r_start):
+        return _rot(x[:3]) @ r_start, t0 + x[3:]
+
+    def fun(x, r_start):
+        r, t = pose(x, r_start)
+        p3 = pts @ r.T + t
+        uv = view.project(p3)
+        res = [_sample(dt_allowed, uv) / math.sqrt(len(uv))]
+        if len(m_pts):
+            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
+            res.append(_dist_to_polygon(m_pts, hull) / math.sqrt(len(m_pts)))
+        p3 = p3[::max(1, len(p3) // 300)]  # contact and interpenetration: 300 points are plenty
+        # prior: toward the network's rotation (of the start) and translation
+        res.append(0.75 * _rotvec(r @ r0.T))
+        res.append(0.02 * px_per_m * x[3:])
+        if len(contact_idx):
+            d_now = cKDTree(p3).query(human_verts[contact_idx])[0]
+            res.append(np.maximum(0.0, d_now - contact_d0 - 0.01) * px_per_m / math.sqrt(len(contact_idx)))
+        if tree_h is not None:
+            dist, q = tree_h.query(p3, distance_upper_bound=0.05)
+            hit = np.isfinite(dist)
+            inside = np.zeros(len(p3))
+            qi = near_h[q[hit]]
+            inside[hit] = np.maximum(0.0, -((p3[hit] - human_verts[qi]) * human_normals[qi]).sum(1))
+            res.append(inside * px_per_m / math.sqrt(len(p3)))
+        return np.concatenate(res)
+
+    flips = [np.eye(3)] + [np.diag(np.where(np.arange(3) == k, 1.0, -1.0)) for k in range(3)]  # 180 deg about x, y, z
+    starts = [r0 @ fl for fl in flips]
+    costs = [float((fun(np.zeros(6), s) ** 2).sum()) for s in starts]
+    best = None
+    for k in np.argsort(costs)[:2]:
+        sol = least_squares(fun, np.zeros(6), args=(starts[k],), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
+                            max_nfev=20)
+        if best is None or sol.cost < best[0]:
+            best = (sol.cost, pose(sol.x, starts[k]))
+    return best[1]
+
+
+# ------------------------------------------------------------------ the stage
+@dataclass
+class Refined:
+    human_translation: np.ndarray  # [3] added to every human vertex and joint
+    rotation: np.ndarray
+    translation: np.ndarray
+    agreement: dict
+    agreement_network: dict
+    used: dict  # which fits were kept
+
+
+def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
+           image_hw, landmarks_px=None) -> Refined:
+    """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
+    [(joint index, x, y, weight)] in photo px."""
+    if mode not in MODES:
+        raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
+    view = View.from_answer(crop_box, focal, principal)
+    valid = view.valid(image_hw)
+    hw, ow = view.to_work(hm), view.to_work(om)
+    obj_v0 = tmpl_v @ obj_r.T + obj_t
+    h_sil0, o_sil0 = silhouette(human_v, human_f, view), silhouette(obj_v0, tmpl_f, view)
+    before = agreement(h_sil0, o_sil0, hw, ow, valid)
+    d, r, t = np.zeros(3), obj_r, obj_t
+    used = {"human": False, "object": False}
+    h_sil = h_sil0
+    if mode in ("human", "all"):
+        lm = [(j, (x - view.x0) * view.k, (y - view.y0) * view.k, w) for j, x, y, w in (landmarks_px or [])]
+        d = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm)
+        if np.any(d != 0):
+            used["human"] = True
+            h_sil = silhouette(human_v + d, human_f, view)
+    if mode in ("object", "all") and ow is not None and ow.any():
+        hv = human_v + d
+        # the contact the network predicted: human vertices within 5 cm of its object
+        d0, idx = cKDTree(obj_v0).query(hv, distance_upper_bound=CONTACT_M)
+        contact = np.nonzero(np.isfinite(d0))[0]
+        if len(contact) > 60:
+            contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
+        occluder = hw if hw is not None else h_sil
+        r1, t1 = fit_object(obj_r, obj_t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
+                            contact, d0[contact])
+        o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
+        if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil0, ow, hw, valid) or 0):
+            r, t, used["object"] = r1, t1, True
+    o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view) if used["object"] else o_sil0
+    return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used)
+
+
+# ------------------------------------------------------------------ requests
+def parse_keypoints(value, image_hw) -> tuple[list, str] | None:
+    """A request's ``keypoints``: JSON [[x, y, score], ...] with 17 (COCO) or 33 (BlazePose) rows,
+    photo px -> (rows, "coco17" | "blazepose33"); ValueError with what is wrong."""
+    import json
+
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    try:
+        rows = json.loads(value) if isinstance(value, str) else value
+    except json.JSONDecodeError as e:
+        raise ValueError(f"keypoints must be JSON [[x, y, score], ...] ({e})") from None
+    if not isinstance(rows, list) or len(rows) not in (17, 33):
+        n = len(rows) if isinstance(rows, list) else type(rows).__name__
+        raise ValueError(f"keypoints must list 17 (COCO) or 33 (BlazePose) [x, y, score] rows, got {n}")
+    h, w = image_hw
+    out = []
+    for i, r in enumerate(rows):
+        if not isinstance(r, (list, tuple)) or len(r) != 3 or not all(isinstance(v, (int, float)) for v in r):
+            raise ValueError(f"keypoints[{i}] must be [x, y, score] numbers, got {r!r}")
+        x, y, sc = (float(v) for v in r)
+        if not all(math.isfinite(v) for v in (x, y, sc)):
+            raise ValueError(f"keypoints[{i}] has a non-finite value: {r!r}")
+        if not 0 <= sc <= 1:
+            raise ValueError(f"keypoints[{i}] score {sc} is outside 0..1")
+        if sc > 0 and not (-0.1 * w <= x <= 1.1 * w and -0.1 * h <= y <= 1.1 * h):
+            raise ValueError(f"keypoints[{i}] ({x:g}, {y:g}) lies outside the {w}x{h} photo")
+        out.append((x, y, sc))
+    return out, ("coco17" if len(rows) == 17 else "blazepose33")
+
+
+def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
+    """[(joint index, x, y, weight)] from the request's keypoints, else the person model's landmarks."""
+    from hoitg.core.joints import BLAZEPOSE_NAMES, COCO17_NAMES, landmark_joint_pairs
+
+    if keypoints is not None:
+        rows, kind = keypoints
+        names = COCO17_NAMES if kind == "coco17" else BLAZEPOSE_NAMES
+    elif person is not None:
+        rows, names = person["landmarks_px"], BLAZEPOSE_NAMES
+    else:
+        return []
+    return [(j, rows[i][0], rows[i][1], rows[i][2]) for i, j in landmark_joint_pairs(names)]
+
+
+def refine_result(result, prep, masks, mode: str, landmarks=None):
+    """Refine a ``hoitg.service.results.Result`` in place: meshes, R, T, joints; the answer gains
+    ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
+    (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
+    a = result.answer
+    tmpl_v = result.object_template_vertices
+    r0 = np.asarray(a["object"]["rotation"], np.float64)
+    t0 = np.asarray(a["object"]["translation"], np.float64)
+    joints = np.asarray(a["human"]["joints"], np.float64)
+    w, h = prep.image_size
+    ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
+                 masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
+                 landmarks if mode in ("human", "all") else None)
+    a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"]}
+    a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
+    a["human"]["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
+    rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
+    a["agreement"], a["agreement_network"] = rnd(ref.agreement), rnd(ref.agreement_network)
+    if ref.used["human"]:
+        result.human_vertices = result.human_vertices + ref.human_translation
+        a["human"]["joints"] = (joints + ref.human_translation).tolist()
+    if ref.used["object"]:
+        a["object"]["rotation"], a["object"]["translation"] = ref.rotation.tolist(), ref.translation.tolist()
+        result.object_vertices = tmpl_v @ ref.rotation.T + ref.translation
+    return ref

@@ -1,0 +1,160 @@
+"""The refinement stage: known poses recovered from rendered masks, occlusion that must not pull,
+``refine=none`` leaving the network's answer as it is, and bad keypoints refused."""
+import json
+
+import numpy as np
+import pytest
+
+from hoitg.service.refine import View, _rot, fit_human, fit_object, masked_iou, silhouette
+
+W, H = 640, 480
+FOCAL = 600.0
+
+
+def rotation_deg(r1, r2):
+    return float(np.degrees(np.arccos(np.clip((np.trace(r1.T @ r2) - 1) / 2, -1, 1))))
+
+
+def photo_view():
+    """The work grid (192 px, as the service's) over the photo's 480x480 centre."""
+    return View.from_answer([80, 0, 480], [FOCAL, FOCAL], [W / 2, H / 2])
+
+
+@pytest.fixture(scope="module")
+def box():
+    from hoitg.core.catalog import load_catalog
+
+    return load_catalog()["suitcase"]  # a box of three different sides: its rotation shows in the silhouette
+
+
+def test_a_moved_and_turned_object_is_brought_back(box):
+    view = photo_view()
+    r_true = _rot(np.array([0.3, 0.8, -0.2]))
+    t_true = np.array([0.05, 0.1, 2.2])
+    mask = silhouette(box.vertices @ r_true.T + t_true, box.faces, view)
+    assert mask.sum() > 1500
+    valid = np.ones_like(mask)
+    for axis, deg, dt in ((np.array([0, 0, 1.0]), 12, [0.06, -0.04, 0.12]), (np.array([1, 0.5, 0]), 10, [-0.05, 0.05, -0.1])):
+        r0 = _rot(np.radians(deg) * axis / np.linalg.norm(axis)) @ r_true
+        t0 = t_true + dt
+        r, t = fit_object(r0, t0, box.vertices, box.faces, mask, None, valid, view)
+        assert rotation_deg(r, r_true) < 3.0, rotation_deg(r, r_true)
+        assert np.linalg.norm(t - t_true) < 0.035, (t - t_true)
+        assert np.linalg.norm(t - t_true) < 0.4 * np.linalg.norm(dt)
+        fitted = silhouette(box.vertices @ r.T + t, box.faces, view)
+        start = silhouette(box.vertices @ r0.T + t0, box.faces, view)
+        assert masked_iou(fitted, mask, None, valid) > max(0.85, masked_iou(start, mask, None, valid))
+
+
+def test_occlusion_by_the_person_does_not_pull_the_object(box):
+    """The person covers the left half of the object: the visible mask is only the right half. From
+    the true pose the fit stays; without the occluder it would shrink the object into that half."""
+    view = photo_view()
+    r_true = _rot(np.array([0.2, 1.2, 0.1]))
+    t_true = np.array([0.0, 0.05, 2.0])
+    full = silhouette(box.vertices @ r_true.T + t_true, box.faces, view)
+    xs = np.nonzero(full.any(0))[0]
+    person = np.zeros_like(full)
+    person[:, : (xs.min() + xs.max()) // 2] = True
+    visible = full & ~person
+    valid = np.ones_like(full)
+    r, t = fit_object(r_true, t_true, box.vertices, box.faces, visible, person, valid, view)
+    assert rotation_deg(r, r_true) < 2.0 and np.linalg.norm(t - t_true) < 0.025
+    r_b, t_b = fit_object(r_true, t_true, box.vertices, box.faces, visible, None, valid, view)
+    assert np.linalg.norm(t_b - t_true) > 3 * max(np.linalg.norm(t - t_true), 0.005)  # what occlusion-awareness prevents
+
+
+def test_the_human_translation_is_recovered(anny):
+    import torch
+
+    from hoitg.core.joints import JOINT_NAMES
+
+    view = photo_view()
+    with torch.no_grad():
+        out = anny(torch.zeros(1, 10), torch.zeros(1, 52, 3))
+    v = out["vertices"][0].double().numpy() + [0.0, 0.1, 3.0]
+    j = out["joints"][0].double().numpy() + [0.0, 0.1, 3.0]
+    faces = anny.faces.numpy()
+    mask = silhouette(v, faces, view)
+    valid = np.ones_like(mask)
+    off = np.array([0.06, -0.04, 0.25])
+    d = fit_human(v + off, faces, j + off, mask, None, valid, view)
+    assert np.linalg.norm((d + off)[:2]) < 0.015 and abs((d + off)[2]) < 0.06, d + off
+    # with landmarks too (the true joints' projections), the same answer
+    pairs = [JOINT_NAMES.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip", "nose",
+                                             "left_knee", "right_knee")]
+    uv = view.project(j[pairs])
+    lm = [(k, x, y, 1.0) for k, (x, y) in zip(pairs, uv)]
+    d2 = fit_human(v + off, faces, j + off, mask, None, valid, view, lm)
+    assert np.linalg.norm((d2 + off)[:2]) < 0.015 and abs((d2 + off)[2]) < 0.06, d2 + off
+
+
+def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
+    from hoitg.core.bundle import Bundle
+    from hoitg.model.data import SynthDataset
+    from hoitg.service.batch import LocalRunner, Row
+    from hoitg.service.preprocess import prepare
+    from hoitg.service.results import build_result
+    from hoitg.service.runtime import Runtime
+    import cv2
+
+    img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
+    path = tiny_data / "samples" / "000000"
+    row = Row("s", str(path) + ".jpg", "backpack", str(path) + "_human.png", str(path) + "_object.png")
+    answers = {}
+    for mode in ("none", "all"):
+        (_, a, _, err, _), = LocalRunner(lite_bundle[0], 1, 1, refine=mode).run([row])
+        assert err is None
+        answers[mode] = a
+    b = Bundle.load(lite_bundle[0])
+    photo = cv2.cvtColor(cv2.imread(str(path) + ".jpg"), cv2.COLOR_BGR2RGB)
+    prep = prepare(photo, hm, om)
+    out = Runtime(b, 1).run(prep.crop[None], np.array([b.catalog.index("backpack")]))
+    bare = build_result(b, prep, {k: v[0] for k, v in out.items()}, b.catalog.index("backpack"), {}).answer
+    n = answers["none"]
+    assert n["object"]["rotation"] == bare["object"]["rotation"] and n["object"]["translation"] == bare["object"]["translation"]
+    assert n["human"]["joints"] == bare["human"]["joints"] and n["human"]["refine_translation_m"] == [0, 0, 0]
+    assert n["refine"] == {"mode": "none", "human": False, "object": False}
+    a = answers["all"]
+    assert a["object"]["network"]["rotation"] == bare["object"]["rotation"]
+    # what "all" keeps, it keeps because the agreement rose
+    if a["refine"]["object"]:
+        assert a["agreement"]["object_mask_iou"] > a["agreement_network"]["object_mask_iou"]
+
+
+@pytest.mark.parametrize("kps, message", [
+    ([[10, 10, 1.0]] * 16, "17 \\(COCO\\) or 33"),
+    ([[10, 10, 1.0]] * 16 + [[float("nan"), 10, 1.0]], "non-finite"),
+    ([[10, 10, 1.0]] * 16 + [[5000, 10, 0.9]], "outside the 640x480 photo"),
+    ([[10, 10, 1.0]] * 16 + [[10, 10, 1.5]], "outside 0..1"),
+    ("[[1, 2]", "JSON"),
+])
+def test_bad_keypoints_are_refused(kps, message):
+    from hoitg.service.refine import parse_keypoints
+
+    with pytest.raises(ValueError, match=message):
+        parse_keypoints(kps if isinstance(kps, str) else json.dumps(kps).replace("NaN", "NaN"), (480, 640))
+
+
+def test_bad_keypoints_and_refine_get_422(lite_bundle):
+    import cv2
+    import httpx
+
+    from test_service import start_server
+
+    proc, url = start_server(lite_bundle[0])
+    try:
+        img = (np.random.default_rng(0).random((480, 640, 3)) * 255).astype(np.uint8)
+        files = {"image": ("p.png", cv2.imencode(".png", img)[1].tobytes())}
+        r = httpx.post(url + "/v1/reconstruct", files=files, data={"object": "stool", "keypoints": "[[1, 2, 0.5]]"},
+                       timeout=60)
+        assert r.status_code == 422 and "17 (COCO) or 33" in r.json()["detail"]
+        r = httpx.post(url + "/v1/reconstruct", files=files, data={"object": "stool"}, params={"refine": "most"},
+                       timeout=60)
+        assert r.status_code == 422 and "none|object|human|all" in r.json()["detail"]
+        ok = httpx.post(url + "/v1/reconstruct", files=files, timeout=60,
+                        data={"object": "stool", "keypoints": json.dumps([[320, 200, 0.9]] * 17)}).json()
+        assert ok["refine"]["mode"] == "all" and "refine" in ok["timings_ms"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
