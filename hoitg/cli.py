@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-person-input", action="store_true",
+                   help="the earlier 3-channel segmenter (by default the person's mask is a fourth input channel, "
+                        "perturbed in training like a person model's)")
     p.set_defaults(func=_train_segmenter)
 
     p = sub.add_parser("export-segmenter", help="add a trained segmenter to an export bundle (segmenter.onnx)")

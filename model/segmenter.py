@@ -302,7 +302,8 @@ def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
 def train_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     s = train_segmenter(Path(args.data), Path(args.out), args.minutes, args.batch_size, args.lr, args.max_steps,
-                        Path(args.val_data) if args.val_data else None, args.threads, args.seed)
+                        Path(args.val_data) if args.val_data else None, args.threads, args.seed,
+                        person_input=not getattr(args, "no_person_input", False))
     print(json.dumps(s))
     return 0
 

@@ -5,8 +5,12 @@
 # About 4 hours on 2 CPU cores. Run from the repository root with the [train] extra installed.
 set -euo pipefail
 RUNS=${RUNS:-runs}
-hoitg synth --n 4000 --out "$RUNS/synth_train" --seed 0 --workers 2
-hoitg synth --n 200 --out "$RUNS/synth_test" --seed 12345 --workers 2
+# the HOI network's data: the flat renders of the shipped runs (before --appearance existed)
+hoitg synth --n 4000 --out "$RUNS/synth_train" --seed 0 --workers 2 --appearance off
+hoitg synth --n 200 --out "$RUNS/synth_test" --seed 12345 --workers 2 --appearance off
+# the segmenter's: appearance-randomised scenes (docs/DATA.md)
+hoitg synth --n 4000 --out "$RUNS/synth_app_train" --seed 101 --workers 2
+hoitg synth --n 200 --out "$RUNS/synth_app_val" --seed 202 --workers 2
 # run 1: from scratch (813 steps in its 78 minutes)
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_anny" \
     --epochs 2 --batch-size 8 --lr 2e-4 --max-minutes 78 --ckpt-every 50 --val-every 150 --workers 0
@@ -24,8 +28,8 @@ hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/li
 # the result is close to, not bit-equal with, the shipped weights.
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_res" \
     --init "$RUNS/lite_anny2b/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --ckpt-every 25 --val-every 150 --workers 0
-# the segmenter (16 minutes)
-hoitg train-segmenter --data "$RUNS/synth_train" --val-data "$RUNS/synth_test" --out "$RUNS/seg" --minutes 16
+# the segmenter (32 minutes; the person mask as its fourth input channel)
+hoitg train-segmenter --data "$RUNS/synth_app_train" --val-data "$RUNS/synth_app_val" --out "$RUNS/seg" --minutes 32
 CKPT="$RUNS/lite_res/last.pt"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp32 --out "$RUNS/cand_fp32" \
     --baseline-data "$RUNS/synth_train" --segmenter "$RUNS/seg/segmenter.pt"
@@ -36,3 +40,6 @@ hoitg evaluate --export "$RUNS/cand_fp32" --data "$RUNS/synth_test" --baseline m
 python scripts/default_metrics.py "$RUNS" > "$RUNS/metrics.json"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp16w --out exports/default \
     --baseline-data "$RUNS/synth_train" --metrics "$RUNS/metrics.json" --segmenter "$RUNS/seg/segmenter.pt"
+# the person model: MediaPipe's BlazePose from the mediapipe 0.10.14 wheel, converted to ONNX
+[ -x .venv-mediapipe/bin/python ] || (python3 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install mediapipe==0.10.14)
+python -m hoitg.model.build_person --export exports/default --mediapipe-python .venv-mediapipe/bin/python

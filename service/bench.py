@@ -3,8 +3,10 @@
 Starts ``hoitg serve`` on a bundle (loopback only), then measures
 1. the bare onnxruntime call on one preprocessed crop (batch 1), in this process;
 2. end-to-end latency of POST /v1/reconstruct with one client (a photo-sized JPEG with masks);
-3. end-to-end latency of a request with only the photo (the segmenter makes the masks), and
-   what the segment stage adds to the rest of that request;
+3. end-to-end latency of a request with only the photo (the person model and the segmenter make
+   the masks), what the segment stage adds to the rest of that request, and the person model's
+   own time on a 1080p photo of a person;
+3b. the refinement (``refine=all``) stage's time (the other requests send ``refine=none``);
 4. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
 """
 from __future__ import annotations
@@ -130,23 +132,31 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", hm, "image/png"),
                  "object_mask": ("o.png", om, "image/png")}
 
-        def one(client, f=files):
+        def one(client, f=files, refine="none"):
             t = time.perf_counter()
-            r = client.post(url + "/v1/reconstruct", files=f, data={"object": "chairblack"}, timeout=120)
+            r = client.post(url + "/v1/reconstruct", files=f, data={"object": "chairblack", "refine": refine},
+                            timeout=120)
             r.raise_for_status()
             return time.perf_counter() - t, r.json()["timings_ms"], r.json()["masks"]["source"]
 
         with httpx.Client() as c:
             one(c)
-            e2e = [one(c) for _ in range(runs)]
+            e2e = [one(c) for _ in range(runs)]  # refine=none: the service's own overhead
+            refined = [one(c, files, "all") for _ in range(runs)]
             # only the photo: the masks come from the person model and the segmenter (a photo with a
             # person in it; the noise photo without scikit-image, where a bundle without a person model)
             photo = person_jpg if person_jpg is not None else jpg
             image_only = {"image": ("p.jpg", photo, "image/jpeg")}
-            one(c, image_only)
-            seg = [one(c, image_only) for _ in range(runs)]
+            seg = None
+            if person_jpg is not None or not pm_entry:  # noise has no person: a person model refuses it
+                one(c, image_only)
+                seg = [one(c, image_only) for _ in range(runs)]
         lat = [x[0] for x in e2e]
-        stages = {k: statistics.median(x[1][k] for x in e2e) for k in ("decode", "preprocess", "inference", "postprocess")}
+        stages = {k: statistics.median(x[1][k] for x in e2e)
+                  for k in ("decode", "preprocess", "inference", "refine", "postprocess")}
+        refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
+                     "p95": round(_pct([x[1]["refine"] / 1000 for x in refined], 95), 1),
+                     "end_to_end_p50": round(_pct([x[0] for x in refined], 50), 1)}
         tput = []
         for n in clients:
             total = max(n * 3, 12)
@@ -163,22 +173,34 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     finally:
         proc.terminate()
         proc.wait(10)
-    p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
+    if seg is None:
+        segmenter = {"skipped": "no photo with a person (install scikit-image) for a bundle with a person model"}
+    else:
+        segmenter = _image_only_summary(seg, person_jpg, person_ms)
+    return _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
+
+
+def _image_only_summary(seg, person_jpg, person_ms) -> dict:
     seg_lat = _pct([x[0] for x in seg], 50)
     seg_stage = statistics.median(x[1]["segment"] for x in seg)
-    segmenter = {"photo": "1920x1080 JPEG of a person (scikit-image's astronaut)" if person_jpg is not None
+    return {"photo": "1920x1080 JPEG of a person (scikit-image's astronaut)" if person_jpg is not None
                  else "1920x1080 noise JPEG", "mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1),
                  "segment_stage_ms_median": round(seg_stage, 1),
                  "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1),
                  "person_model_ms": person_ms}
+
+
+def _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms) -> dict:
     from hoitg.core.machine import cpu_info
 
+    p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
     return {"bundle": str(export), "cpu": cpu_info(), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
             "bare_ort_ms": {"p50": round(p50_bare, 1), "p95": round(_pct(bare, 95), 1)},
             "end_to_end_ms": {"p50": round(p50_e2e, 1), "p95": round(_pct(lat, 95), 1)},
             "overhead_p50_percent": round(100 * (p50_e2e - p50_bare) / p50_bare, 1),
             "stage_median_ms": {k: round(v, 1) for k, v in stages.items()},
-            "image_only": segmenter, "throughput": tput, "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
+            "refine_all_ms": refine_ms, "image_only": segmenter, "throughput": tput,
+            "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
 
 
 def bench_service_cli(args) -> int:

@@ -261,34 +261,44 @@ class MaskState:
         self.confidence[k] = None if confidence is None else round(float(confidence), 4)
 
 
-def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterations: int = 5,
-                   max_side: int = 640) -> np.ndarray | None:
+def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterations: int = 4,
+                   max_side: int = 320, margin: float = 0.4) -> np.ndarray | None:
     """The object inside ``box`` ([x, y, w, h], photo px) by OpenCV's GrabCut: outside the box is
-    sure background, and so is the person where the person does not overlap the box's centre
-    region; run at most ``max_side`` px on the longer side (masks are mapped back)."""
+    sure background, and so is the person. It runs on the box grown by ``margin`` on each side
+    (where GrabCut learns the background's colours), at most ``max_side`` px on the longer side;
+    the mask is mapped back to the photo."""
     h, w = image.shape[:2]
     x, y, bw, bh = (float(v) for v in box)
-    s = min(1.0, max_side / max(h, w))
-    img = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else image
-    sh, sw = img.shape[:2]
-    x0, y0 = int(np.clip(np.floor(x * s), 0, sw - 1)), int(np.clip(np.floor(y * s), 0, sh - 1))
-    x1, y1 = int(np.clip(np.ceil((x + bw) * s), x0 + 1, sw)), int(np.clip(np.ceil((y + bh) * s), y0 + 1, sh))
+    rx0, ry0 = int(max(0, np.floor(x - margin * bw))), int(max(0, np.floor(y - margin * bh)))
+    rx1, ry1 = int(min(w, np.ceil(x + bw + margin * bw))), int(min(h, np.ceil(y + bh + margin * bh)))
+    if rx1 - rx0 < 2 or ry1 - ry0 < 2:
+        return None
+    roi = image[ry0:ry1, rx0:rx1]
+    s = min(1.0, max_side / max(roi.shape[:2]))
+    sw, sh = max(2, round(roi.shape[1] * s)), max(2, round(roi.shape[0] * s))
+    img = cv2.resize(roi, (sw, sh), interpolation=cv2.INTER_AREA) if s < 1 else roi
+    bx0, by0 = int(np.clip(np.floor((x - rx0) * s), 0, sw - 1)), int(np.clip(np.floor((y - ry0) * s), 0, sh - 1))
+    bx1, by1 = int(np.clip(np.ceil((x + bw - rx0) * s), bx0 + 1, sw)), int(np.clip(np.ceil((y + bh - ry0) * s), by0 + 1, sh))
     mask = np.full((sh, sw), cv2.GC_BGD, np.uint8)
-    mask[y0:y1, x0:x1] = cv2.GC_PR_FGD
+    mask[by0:by1, bx0:bx1] = cv2.GC_PR_FGD
     if human_mask is not None:
-        hm = cv2.resize(human_mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST).astype(bool)
-        mask[hm] = cv2.GC_BGD  # the person is never the object
-    if not (mask == cv2.GC_PR_FGD).any():
+        hm = cv2.resize(human_mask[ry0:ry1, rx0:rx1].astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
+        mask[hm.astype(bool)] = cv2.GC_BGD  # the person is never the object
+    if not (mask == cv2.GC_PR_FGD).any() or (mask == cv2.GC_BGD).sum() < 10:
         return None
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
         cv2.grabCut(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     except cv2.error:
         return None  # a box GrabCut cannot model (e.g. one colour only): the caller falls back
-    fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
     if s < 1:
-        fg = cv2.resize(fg.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
-    return fg if fg.any() else None
+        fg = cv2.resize(fg, (rx1 - rx0, ry1 - ry0), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros((h, w), bool)
+    out[ry0:ry1, rx0:rx1] = fg.astype(bool)
+    if human_mask is not None:
+        out &= ~human_mask
+    return out if out.any() else None
 
 
 UNET_PERSON_FALLBACK = 0.9  # mean probability inside the U-Net's person mask needed without the person model

@@ -80,7 +80,13 @@ def test_shipped_default_bundle_loads():
 
     b = Bundle.load(default_export_dir())
     assert b.manifest["config"] == "lite" and b.manifest["body"]["model"] == "anny"
-    assert sum(f["bytes"] for f in b.manifest["files"].values()) < 40e6
+    # every shipped artifact under 40 MB (the network, the segmenter, the person model's two files)
+    assert max(f["bytes"] for f in b.manifest["files"].values()) < 40e6
+    assert sum(f["bytes"] for f in b.manifest["files"].values()) < 55e6
+    pm = b.manifest["person_model"]
+    assert pm["licence"] == "Apache-2.0" and (b.root / "person" / "LICENSE").is_file()
+    assert "Apache License" in (b.root / "person" / "LICENSE").read_text()
+    assert "mediapipe 0.10.14" in (b.root / "person" / "NOTICE").read_text()
 
 
 def test_export_cli(tmp_path):

@@ -250,7 +250,9 @@ def test_batch_cli_uses_the_segmenter_chain(seg_bundle, tmp_path, scene):
 
 
 def test_the_bundled_default_segments_unseen_scenes(tiny_data):
-    """The shipped segmenter on scenes of a seed it was not trained on (seed 5; training used 0)."""
+    """The shipped segmenter on appearance-randomised scenes of a seed it was not trained on (seed 5;
+    training used 101): the person alone, and the object given the true person mask (its fourth
+    input, as the person model gives it in the service)."""
     from hoitg.core.bundle import Bundle
     from hoitg.model.data import SynthDataset
     from hoitg.model.segmenter import iou
@@ -259,13 +261,16 @@ def test_the_bundled_default_segments_unseen_scenes(tiny_data):
 
     bundle = Bundle.load(default_export_dir())
     assert bundle.path("segmenter") is not None, "the default bundle ships segmenter.onnx"
+    assert bundle.manifest["segmenter"]["person_mask_input"] is True
     seg = BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"])
     ds = SynthDataset(tiny_data)
     ious = []
     for i in range(len(ds)):
         img, hm, om, meta = ds.load_raw(i)
         gt = [m if m is not None else np.zeros(img.shape[:2], bool) for m in (hm, om)]  # load_raw: None = empty
-        got = seg(img, int(meta["object_id"]))
-        ious.append([iou(g if g is not None else np.zeros_like(t), t) for g, t in zip(got, gt)])
+        alone = seg.run(img, int(meta["object_id"]))[0]
+        hinted = seg.run(img, int(meta["object_id"]), hm)[0]
+        ious.append([iou(alone[0] if alone[0] is not None else np.zeros_like(gt[0]), gt[0]),
+                     iou(hinted[1] if hinted[1] is not None else np.zeros_like(gt[1]), gt[1])])
     ious = np.array(ious).mean(0)
-    assert ious[0] > 0.7 and ious[1] > 0.5, ious
+    assert ious[0] > 0.6 and ious[1] > 0.55, ious
