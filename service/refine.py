@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, cKDTree
 
 WORK_PX = 192
 MODES = ("none", "object", "human", "all")
@@ -141,18 +141,19 @@ def _sample(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ human
-def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, rng=None) -> np.ndarray:
-    """The translation d [3] (metres) of the human mesh that best matches the person mask (and the
-    landmarks: [(joint index, x_work, y_work, weight)]); zeros where nothing improves."""
+def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, rng=None, s0=None):
+    """-> (d, silhouette): the translation d [3] (metres) of the human mesh that best matches the
+    person mask (and the landmarks: [(joint index, x_work, y_work, weight)]), zeros where nothing
+    improves, and the mesh's silhouette there. ``s0``: its silhouette as it is, when known."""
     rng = rng or np.random.default_rng(0)
-    s0 = silhouette(verts, faces, view)
+    s0 = silhouette(verts, faces, view) if s0 is None else s0
     z = float(np.median(verts[:, 2]))
     c = np.array([view.cx, view.cy])
     f = np.array([view.fx, view.fy])
     have_mask = hm is not None and hm.any() and s0.any()
     lm = [(j, np.array([x, y]), w) for j, x, y, w in (landmarks or []) if w > 0.3]
     if not have_mask and len(lm) < 3:
-        return np.zeros(3)
+        return np.zeros(3), s0
     res_parts = []
     if have_mask:
         p_s = _contour(s0, 300, rng)
@@ -183,18 +184,21 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
             proj = view.project(jz + d)
             w = np.array([math.sqrt(w) for _, _, w in lm])[:, None]
             r.append(((proj - np.array([p for _, p, _ in lm])) * w).ravel() / math.sqrt(len(lm)) * 0.7)
-        r.append(0.05 * f[0] * d / z)  # a weak pull toward the network's placement
+        # a weak pull toward the network's placement (the object moves with the human, so depth
+        # changes here do not change their interaction)
+        r.append(0.05 * f[0] * d / z)
         return np.concatenate(r)
 
     sol = least_squares(fun, np.zeros(3), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=60,
-                        bounds=([-2, -2, -0.7 * z], [2, 2, 3 * z]))
+                        bounds=([-1, -1, -0.3 * z], [1, 1, 0.3 * z]))
     d = sol.x
+    s1 = silhouette(verts + d, faces, view)
     if have_mask:
         before = masked_iou(s0, hm, om, valid) or 0.0
-        after = masked_iou(silhouette(verts + d, faces, view), hm, om, valid) or 0.0
+        after = masked_iou(s1, hm, om, valid) or 0.0
         if after < before and not lm:
-            return np.zeros(3)
-    return d
+            return np.zeros(3), s0
+    return d, s1
 
 
 # ------------------------------------------------------------------ object
@@ -261,7 +265,14 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
                human_normals=None, contact_idx=None, contact_d0=None, rng=None):
     """R, T of the object that best match its mask (``occluder``: pixels where the person may hide it)."""
     rng = rng or np.random.default_rng(0)
-    pts = np.concatenate([surface_samples(tmpl_verts, tmpl_faces, 300), tmpl_verts[:: max(1, len(tmpl_verts) // 300)]])
+    # the template's convex-hull corners (so the projected outline is exact) and surface samples
+    try:
+        corners = tmpl_verts[ConvexHull(tmpl_verts).vertices]
+    except Exception:  # a flat or degenerate template
+        corners = tmpl_verts[:: max(1, len(tmpl_verts) // 150)]
+    if len(corners) > 300:
+        corners = corners[rng.choice(len(corners), 300, replace=False)]
+    pts = np.concatenate([surface_samples(tmpl_verts, tmpl_faces, 250), corners])
     allowed = om | (occluder if occluder is not None else False) | ~valid
     dt_allowed = _dt_to(allowed)
     ys, xs = np.nonzero(om & valid)
@@ -279,8 +290,8 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
         edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
     if len(edge):
         edge = edge[valid[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
-    if len(edge) > 150:
-        edge = edge[rng.choice(len(edge), 150, replace=False)]
+    if len(edge) > 100:
+        edge = edge[rng.choice(len(edge), 100, replace=False)]
     m_pts = edge + 0.5
     z = max(float(t0[2]), 0.2)
     px_per_m = view.fx / z
@@ -306,7 +317,7 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
             res.append(_dist_to_polygon(m_pts, hull) / math.sqrt(len(m_pts)))
         p3 = p3[::max(1, len(p3) // 300)]  # contact and interpenetration: 300 points are plenty
         # prior: toward the network's rotation (of the start) and translation
-        res.append(0.75 * _rotvec(r @ r0.T))
+        res.append(3.0 * _rotvec(r @ r0.T))
         res.append(0.02 * px_per_m * x[3:])
         if len(contact_idx):
             d_now = cKDTree(p3).query(human_verts[contact_idx])[0]
@@ -320,16 +331,20 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
             res.append(inside * px_per_m / math.sqrt(len(p3)))
         return np.concatenate(res)
 
-    flips = [np.eye(3)] + [np.diag(np.where(np.arange(3) == k, 1.0, -1.0)) for k in range(3)]  # 180 deg about x, y, z
-    starts = [r0 @ fl for fl in flips]
-    costs = [float((fun(np.zeros(6), s) ** 2).sum()) for s in starts]
-    best = None
-    for k in np.argsort(costs)[:2]:
-        sol = least_squares(fun, np.zeros(6), args=(starts[k],), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
-                            max_nfev=20)
-        if best is None or sol.cost < best[0]:
-            best = (sol.cost, pose(sol.x, starts[k]))
-    return best[1]
+    # Changes are bounded: rotation 10 degrees a component (with a prior toward the network's), 25 cm
+    # sideways, 1% of the depth. The answer's camera is the crop's virtual one (focal 1000 px at 256,
+    # several times a real camera's), where depths are stretched by the same factor: a small change
+    # of apparent size would become a large change of the object's depth relative to the person,
+    # which the network predicts in metres and the outline cannot tell; sideways moves are metric
+    # in any camera. Restarts from other rotations (180-degree flips, 25-degree turns) were tried
+    # and made the held-out rotation error worse (docs/SERVICE.md, "Refinement"): the outline of a
+    # symmetric object cannot tell its look-alike poses apart, so the network's choice is kept.
+    starts = [r0]
+    k = 0
+    lim = np.array([0.17, 0.17, 0.17, 0.25, 0.25, 0.01 * z])
+    sol = least_squares(fun, np.zeros(6), args=(starts[k],), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
+                        max_nfev=20, bounds=(-lim, lim))
+    return pose(sol.x, starts[k])
 
 
 # ------------------------------------------------------------------ the stage
@@ -346,7 +361,8 @@ class Refined:
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
            image_hw, landmarks_px=None) -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
-    [(joint index, x, y, weight)] in photo px."""
+    [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
+    (their interaction as the network predicted it); the object's own fit starts from there."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
     view = View.from_answer(crop_box, focal, principal)
@@ -357,27 +373,28 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     before = agreement(h_sil0, o_sil0, hw, ow, valid)
     d, r, t = np.zeros(3), obj_r, obj_t
     used = {"human": False, "object": False}
-    h_sil = h_sil0
+    h_sil, o_sil = h_sil0, o_sil0
     if mode in ("human", "all"):
         lm = [(j, (x - view.x0) * view.k, (y - view.y0) * view.k, w) for j, x, y, w in (landmarks_px or [])]
-        d = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm)
+        d, h_sil = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm, s0=h_sil0)
         if np.any(d != 0):
             used["human"] = True
-            h_sil = silhouette(human_v + d, human_f, view)
+            t = obj_t + d
+            o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     if mode in ("object", "all") and ow is not None and ow.any():
         hv = human_v + d
         # the contact the network predicted: human vertices within 5 cm of its object
-        d0, idx = cKDTree(obj_v0).query(hv, distance_upper_bound=CONTACT_M)
+        d0, idx = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
         contact = np.nonzero(np.isfinite(d0))[0]
         if len(contact) > 60:
             contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
         occluder = hw if hw is not None else h_sil
-        r1, t1 = fit_object(obj_r, obj_t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
+        r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
                             contact, d0[contact])
         o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
-        if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil0, ow, hw, valid) or 0):
+        if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
             r, t, used["object"] = r1, t1, True
-    o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view) if used["object"] else o_sil0
+            o_sil = o_new
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used)
 
 
@@ -447,7 +464,7 @@ def refine_result(result, prep, masks, mode: str, landmarks=None):
     if ref.used["human"]:
         result.human_vertices = result.human_vertices + ref.human_translation
         a["human"]["joints"] = (joints + ref.human_translation).tolist()
-    if ref.used["object"]:
+    if ref.used["object"] or ref.used["human"]:  # the object moves with the human, then by its own fit
         a["object"]["rotation"], a["object"]["translation"] = ref.rotation.tolist(), ref.translation.tolist()
         result.object_vertices = tmpl_v @ ref.rotation.T + ref.translation
     return ref

@@ -34,12 +34,14 @@ def test_a_moved_and_turned_object_is_brought_back(box):
     mask = silhouette(box.vertices @ r_true.T + t_true, box.faces, view)
     assert mask.sum() > 1500
     valid = np.ones_like(mask)
-    for axis, deg, dt in ((np.array([0, 0, 1.0]), 12, [0.06, -0.04, 0.12]), (np.array([1, 0.5, 0]), 10, [-0.05, 0.05, -0.1])):
+    # within what the service lets the fit change (10 degrees a rotation component, 25 cm sideways;
+    # the depth stays: docs/SERVICE.md, "Refinement")
+    for axis, deg, dt in ((np.array([0, 0, 1.0]), 8, [0.06, -0.04, 0.0]), (np.array([1, 0.5, 0]), 8, [-0.05, 0.05, 0.0])):
         r0 = _rot(np.radians(deg) * axis / np.linalg.norm(axis)) @ r_true
         t0 = t_true + dt
         r, t = fit_object(r0, t0, box.vertices, box.faces, mask, None, valid, view)
         assert rotation_deg(r, r_true) < 3.0, rotation_deg(r, r_true)
-        assert np.linalg.norm(t - t_true) < 0.035, (t - t_true)
+        assert np.linalg.norm(t - t_true) < 0.025, (t - t_true)
         assert np.linalg.norm(t - t_true) < 0.4 * np.linalg.norm(dt)
         fitted = silhouette(box.vertices @ r.T + t, box.faces, view)
         start = silhouette(box.vertices @ r0.T + t0, box.faces, view)
@@ -78,14 +80,14 @@ def test_the_human_translation_is_recovered(anny):
     mask = silhouette(v, faces, view)
     valid = np.ones_like(mask)
     off = np.array([0.06, -0.04, 0.25])
-    d = fit_human(v + off, faces, j + off, mask, None, valid, view)
+    d, _ = fit_human(v + off, faces, j + off, mask, None, valid, view)
     assert np.linalg.norm((d + off)[:2]) < 0.015 and abs((d + off)[2]) < 0.06, d + off
     # with landmarks too (the true joints' projections), the same answer
     pairs = [JOINT_NAMES.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip", "nose",
                                              "left_knee", "right_knee")]
     uv = view.project(j[pairs])
     lm = [(k, x, y, 1.0) for k, (x, y) in zip(pairs, uv)]
-    d2 = fit_human(v + off, faces, j + off, mask, None, valid, view, lm)
+    d2, _ = fit_human(v + off, faces, j + off, mask, None, valid, view, lm)
     assert np.linalg.norm((d2 + off)[:2]) < 0.015 and abs((d2 + off)[2]) < 0.06, d2 + off
 
 
