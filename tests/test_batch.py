@@ -51,9 +51,13 @@ def test_in_process_and_server_give_the_same_answers(demo, lite_bundle, tmp_path
     for i in range(4):
         a = json.loads((tmp_path / "local" / f"im{i}.json").read_text())
         b = json.loads((tmp_path / "server" / f"im{i}.json").read_text())
-        assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=1e-5)
-        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=1e-5)
-        assert a["masks"]["source"] == "given"
+        # the network's answers agree to float noise (batch 3 in-process, batch 1-3 on the server);
+        # the refinement's optimiser turns that noise into differences of a fraction of a degree
+        assert np.allclose(a["object"]["network"]["rotation"], b["object"]["network"]["rotation"], atol=1e-5)
+        assert np.allclose(a["object"]["network"]["translation"], b["object"]["network"]["translation"], atol=1e-5)
+        assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=0.02)
+        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=0.01)
+        assert a["masks"]["source"] == "given" and a["refine"]["mode"] == "all"
         scene = trimesh.load(tmp_path / "local" / f"im{i}.glb")
         assert set(scene.geometry) == {"human", "object"}
     summary = json.loads((tmp_path / "local" / "summary.json").read_text())
