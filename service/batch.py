@@ -25,6 +25,18 @@ import numpy as np
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
+def _box_column(record: dict, key: str, problems: list):
+    """A manifest's [x, y, w, h] column (a list, or JSON text in a CSV) -> list or None."""
+    box = record.get(key)
+    if isinstance(box, str) and box.strip():
+        try:
+            box = json.loads(box)
+        except json.JSONDecodeError:
+            problems.append(f"{key} {box!r} is not JSON [x, y, w, h]")
+            box = None
+    return box or None
+
+
 @dataclass
 class Row:
     name: str
@@ -99,22 +111,8 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
             row.problems.append(r["_problem"])
         if not image:
             row.problems.append("no image path")
-        bbox = r.get("bbox")
-        if isinstance(bbox, str) and bbox.strip():
-            try:
-                bbox = json.loads(bbox)
-            except json.JSONDecodeError:
-                row.problems.append(f"bbox {bbox!r} is not JSON [x, y, w, h]")
-                bbox = None
-        row.bbox = bbox or None
-        obox = r.get("object_box")
-        if isinstance(obox, str) and obox.strip():
-            try:
-                obox = json.loads(obox)
-            except json.JSONDecodeError:
-                row.problems.append(f"object_box {obox!r} is not JSON [x, y, w, h]")
-                obox = None
-        row.object_box = obox or None
+        row.bbox = _box_column(r, "bbox", row.problems)
+        row.object_box = _box_column(r, "object_box", row.problems)
         inst = r.get("instances")
         if inst:
             ip = Path(rel(inst)) if isinstance(inst, str) and not inst.strip().startswith(("[", "{")) else None

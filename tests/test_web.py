@@ -32,6 +32,18 @@ def launch(p):
         "--disable-background-networking", "--disable-component-update", "--disable-sync"])
 
 
+def open_with_files(p, url, photo, human_mask=None):
+    """Chromium on the page, the catalog loaded, the photo (and a human mask) chosen."""
+    browser = launch(p)
+    page = browser.new_page()
+    page.goto(url + "/")
+    page.wait_for_function("document.querySelectorAll('#object option').length === 20")
+    page.set_input_files("#image", str(photo))
+    if human_mask is not None:
+        page.set_input_files("#human_mask", str(human_mask))
+    return browser, page
+
+
 def test_upload_and_see_the_reconstruction(web_server, tmp_path):
     need_chromium()
     from playwright.sync_api import sync_playwright
@@ -43,12 +55,7 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
     cv2.imwrite(str(tmp_path / "photo.jpg"), img)
     cv2.imwrite(str(tmp_path / "human.png"), hm)
     with sync_playwright() as p:
-        browser = launch(p)
-        page = browser.new_page()
-        page.goto(web_server + "/")
-        page.wait_for_function("document.querySelectorAll('#object option').length === 20")
-        page.set_input_files("#image", str(tmp_path / "photo.jpg"))
-        page.set_input_files("#human_mask", str(tmp_path / "human.png"))
+        browser, page = open_with_files(p, web_server, tmp_path / "photo.jpg", tmp_path / "human.png")
         page.select_option("#object", "yogaball")
         page.click("#run")
         page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
@@ -78,12 +85,7 @@ def test_drag_an_object_box_on_the_photo(web_server, tmp_path):
     cv2.imwrite(str(tmp_path / "photo.png"), img)
     cv2.imwrite(str(tmp_path / "human.png"), hm)
     with sync_playwright() as p:
-        browser = launch(p)
-        page = browser.new_page()
-        page.goto(web_server + "/")
-        page.wait_for_function("document.querySelectorAll('#object option').length === 20")
-        page.set_input_files("#image", str(tmp_path / "photo.png"))
-        page.set_input_files("#human_mask", str(tmp_path / "human.png"))
+        browser, page = open_with_files(p, web_server, tmp_path / "photo.png", tmp_path / "human.png")
         page.wait_for_function("document.getElementById('overlay').getContext('2d')"
                                ".getImageData(10, 10, 1, 1).data[3] > 0")  # the photo is drawn
         box = page.locator("#overlay").bounding_box()
@@ -128,11 +130,7 @@ def test_photo_only_shows_the_segmenter_masks(tiny_data):
     proc, url = start_server(default_export_dir())
     try:
         with sync_playwright() as p:
-            browser = launch(p)
-            page = browser.new_page()
-            page.goto(url + "/")
-            page.wait_for_function("document.querySelectorAll('#object option').length === 20")
-            page.set_input_files("#image", str(tiny_data / "samples" / f"{k:06d}.jpg"))
+            browser, page = open_with_files(p, url, tiny_data / "samples" / f"{k:06d}.jpg")
             page.select_option("#object", name)
             page.click("#run")
             page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
