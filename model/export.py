@@ -120,17 +120,21 @@ def ort_session(path: Path, threads: int = 0, providers=None):
 
 
 def parity(net, onnx_path: Path, batch: int = 2, seed: int = 123, threads: int = 0) -> dict:
-    """ORT vs torch fp32 on fresh random inputs: vertex deviation in mm."""
+    """ORT vs torch fp32 on fresh random inputs: vertex deviation in mm, and the largest absolute
+    difference of every output (metres for positions, matrix entries for R, px256 for hand boxes)."""
     from hoitg.model.network import example_inputs
 
     inputs = example_inputs(net, batch, seed=seed)
     with torch.no_grad():
-        ref = net.eval()(*inputs)["human_vertices"].numpy()
+        out = net.eval()(*inputs)
     sess = ort_session(onnx_path, threads)
     feed = {k: v.numpy() for k, v in zip(INPUTS, inputs)}
-    got = sess.run(["human_vertices"], feed)[0]
-    dev = np.linalg.norm(got.astype(np.float64) - ref, axis=-1) * 1000
-    return {"batch": batch, "mean_vertex_dev_mm": float(dev.mean()), "max_vertex_dev_mm": float(dev.max())}
+    got = dict(zip(OUTPUTS, sess.run(OUTPUTS, feed)))
+    ref = out["human_vertices"].numpy()
+    dev = np.linalg.norm(got["human_vertices"].astype(np.float64) - ref, axis=-1) * 1000
+    per_output = {k: float(np.abs(got[k].astype(np.float64) - out[k].numpy()).max()) for k in OUTPUTS}
+    return {"batch": batch, "mean_vertex_dev_mm": float(dev.mean()), "max_vertex_dev_mm": float(dev.max()),
+            "max_abs_dev": per_output}
 
 
 def check_body_matches(body, recorded_sha256: str | None, what: str) -> None:

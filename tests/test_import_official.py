@@ -79,9 +79,13 @@ def user_files(tmp_path_factory):
     fake_base_data(root / "base_data", rng)
     # BoxNet biases that force negative hand sizes (left: both, right: height only), the case
     # where the reference's signed box restoration differs from taking magnitudes
+    # ... and an encoder head large enough that the refined object keypoints spread out (with 0.02
+    # weights they collapse to a point, where the rigid fit's R is undefined and no parity can hold)
+    g = torch.Generator().manual_seed(1)
     sd = fake_checkpoint(root / "hoitg_behave.pth.tar", extra={
         "hand4whole.box_net.lhand_size.2.bias": torch.tensor([-3.0, -1.5]),
-        "hand4whole.box_net.rhand_size.2.bias": torch.tensor([2.0, -4.0])})
+        "hand4whole.box_net.rhand_size.2.bias": torch.tensor([2.0, -4.0]),
+        "tgformer.trans_linear4.weight": torch.randn(3, 256, generator=g) * 0.1})
     return root, sd
 
 
@@ -112,9 +116,45 @@ def test_import_serves_and_matches_torch(user_files):
     assert rep["never_called"] == 12 * 4 + 16 * 2 == sum(t["kind"] == "unused" for t in layout["tensors"])
     assert rep["user_smplh_arrays"] == 0
     assert res["export"]["parity_fp32"]["max_vertex_dev_mm"] <= 0.1
+    # every output of the ONNX graph reproduces the torch forward pass (which reproduces the reference).
+    # R is left out here: random weights predict keypoints that are no rigid copy of the template, so
+    # the rigid fit's eigenproblem is degenerate and R is not determined (the next test checks the
+    # fit itself in ONNX where it is well posed); T and the keypoints it is fitted to are checked
+    dev = res["export"]["parity_fp32"]["max_abs_dev"]
+    for k in ("human_vertices", "human_joints", "object_keypoints_refined", "object_translation",
+              "camera_translation", "hand_boxes_px256"):
+        assert dev[k] <= (1e-3 if k == "hand_boxes_px256" else 1e-4), (k, dev[k])
     b = Bundle.load(root / "bundle")
     assert b.trained and b.manifest["config"] == "paper" and b.num_vertices == 6890
     assert b.manifest["provenance"]["import"]["mapped"] > 0
+
+
+def test_the_rigid_fit_is_the_same_in_onnx(tmp_path):
+    """The exported rigid fit (object keypoints -> R, T) equals torch's on template keypoints turned,
+    moved and jittered by 5 mm."""
+    import onnxruntime as ort
+    from scipy.spatial.transform import Rotation
+
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.geometry import procrustes
+
+    class Fit(torch.nn.Module):
+        def forward(self, src, dst):
+            _, r, t = procrustes(src, dst)
+            return r, t
+
+    kps = torch.as_tensor(load_catalog().keypoints_array()[:4])
+    r_true = torch.as_tensor(Rotation.random(4, random_state=3).as_matrix(), dtype=torch.float32)
+    g = torch.Generator().manual_seed(0)
+    dst = kps @ r_true.transpose(1, 2) + torch.tensor([0.1, -0.2, 2.5]) + 0.005 * torch.randn(kps.shape, generator=g)
+    torch.onnx.export(Fit(), (kps, dst), str(tmp_path / "fit.onnx"), input_names=["src", "dst"],
+                      output_names=["r", "t"], opset_version=17, dynamo=False)
+    r_ort, t_ort = ort.InferenceSession(str(tmp_path / "fit.onnx"), providers=["CPUExecutionProvider"]).run(
+        None, {"src": kps.numpy(), "dst": dst.numpy()})
+    with torch.no_grad():
+        r_t, t_t = Fit()(kps, dst)
+    assert np.abs(r_ort - r_t.numpy()).max() <= 1e-4 and np.abs(t_ort - t_t.numpy()).max() <= 1e-4
+    assert np.abs(r_t.numpy() - r_true.numpy()).max() < 0.02  # and it is the rotation that was applied
 
 
 def test_parameters_equal_the_checkpoint_one_for_one(user_files):
