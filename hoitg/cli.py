@@ -212,9 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train the small U-Net segmenter on a 'hoitg synth' folder for a time budget "
                                    "(or --max-steps); writes OUT/segmenter.pt, log.csv, summary.json (mask IoU "
                                    "on --val-data). Add it to a bundle with 'hoitg export-segmenter'.")
-    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--data", required=True, nargs="+", help="one or more 'hoitg synth' folders (pooled)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--val-data", help="a held-out 'hoitg synth' folder: mask IoU on its first 200 samples")
+    p.add_argument("--init", help="fine-tune from this segmenter.pt instead of starting from scratch")
     p.add_argument("--minutes", type=float, default=20.0, help="training time budget (cosine schedule over it)")
     p.add_argument("--max-steps", type=int, help="a step budget instead of --minutes")
     p.add_argument("--batch-size", type=int, default=16)

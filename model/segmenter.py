@@ -188,7 +188,10 @@ def mean_ious(pred: np.ndarray, masks: np.ndarray) -> dict:
 
 def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: int = 16, lr: float = 2e-3,
                     max_steps: int | None = None, val_data: Path | None = None, threads: int = 0, seed: int = 0,
-                    val_every: int = 200, progress: bool = True, person_input: bool = True) -> dict:
+                    val_every: int = 200, progress: bool = True, person_input: bool = True,
+                    init: Path | None = None) -> dict:
+    """``data``: one ``hoitg synth`` folder or several (their samples are pooled); ``init``: start from
+    this segmenter checkpoint's weights (a fine-tune) instead of from scratch."""
     from tqdm import tqdm
 
     from hoitg.core.catalog import load_catalog
@@ -198,10 +201,17 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
     torch.manual_seed(seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    d = build_cache(data)
+    folders = [Path(f) for f in (data if isinstance(data, (list, tuple)) else [data])]
+    parts = [build_cache(f) for f in folders]
+    d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     val = build_cache(val_data, limit=200) if val_data else None
     n = len(d["images"])
     net = Segmenter(len(load_catalog().names), person_input=person_input).train()
+    if init:
+        ck = torch.load(init, map_location="cpu", weights_only=False)
+        if bool(ck.get("person_input", False)) != person_input:
+            raise ValueError(f"{init} was trained with person_input={ck.get('person_input', False)}")
+        net.load_state_dict(ck["model"])
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     # the step budget is unknown when training for a time budget: cosine over an estimate, refined as we go
     planned = max_steps or 10 ** 9
@@ -239,7 +249,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
     bar.close()
     summary = {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "train_samples": n,
                "input_size": INPUT_SIZE, "batch_size": batch_size, "person_input": net.person_input,
-               "data": str(data)}
+               "data": [str(f) for f in folders], "init": str(init) if init else None}
     if val is not None:
         summary.update(mean_ious(predict_cached(net, val), val["masks"]))
         summary["val_data"] = str(val_data)
@@ -301,9 +311,10 @@ def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
 
 def train_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    s = train_segmenter(Path(args.data), Path(args.out), args.minutes, args.batch_size, args.lr, args.max_steps,
-                        Path(args.val_data) if args.val_data else None, args.threads, args.seed,
-                        person_input=not getattr(args, "no_person_input", False))
+    s = train_segmenter([Path(d) for d in args.data], Path(args.out), args.minutes, args.batch_size, args.lr,
+                        args.max_steps, Path(args.val_data) if args.val_data else None, args.threads, args.seed,
+                        person_input=not getattr(args, "no_person_input", False),
+                        init=Path(args.init) if getattr(args, "init", None) else None)
     print(json.dumps(s))
     return 0
 

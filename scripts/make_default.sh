@@ -29,7 +29,11 @@ hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/li
 hoitg train --config lite --body anny --data "$RUNS/synth_train" --out "$RUNS/lite_res" \
     --init "$RUNS/lite_anny2b/last.pt" --epochs 3 --batch-size 8 --lr 2e-4 --ckpt-every 25 --val-every 150 --workers 0
 # the segmenter (32 minutes; the person mask as its fourth input channel)
-hoitg train-segmenter --data "$RUNS/synth_app_train" --val-data "$RUNS/synth_app_val" --out "$RUNS/seg" --minutes 32
+hoitg train-segmenter --data "$RUNS/synth_app_train" --val-data "$RUNS/synth_app_val" --out "$RUNS/seg_app" --minutes 32
+# ... fine-tuned on appearance and flat scenes pooled (14 minutes)
+hoitg synth --n 2000 --out "$RUNS/synth_plain_train" --seed 303 --workers 2 --appearance off
+hoitg train-segmenter --data "$RUNS/synth_app_train" "$RUNS/synth_plain_train" --val-data "$RUNS/synth_app_val" \
+    --init "$RUNS/seg_app/segmenter.pt" --lr 1e-3 --out "$RUNS/seg" --minutes 14
 CKPT="$RUNS/lite_res/last.pt"
 hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp32 --out "$RUNS/cand_fp32" \
     --baseline-data "$RUNS/synth_train" --segmenter "$RUNS/seg/segmenter.pt"
