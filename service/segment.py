@@ -301,7 +301,7 @@ def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterat
     return out if out.any() else None
 
 
-UNET_PERSON_FALLBACK = 0.93  # mean probability inside the U-Net's person mask needed without the person model
+UNET_PERSON_FALLBACK = 0.85  # mean probability inside the U-Net's person mask needed without the person model
 
 
 class MaskChain:

@@ -224,3 +224,38 @@ def test_warnings_for_tiny_and_distant_masks():
     assert any("unsure of the person" in s for s in w)
     w = mask_warnings([hm, None], ["given", "none"], [1.0, None], shape)
     assert any("no object mask" in s for s in w)
+
+
+def test_unet_person_counts_only_when_sure(tiny_data):
+    """Where the person model sees no one, the U-Net's person is used only above the bar (with a
+    warning), and a photo-only noise image is still refused."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.model.data import SynthDataset
+    from hoitg.service.preprocess import InputError, prepare_inputs
+    from hoitg.service.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
+    from hoitg.service.settings import default_export_dir
+
+    class SeesNoOne(PersonSegmenter):  # the real class's interface, a person model that finds nobody
+        def __init__(self):
+            pass
+
+        def run(self, image):
+            return None
+
+    b = Bundle.load(default_export_dir())
+    unet = BundledSegmenter(b.path("segmenter"), b.manifest["segmenter"], 2)
+    chain = MaskChain([SeesNoOne(), unet])
+    ds = SynthDataset(tiny_data)
+    scenes = [ds.load_raw(k) for k in range(len(ds))]
+    confs = [unet.run(img, int(gt["object_id"]))[1][0] or 0 for img, _, _, gt in scenes]
+    img, hm, _, gt = scenes[int(np.argmax(confs))]
+    assert max(confs) >= UNET_PERSON_FALLBACK, confs  # the U-Net is sure of at least one rendered person
+    photo = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
+    name = b.catalog.names[int(gt["object_id"])]
+    _, masks, info, _ = prepare_inputs(photo, None, None, None, None, name, object_id=int(gt["object_id"]),
+                                       segmenter=chain)
+    assert info["human"] == "bundled_segmenter" and "person model found no person" in info["warnings"][0]
+    assert (masks[0] & hm).sum() / (masks[0] | hm).sum() > 0.5
+    noise = cv2.imencode(".png", (np.random.default_rng(3).random((480, 640, 3)) * 255).astype(np.uint8))[1].tobytes()
+    with pytest.raises(InputError, match="no person found"):
+        prepare_inputs(noise, None, None, None, None, name, object_id=0, segmenter=chain)
