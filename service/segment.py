@@ -61,6 +61,20 @@ def _session(path: Path, threads: int):
     return open_session(path, threads, SegmenterError)
 
 
+def _main_parts(mask: np.ndarray, keep: float = 0.25) -> np.ndarray:
+    """The connected parts of a mask at least ``keep`` of the largest one's area: specks a
+    segmenter scatters over a photo would widen the crop to all of it; an object split in two by
+    the person in front of it keeps both halves."""
+    if not mask.any():
+        return mask
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask
+    area = stats[1:, cv2.CC_STAT_AREA]
+    good = np.nonzero(area >= keep * area.max())[0] + 1
+    return np.isin(lab, good)
+
+
 class BundledSegmenter:
     """The bundle's ``segmenter.onnx``: (image, object id[, person mask]) -> (human mask, object mask).
 
@@ -89,7 +103,7 @@ class BundledSegmenter:
         logits = self.session.run(None, feed)[0][0]
         masks, conf = [], []
         for k in range(2):
-            m = unletterbox(logits[k], inner, image.shape)
+            m = _main_parts(unletterbox(logits[k], inner, image.shape))
             nh, nw = inner
             p = 1 / (1 + np.exp(-np.clip(logits[k, :nh, :nw], -30, 30)))
             inside = p > 0.5

@@ -259,3 +259,16 @@ def test_unet_person_counts_only_when_sure(tiny_data):
     noise = cv2.imencode(".png", (np.random.default_rng(3).random((480, 640, 3)) * 255).astype(np.uint8))[1].tobytes()
     with pytest.raises(InputError, match="no person found"):
         prepare_inputs(noise, None, None, None, None, name, object_id=0, segmenter=chain)
+
+
+def test_unet_masks_drop_specks_but_keep_split_objects():
+    from hoitg.service.segment import _main_parts
+
+    m = np.zeros((100, 100), bool)
+    m[20:60, 10:40] = True  # the object's left half (1200 px)
+    m[20:60, 55:80] = True  # its right half, behind the person's arm (1000 px)
+    m[90, 90] = m[5, 95] = True  # specks
+    m[80:83, 10:13] = True
+    out = _main_parts(m)
+    assert out[20:60, 10:40].all() and out[20:60, 55:80].all()
+    assert out.sum() == 1200 + 1000
