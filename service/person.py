@@ -106,10 +106,6 @@ class PersonResult:
     def mask(self) -> np.ndarray:
         return self.mask_prob > MASK_THRESHOLD
 
-    def mean_inside(self) -> float:
-        m = self.mask
-        return float(self.mask_prob[m].mean()) if m.any() else 0.0
-
 
 def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -80, 80)))

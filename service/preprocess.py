@@ -227,8 +227,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                    object_box=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
-    The one path from uploaded files to the network input: the service, the batch CLI and
-    ``hoitg evaluate`` use it. Masks, in this order: given masks, given instances, then for the
+    The one path from uploaded files to the network input: the service and the batch CLI use it
+    (``hoitg evaluate`` runs the same MaskChain on its scenes' photos). Masks, in this order: given masks, given instances, then for the
     masks still missing the chain of ``segmenter`` (a ``hoitg.service.segment.MaskChain``: the
     external segmenter, the person model, GrabCut in ``object_box``, the bundled U-Net), else
     none (a zero mask channel). Mask info: ``{"source", "human", "object", "confidence",
@@ -236,7 +236,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     no person is refused (422): the answer would have nothing to do with the photo.
     """
     from hoitg.service import instances as inst
-    from hoitg.service.segment import MaskState
+    from hoitg.service.segment import MaskChain, MaskState
 
     img = decode_image(data, "image", max_megapixels)
     t_decode = time.perf_counter()
@@ -255,16 +255,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
             if found[k] is not None:
                 st.set(k, found[k], "instances", 1.0)
     seg_s = 0.0
-    if segmenter and any(m is None for m in st.masks):
-        seg_s = segmenter.run(img, st, object_id, object_name, obox)
-    elif obox is not None and st.masks[1] is None:
-        from hoitg.service.segment import grabcut_object
-
-        t = time.perf_counter()
-        m = grabcut_object(img, obox, st.masks[0])
-        if m is not None:
-            st.set(1, m, "object_box", 1.0)
-        seg_s = time.perf_counter() - t
+    if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
+        seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")

@@ -9,10 +9,11 @@ person model or the request) are the evidence:
    the pose stays the network's;
 2. object, 6 DoF: R and T (the template keeps its metric size) such that every projected surface
    point lands in the object mask or where the person hides it (occlusion-aware: the person's pixels
-   neither reward nor penalise) and every object-mask pixel is near a projected point; a prior
-   toward the network's pose; 180-degree flips about the object's axes as restarts (symmetric
-   objects); the human-object contact the network predicted is kept (hand vertices within 5 cm of
-   the object may not drift away) and the object may not sink into the moved human;
+   neither reward nor penalise) and the mask's outline lies on the projected object's outline (both
+   convex hulls); a prior toward the network's rotation and bounded changes (10 degrees, 25 cm
+   sideways, the depth kept: see ``fit_object``); the object first moves with the human; the
+   human-object contact the network predicted is kept (vertices within 5 cm of the object may not
+   drift away) and the object may not sink into the moved human;
 3. each fit is kept only where it raises the agreement (mask IoU) of its mesh; else the network's.
 
 Everything runs on a 192x192 grid over the crop box (the interaction region), so the cost does not
@@ -224,21 +225,17 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
 
 
 # ------------------------------------------------------------------ object
-def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0, normals: bool = False):
-    """Area-uniform points on the mesh [n, 3] (and their faces' unit normals with ``normals``)."""
+def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0) -> np.ndarray:
+    """Area-uniform points on the mesh [n, 3]."""
     tri = verts[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(faces), n, p=area / area.sum())
     a, b = rng.random((2, n))
     flip = a + b > 1
     a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
     t = tri[idx]
-    p = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
-    if not normals:
-        return p
-    return p, cross[idx] / np.maximum(2 * area[idx, None], 1e-12)
+    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
 
 
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -326,11 +323,11 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
         tree_h = cKDTree(human_verts[near_h]) if len(near_h) else None
     contact_idx = np.asarray(contact_idx if contact_idx is not None else [], int)
 
-    def pose(x, r_start):
-        return _rot(x[:3]) @ r_start, t0 + x[3:]
+    def pose(x):
+        return _rot(x[:3]) @ r0, t0 + x[3:]
 
-    def fun(x, r_start):
-        r, t = pose(x, r_start)
+    def fun(x):
+        r, t = pose(x)
         p3 = pts @ r.T + t
         uv = view.project(p3)
         res = [_sample(dt_allowed, uv) / math.sqrt(len(uv))]
@@ -361,12 +358,10 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # in any camera. Restarts from other rotations (180-degree flips, 25-degree turns) were tried
     # and made the held-out rotation error worse (docs/SERVICE.md, "Refinement"): the outline of a
     # symmetric object cannot tell its look-alike poses apart, so the network's choice is kept.
-    starts = [r0]
-    k = 0
     lim = np.array([0.17, 0.17, 0.17, 0.25, 0.25, 0.01 * z])
-    sol = least_squares(fun, np.zeros(6), args=(starts[k],), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
-                        max_nfev=20, bounds=(-lim, lim))
-    return pose(sol.x, starts[k])
+    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=20,
+                        bounds=(-lim, lim))
+    return pose(sol.x)
 
 
 # ------------------------------------------------------------------ the stage

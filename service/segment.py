@@ -378,11 +378,6 @@ class MaskChain:
                 state.set(1, masks[1], unet.source, conf[1])
         return time.perf_counter() - t
 
-    def fill(self, image: np.ndarray, masks: list, sources: list, object_id: int, object_name: str) -> float:
-        """The chain on plain lists (kept for callers that need only the masks): fills in place."""
-        st = MaskState(masks, sources)
-        return self.run(image, st, object_id, object_name)
-
 
 def build_chain(bundle=None, external: Path | None = None, external_config: Path | None = None,
                 use_bundled: bool = True, threads: int = 0, use_person_model: bool = True) -> MaskChain:

@@ -132,7 +132,7 @@ def describe_bundle(bundle: Bundle) -> dict:
         "configuration": m.get("configuration", "not recorded (exported before configurations were recorded)"),
         "body": {"model": body["model"], "vertex_count": body["vertex_count"],
                  "arrays_sha256": body.get("arrays_sha256", "not recorded")},
-        "catalog": {"objects": len(bundle.catalog), "sha256": m.get("catalog", {}).get("sha256", bundle.catalog.sha256()),
+        "catalog": {"objects": len(bundle.catalog), "sha256": m.get("catalog", {}).get("sha256") or bundle.catalog.sha256(),
                     "source": m.get("catalog", {}).get("source", "not recorded")},
         "preprocessing": m["preprocessing"], "precision": m.get("precision"),
         "segmenter": "segmenter.onnx" in m["files"],
