@@ -97,6 +97,8 @@ def validate_bbox(bbox, image_shape) -> np.ndarray:
         raise InputError(422, f"bbox must be four finite numbers [x, y, w, h], got {bbox!r}")
     if b[2] <= 1 or b[3] <= 1:
         raise InputError(422, f"bbox {b.tolist()} has a width or height <= 1 px")
+    if max(b[2], b[3]) > 10 * max(h, w):  # 1e308 would reach the camera as an infinite focal length
+        raise InputError(422, f"bbox {b.tolist()} is more than 10 times the {w}x{h} image's size")
     if b[0] >= w or b[1] >= h or b[0] + b[2] <= 0 or b[1] + b[3] <= 0:
         raise InputError(422, f"bbox {b.tolist()} lies outside the {w}x{h} image")
     return b

@@ -159,6 +159,8 @@ def test_error_codes_and_messages(server, photo, small_server):
         (post(server, dict(img, human_mask=("h.png", png(hm * 0), "image/png")), {"object": "stool"}), 422, "empty"),
         (post(server, img, {"object": "stool", "bbox": "[1, 2, 3]"}), 422, "bbox"),
         (post(server, img, {"object": "stool", "bbox": "[5000, 10, 30, 30]"}), 422, "outside"),
+        (post(server, img, {"object": "stool", "bbox": "[0, 0, 1e308, 1e308]"}), 422, "more than 10 times"),
+        (post(server, img, {"object": "stool", "object_box": "[0, 0, 1e308, 1e308]"}), 422, "object_box"),
         (post(server, img, {"object": "stool", "instances": "[{oops"}), 422, "not valid JSON"),
         (post(server, img, {}), 422, "object"),
         (post(small_server, {"image": ("p.png", b"\x89PNG\r\n\x1a\n" + bytes(2 << 20), "image/png")},
