@@ -7,9 +7,12 @@ Errors are JSON ``{"detail": "..."}`` with a message a person can act on.
 from __future__ import annotations
 
 import asyncio
+import contextvars
+import functools
 import json
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Optional
@@ -20,14 +23,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel
-from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.service.preprocess import InputError, prepare_inputs
-from hoitg.service.refine import MODES, landmarks_for_fit, parse_keypoints, refine_result
+from hoitg.service.guard import Guard, RequestIdFilter, request_id
+from hoitg.service.refine import MODES, landmarks_for_fit, refine_result
 from hoitg.service.segment import SegmenterError, build_chain
 from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
@@ -35,6 +38,7 @@ from hoitg.service.settings import Settings
 
 log = logging.getLogger("hoitg.service")
 STATIC = Path(__file__).resolve().parent / "static"
+ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/")
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2, 3, 5, 10, 30)
 
 
@@ -63,6 +67,16 @@ class State:
         self.segmenter = None  # a hoitg.service.segment.MaskChain
         self.ready = False
         self.error: str | None = None
+        self.phase = "starting"
+        self.admitted = 0  # /v1/reconstruct requests between admission and their answer
+        # request work (decoding, masks, refinement, GLB) runs here, apart from the inference thread,
+        # so a deadline can give up on it (the thread finishes its bounded step; the answer is a 503)
+        self.pool = ThreadPoolExecutor(max(2, settings.max_batch + 2), thread_name_prefix="hoitg-request")
+
+    async def off_loop(self, timeout: float, fn, *args):
+        ctx = contextvars.copy_context()  # the request id follows into the thread's log lines
+        fut = asyncio.get_running_loop().run_in_executor(self.pool, functools.partial(ctx.run, fn, *args))
+        return await asyncio.wait_for(fut, timeout)
 
 
 class ObjectInfo(BaseModel):
@@ -79,30 +93,45 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     settings = settings or Settings()
     state = State(settings)
 
+    async def start_up():
+        """Load, build and warm up in the background: the port is open from the start and
+        /readyz answers 503 until this ends (or says why it failed)."""
+        loop = asyncio.get_running_loop()
+        try:
+            state.phase = "loading the bundle"
+            state.bundle = bundle or await loop.run_in_executor(None, Bundle.load, settings.export_dir)
+            state.phase = "opening the inference session"
+            state.runtime = await loop.run_in_executor(None, Runtime, state.bundle, settings.threads)
+            state.phase = "opening the segmenters"
+            state.segmenter = segmenter if segmenter is not None else await loop.run_in_executor(
+                None, build_chain, state.bundle, settings.segmenter, settings.segmenter_config,
+                settings.bundled_segmenter, settings.threads, settings.person_model)
+            state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
+                                         lambda n, dt: state.metrics.batch.observe(n))
+            state.batcher.start()
+            if settings.warmup:
+                state.phase = "warming up"
+                for _ in range(max(1, settings.warmup_runs)):
+                    dt = await loop.run_in_executor(None, state.runtime.warmup)
+                log.info("warm-up inference: %.0f ms", dt * 1000)
+            state.ready = True
+            state.phase = "ready"
+            log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
+                     len(state.bundle.catalog), state.bundle.root)
+        except Exception as e:  # the process stays up and /readyz says why
+            state.error = f"{type(e).__name__}: {e}"
+            state.phase = "failed"
+            log.exception("start-up failed")
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        state.bundle = bundle or Bundle.load(settings.export_dir)
-        state.runtime = Runtime(state.bundle, settings.threads)
-        state.segmenter = segmenter if segmenter is not None else build_chain(
-            state.bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter, settings.threads,
-            settings.person_model)
-        m = state.metrics
-
-        def on_batch(n, dt):
-            m.batch.observe(n)
-
-        state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
-                                     on_batch)
-        state.batcher.start()
-        if settings.warmup:
-            dt = await asyncio.get_running_loop().run_in_executor(None, state.runtime.warmup)
-            log.info("warm-up inference: %.0f ms", dt * 1000)
-        state.ready = True
-        log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
-                 len(state.bundle.catalog), state.bundle.root)
+        task = asyncio.get_running_loop().create_task(start_up())
         yield
         state.ready = False
-        await state.batcher.stop()
+        task.cancel()
+        if state.batcher is not None:
+            await state.batcher.stop()
+        state.pool.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan,
                   description="3D human-object interaction from one image: human mesh, object R and T, GLB.")
@@ -111,22 +140,30 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     def get_state() -> State:
         return state
 
-    @app.middleware("http")
-    async def count(request: Request, call_next):
-        t = time.perf_counter()
-        path = request.url.path
-        endpoint = path if path in ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/") else "other"
-        limit = settings.max_upload_mb * 1024 * 1024
-        cl = request.headers.get("content-length")
-        if endpoint == "/v1/reconstruct" and cl and cl.isdigit() and int(cl) > limit + 64 * 1024:
-            response = _error(413, f"the upload is {int(cl) / 2**20:.1f} MB; the limit is {settings.max_upload_mb:g} MB")
-        else:
-            response = await call_next(request)
-        state.metrics.requests.labels(endpoint, str(response.status_code)).inc()
-        state.metrics.latency.labels(endpoint).observe(time.perf_counter() - t)
-        if response.status_code >= 400:
-            state.metrics.errors.labels(str(response.status_code)).inc()
-        return response
+    def on_answer(path, code, seconds):
+        endpoint = path if path in ENDPOINTS else "other"
+        state.metrics.requests.labels(endpoint, str(code)).inc()
+        state.metrics.latency.labels(endpoint).observe(seconds)
+        if code >= 400:
+            state.metrics.errors.labels(str(code)).inc()
+
+    if settings.cors_origins.strip():
+        from starlette.middleware.cors import CORSMiddleware
+
+        origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
+        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
+                           allow_headers=["*"], expose_headers=["X-Request-ID", "X-HOITG-Rotation",
+                                                                "X-HOITG-Translation"])
+    app.add_middleware(Guard, max_body_bytes=int(settings.max_upload_mb * 2**20) + 64 * 1024,
+                       drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request, exc: Exception):
+        rid = request_id.get()
+        log.error("unexpected error in %s %s (request %s)", request.method, request.url.path, rid,
+                  exc_info=(type(exc), exc, exc.__traceback__))
+        return _error(500, f"internal error (request id {rid}): the server logged it; please report it with "
+                           "this id", {"X-Request-ID": rid})
 
     @app.exception_handler(InputError)
     async def input_error(request, exc: InputError):
@@ -151,7 +188,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done")
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
-            return _error(503, "not ready: the bundle is loading or warming up", {"Retry-After": "1"})
+            if s.error:
+                return _error(503, f"not ready: start-up failed ({s.error}); see the server's log", {"Retry-After": "30"})
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
         pm = s.bundle.manifest.get("person_model") if (s.segmenter and s.segmenter.person_model) else None
         return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth,
                 "segmenters": s.segmenter.names if s.segmenter else [],
@@ -166,6 +205,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
 
     @app.get("/v1/objects", response_model=list[ObjectInfo], summary="the object catalog")
     async def objects(s: State = Depends(get_state)):
+        if s.bundle is None:
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
         return [ObjectInfo(name=o.name, id=i, keypoints=np.round(o.keypoints, 6).tolist(),
                            extents_m=[round(e, 4) for e in o.extents], vertex_count=len(o.vertices))
                 for i, o in enumerate(s.bundle.catalog.objects)]
@@ -197,9 +238,28 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         s: State = Depends(get_state),
     ):
         if not s.ready:
-            return _error(503, "not ready yet", {"Retry-After": "1"})
+            return _error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
+        st = s.settings
+        # admission before any decoding: requests being prepared, queued or inferred count
+        if s.admitted >= st.queue_size + s.batcher.max_batch:
+            return _error(503, f"the server is busy ({s.admitted} requests in progress); retry shortly",
+                          {"Retry-After": "1"})
+        s.admitted += 1
+        try:
+            return await _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                                      keypoints, refine or refine_form, format, include, return_masks)
+        except asyncio.TimeoutError:
+            return _error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
+                          {"Retry-After": "5"})
+        finally:
+            s.admitted -= 1
+
+    async def _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                           keypoints, refine, format, include, return_masks):
         t0 = time.perf_counter()
         st = s.settings
+        deadline = t0 + st.request_timeout_s
+        left = lambda: max(0.001, deadline - time.perf_counter())  # noqa: E731
         limit = int(st.max_upload_mb * 1024 * 1024)
         data = await _read(image, "image", limit)
         try:
@@ -209,40 +269,36 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         # an empty file part (a form submitted without choosing a mask) means "no mask"
         hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
         om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
-        # decoding and warping take tens of ms on a photo: off the event loop
-        mode = (refine or refine_form or st.refine).strip().lower()
+        mode = (refine or st.refine).strip().lower()
         if mode not in MODES:
-            return _error(422, f"refine must be one of {'|'.join(MODES)}, got {mode!r}")
-        prep, masks, mask_info, t_decode = await run_in_threadpool(
-            prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-            st.max_megapixels, object_id, s.segmenter, object_box)
-        try:
-            kps = parse_keypoints(keypoints, (prep.image_size[1], prep.image_size[0]))
-        except ValueError as e:
-            return _error(422, str(e))
+            return _error(422, f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
+        # decoding and warping take tens of ms on a photo: off the event loop
+        prep, masks, mask_info, t_decode = await s.off_loop(
+            left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
+            st.max_megapixels, object_id, s.segmenter, object_box, keypoints)
         t_pre = time.perf_counter()
         try:
-            out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), st.request_timeout_s)
+            out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())
         except QueueFull as e:
             return _error(503, f"{e}; retry shortly", {"Retry-After": "1"})
-        except asyncio.TimeoutError:
-            return _error(503, f"inference took longer than {st.request_timeout_s:g} s; retry later", {"Retry-After": "5"})
         t_inf = time.perf_counter()
         result = build_result(s.bundle, prep, out, object_id, mask_info)
-        await run_in_threadpool(refine_result, result, prep, masks, mode,
-                                landmarks_for_fit(kps, mask_info.get("person")))
+        await s.off_loop(left(), refine_result, result, prep, masks, mode,
+                         landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")))
         t_ref = time.perf_counter()
         answer = result.answer
         want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
         glb = None
         if want_glb or include == "glb":
-            glb = result.glb()
+            glb = await s.off_loop(left(), result.glb)
         if return_masks:
             answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
                                     for k, m in zip(("human_png", "object_png"), masks)})
         t_post = time.perf_counter()
+        t_ort = min(float(out["_inference_s"]), t_inf - t_pre)
         timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
-                   "preprocess": t_pre - t_decode - mask_info["segment_ms"] / 1000, "inference": t_inf - t_pre,
+                   "preprocess": t_pre - t_decode - mask_info["segment_ms"] / 1000,
+                   "queue_wait": t_inf - t_pre - t_ort, "inference": t_ort,
                    "refine": t_ref - t_inf, "postprocess": t_post - t_ref, "total": t_post - t0}
         for k, v in timings.items():
             s.metrics.stage.labels(k).observe(v)
@@ -270,6 +326,15 @@ def _error(code: int, message: str, headers=None) -> JSONResponse:
     return JSONResponse({"detail": message}, status_code=code, headers=headers)
 
 
+def configure_logging() -> None:
+    handler = logging.StreamHandler()
+    handler.addFilter(RequestIdFilter())
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO)
+
+
 def serve_cli(args) -> int:
     import uvicorn
 
@@ -282,12 +347,16 @@ def serve_cli(args) -> int:
     if getattr(args, "no_person_model", False):
         overrides["person_model"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging()
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
     try:  # fail fast on a bad segmenter too; the app uses this chain
         chain = build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter,
                             settings.threads, settings.person_model)
     except SegmenterError as e:
         raise SystemExit(f"hoitg serve: {e}")
-    uvicorn.run(create_app(settings, bundle, chain), host=settings.host, port=settings.port, log_level="info")
+    # no access log of uvicorn's own: the guard logs each request with its id; no "server" header;
+    # on SIGTERM uvicorn stops accepting and lets in-flight requests finish (up to the grace period)
+    uvicorn.run(create_app(settings, bundle, chain), host=settings.host, port=settings.port, log_level="info",
+                access_log=False, server_header=False, timeout_graceful_shutdown=settings.shutdown_grace_s,
+                log_config=None)
     return 0

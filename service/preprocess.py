@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import time
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -36,41 +37,106 @@ def sniff_image_type(data: bytes) -> str | None:
     return None
 
 
-def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0, grayscale: bool = False) -> np.ndarray:
-    """JPEG/PNG bytes -> RGB uint8 [H,W,3] (or [H,W] with ``grayscale``)."""
+# EXIF orientation (tag 0x0112) -> the steps that turn the stored pixels upright, as OpenCV's
+# decoder applies them: transpose first where the tag swaps width and height, then flips
+_ORIENT = {2: (False, 1), 3: (False, -1), 4: (False, 0), 5: (True, None), 6: (True, 1), 7: (True, -1), 8: (True, 0)}
+
+
+def image_header(data: bytes, what: str = "image"):
+    """-> (kind, (w, h) as stored, EXIF orientation 1..8) from the header alone (PIL reads no pixels)."""
     if not data:
         raise InputError(400, f"{what} is empty: send a JPEG or PNG file")
     kind = sniff_image_type(data)
     if kind is None:
         raise InputError(415, f"{what} is not a JPEG or PNG file (send image/jpeg or image/png)")
-    try:
-        from PIL import Image
+    from PIL import Image
 
-        with Image.open(io.BytesIO(data)) as im:
-            w, h = im.size
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:
+                size = im.size
+                try:
+                    orient = int(im.getexif().get(0x0112, 1)) if kind == "jpeg" else 1
+                except Exception:
+                    orient = 1
+    except Image.DecompressionBombError:
+        # PIL refuses to open past 2x its pixel limit; the header still says the size
+        size, orient = _header_size(data, kind), 1
+        if size is None:
+            raise InputError(413, f"{what} has too many pixels: downscale it")
     except Exception:
         raise InputError(400, f"{what} could not be read as {kind.upper()}: the file is corrupt or truncated")
+    return kind, size, orient if orient in range(1, 9) else 1
+
+
+def _header_size(data: bytes, kind: str):
+    if kind == "png" and len(data) >= 24:
+        import struct
+
+        return struct.unpack(">II", data[16:24])
+    return None
+
+
+def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0, grayscale: bool = False,
+                 header=None) -> np.ndarray:
+    """JPEG/PNG bytes -> RGB uint8 [H,W,3] upright by its EXIF orientation (or, with
+    ``grayscale``, [H,W]: the brightest colour channel, so a red or blue mask is not dark).
+    The pixel count is checked from the header before any pixel is decoded (413)."""
+    kind, (w, h), _ = header or image_header(data, what)
     if w * h > max_megapixels * 1e6:
         raise InputError(413, f"{what} is {w}x{h} = {w * h / 1e6:.1f} megapixels; the limit is {max_megapixels:g} "
                               "megapixels: downscale it")
-    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(400, f"{what} could not be decoded as {kind.upper()}: the file is corrupt or truncated")
-    return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img.max(-1) if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def binarise_mask(mask: np.ndarray, shape: tuple, what: str) -> np.ndarray:
-    """A decoded mask (gray or RGB) -> bool [H,W]; >= 128 is foreground."""
+def orient_like_photo(mask: np.ndarray, orientation: int) -> np.ndarray:
+    """Apply a photo's EXIF orientation to a mask given in the photo's stored (raw) layout."""
+    if orientation not in _ORIENT:
+        return mask
+    transpose, flip = _ORIENT[orientation]
+    if transpose:
+        mask = mask.T if mask.ndim == 2 else mask.transpose(1, 0, 2)
+    if flip is not None:
+        mask = cv2.flip(np.ascontiguousarray(mask), flip)
+    return np.ascontiguousarray(mask)
+
+
+def load_json_field(value: str, what: str, max_depth: int = 3):
+    """A form field's JSON text -> its value; 422 naming the field for bad JSON or nesting
+    deeper than ``max_depth`` (checked before parsing: 5,000 nested brackets never reach json)."""
+    from hoitg.service.instances import json_depth
+
+    if json_depth(value) > max_depth:
+        raise InputError(422, f"{what} nests deeper than {max_depth} levels")
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError as e:
+        raise InputError(422, f"{what} is not valid JSON ({e.msg} at position {e.pos})")
+    except (RecursionError, ValueError) as e:
+        raise InputError(422, f"{what} could not be read as JSON ({type(e).__name__})")
+
+
+def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 1) -> np.ndarray:
+    """A decoded mask (gray or RGB) -> bool [H,W]; any colour channel >= 128 is foreground.
+    A mask of the photo's stored size (before its EXIF orientation) is turned like the photo."""
     if mask.ndim == 3:
         mask = mask.max(-1)
+    # a quarter-turn tag swaps width and height, so a mask of the stored size is recognisable; where
+    # the sizes agree either way (flips, half turns, square photos) masks are taken as drawn on the
+    # upright photo, as OpenCV and Detectron2 read it (docs/SERVICE.md)
+    if orientation in (5, 6, 7, 8) and mask.shape[:2] == tuple(shape[:2])[::-1] and shape[0] != shape[1]:
+        mask = orient_like_photo(mask, orientation)
     if mask.shape[:2] != tuple(shape[:2]):
         raise InputError(422, f"{what} is {mask.shape[1]}x{mask.shape[0]} but the image is {shape[1]}x{shape[0]}: "
                               "masks must have the image's size")
     out = mask >= MASK_THRESHOLD
     if not out.any():
-        raise InputError(422, f"{what} is empty (no pixel >= {MASK_THRESHOLD}); send a mask with the "
-                              "foreground in white, or leave it out")
+        raise InputError(422, f"{what} is empty (no pixel with a colour channel >= {MASK_THRESHOLD}); send a "
+                              "mask with the foreground in white (or any bright colour), or leave it out")
     return out
 
 
@@ -179,10 +245,16 @@ def parse_box(value, what: str, image_shape):
     if isinstance(value, (list, tuple, np.ndarray)):
         box = list(value)
     else:
+        if len(value) > 1000:
+            raise InputError(422, f"{what} must be [x, y, w, h] (JSON) or x,y,w,h; got {len(value)} characters")
         try:
-            box = json.loads(value) if value.strip().startswith("[") else [float(v) for v in value.split(",")]
-        except (ValueError, json.JSONDecodeError):
+            box = load_json_field(value, what, 2) if value.strip().startswith("[") else [float(v) for v in
+                                                                                        value.split(",")]
+        except ValueError:
             raise InputError(422, f"{what} must be [x, y, w, h] (JSON) or x,y,w,h, got {value!r}")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (box if isinstance(box, list)
+                                                                                       else [None])):
+            raise InputError(422, f"{what} must be four numbers [x, y, w, h], got {value!r}")
     try:
         return validate_bbox(box, image_shape)
     except InputError as e:
@@ -226,8 +298,11 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
 
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
-                   object_box=None):
+                   object_box=None, keypoints=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
+
+    Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
+    segmenter runs; the parsed keypoints are in ``info["keypoints"]``.
 
     The one path from uploaded files to the network input: the service and the batch CLI use it
     (``hoitg evaluate`` runs the same MaskChain on its scenes' photos). Masks, in this order: given masks, given instances, then for the
@@ -240,15 +315,23 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     from hoitg.service import instances as inst
     from hoitg.service.segment import MaskChain, MaskState
 
-    img = decode_image(data, "image", max_megapixels)
+    from hoitg.service.refine import parse_keypoints
+
+    header = image_header(data, "image")
+    img = decode_image(data, "image", max_megapixels, header=header)
     t_decode = time.perf_counter()
     obox = parse_box(object_box, "object_box", img.shape)
+    box = parse_box(bbox, "bbox", img.shape)
+    try:
+        kps = parse_keypoints(keypoints, img.shape[:2])
+    except ValueError as e:
+        raise InputError(422, str(e)) from None
     st = MaskState()
     if hm_bytes is not None or om_bytes is not None:
         for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
             if raw is not None:
-                st.set(k, binarise_mask(decode_image(raw, what, max_megapixels, grayscale=True), img.shape, what),
-                       "given", 1.0)
+                m = decode_image(raw, what, max_megapixels, grayscale=True)
+                st.set(k, binarise_mask(m, img.shape, what, header[2]), "given", 1.0)
     elif instances:
         found = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
         if found[0] is None and found[1] is None:
@@ -262,11 +345,10 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
-    box = parse_box(bbox, "bbox", img.shape)
     info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
-            "warnings": mask_warnings(st.masks, st.sources, st.confidence, img.shape)}
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, img.shape), "keypoints": kps}
     if st.person_fallback:
         info["warnings"].insert(0, "the person model found no person; the person's mask comes from the bundled "
                                    "segmenter instead: check it (return_masks=1) or send human_mask")

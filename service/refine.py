@@ -419,21 +419,19 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 def parse_keypoints(value, image_hw) -> tuple[list, str] | None:
     """A request's ``keypoints``: JSON [[x, y, score], ...] with 17 (COCO) or 33 (BlazePose) rows,
     photo px -> (rows, "coco17" | "blazepose33"); ValueError with what is wrong."""
-    import json
+    from hoitg.service.preprocess import load_json_field
 
     if value is None or (isinstance(value, str) and not value.strip()):
         return None
-    try:
-        rows = json.loads(value) if isinstance(value, str) else value
-    except json.JSONDecodeError as e:
-        raise ValueError(f"keypoints must be JSON [[x, y, score], ...] ({e})") from None
+    rows = load_json_field(value, "keypoints", 2) if isinstance(value, str) else value
     if not isinstance(rows, list) or len(rows) not in (17, 33):
         n = len(rows) if isinstance(rows, list) else type(rows).__name__
         raise ValueError(f"keypoints must list 17 (COCO) or 33 (BlazePose) [x, y, score] rows, got {n}")
     h, w = image_hw
     out = []
     for i, r in enumerate(rows):
-        if not isinstance(r, (list, tuple)) or len(r) != 3 or not all(isinstance(v, (int, float)) for v in r):
+        if not isinstance(r, (list, tuple)) or len(r) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in r):
             raise ValueError(f"keypoints[{i}] must be [x, y, score] numbers, got {r!r}")
         x, y, sc = (float(v) for v in r)
         if not all(math.isfinite(v) for v in (x, y, sc)):

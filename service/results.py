@@ -61,7 +61,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
         "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
         "camera": {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
                    "image_size": list(prep.image_size)},
-        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person")},
+        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints")},
         "crop_box_px": [float(v) for v in prep.crop_box],
         "model": model_info(bundle),
         "warnings": list(mask_info.get("warnings", [])),

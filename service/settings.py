@@ -26,10 +26,17 @@ class Settings(BaseSettings):
     max_batch: int = 4  # micro-batch size of one ORT call
     max_wait_ms: float = 5.0  # how long the batcher waits to fill a batch
     queue_size: int = 32  # requests waiting for inference; beyond it: 503
-    max_upload_mb: float = 25.0
-    max_megapixels: float = 20.0
-    request_timeout_s: float = 60.0
+    max_upload_mb: float = 25.0  # the whole request body (image, masks, fields); beyond it: 413
+    drain_mb: float = 64.0  # past the limit, how much more body is read (and dropped) so the 413 reaches the client
+    max_megapixels: float = 20.0  # checked from the image's header, before decoding: 413
+    request_timeout_s: float = 60.0  # every stage of a request together; beyond it: 503
     warmup: bool = True
+    warmup_runs: int = 1  # inferences before /readyz says ready
+    shutdown_grace_s: float = 30.0  # on SIGTERM: how long in-flight requests may take to finish
+    # security (docs/SERVICE.md, "Security"): an API key on every endpoint but the health probes;
+    # CORS only for the origins listed (comma-separated; "*" for any)
+    api_key: str | None = None
+    cors_origins: str = ""
     # masks when a request has none (docs/SERVICE.md, "Masks"): an external Detectron-style
     # ONNX instance segmenter (with its JSON description), then the bundle's segmenter.onnx
     segmenter: Path | None = None

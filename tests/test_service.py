@@ -197,7 +197,7 @@ def test_full_queue_answers_503_with_retry_after(small_server, photo):
     codes = [r.status_code for r in answers]
     assert 200 in codes and 503 in codes
     busy = next(r for r in answers if r.status_code == 503)
-    assert busy.headers["retry-after"] and "queue is full" in busy.json()["detail"]
+    assert busy.headers["retry-after"] and "busy" in busy.json()["detail"]
     assert httpx.get(small_server + "/readyz").status_code == 200
 
 

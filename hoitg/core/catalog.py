@@ -89,9 +89,17 @@ class Catalog:
         return len(self.objects)
 
     def index(self, query) -> int:
-        """A name or an id (int or digit string) -> id; UnknownObjectError otherwise."""
-        if isinstance(query, (int, np.integer)) or (isinstance(query, str) and query.strip().isdigit()):
-            i = int(query)
+        """A name or an id (int or ASCII-digit string) -> id; UnknownObjectError otherwise.
+
+        Names match exactly (after trimming spaces); ids are ASCII digits only: ``str.isdigit``
+        also takes '\u00b2' and '\u0667', which ``int`` then reads as something else or refuses."""
+        if isinstance(query, bool):
+            raise UnknownObjectError(query, self.names)
+        q = query.strip() if isinstance(query, str) else query
+        if isinstance(q, str) and len(q) > 200:
+            raise UnknownObjectError(q[:40] + "...", self.names)
+        if isinstance(q, (int, np.integer)) or (isinstance(q, str) and q.isascii() and q.isdigit() and len(q) <= 9):
+            i = int(q)
             if 0 <= i < len(self.objects):
                 return i
             raise UnknownObjectError(query, self.names)
