@@ -1,9 +1,17 @@
 #!/usr/bin/env bash
 # Install everything the tests need on a fresh machine, then run them.
+# By default the exact versions of requirements/test.lock (what CI runs); with --latest as
+# the first argument, the newest releases pyproject.toml allows instead, in .venv-latest, so
+# that a breaking release shows up before users meet it (a separate job, not the README's).
 # torch is the CPU build pinned in pyproject ([train]); installing it first keeps pip
 # from resolving a CUDA build. Debian's chromium is for the web page's browser test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+latest=0
+if [ "${1:-}" = "--latest" ]; then
+    latest=1
+    shift
+fi
 if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null 2>&1 \
         || echo "warning: could not install chromium; the browser test will fail under CI" >&2
@@ -14,9 +22,16 @@ if [ ! -x .venv-mediapipe/bin/python ] || ! .venv-mediapipe/bin/python -c "impor
     (python3 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install -q "mediapipe==0.10.14" scikit-image) \
         >/dev/null 2>&1 || echo "warning: mediapipe 0.10.14 could not be installed; its comparison test will skip" >&2
 fi
-[ -x .venv/bin/python ] || python3 -m venv .venv
-. .venv/bin/activate
+venv=.venv
+[ "$latest" = 1 ] && venv=.venv-latest
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+. "$venv/bin/activate"
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 pip install -q torch==2.13.0
-pip install -q -e ".[dev]"
+if [ "$latest" = 1 ]; then
+    pip install -q --upgrade --upgrade-strategy eager -e ".[dev]"
+else
+    pip install -q -r requirements/test.lock
+    pip install -q --no-deps -e .
+fi
 exec python -m pytest -q -p no:cacheprovider "$@"

@@ -42,6 +42,30 @@ ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics"
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2, 3, 5, 10, 30)
 
 
+def _libc():
+    """glibc, for mallopt/malloc_trim; None elsewhere (musl, macOS): nothing is tuned there."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        lib.malloc_trim  # noqa: B018 (glibc only)
+        return lib
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
+M_ARENA_MAX = -8
+
+
+def limit_malloc_arenas(n: int = 2) -> None:
+    """Fewer glibc arenas: each request thread would otherwise keep an arena of its own full of
+    freed photo buffers (the server's resident memory grew by ~500 MB under load and stayed)."""
+    if _LIBC is not None:
+        _LIBC.mallopt(M_ARENA_MAX, n)
+
+
 class Metrics:
     def __init__(self):
         self.registry = CollectorRegistry()
@@ -71,12 +95,37 @@ class State:
         self.admitted = 0  # /v1/reconstruct requests between admission and their answer
         # request work (decoding, masks, refinement, GLB) runs here, apart from the inference thread,
         # so a deadline can give up on it (the thread finishes its bounded step; the answer is a 503)
+        self._trimmed = 0.0
         self.pool = ThreadPoolExecutor(max(2, settings.max_batch + 2), thread_name_prefix="hoitg-request")
+
+    def trim_memory(self, every_s: float = 1.0):
+        """When the last request in progress ends (at most once a second), hand freed heap back
+        to the system (glibc's malloc_trim): decoded photos and masks are large and short-lived."""
+        now = time.monotonic()
+        if now - self._trimmed < every_s or _LIBC is None:
+            return
+        self._trimmed = now
+        _LIBC.malloc_trim(0)
 
     async def off_loop(self, timeout: float, fn, *args):
         ctx = contextvars.copy_context()  # the request id follows into the thread's log lines
         fut = asyncio.get_running_loop().run_in_executor(self.pool, functools.partial(ctx.run, fn, *args))
         return await asyncio.wait_for(fut, timeout)
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: what was wrong and what to do."""
+    detail: str
+
+
+def _errors(*codes: int) -> dict:
+    why = {400: "the upload could not be read (empty, corrupt or truncated)",
+           401: "an API key is needed (HOITG_API_KEY is set)", 404: "unknown object name or id",
+           413: "the upload or the image is too large", 415: "the image is not a JPEG or PNG",
+           422: "a field is malformed or out of bounds (the message names it)",
+           500: "an unexpected error; the message has the request id to report",
+           503: "not ready yet, busy, or the request ran out of time (see Retry-After)"}
+    return {c: {"model": ErrorBody, "description": why[c]} for c in codes}
 
 
 class ObjectInfo(BaseModel):
@@ -159,11 +208,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
 
     @app.exception_handler(Exception)
     async def unexpected(request, exc: Exception):
-        rid = request_id.get()
+        rid = request.scope.get("hoitg.request_id") or request_id.get()
         log.error("unexpected error in %s %s (request %s)", request.method, request.url.path, rid,
                   exc_info=(type(exc), exc, exc.__traceback__))
         return _error(500, f"internal error (request id {rid}): the server logged it; please report it with "
-                           "this id", {"X-Request-ID": rid})
+                           "this id", {"X-Request-ID": rid, "X-Content-Type-Options": "nosniff"})
 
     @app.exception_handler(InputError)
     async def input_error(request, exc: InputError):
@@ -181,11 +230,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     async def http_error(request, exc: StarletteHTTPException):
         return _error(exc.status_code, str(exc.detail), exc.headers)
 
-    @app.get("/healthz", summary="liveness: the process answers")
+    @app.get("/healthz", summary="liveness: the process answers", responses=_errors(500))
     async def healthz():
         return {"status": "alive"}
 
-    @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done")
+    @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done", responses=_errors(500, 503))
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
             if s.error:
@@ -198,12 +247,15 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                     "kind": pm["kind"], "mediapipe_version": pm["mediapipe_version"], "licence": pm["licence"],
                     "files": pm["files"]}}
 
-    @app.get("/metrics", summary="Prometheus metrics")
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response,
+             responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}},
+                              "description": "Prometheus text exposition format"}, **_errors(401, 500)})
     async def metrics(s: State = Depends(get_state)):
         s.metrics.queue.set(s.batcher.depth if s.batcher else 0)
         return Response(generate_latest(s.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/v1/objects", response_model=list[ObjectInfo], summary="the object catalog")
+    @app.get("/v1/objects", response_model=list[ObjectInfo], summary="the object catalog",
+             responses=_errors(401, 500, 503))
     async def objects(s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -216,11 +268,13 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         return FileResponse(STATIC / "index.html")
 
     @app.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
-              responses={200: {"content": {"application/json": {}, "model/gltf-binary": {}}}})
+              responses={200: {"content": {"application/json": {}, "model/gltf-binary": {}},
+                               "description": "the answer as JSON, or the GLB (format=glb or Accept)"},
+                         **_errors(400, 401, 404, 413, 415, 422, 500, 503)})
     async def reconstruct(
         request: Request,
         image: Annotated[UploadFile, File(description="JPEG or PNG photo")],
-        object: Annotated[str, Form(description="catalog name (e.g. chairblack) or id")],
+        object: Annotated[str, Form(min_length=1, description="catalog name (e.g. chairblack) or id")],
         human_mask: Annotated[Optional[UploadFile], File(description="mask of the person, image-sized")] = None,
         object_mask: Annotated[Optional[UploadFile], File(description="mask of the object, image-sized")] = None,
         instances: Annotated[Optional[str], Form(description="Detectron2/COCO-style instances JSON")] = None,
@@ -253,6 +307,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                           {"Retry-After": "5"})
         finally:
             s.admitted -= 1
+            if s.admitted == 0:
+                s.trim_memory()
 
     async def _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
                            keypoints, refine, format, include, return_masks):
@@ -348,6 +404,7 @@ def serve_cli(args) -> int:
         overrides["person_model"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     configure_logging()
+    limit_malloc_arenas()
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
     try:  # fail fast on a bad segmenter too; the app uses this chain
         chain = build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter,

@@ -174,21 +174,39 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+DONE_DIR = ".done"  # OUT/.done/<name>.json: written last, it marks an image finished
+
+
+def _glb_complete(path: Path) -> bool:
+    """A GLB's 12-byte header says its total length: a file cut short disagrees with it."""
+    with open(path, "rb") as f:
+        head = f.read(12)
+    return len(head) == 12 and head[:4] == b"glTF" and int.from_bytes(head[8:12], "little") == path.stat().st_size
+
+
 def outputs_valid(out: Path, name: str) -> bool:
-    j, g = out / f"{name}.json", out / f"{name}.glb"
-    if not (j.is_file() and g.is_file()):
-        return False
+    """Finished: the completion record exists and both files have the sizes it records, the JSON
+    parses and the GLB is as long as its header says."""
+    j, g, rec = out / f"{name}.json", out / f"{name}.glb", out / DONE_DIR / f"{name}.json"
     try:
-        ok = "object" in json.loads(j.read_text())
-        with open(g, "rb") as f:
-            return ok and f.read(4) == b"glTF"
-    except (OSError, json.JSONDecodeError):
+        r = json.loads(rec.read_text())
+        if j.stat().st_size != r["json_bytes"] or g.stat().st_size != r["glb_bytes"]:
+            return False
+        return "object" in json.loads(j.read_text()) and _glb_complete(g)
+    except (OSError, ValueError, KeyError, TypeError):
         return False
 
 
 def write_outputs(out: Path, name: str, answer: dict, glb: bytes) -> None:
+    import hashlib
+
+    js = json.dumps(answer).encode()
     atomic_write(out / f"{name}.glb", glb)
-    atomic_write(out / f"{name}.json", json.dumps(answer).encode())  # last: marks the image done
+    atomic_write(out / f"{name}.json", js)
+    (out / DONE_DIR).mkdir(exist_ok=True)
+    record = {"json_bytes": len(js), "glb_bytes": len(glb), "glb_sha256": hashlib.sha256(glb).hexdigest(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    atomic_write(out / DONE_DIR / f"{name}.json", json.dumps(record).encode())  # last: marks the image done
 
 
 def _read_row(row: Row):
@@ -213,13 +231,16 @@ class LocalRunner:
         self.refine = refine
         self.catalog_names = self.bundle.catalog.names
 
-    def run(self, rows: list[Row]):
-        """Yields (row, answer | None, glb | None, error | None, seconds) for each row."""
+    def run(self, rows: list[Row], stop=None):
+        """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
+        ``stop`` (a threading.Event) is set, no new batch is started."""
         from hoitg.service.preprocess import InputError, prepare_inputs
         from hoitg.service.refine import landmarks_for_fit, refine_result
         from hoitg.service.results import build_result
 
         for k in range(0, len(rows), self.batch_size):
+            if stop is not None and stop.is_set():
+                return
             chunk = rows[k:k + self.batch_size]
             t0 = time.perf_counter()
             ready = []
@@ -305,18 +326,33 @@ class ServerRunner:
                 delay = min(delay * 2, 10)
         return row, None, None, f"{err} (after {self.retries} retries)", time.perf_counter() - t0
 
-    def run(self, rows: list[Row]):
+    def run(self, rows: list[Row], stop=None, grace_s: float | None = None):
+        """Yields answers as they come; once ``stop`` is set, requests not yet sent are cancelled
+        and those in flight are waited for (at most ``grace_s``, default the request timeout)."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+
         import httpx
 
-        with httpx.Client() as client, ThreadPoolExecutor(self.concurrency) as ex:
-            futs = [ex.submit(self._one, client, r) for r in rows]
+        grace = self.timeout if grace_s is None else grace_s
+        with httpx.Client() as client:
+            ex = ThreadPoolExecutor(self.concurrency)
+            pending = {ex.submit(self._one, client, r) for r in rows}
+            stop_at = None
             try:
-                for f in as_completed(futs):
-                    yield f.result()
-            except BaseException:
-                for f in futs:
+                while pending:
+                    if stop is not None and stop.is_set() and stop_at is None:
+                        stop_at = time.monotonic()
+                        pending = {f for f in pending if not f.cancel()}  # only those running remain
+                    if stop_at is not None and time.monotonic() - stop_at > grace:
+                        break
+                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        if not f.cancelled():
+                            yield f.result()
+            finally:
+                for f in pending:
                     f.cancel()
-                raise
+                ex.shutdown(wait=False, cancel_futures=True)
 
 
 class _RayPredictor:
@@ -355,7 +391,7 @@ class RayRunner:
             ray.init(address=address or None, num_cpus=None if address else max(actors, os.cpu_count() or 1),
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
 
-    def run(self, rows: list[Row]):
+    def run(self, rows: list[Row], stop=None):
         import ray
 
         ds = ray.data.from_items([{"row": json.dumps(asdict(r))} for r in rows])
@@ -363,6 +399,8 @@ class RayRunner:
                             concurrency=self.actors, num_cpus=1, batch_format="numpy")
         by_name = {r.name: r for r in rows}
         for rec in ds.iter_rows():
+            if stop is not None and stop.is_set():
+                return
             r = by_name[json.loads(rec["row"])["name"]]
             ans = json.loads(rec["answer"]) if rec["answer"] else None
             yield r, ans, (bytes(rec["glb"]) or None), (rec["error"] or None), float(rec["seconds"])
@@ -370,7 +408,13 @@ class RayRunner:
 
 # ------------------------------------------------------------------ the job
 def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, strict: bool = False,
-              progress: bool = True) -> dict:
+              progress: bool = True, summary_every_s: float = 2.0) -> dict:
+    """Run the job; ``OUT/summary.json`` is rewritten as it goes (``state`` running, then
+    finished or interrupted). The first SIGINT (Ctrl-C) stops new work and lets what is in
+    flight finish and be written; a second one aborts at once."""
+    import signal
+    import threading
+
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
@@ -388,10 +432,34 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
         else:
             todo.append(r)
     lat, done, interrupted = [], 0, False
+    stop = threading.Event()
     t0 = time.perf_counter()
+
+    def summary(state: str) -> dict:
+        wall = time.perf_counter() - t0
+        pct = lambda q: round(float(np.percentile(np.array(lat) * 1000, q)), 1) if lat else None  # noqa: E731
+        s = {"state": state, "total": len(rows), "done": done, "skipped": skipped, "failed": len(failures),
+             "not_started": len(todo) - done - (len(failures) - len(bad)), "failures": failures,
+             "interrupted": state == "interrupted",
+             "latency_ms": {"p50": pct(50), "p95": pct(95), "p99": pct(99)},
+             "images_per_s": round(done / wall, 3) if wall > 0 and done else 0.0, "wall_s": round(wall, 2)}
+        atomic_write(out / "summary.json", json.dumps(s, indent=2).encode())
+        return s
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        def on_sigint(signum, frame):
+            if stop.is_set():
+                raise KeyboardInterrupt
+            stop.set()
+            print("\nstopping: finishing the images in flight (Ctrl-C again to abort)", file=sys.stderr)
+
+        previous = signal.signal(signal.SIGINT, on_sigint)
     bar = tqdm(total=len(todo), desc="batch", unit="img", disable=not progress)
+    summary("running")
+    last = time.monotonic()
     try:
-        for row, answer, glb, err, dt in runner.run(todo):
+        for row, answer, glb, err, dt in runner.run(todo, stop):
             if err:
                 failures.append({"name": row.name, "reason": err})
             else:
@@ -399,16 +467,16 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
                 done += 1
                 lat.append(dt)
             bar.update(1)
+            if time.monotonic() - last > summary_every_s:
+                summary("running")
+                last = time.monotonic()
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     bar.close()
-    wall = time.perf_counter() - t0
-    pct = lambda q: round(float(np.percentile(np.array(lat) * 1000, q)), 1) if lat else None  # noqa: E731
-    summary = {"total": len(rows), "done": done, "skipped": skipped, "failed": len(failures), "failures": failures,
-               "interrupted": interrupted, "latency_ms": {"p50": pct(50), "p95": pct(95), "p99": pct(99)},
-               "images_per_s": round(done / wall, 3) if wall > 0 and done else 0.0, "wall_s": round(wall, 2)}
-    atomic_write(out / "summary.json", json.dumps(summary, indent=2).encode())
-    return summary
+    return summary("interrupted" if interrupted or stop.is_set() else "finished")
 
 
 def seg_options(args) -> dict:

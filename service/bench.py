@@ -17,6 +17,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -71,8 +72,10 @@ def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeou
     cmd = [sys.executable, "-m", "hoitg.cli", "serve", "--export", str(export), "--port", str(port)]
     if threads:
         cmd += ["--threads", str(threads)]
-    proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL if quiet_stderr else subprocess.PIPE)
+    # the server's log goes to a file, not a pipe: a pipe nobody reads fills up and stalls the server
+    log = None if quiet_stderr else tempfile.NamedTemporaryFile(prefix="hoitg-serve-", suffix=".log", delete=False)
+    proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=log or subprocess.DEVNULL)
+    proc.log_path = log.name if log else None
     url = f"http://127.0.0.1:{port}"
     t_end = time.time() + timeout_s
     while time.time() < t_end:
@@ -82,7 +85,8 @@ def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeou
         except httpx.HTTPError:
             pass
         if proc.poll() is not None:
-            raise RuntimeError(proc.stderr.read().decode() if proc.stderr else f"server exited with {proc.returncode}")
+            raise RuntimeError(Path(proc.log_path).read_text() if proc.log_path else
+                               f"server exited with {proc.returncode}")
         time.sleep(0.1)
     proc.kill()
     raise RuntimeError("server did not become ready")

@@ -10,7 +10,8 @@ security headers, and one count per answer.
   limit the rest of the body is read and thrown away (up to ``drain_bytes``) before the 413
   is sent, so ordinary clients (urllib, requests), which send the whole body before reading,
   see the answer instead of a broken pipe.
-- Every answer gets ``X-Content-Type-Options: nosniff``; uvicorn's ``server`` header is off
+- Every answer gets ``X-Content-Type-Options: nosniff`` and ``Server-Timing: app;dur=<ms>``
+  (the server's time from the request's arrival to the answer's start); uvicorn's ``server`` header is off
   (``hoitg serve``).
 """
 from __future__ import annotations
@@ -67,6 +68,7 @@ class Guard:
         rid = headers.get("x-request-id", "")
         rid = rid if _ID_OK.match(rid) else uuid.uuid4().hex
         token = request_id.set(rid)
+        scope["hoitg.request_id"] = rid  # for the 500 handler, which runs outside this layer
         path = scope.get("path", "")
         status = {"code": 500, "started": False}
         extra = [(b"x-request-id", rid.encode()), (b"x-content-type-options", b"nosniff")]
@@ -79,7 +81,8 @@ class Guard:
             if message["type"] == "http.response.start":
                 status["code"], status["started"] = message["status"], True
                 message = dict(message)
-                message["headers"] = list(message.get("headers", [])) + extra
+                took = f"app;dur={(time.perf_counter() - t0) * 1000:.1f}".encode()
+                message["headers"] = list(message.get("headers", [])) + extra + [(b"server-timing", took)]
             await send(message)
 
         async def answer(code, detail, hdrs=None):

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 
@@ -77,7 +78,15 @@ def test_rerun_skips_and_a_corrupt_image_is_one_failure(demo, lite_bundle, tmp_p
     assert "corrupt" in s["failures"][0]["reason"]
     second = subprocess.run(cmd, capture_output=True, text=True)
     assert "0 done, 4 skipped" in second.stdout
-    assert not list(out.glob(".*"))  # no temporary files left behind
+    assert [p.name for p in out.glob(".*")] == [".done"]  # the completion records; no temporary files
+    assert sorted(p.name for p in (out / ".done").iterdir()) == [f"im{i}.json" for i in range(4)]
+    # a GLB cut short (a full disk, a copy interrupted) is not counted done: the next run redoes it
+    glb = out / "im2.glb"
+    glb.write_bytes(glb.read_bytes()[:1000])
+    (out / "im3.json").write_text("{")
+    third = subprocess.run(cmd, capture_output=True, text=True)
+    assert "2 done, 2 skipped" in third.stdout, third.stdout
+    assert glb.stat().st_size > 1000 and json.loads((out / "im3.json").read_text())["object"]
     (demo / "img" / "broken.jpg").unlink()
     (demo / "obj_name" / "broken.json").unlink()
 
@@ -124,3 +133,45 @@ def test_ray_mode_matches_in_process(demo, lite_bundle, tmp_path):
         assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=1e-5)
         assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=1e-5)
         assert (tmp_path / "ray" / f"{r.name}.glb").read_bytes()[:4] == b"glTF"
+
+
+def test_sigint_finishes_what_is_in_flight(demo, lite_bundle, tmp_path):
+    """Ctrl-C during a batch against a server: every answer the server gave is written (the
+    server's count of 200s equals the images done), the summary says interrupted and how many
+    were not started, and a re-run does only those."""
+    import signal
+    import time
+
+    rows = [{"image": str(demo / "img" / f"im{i % 4}.jpg"), "object": "stool", "name": f"n{i}"} for i in range(24)]
+    man = tmp_path / "m.jsonl"
+    man.write_text("\n".join(json.dumps(r) for r in rows))
+    proc, url = start_server(lite_bundle[0], max_batch=1, max_wait_ms=0)
+    try:
+        out = tmp_path / "out"
+        cmd = [sys.executable, "-m", "hoitg.cli", "batch", "--input", str(man), "--out", str(out), "--server", url,
+               "--concurrency", "3", "--quiet", "--refine", "none"]
+        b = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        t_end = time.time() + 120
+        while time.time() < t_end and not (out / ".done").is_dir():
+            time.sleep(0.05)
+        time.sleep(0.3)
+        b.send_signal(signal.SIGINT)
+        t = time.time()
+        _, err = b.communicate(timeout=60)
+        assert time.time() - t < 30 and b.returncode == 130, err
+        assert "stopping: finishing the images in flight" in err
+        s = json.loads((out / "summary.json").read_text())
+        assert s["state"] == "interrupted" and 0 < s["done"] < 24 and s["failed"] == 0
+        assert s["done"] + s["not_started"] == 24
+        metrics = httpx.get(url + "/metrics").text
+        served = sum(float(line.rsplit(" ", 1)[1]) for line in metrics.splitlines()
+                     if line.startswith("hoitg_requests_total{") and 'endpoint="/v1/reconstruct"' in line
+                     and 'code="200"' in line)
+        assert served == s["done"]  # nothing the server answered was thrown away
+        assert len(list((out / ".done").glob("*.json"))) == s["done"]
+        again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert f"{24 - s['done']} done, {s['done']} skipped" in again.stdout, again.stdout
+        assert json.loads((out / "summary.json").read_text())["state"] == "finished"
+    finally:
+        proc.terminate()
+        proc.wait(10)

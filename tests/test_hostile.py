@@ -1,0 +1,315 @@
+"""Hostile and odd inputs against a real `hoitg serve` process: each is a 4xx JSON answer
+naming what was wrong, quickly, and the server stays alive, ready and lean after all of them.
+Also the limits (chunked and Content-Length uploads through urllib, PNG bombs), overload,
+start-up and shutdown, and the security basics."""
+import io
+import json
+import signal
+import struct
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from hoitg.service.instances import rle_encode
+from test_service import png, post, start_server
+
+W, H = 640, 480
+BIG = 4611686018427387904
+
+
+def rss_mb(pid: int) -> float:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+@pytest.fixture(scope="module")
+def hostile(lite_bundle):
+    proc, url = start_server(lite_bundle[0], max_batch=2, max_wait_ms=5, queue_size=8, max_upload_mb=2,
+                             request_timeout_s=20)
+    yield proc, url
+    proc.terminate()
+    proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (9, 9), 3)
+    hm = np.zeros((H, W), np.uint8)
+    hm[100:420, 250:380] = 255
+    om = np.zeros((H, W), np.uint8)
+    om[250:430, 340:520] = 255
+    return cv2.imencode(".jpg", img)[1].tobytes(), hm, om
+
+
+def inst(label, seg, **kw):
+    return {"label": label, "segmentation": seg, **kw}
+
+
+def hostile_cases(scene):
+    jpg, hm, om = scene
+    rle_h = rle_encode(hm > 0)
+    poly = [[340.0, 250.0, 519.0, 250.0, 519.0, 429.0, 340.0, 429.0]]
+    deep = "[" * 5000 + "]" * 5000
+    cases = {
+        "rle counts that wrap int64": {"instances": json.dumps([inst("person", {"size": [1, 1], "counts": [BIG] * 4 + [1]})])},
+        "rle counts beyond int64": {"instances": json.dumps([inst("person", {"size": [H, W], "counts": [10 ** 30, 1]})])},
+        "rle negative counts": {"instances": json.dumps([inst("person", {"size": [H, W], "counts": [-5, H * W + 5]})])},
+        "rle string that does not decode": {"instances": json.dumps([inst("person", {"size": [H, W], "counts": "~~~~"})])},
+        "rle string cut inside a number": {"instances": json.dumps([inst("person", {"size": [H, W], "counts": "1Z"})])},
+        "rle of a huge size": {"instances": json.dumps([inst("person", {"size": [40000, 50000], "counts": [2 * 10 ** 9]})])},
+        "rle size of bools": {"instances": json.dumps([inst("person", {"size": [True, True], "counts": [1]})])},
+        "score as text": {"instances": json.dumps([inst("person", rle_h, score="high")])},
+        "category_id as text": {"instances": json.dumps([{"category_id": "x", "segmentation": rle_h}])},
+        "bbox as a number": {"instances": json.dumps([inst("person", rle_h, bbox=5)])},
+        "bbox with infinity": {"instances": json.dumps([inst("person", rle_h, bbox=[0, 0, 1e999, 1])])},
+        "instances nested 5000 deep": {"instances": deep},
+        "segmentation nested 5000 deep": {"instances": '[{"label": "person", "segmentation": ' + deep + "}]"},
+        "bbox nested 5000 deep": {"bbox": deep},
+        "object_box nested 5000 deep": {"object_box": deep},
+        "keypoints nested 5000 deep": {"keypoints": deep},
+        "bbox of 1e308": {"bbox": "[0, 0, 1e308, 1e308]"},
+        "bbox NaN": {"bbox": "[NaN, 0, 10, 10]"},
+        "bbox as text": {"bbox": '["a", "b", "c", "d"]'},
+        "object_box 1e308": {"object_box": "[0, 0, 1e308, 1e308]"},
+        "polygon with NaN": {"instances": json.dumps([inst("stool", [[float("nan"), 1, 2, 3, 4, 5]])])},
+        "polygon with Infinity": {"instances": '[{"label": "stool", "segmentation": [[Infinity, 1, 2, 3, 4, 5]]}]'},
+        "polygon at 1e300": {"instances": json.dumps([inst("stool", [[1e300, 1, 2, 3, 1e300, 5]])])},
+        "polygon of text": {"instances": json.dumps([inst("stool", [["a", "b", "c", "d", "e", "f"]])])},
+        "polygon of two points": {"instances": json.dumps([inst("stool", [[1, 2, 3, 4]])])},
+        "too many instances": {"instances": json.dumps([inst("stool", poly)] * 300)},
+        "keypoints of bools": {"keypoints": json.dumps([[True, True, True]] * 17)},
+        "keypoints NaN": {"keypoints": json.dumps([[1, 2, 0.5]] * 16 + [[float("nan"), 2, 0.5]])},
+        "refine unknown": {"refine": "everything"},
+    }
+    return cases
+
+
+def test_every_hostile_field_is_a_4xx_json_naming_it(hostile, scene):
+    proc, url = hostile
+    jpg, hm, om = scene
+    files = {"image": ("p.jpg", jpg, "image/jpeg")}
+    mfiles = {**files, "human_mask": ("h.png", png(hm), "image/png"), "object_mask": ("o.png", png(om), "image/png")}
+    # warm: the first answers allocate the session's buffers
+    assert post(url, mfiles, {"object": "stool"}).status_code == 200
+    rss0 = rss_mb(proc.pid)
+    for name, fields in hostile_cases(scene).items():
+        t = time.perf_counter()
+        r = post(url, files, {"object": "stool", **fields})
+        dt = time.perf_counter() - t
+        assert r.status_code == 422, (name, r.status_code, r.text[:300])
+        assert r.headers["content-type"] == "application/json" and r.json()["detail"], name
+        assert dt < 5, (name, dt)  # nothing hangs (polygons with NaN took 13-30 s of CPU)
+        assert httpx.get(url + "/readyz").status_code == 200, name
+    for obj, code in (("\u00b2", 404), ("\u0667", 404), ("9" * 5000, 404), ("x" * 100000, 404), (" stool ", 200)):
+        r = post(url, mfiles, {"object": obj})
+        assert r.status_code == code and r.headers["content-type"] == "application/json", (obj[:10], r.text[:200])
+    assert rss_mb(proc.pid) - rss0 < 300, "memory grew by more than 300 MB over the hostile suite"
+
+
+def test_cases_that_must_work(hostile, scene):
+    """COCO allows instances without bbox; a red or blue mask is foreground; masks of a photo's
+    stored size follow its EXIF orientation."""
+    _, url = hostile
+    jpg, hm, om = scene
+    files = {"image": ("p.jpg", jpg, "image/jpeg")}
+    no_bbox = [inst("person", rle_encode(hm > 0)), inst("stool", [[340, 250, 519, 250, 519, 429, 340, 429]])]
+    r = post(url, files, {"object": "stool", "instances": json.dumps(no_bbox)})
+    assert r.status_code == 200 and r.json()["masks"]["source"] == "instances", r.text[:300]
+    ref = post(url, {**files, "human_mask": ("h.png", png(hm), "image/png"),
+                     "object_mask": ("o.png", png(om), "image/png")}, {"object": "stool", "refine": "none"}).json()
+    red = np.zeros((H, W, 3), np.uint8)
+    red[..., 2] = hm  # BGR: pure red
+    blue = np.zeros((H, W, 3), np.uint8)
+    blue[..., 0] = om
+    r = post(url, {**files, "human_mask": ("h.png", png(red), "image/png"),
+                   "object_mask": ("o.png", png(blue), "image/png")}, {"object": "stool", "refine": "none"})
+    assert r.status_code == 200, r.text[:300]
+    assert np.allclose(r.json()["object"]["translation"], ref["object"]["translation"], atol=1e-6)
+    # a photo stored landscape with EXIF orientation 6 (turn 90 degrees clockwise to view)
+    from PIL import Image
+
+    upright = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)  # H x W
+    stored = np.ascontiguousarray(np.rot90(upright, 1))  # W x H: what a phone writes
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    Image.fromarray(stored[..., ::-1]).save(buf, "JPEG", exif=exif.tobytes(), quality=95)
+    raw_h, raw_o = np.ascontiguousarray(np.rot90(hm, 1)), np.ascontiguousarray(np.rot90(om, 1))
+    r = post(url, {"image": ("e.jpg", buf.getvalue(), "image/jpeg"), "human_mask": ("h.png", png(raw_h), "image/png"),
+                   "object_mask": ("o.png", png(raw_o), "image/png")}, {"object": "stool", "refine": "none"})
+    assert r.status_code == 200, r.text[:300]
+    a = r.json()
+    assert a["camera"]["image_size"] == [W, H]  # upright
+    assert np.allclose(a["crop_box_px"], ref["crop_box_px"], atol=1.0)  # the masks were turned with the photo
+
+
+def png_bomb(w, h) -> bytes:
+    """A valid PNG header for w x h with a tiny (deflated zeros) start of data."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 1000)) + chunk(b"IEND", b"")
+
+
+def test_limits_reach_ordinary_clients(hostile, scene):
+    _, url = hostile
+    jpg, hm, om = scene
+    for w, h in ((30000, 30000), (6000, 5000)):  # past PIL's bomb limit, and just past ours (20 MP)
+        r = post(url, {"image": ("b.png", png_bomb(w, h), "image/png")}, {"object": "stool"})
+        assert r.status_code == 413 and "megapixels" in r.json()["detail"] or "too many pixels" in r.json()["detail"], r.text
+    r = post(url, {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png_bomb(30000, 30000), "image/png")},
+             {"object": "stool"})
+    assert r.status_code == 413, r.text
+    # 5 MB against a 2 MB limit, through urllib: with Content-Length, and chunked (no length)
+    boundary = "hoitgboundary"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"object\"\r\n\r\nstool\r\n--{boundary}\r\n"
+            f"Content-Disposition: form-data; name=\"image\"; filename=\"p.jpg\"\r\nContent-Type: image/jpeg\r\n\r\n"
+            ).encode() + jpg + b"\0" * (5 * 2**20) + f"\r\n--{boundary}--\r\n".encode()
+    headers = {"Content-Type": f"multipart/form-data; boundary={boundary}"}
+    for chunked in (False, True):
+        data = (body[i:i + 65536] for i in range(0, len(body), 65536)) if chunked else body
+        req = urllib.request.Request(url + "/v1/reconstruct", data=data, headers=headers, method="POST")
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(req, timeout=30)
+        assert e.value.code == 413, chunked
+        assert "larger than the limit" in json.loads(e.value.read())["detail"]
+    assert httpx.get(url + "/readyz").status_code == 200
+
+
+def test_overload_answers_503_at_once(lite_bundle, scene):
+    jpg, hm, om = scene
+    proc, url = start_server(lite_bundle[0], max_batch=1, max_wait_ms=0, queue_size=1)
+    try:
+        files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png(hm), "image/png"),
+                 "object_mask": ("o.png", png(om), "image/png")}
+
+        client = httpx.Client(timeout=60)
+
+        def one(_):
+            r = client.post(url + "/v1/reconstruct", files=files, data={"object": "stool"})
+            server_ms = float(r.headers["server-timing"].split("dur=")[1])
+            return r.status_code, server_ms / 1000, r
+
+        with ThreadPoolExecutor(10) as ex:
+            answers = list(ex.map(one, range(10)))
+        client.close()
+        busy = [dt for code, dt, _ in answers if code == 503]
+        ok = [dt for code, dt, _ in answers if code == 200]
+        assert busy and ok
+        # refused before decoding (the server's own time, from Server-Timing), not after
+        assert float(np.median(busy)) < 0.05 and float(np.median(busy)) < min(ok), (busy, ok)
+        r = next(r for code, _, r in answers if code == 503)
+        assert r.headers["retry-after"] and "busy" in r.json()["detail"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_listens_at_once_ready_after_warm_up_and_drains_on_sigterm(lite_bundle, scene):
+    import os
+
+    from hoitg.service.bench import free_port
+
+    jpg, hm, om = scene
+    port = free_port()
+    env = dict(os.environ, HOITG_WARMUP_RUNS="25")
+    proc = subprocess.Popen([sys.executable, "-m", "hoitg.cli", "serve", "--export", str(lite_bundle[0]), "--port",
+                             str(port), "--threads", "2"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        seen = []
+        t_end = time.time() + 90
+        while time.time() < t_end:
+            try:
+                r = httpx.get(url + "/readyz", timeout=2)
+            except httpx.HTTPError:
+                time.sleep(0.02)
+                continue
+            seen.append(r.status_code)
+            if r.status_code == 200:
+                break
+            assert r.status_code == 503 and r.headers["retry-after"] and "not ready" in r.json()["detail"]
+            assert httpx.get(url + "/healthz").status_code == 200  # alive while warming up
+            time.sleep(0.05)
+        assert seen[0] == 503 and seen[-1] == 200, seen
+        files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png(hm), "image/png"),
+                 "object_mask": ("o.png", png(om), "image/png")}
+        with ThreadPoolExecutor(3) as ex:
+            futs = [ex.submit(post, url, files, {"object": "stool"}) for _ in range(3)]
+            time.sleep(0.15)  # the requests are in flight
+            proc.send_signal(signal.SIGTERM)
+            codes = [f.result().status_code for f in futs]
+        assert codes == [200, 200, 200]
+        assert proc.wait(30) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once drained
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_api_key_cors_and_headers(lite_bundle, scene):
+    jpg, hm, om = scene
+    proc, url = start_server(lite_bundle[0], api_key="s3cret", cors_origins="https://viewer.example")
+    try:
+        assert httpx.get(url + "/healthz").status_code == 200 and httpx.get(url + "/readyz").status_code == 200
+        r = httpx.get(url + "/v1/objects")
+        assert r.status_code == 401 and "API key" in r.json()["detail"]
+        assert httpx.get(url + "/v1/objects", headers={"X-API-Key": "wrong"}).status_code == 401
+        assert httpx.get(url + "/v1/objects", headers={"X-API-Key": "s3cret"}).status_code == 200
+        r = httpx.get(url + "/v1/objects", headers={"Authorization": "Bearer s3cret",
+                                                    "Origin": "https://viewer.example", "X-Request-ID": "abc-123"})
+        assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "https://viewer.example"
+        assert r.headers["x-request-id"] == "abc-123" and r.headers["x-content-type-options"] == "nosniff"
+        assert "server" not in r.headers
+        r = httpx.get(url + "/healthz", headers={"X-Request-ID": "bad id with spaces"})
+        assert len(r.headers["x-request-id"]) == 32  # not echoed: a fresh one
+        r = post(url, {"image": ("p.jpg", jpg, "image/jpeg")}, {"object": "stool"})
+        assert r.status_code == 401
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    proc, url = start_server(lite_bundle[0])
+    try:
+        r = httpx.get(url + "/v1/objects", headers={"Origin": "https://viewer.example"})
+        assert r.status_code == 200 and "access-control-allow-origin" not in r.headers  # CORS off by default
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_an_unexpected_error_is_a_json_500_with_the_request_id(lite_bundle):
+    from fastapi.testclient import TestClient
+
+    from hoitg.core.bundle import Bundle
+    from hoitg.service.app import create_app
+    from hoitg.service.settings import Settings
+
+    app = create_app(Settings(export_dir=lite_bundle[0], warmup=False), Bundle.load(lite_bundle[0]))
+
+    @app.get("/boom")
+    async def boom():
+        raise ZeroDivisionError("a bug")
+
+    with TestClient(app, raise_server_exceptions=False) as c:
+        r = c.get("/boom", headers={"X-Request-ID": "req-42"})
+        assert r.status_code == 500 and r.headers["content-type"] == "application/json"
+        assert "req-42" in r.json()["detail"] and r.headers["x-request-id"] == "req-42"
+        for _ in range(50):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.1)
+        m = c.get("/metrics").text
+        assert 'hoitg_errors_total{code="500"} 1.0' in m
