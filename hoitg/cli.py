@@ -243,9 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
                    help="contact to the predicted object's vertices (the reference's protocol) or to 6000 "
                         "samples of its surface (for coarse object meshes)")
-    p.add_argument("--refine", default="none", choices=["none", "object", "human", "all"],
+    p.add_argument("--refine", default="none", choices=["none", "object", "human", "pose", "all"],
                    help="with --export: fit each answer to the masks used, as the service does (default none: "
                         "the network's answer); silhouette_iou_* report the agreement either way")
+    p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
+                   help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
+                        "model's when --masks predicted runs it), person (run it always), simulated (the scene's "
+                        "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
@@ -294,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="ORT threads in-process")
     p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
     p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
-    p.add_argument("--refine", choices=["none", "object", "human", "all"],
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     seg_args(p)
@@ -309,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bbox", help="[x, y, w, h]")
     p.add_argument("--object-box", help="[x, y, w, h] around the object: its mask is cut out by GrabCut "
                    "when no object mask is given")
-    p.add_argument("--refine", choices=["none", "object", "human", "all"],
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="fit the answer to the masks after the network (default all; with --server: the server's)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--server")
@@ -339,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-wait-ms", type=float)
     p.add_argument("--queue-size", type=int)
-    p.add_argument("--refine", choices=["none", "object", "human", "all"],
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
     seg_args(p)
     p.set_defaults(func=_serve)

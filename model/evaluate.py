@@ -76,9 +76,10 @@ def aggregate(rows: list[dict]) -> dict:
     out = {"n": len(rows)}
     for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
               "object_translation_error_cm", "silhouette_iou_human", "silhouette_iou_object",
-              "silhouette_iou_human_network", "silhouette_iou_object_network"):
+              "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
+              "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted"):
         vals = [r[k] for r in rows if r.get(k) is not None]
-        if not vals and k.startswith(("object_", "silhouette_")):
+        if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_")):
             continue
         out[k] = float(np.mean(vals)) if vals else None
         if k.startswith("contact"):
@@ -98,7 +99,7 @@ def _gt_meshes(body, batch):
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
              batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
-             contact_on: str = "vertices", refine: str = "none") -> dict:
+             contact_on: str = "vertices", refine: str = "none", landmarks: str = "auto") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
@@ -141,7 +142,8 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     if refine != "none" and runtime is None:
         raise ValueError("--refine runs the service's refinement: evaluate a bundle (--export)")
     if runtime is not None:
-        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on, refine)
+        rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on, refine,
+                                      landmarks)
     else:
         rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on), {}
     res = aggregate(rows)
@@ -200,8 +202,42 @@ def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+LANDMARKS = ("auto", "person", "simulated", "none")
+SIM_NOISE_PX, SIM_NOISE_M, SIM_DROPOUT = 2.0, 0.02, 0.2
+
+
+def simulated_person(gt: dict, seed: int) -> dict:
+    """A person model's answer simulated from a scene's ground truth, in the shape of
+    ``person_summary``: the 33 BlazePose landmarks that map to a body joint, at the joint's 2D
+    position with 2 px noise and its 3D position about the hips' midpoint with 2 cm noise; 20%
+    of them dropped (visibility 0), the unmapped ones invisible."""
+    from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
+
+    rng = np.random.default_rng([seed, 33])
+    j3 = np.asarray(gt["joints_cam"], np.float64)
+    hips = (j3[1] + j3[2]) / 2
+    px = [[0.0, 0.0, 0.0] for _ in BLAZEPOSE_NAMES]
+    world = [[0.0, 0.0, 0.0] for _ in BLAZEPOSE_NAMES]
+    for i, j in landmark_joint_pairs(BLAZEPOSE_NAMES):
+        x, y = np.asarray(gt["joints_2d"][j], np.float64) + rng.normal(size=2) * SIM_NOISE_PX
+        keep = rng.random() >= SIM_DROPOUT
+        px[i] = [float(x), float(y), 0.9 if keep else 0.0]
+        world[i] = (j3[j] - hips + rng.normal(size=3) * SIM_NOISE_M).tolist()
+    return {"model": "simulated", "landmarks_px": px, "world_landmarks_m": world, "landmark_names": BLAZEPOSE_NAMES}
+
+
+def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
+    """Mean distance (px) of the projected answer's joints to the landmarks with score >= 0.5."""
+    pts = [(j, x, y) for j, x, y, w in landmarks if w >= 0.5]
+    if not pts:
+        return None
+    p = np.asarray(joints_cam, np.float64)[[j for j, _, _ in pts]]
+    uv = p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * np.asarray(focal) + np.asarray(principal)
+    return float(np.linalg.norm(uv - np.array([[x, y] for _, x, y in pts]), axis=1).mean())
+
+
 def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices",
-                    refine: str = "none"):
+                    refine: str = "none", landmarks: str = "auto"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
     the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
     and translation errors, the segmenter's mask IoU and the time of each stage."""
@@ -217,6 +253,17 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.service.results import build_result
     from hoitg.service.segment import MaskChain, MaskState, build_chain
 
+    from hoitg.service.pose import pa_mpjpe
+
+    if landmarks not in LANDMARKS:
+        raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
+    person_model = None
+    if landmarks == "person" and masks != "predicted":
+        found = [s for s in build_chain(bundle, threads=threads, use_bundled=False).segmenters
+                 if s.source == "person_model"]
+        if not found:
+            raise ValueError(f"{bundle.root} has no person model (person/): --landmarks person needs it")
+        person_model = found[0].run
     chain = MaskChain()
     if masks == "predicted":
         opts = dict(seg_options or {})
@@ -240,22 +287,31 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             hm, om = got
         elif masks == "none":
             hm = om = None
+        if person_model is not None:
+            person = person_model(img)
+        psum = person_summary(person) if person is not None and landmarks in ("auto", "person") else None
+        if landmarks == "simulated":
+            psum = simulated_person(gt, i)
+        lms = landmarks_for_fit(None, psum)
         prep = prepare(img, hm, om)
         t = time.perf_counter()
         out = runtime.run(prep.crop[None], np.array([oid]))
         t_net.append(time.perf_counter() - t)
         res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, {"source": masks})
         t = time.perf_counter()
-        refine_result(res, prep, [hm, om], refine,
-                      landmarks_for_fit(None, person_summary(person) if person is not None else None))
+        cam = res.answer["camera"]
+        joints_network = np.asarray(res.answer["human"]["joints"], np.float64)
+        refine_result(res, prep, [hm, om], refine, lms, psum)
         t_ref.append(time.perf_counter() - t)
         ans = res.answer
+        joints_final = np.asarray(ans["human"]["joints"], np.float64)
         pr, pt = np.asarray(ans["object"]["rotation"]), np.asarray(ans["object"]["translation"])
         r_err = rotation_error_deg(pr, gt["object_rotation"])
         # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
         # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
         # (the network's own pelvis-relative translation is T minus its camera translation)
-        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + ans["human"]["refine_translation_m"])
+        # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
+        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + joints_final[0] - joints_network[0])
         t_err = float(np.linalg.norm(rel - (gt["object_translation"] - gt["pelvis_cam"])) * 100)
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
@@ -272,7 +328,12 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                         silhouette_iou_human=ans["agreement"]["human_mask_iou"],
                         silhouette_iou_object=ans["agreement"]["object_mask_iou"],
                         silhouette_iou_human_network=ans["agreement_network"]["human_mask_iou"],
-                        silhouette_iou_object_network=ans["agreement_network"]["object_mask_iou"])
+                        silhouette_iou_object_network=ans["agreement_network"]["object_mask_iou"],
+                        pa_mpjpe_mm=1000 * pa_mpjpe(joints_final[:22], np.asarray(gt["joints_cam"], np.float64)[:22]),
+                        landmark_error_px=landmark_error_px(joints_final, lms, cam["focal_px"], cam["principal_px"]),
+                        landmark_error_px_network=landmark_error_px(joints_network, lms, cam["focal_px"],
+                                                                    cam["principal_px"]),
+                        pose_fitted=float(ans["human"].get("pose_source") == "landmarks"))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
     if masks == "predicted":
@@ -345,7 +406,7 @@ def evaluate_cli(args) -> int:
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
                    args.masks, args.limit, threads=args.threads, seg_options=seg_options(args),
                    smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on,
-                   refine=args.refine)
+                   refine=args.refine, landmarks=args.landmarks)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 

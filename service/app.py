@@ -283,9 +283,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                                                               "out of the box by GrabCut when no object mask is sent")] = None,
         keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
                                                              "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
-        refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|all")] = None,
+        refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all")] = None,
         refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
-                                                           "none|object|human|all (default: the server's)")] = None,
+                                                           "none|object|human|pose|all (default: the server's)")] = None,
         format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
         include: Annotated[Optional[str], Query(description="'glb' embeds the GLB (base64) in the JSON")] = None,
         return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
@@ -340,7 +340,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         t_inf = time.perf_counter()
         result = build_result(s.bundle, prep, out, object_id, mask_info)
         await s.off_loop(left(), refine_result, result, prep, masks, mode,
-                         landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")))
+                         landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
+                         mask_info.get("person"))
         t_ref = time.perf_counter()
         answer = result.answer
         want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))

@@ -262,7 +262,8 @@ class LocalRunner:
                 t1 = time.perf_counter()
                 res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, mask_info)
                 refine_result(res, prep, masks, self.refine,
-                              landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")))
+                              landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
+                              mask_info.get("person"))
                 yield r, res.answer, res.glb(), None, dt + time.perf_counter() - t1
 
 

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 WORK_PX = 192
-MODES = ("none", "object", "human", "all")
+MODES = ("none", "object", "human", "pose", "all")
 CONTACT_M = 0.05
 
 
@@ -373,24 +373,33 @@ class Refined:
     agreement: dict
     agreement_network: dict
     used: dict  # which fits were kept
+    human_vertices: np.ndarray | None = None  # the posed mesh (camera frame) when the pose stage's fit was kept
+    human_joints: np.ndarray | None = None
+    pose: dict | None = None  # the pose stage's report
 
 
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
-           image_hw, landmarks_px=None) -> Refined:
+           image_hw, landmarks_px=None, pose_ctx: dict | None = None) -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
     [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
-    (their interaction as the network predicted it); the object's own fit starts from there."""
+    (their interaction as the network predicted it); the object's own fit starts from there.
+    ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.service.pose``);
+    without it ``pose`` does nothing."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
     view = View.from_answer(crop_box, focal, principal)
     valid = view.valid(image_hw)
+    # a landmark outside the photo is the person model's guess of a hidden body part: not evidence
+    ih, iw = image_hw
+    landmarks_px = [(j, x, y, w) for j, x, y, w in (landmarks_px or []) if 0 <= x < iw and 0 <= y < ih]
     hw, ow = view.to_work(hm), view.to_work(om)
     obj_v0 = tmpl_v @ obj_r.T + obj_t
     h_sil0, o_sil0 = silhouette(human_v, human_f, view), silhouette(obj_v0, tmpl_f, view)
     before = agreement(h_sil0, o_sil0, hw, ow, valid)
     d, r, t = np.zeros(3), obj_r, obj_t
-    used = {"human": False, "object": False}
+    used = {"human": False, "object": False, "pose": False}
     h_sil, o_sil = h_sil0, o_sil0
+    new_v, new_j, pose_report = None, None, None
     if mode in ("human", "all"):
         lm = [(j, (x - view.x0) * view.k, (y - view.y0) * view.k, w) for j, x, y, w in (landmarks_px or [])]
         d, h_sil = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm, s0=h_sil0)
@@ -398,8 +407,17 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             used["human"] = True
             t = obj_t + d
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
+    if mode in ("pose", "all"):
+        pose_report, fit = _pose_stage(pose_ctx, human_v + d, joints + d, landmarks_px, focal, principal,
+                                       human_f, hw, ow, valid, view)
+        if fit is not None:
+            new_v, new_j = fit.vertices, fit.joints
+            used["pose"] = True
+            h_sil = silhouette(new_v, human_f, view)
+            r, t = fit.move_rigidly(r, t)
+            o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     if mode in ("object", "all") and ow is not None and ow.any():
-        hv = human_v + d
+        hv = human_v + d if new_v is None else new_v
         # the contact the network predicted: human vertices within 5 cm of its object
         d0, idx = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
         contact = np.nonzero(np.isfinite(d0))[0]
@@ -412,7 +430,28 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
         if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
             r, t, used["object"] = r1, t1, True
             o_sil = o_new
-    return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used)
+    return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report)
+
+
+def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view):
+    """-> (report for the answer, (vertices, joints) or None)."""
+    from hoitg.service.pose import fit_pose
+
+    if ctx is None or ctx.get("body") is None:
+        why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
+        return {"ran": False, "reason": why}, None
+    if not landmarks_px:
+        return {"ran": False, "reason": "no landmarks (the person model found none; or send keypoints)"}, None
+    iou = None
+    if hw is not None and hw.any():
+        iou = lambda v: masked_iou(silhouette(v, faces, view), hw, ow, valid)  # noqa: E731
+    fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal,
+                   ctx.get("bones", ()), iou)
+    rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
+    report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
+              "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
+              "largest_joint_change_deg": rnd(fit.pose_change_deg)}
+    return report, (fit if fit.accepted else None)
 
 
 # ------------------------------------------------------------------ requests
@@ -458,7 +497,7 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
     return [(j, rows[i][0], rows[i][1], rows[i][2]) for i, j in landmark_joint_pairs(names)]
 
 
-def refine_result(result, prep, masks, mode: str, landmarks=None):
+def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None):
     """Refine a ``hoitg.service.results.Result`` in place: meshes, R, T, joints; the answer gains
     ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
     (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
@@ -468,18 +507,32 @@ def refine_result(result, prep, masks, mode: str, landmarks=None):
     t0 = np.asarray(a["object"]["translation"], np.float64)
     joints = np.asarray(a["human"]["joints"], np.float64)
     w, h = prep.image_size
+    ctx = None
+    if mode in ("pose", "all"):
+        from hoitg.service.pose import world_bones
+
+        ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
     ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
                  masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
-                 landmarks if mode in ("human", "all") else None)
-    a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"]}
+                 landmarks if mode in ("human", "pose", "all") else None, ctx)
+    a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
+    a["human"]["pose_source"] = "landmarks" if ref.used["pose"] else "network"
+    if ref.pose is not None:
+        a["refine"]["pose_stage"] = ref.pose
+        err = ref.pose.get("landmark_error_px")
+        if err:
+            a["human"]["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]
     a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
     a["human"]["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
     a["agreement"], a["agreement_network"] = rnd(ref.agreement), rnd(ref.agreement_network)
-    if ref.used["human"]:
+    if ref.used["pose"]:
+        result.human_vertices = ref.human_vertices
+        a["human"]["joints"] = ref.human_joints.tolist()
+    elif ref.used["human"]:
         result.human_vertices = result.human_vertices + ref.human_translation
         a["human"]["joints"] = (joints + ref.human_translation).tolist()
-    if ref.used["object"] or ref.used["human"]:  # the object moves with the human, then by its own fit
+    if ref.used["object"] or ref.used["human"] or ref.used["pose"]:  # the object moves with the human, then by its own fit
         a["object"]["rotation"], a["object"]["translation"] = ref.rotation.tolist(), ref.translation.tolist()
         result.object_vertices = tmpl_v @ ref.rotation.T + ref.translation
     return ref

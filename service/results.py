@@ -34,6 +34,7 @@ class Result:
     object_vertices: np.ndarray
     object_faces: np.ndarray
     object_template_vertices: np.ndarray | None = None
+    pose_ctx: dict | None = None  # the network's body parameters, for the refinement's pose stage
 
     def glb(self) -> bytes:
         a = self.answer
@@ -68,7 +69,25 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
     }
     if mask_info.get("person") is not None:
         answer["person"] = mask_info["person"]
-    return Result(answer, human_v, bundle.faces, obj_v, template.faces, template.vertices)
+    pose_ctx = None
+    if "betas" in out and "pose6d" in out:
+        body, why = pose_body(bundle)
+        pose_ctx = {"body": body, "why": why, "betas": np.asarray(out["betas"], np.float64),
+                    "pose6d": np.asarray(out["pose6d"], np.float64)}
+    return Result(answer, human_v, bundle.faces, obj_v, template.faces, template.vertices, pose_ctx)
+
+
+_POSE_BODIES: dict = {}
+
+
+def pose_body(bundle):
+    """The bundle's skinning data (hoitg.core.body), read once per bundle folder."""
+    from hoitg.core.body import body_for_bundle
+
+    key = str(bundle.root)
+    if key not in _POSE_BODIES:
+        _POSE_BODIES[key] = body_for_bundle(bundle)
+    return _POSE_BODIES[key]
 
 
 def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:

@@ -12,6 +12,11 @@ SMPLH_JOINT_NAMES = [
     for finger in ("index", "middle", "pinky", "ring", "thumb")
     for k in (1, 2, 3)
 ]
+# each joint's parent in the kinematic tree (-1: the root)
+SMPLH_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19] + [
+    p for wrist in (20, 21) for f in range(5)
+    for p in (wrist, 22 + (wrist - 20) * 15 + 3 * f, 23 + (wrist - 20) * 15 + 3 * f)
+]
 KEYPOINT_NAMES = [
     "nose", "right_eye", "left_eye", "right_ear", "left_ear",
     "left_big_toe", "left_small_toe", "left_heel",

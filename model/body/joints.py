@@ -3,12 +3,8 @@
 Torch-free; shared by every body model. Camera frame (OpenCV): x right, y down,
 z forward, metres, relative to the pelvis (joint 0).
 """
-from hoitg.core.joints import JOINT_NAMES, KEYPOINT_NAMES, SMPLH_JOINT_NAMES  # noqa: F401
+from hoitg.core.joints import JOINT_NAMES, KEYPOINT_NAMES, SMPLH_JOINT_NAMES, SMPLH_PARENTS  # noqa: F401
 
-SMPLH_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19] + [
-    p for wrist in (20, 21) for f in range(5)
-    for p in (wrist, 22 + (wrist - 20) * 15 + 3 * f, 23 + (wrist - 20) * 15 + 3 * f)
-]
 NUM_BODY_JOINTS = 52
 NUM_JOINTS = 73
 assert len(SMPLH_JOINT_NAMES) == 52 and len(KEYPOINT_NAMES) == 21 and len(SMPLH_PARENTS) == 52

@@ -1,0 +1,277 @@
+"""The pose stage of the refinement: the body's pose fitted to the person's 2D landmarks (the
+person model's BlazePose-33, or a request's COCO-17 / BlazePose-33 ``keypoints``), torch-free.
+
+Start: the network's pose (its ``pose6d`` and ``betas`` outputs) and its mesh. Unknowns: a
+rotation change (axis-angle) of 16 body joints (pelvis, spine, neck, head, hips, knees, ankles,
+shoulders, elbows) and a translation of the whole body. Terms (Levenberg-Marquardt with soft-L1 weights):
+
+- the visible landmarks' reprojection with the answer's camera (px, weighted by visibility);
+- with the person model's metric "world" landmarks, the directions of 12 bones (upper and lower
+  arms and legs, shoulders, hips, both sides of the torso) in the camera's axes: they carry the
+  depth that one view lacks;
+- a prior toward the network's pose (stronger for the pelvis and spine than for the limbs).
+
+Landmarks move with the joint they are attached to (a joint with its parent's bone; the face and
+foot keypoints with the head and feet), so one evaluation is forward kinematics over 22 joints,
+batched over all the finite-difference steps of the Jacobian at once.
+
+The fitted change is applied to the **network's own mesh** as a deformation: every joint's rigid
+change between the network's pose and the fitted pose (both posed with the same shape), blended
+by the skinning weights, moves the network's vertices; where the evidence agrees with the network
+its mesh is kept exactly. A gate keeps the fit only when it lowers the landmarks' reprojection
+error by at least 20% and 1.5% of the person's height (the landmarks' noise is about 1%), and does not lower the person mask's
+agreement by more than 0.02; the answer says which pose it returns (``human.pose_source``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hoitg.core.body import BodyLBS, rodrigues, rot6d_to_matrix
+from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
+
+FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
+    "spine3", "neck", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow")]
+# prior weight, px of residual per radian of change
+PRIOR_PX_PER_RAD = {"pelvis": 60.0, "spine1": 40.0, "spine2": 40.0, "spine3": 40.0, "neck": 20.0, "head": 12.0}
+LIMB_PRIOR_PX_PER_RAD = 15.0
+WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
+BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
+F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
+GATE_RATIO = 0.8
+GATE_HEIGHT_FRACTION = 0.015  # above the landmarks' own noise (~1% of the person's height)
+GATE_IOU_DROP = 0.02
+BONES = [("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
+         ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
+         ("right_hip", "right_knee"), ("right_knee", "right_ankle"), ("left_shoulder", "right_shoulder"),
+         ("left_hip", "right_hip"), ("left_shoulder", "left_hip"), ("right_shoulder", "right_hip")]
+
+
+def attachments(body: BodyLBS) -> np.ndarray:
+    """For each of the 73 joints, the joint whose rigid motion moves it: a skeleton joint moves
+    with its parent's bone (the pelvis with itself), a vertex keypoint with the joint that skins
+    it most (the head for the face, the feet for toes and heels)."""
+    att = np.array([max(p, 0) for p in body.parents] + [0] * (len(JOINT_NAMES) - len(body.parents)))
+    w = body.keypoint_regressor @ body.lbs_weights.astype(np.float64)  # [21, J]
+    att[len(body.parents):] = np.argmax(w[:, :BODY_JOINTS], 1)
+    return att
+
+
+def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
+    """[(joint a, joint b, unit direction [3], weight)] from the person model's world landmarks."""
+    if not person or "world_landmarks_m" not in person:
+        return []
+    wl = np.asarray(person["world_landmarks_m"], np.float64)
+    vis = np.asarray([r[2] for r in person["landmarks_px"]], np.float64)
+    out = []
+    for a, b in BONES:
+        ia, ib = BLAZEPOSE_NAMES.index(a), BLAZEPOSE_NAMES.index(b)
+        v = min(vis[ia], vis[ib])
+        d = wl[ib] - wl[ia]
+        n = np.linalg.norm(d)
+        if v >= min_visibility and n > 0.02:
+            out.append((JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b]), d / n, float(v)))
+    return out
+
+
+@dataclass
+class PoseFit:
+    accepted: bool
+    reason: str
+    error_network_px: float | None
+    error_fit_px: float | None
+    vertices: np.ndarray | None = None  # camera frame, when accepted
+    joints: np.ndarray | None = None
+    pose_change_deg: float = 0.0
+    # the body's change as a whole: x -> root_rotation (x - pivot) + pivot + shift; the object,
+    # placed by the network relative to the body, moves with it
+    root_rotation: np.ndarray | None = None
+    pivot: np.ndarray | None = None
+    shift: np.ndarray | None = None
+
+    def move_rigidly(self, r: np.ndarray, t: np.ndarray):
+        """An object's R, T carried along with the body's rigid change."""
+        return self.root_rotation @ r, self.root_rotation @ (t - self.pivot) + self.pivot + self.shift
+
+
+def _reproj_error(uv, obs, w, min_w=0.5):
+    keep = w >= min_w
+    if not keep.any():
+        return None
+    return float(np.linalg.norm(uv[keep] - obs[keep], axis=1).mean())
+
+
+def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
+             silhouette_iou=None, max_nfev: int = 40) -> PoseFit:
+    """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring.
+    ``silhouette_iou(verts) -> IoU or None``: the person mask's agreement, for the gate."""
+    lm = [(j, x, y, w) for j, x, y, w in landmarks if w > 0.3]
+    if len(lm) < 6:
+        return PoseFit(False, f"too few landmarks ({len(lm)} with score > 0.3; 6 needed)", None, None)
+    f = np.asarray(focal, np.float64)
+    c = np.asarray(principal, np.float64)
+    pelvis = np.asarray(joints_cam[0], np.float64)
+    rot_net = rot6d_to_matrix(pose6d)
+    _, j_rest = body.rest(betas)
+    j0 = j_rest[0]
+    att = attachments(body)
+    g_rot_net, g_t_net = body.global_transforms(rot_net[:BODY_JOINTS], j_rest)
+    a_net = g_t_net - np.einsum("jab,jb->ja", g_rot_net, j_rest[:BODY_JOINTS])
+
+    li = np.array([j for j, _, _, _ in lm])
+    obs = np.array([[x, y] for _, x, y, _ in lm])
+    wts = np.array([w for _, _, _, w in lm])
+    bi = list({j for a, b, _, _ in bones for j in (a, b)})
+    pts = np.unique(np.concatenate([li, np.array(bi, int)])).astype(int)
+    slot = {int(j): k for k, j in enumerate(pts)}
+    p_rel = np.asarray(joints_cam, np.float64)[pts] - pelvis
+    b_of = att[pts]
+    # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
+    q = np.einsum("kba,kb->ka", g_rot_net[b_of], p_rel + j0 - a_net[b_of])
+    height = float(np.ptp(obs[:, 1])) or 1.0
+    nf = len(FIT_JOINTS)
+    prior = np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD) for j in FIT_JOINTS])
+    sw = np.sqrt(wts)[:, None]
+    lm_slots = np.array([slot[int(j)] for j in li])
+    bone_a = np.array([slot[a] for a, _, _, _ in bones], int)
+    bone_b = np.array([slot[b] for _, b, _, _ in bones], int)
+    bone_d = np.array([d for _, _, d, _ in bones]).reshape(-1, 3)
+    bone_w = np.sqrt(np.array([w for _, _, _, w in bones]))[:, None] if len(bones) else np.zeros((0, 1))
+    z0 = float(np.median(np.asarray(verts_cam)[:, 2]))
+
+    def points(X):
+        """X [P, 3*nf+3] -> the tracked points, camera frame [P, K, 3]."""
+        P = X.shape[0]
+        rot = np.broadcast_to(rot_net[:BODY_JOINTS], (P, BODY_JOINTS, 3, 3)).copy()
+        rot[:, FIT_JOINTS] = rodrigues(X[:, :3 * nf].reshape(P, nf, 3)) @ rot_net[FIT_JOINTS]
+        g_rot, g_t = body.global_transforms(rot, j_rest[:BODY_JOINTS])
+        a_fit = g_t - np.einsum("pjab,jb->pja", g_rot, j_rest[:BODY_JOINTS])
+        p = np.einsum("pkab,kb->pka", g_rot[:, b_of], q) + a_fit[:, b_of] - j0
+        return p + X[:, None, 3 * nf:] + pelvis
+
+    def residuals(X):
+        p = points(X)
+        z = np.maximum(p[..., 2:3], 1e-3)
+        uv = p[..., :2] / z * f + c
+        r = [((uv[:, lm_slots] - obs) * sw).reshape(len(X), -1)]
+        if len(bones):
+            d = p[:, bone_b] - p[:, bone_a]
+            d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+            r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
+        r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * prior[:, None]).reshape(len(X), -1))
+        r.append(X[:, 3 * nf:] * (0.05 * f[0] / z0))  # a weak pull on the placement
+        return np.concatenate(r, 1)
+
+    n = 3 * nf + 3
+    eps = 1e-4
+    lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5)])
+
+    def solve(active, x_start, iters):
+        """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` (the
+        others held at ``x_start``), within the bounds. Small and dense (at most 51 unknowns):
+        the normal equations are solved directly, the Jacobian is one batched evaluation."""
+        k = len(active)
+        fs = F_SCALE_PX
+
+        def at(y):
+            X = np.repeat(x_start[None], len(y), 0)
+            X[:, active] = y
+            return X
+
+        def cost(r):
+            return float((2 * fs * fs * (np.sqrt(1 + (r / fs) ** 2) - 1)).sum())
+
+        y = x_start[active].copy()
+        lo, hi = -lim[active], lim[active]
+        r = residuals(at(y[None]))[0]
+        c = cost(r)
+        lam = 1e-3
+        for _ in range(iters):
+            R = residuals(at(np.concatenate([y[None], y[None] + eps * np.eye(k)])))
+            J = ((R[1:] - R[0]) / eps).T
+            w = 1 / np.sqrt(1 + (r / fs) ** 2)
+            A = J.T @ (J * w[:, None])
+            g = J.T @ (w * r)
+            d_a = np.diag(A).copy() + 1e-9
+            for _ in range(6):
+                y_new = np.clip(y - np.linalg.solve(A + lam * np.diag(d_a), g), lo, hi)
+                r_new = residuals(at(y_new[None]))[0]
+                c_new = cost(r_new)
+                if c_new < c:
+                    break
+                lam *= 4
+            else:
+                break
+            step = np.abs(y_new - y).max()
+            y, r, c, lam = y_new, r_new, c_new, max(lam / 3, 1e-7)
+            if step < 1e-5:
+                break
+        out = x_start.copy()
+        out[active] = y
+        return out
+
+    x0 = np.zeros(n)
+    # first the body as a whole (pelvis rotation and placement: where the network's camera and the
+    # photo's disagree), then every joint from there, so that limbs do not bend to fix a misplacement
+    rigid = np.r_[0:3, 3 * nf:n]
+    x = solve(np.arange(n), solve(rigid, x0, 15), max_nfev)
+    proj = lambda p: p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * f + c  # noqa: E731
+    e_net = _reproj_error(proj(points(x0[None])[0][lm_slots]), obs, wts)
+    e_fit = _reproj_error(proj(points(x[None])[0][lm_slots]), obs, wts)
+    change = float(np.degrees(np.linalg.norm(x[:3 * nf].reshape(nf, 3), axis=1).max()))
+    if e_net is None or e_fit is None:
+        return PoseFit(False, "no landmark with score >= 0.5", e_net, e_fit)
+    if not (e_fit <= GATE_RATIO * e_net and e_net - e_fit >= GATE_HEIGHT_FRACTION * height):
+        return PoseFit(False, "the network's pose agrees with the landmarks as well", e_net, e_fit,
+                       pose_change_deg=change)
+    verts, joints = deform(body, betas, rot_net, x, verts_cam, joints_cam, att)
+    if silhouette_iou is not None:
+        before, after = silhouette_iou(np.asarray(verts_cam)), silhouette_iou(verts)
+        if before is not None and after is not None and after < before - GATE_IOU_DROP:
+            return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
+                           e_net, e_fit, pose_change_deg=change)
+    # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
+    return PoseFit(True, "", e_net, e_fit, verts, joints, change, rodrigues(x[:3]), pelvis, x[3 * nf:].copy())
+
+
+def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
+    """Apply the fitted change ``x`` to the network's mesh and joints (camera frame)."""
+    nf = len(FIT_JOINTS)
+    att = attachments(body) if att is None else att
+    _, j_rest = body.rest(betas)
+    j0 = j_rest[0]
+    rot = rot_net.copy()
+    rot[FIT_JOINTS] = rodrigues(x[:3 * nf].reshape(nf, 3)) @ rot_net[FIT_JOINTS]
+    g_net, t_net = body.global_transforms(rot_net, j_rest)
+    g_fit, t_fit = body.global_transforms(rot, j_rest)
+    a_net = t_net - np.einsum("jab,jb->ja", g_net, j_rest)
+    a_fit = t_fit - np.einsum("jab,jb->ja", g_fit, j_rest)
+    r_rel = g_fit @ np.transpose(g_net, (0, 2, 1))  # [J,3,3]
+    off = a_fit - np.einsum("jab,jb->ja", r_rel, a_net)  # per joint: y -> r_rel (y + j0) + off - j0
+    pelvis = np.asarray(joints_cam[0], np.float64)
+    shift = x[3 * nf:]
+    w = body.lbs_weights.astype(np.float64)
+    v = np.asarray(verts_cam, np.float64) - pelvis + j0
+    wr = (w @ r_rel.reshape(-1, 9)).reshape(-1, 3, 3)
+    verts = np.einsum("vab,vb->va", wr, v) + w @ off - j0 + pelvis + shift
+    jn = np.asarray(joints_cam, np.float64) - pelvis + j0
+    joints = np.einsum("kab,kb->ka", r_rel[att], jn) + off[att] - j0 + pelvis + shift
+    return verts, joints
+
+
+def pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean joint error after the best similarity transform (Procrustes), in the inputs' units."""
+    mp, mg = pred.mean(0), gt.mean(0)
+    p, g = pred - mp, gt - mg
+    u, s, vt = np.linalg.svd(p.T @ g)
+    d = np.sign(np.linalg.det(u @ vt))
+    s[-1] *= d
+    u[:, -1] *= d
+    r = u @ vt
+    scale = s.sum() / (p ** 2).sum()
+    return float(np.linalg.norm(scale * p @ r - g, axis=1).mean())
+
+
+__all__ = ["fit_pose", "deform", "world_bones", "attachments", "pa_mpjpe", "PoseFit"]
