@@ -35,8 +35,8 @@ FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
     "spine3", "neck", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow")]
 # prior weight, px of residual per radian of change
-PRIOR_PX_PER_RAD = {"pelvis": 60.0, "spine1": 40.0, "spine2": 40.0, "spine3": 40.0, "neck": 20.0, "head": 12.0}
-LIMB_PRIOR_PX_PER_RAD = 15.0
+PRIOR_PX_PER_RAD = {"pelvis": 20.0, "spine1": 15.0, "spine2": 15.0, "spine3": 15.0, "neck": 8.0, "head": 5.0}
+LIMB_PRIOR_PX_PER_RAD = 8.0
 WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
 BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
 F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
@@ -253,6 +253,7 @@ def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
     pelvis = np.asarray(joints_cam[0], np.float64)
     shift = x[3 * nf:]
     w = body.lbs_weights.astype(np.float64)
+    w = w / w.sum(1, keepdims=True)  # float32 weights sum to 1 only within 1e-7: no change must move nothing
     v = np.asarray(verts_cam, np.float64) - pelvis + j0
     wr = (w @ r_rel.reshape(-1, 9)).reshape(-1, 3, 3)
     verts = np.einsum("vab,vb->va", wr, v) + w @ off - j0 + pelvis + shift

@@ -135,6 +135,31 @@ def test_photo_only_request_on_a_real_photo(default_server):
         assert any("trained on synthetic" in w for w in a["warnings"])
 
 
+def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
+    """The astronaut: the network (trained on renders) gives a generic pose; fitted to the person
+    model's landmarks, the answer's joints land on them (refine=all), and with refine=none the
+    network's pose is returned and says so."""
+    a = post(default_server, astronaut(), {"object": "backpack"}).json()
+    stage = a["refine"]["pose_stage"]
+    assert a["human"]["pose_source"] == "landmarks" and stage["accepted"], stage
+    assert stage["landmark_error_px"]["network"] > 30  # the generic pose is far off (measured 70 px)
+    # measured 12 px (the face's landmarks are off by 13-15 px, see docs/SERVICE.md, "Pose")
+    assert a["human"]["landmark_error_px"] < 15 and a["human"]["landmark_error_px"] < 0.3 * stage[
+        "landmark_error_px"]["network"]
+    # independently: project the answer's joints with its camera onto the person model's landmarks
+    from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
+
+    j = np.array(a["human"]["joints"])
+    f, c = np.array(a["camera"]["focal_px"]), np.array(a["camera"]["principal_px"])
+    uv = j[:, :2] / j[:, 2:3] * f + c
+    lm = np.array(a["person"]["landmarks_px"])
+    d = [np.linalg.norm(uv[jj] - lm[i, :2]) for i, jj in landmark_joint_pairs(BLAZEPOSE_NAMES)
+         if lm[i, 2] >= 0.5 and 0 <= lm[i, 0] < 512 and 0 <= lm[i, 1] < 512]
+    assert len(d) >= 8 and np.mean(d) < 15, d
+    n = post(default_server, astronaut(), {"object": "backpack", "refine": "none"}).json()
+    assert n["human"]["pose_source"] == "network" and "pose_stage" not in n["refine"]
+
+
 def test_photo_without_a_person_is_refused(default_server):
     noise = (np.random.default_rng(1).random((480, 640, 3)) * 255).astype(np.uint8)
     r = post(default_server, noise, {"object": "backpack"})

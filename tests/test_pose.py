@@ -1,0 +1,130 @@
+"""The refinement's pose stage: the body fitted to 2D (and world) landmarks, torch-free.
+
+Scenes are made here: a random body (Anny, shipped) in a random pose seen by a camera; its
+landmarks are the ground truth's joints, projected, with noise and dropout. The "network"
+answer is the same body with some joints turned away; the fit must bring it back."""
+import numpy as np
+import pytest
+
+from hoitg.core.body import SHIPPED, BodyLBS, rodrigues
+from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
+from hoitg.service.pose import BONES, deform, fit_pose, pa_mpjpe
+
+F, C = np.array([900.0, 900.0]), np.array([320.0, 240.0])
+PERTURBED = ["left_hip", "right_hip", "left_knee", "right_knee", "left_shoulder", "right_shoulder", "left_elbow",
+             "right_elbow", "spine1", "spine2"]
+
+
+@pytest.fixture(scope="module")
+def body():
+    return BodyLBS.from_npz(SHIPPED["anny"], "anny")
+
+
+def to6d(rot):
+    return rot[..., :, :2].reshape(*rot.shape[:-2], 6)
+
+
+def scene(body, rng, perturb: bool):
+    betas = rng.normal(size=10) * 0.5
+    w = rng.normal(size=(52, 3)) * 0.25
+    w[0] = [np.pi, 0, 0]  # upright in the camera frame (y down)
+    w[0] += rng.normal(size=3) * 0.2
+    rot_gt = rodrigues(w)
+    pelvis = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(3.0, 4.5)])
+    v, j = body.forward(betas, rot_gt)
+    v_gt, j_gt = v + pelvis, j + pelvis
+    rot_net = rot_gt.copy()
+    if perturb:
+        for name in PERTURBED:
+            k = JOINT_NAMES.index(name)
+            rot_net[k] = rodrigues(rng.normal(size=3) * 0.35) @ rot_net[k]
+    v, j = body.forward(betas, rot_net)
+    uv = j_gt[:, :2] / j_gt[:, 2:3] * F + C
+    lms = [(jj, *(uv[jj] + rng.normal(size=2) * 2.0), 0.9) for _, jj in landmark_joint_pairs(BLAZEPOSE_NAMES)
+           if rng.random() >= 0.2]
+    bones = []
+    for a, b in BONES:
+        ia, ib = JOINT_NAMES.index(a), JOINT_NAMES.index(b)
+        d = (j_gt[ib] - j_gt[ia]) + rng.normal(size=3) * 0.02
+        bones.append((ia, ib, d / np.linalg.norm(d), 0.9))
+    return betas, rot_net, v + pelvis, j + pelvis, j_gt, lms, bones
+
+
+def test_numpy_skinning_equals_the_torch_body_model(body):
+    torch = pytest.importorskip("torch")
+    from hoitg.model.body import load_body_model
+    from hoitg.model.body.lbs import body_arrays_sha256
+
+    m = load_body_model("anny")
+    rng = np.random.default_rng(1)
+    betas, p6 = rng.normal(size=10), rng.normal(size=(52, 6))
+    out = m(torch.tensor(betas[None], dtype=torch.float32), torch.tensor(p6[None], dtype=torch.float32))
+    from hoitg.core.body import rot6d_to_matrix
+
+    v, j = body.forward(betas, rot6d_to_matrix(p6))
+    assert np.abs(v - out["vertices"][0].numpy()).max() < 1e-5
+    assert np.abs(j - out["joints"][0].numpy()).max() < 1e-5
+    assert body.arrays_sha256() == body_arrays_sha256(m)
+
+
+def test_a_perturbed_pose_is_brought_back_and_a_right_one_is_left_alone(body):
+    rng = np.random.default_rng(7)
+    before, after, times = [], [], []
+    import time
+
+    for _ in range(8):
+        betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=True)
+        t = time.perf_counter()
+        fit = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones)
+        times.append(time.perf_counter() - t)
+        assert fit.accepted, fit.reason
+        assert fit.error_fit_px < 0.5 * fit.error_network_px
+        before.append(pa_mpjpe(j[:22], j_gt[:22]))
+        after.append(pa_mpjpe(fit.joints[:22], j_gt[:22]))
+    # the issue's bar: at least 20% better PA-MPJPE where the network's pose is off
+    assert np.mean(after) <= 0.8 * np.mean(before), (np.mean(before), np.mean(after))
+    assert np.median(times) < 0.5  # generous: the benchmark (docs) records the real figure
+    for _ in range(6):
+        betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
+        fit = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones)
+        assert not fit.accepted and "agrees" in fit.reason  # unchanged: the network's mesh is returned
+
+
+def test_the_deformation_keeps_the_networks_detail(body):
+    """No change leaves the mesh exactly; a change moves a vertex with its bones only: the network's
+    own offsets from the posed template (its detail) ride along unchanged in each bone's frame."""
+    rng = np.random.default_rng(3)
+    betas, rot_net, v, j, _, _, _ = scene(body, rng, perturb=False)
+    detail = rng.normal(size=v.shape) * 0.01
+    x0 = np.zeros(16 * 3 + 3)
+    v2, j2 = deform(body, betas, rot_net, x0, v + detail, j)
+    assert np.abs(v2 - (v + detail)).max() < 1e-9 and np.abs(j2 - j).max() < 1e-9
+    # a pure shift moves everything by it
+    x = x0.copy()
+    x[-3:] = [0.1, -0.05, 0.2]
+    v3, _ = deform(body, betas, rot_net, x, v + detail, j)
+    assert np.allclose(v3 - (v + detail), [0.1, -0.05, 0.2], atol=1e-9)
+    # turning the left elbow moves the left hand, not the right one nor the head
+    x = x0.copy()
+    k = 16 * 0  # index of left_elbow among FIT_JOINTS
+    from hoitg.service.pose import FIT_JOINTS
+
+    k = FIT_JOINTS.index(JOINT_NAMES.index("left_elbow"))
+    x[3 * k:3 * k + 3] = [0.0, 0.0, 0.8]
+    v4, j4 = deform(body, betas, rot_net, x, v + detail, j)
+    moved = np.linalg.norm(j4 - j, axis=1)
+    assert moved[JOINT_NAMES.index("left_wrist")] > 0.05
+    assert moved[JOINT_NAMES.index("right_wrist")] < 1e-9 and moved[JOINT_NAMES.index("nose")] < 1e-9
+    # the offsets of the hand's vertices, seen from the wrist's frame, are what they were
+    w = body.lbs_weights[:, JOINT_NAMES.index("left_wrist")] > 0.99
+    assert w.sum() > 20
+    d_before = (v + detail)[w] - j[JOINT_NAMES.index("left_wrist")]
+    d_after = v4[w] - j4[JOINT_NAMES.index("left_wrist")]
+    assert np.allclose(np.linalg.norm(d_before, axis=1), np.linalg.norm(d_after, axis=1), atol=1e-6)
+
+
+def test_too_few_landmarks_are_no_fit(body):
+    rng = np.random.default_rng(0)
+    betas, rot_net, v, j, _, lms, _ = scene(body, rng, perturb=True)
+    fit = fit_pose(body, betas, to6d(rot_net), v, j, lms[:4], F, C)
+    assert not fit.accepted and "too few landmarks" in fit.reason
