@@ -248,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the network's answer); silhouette_iou_* report the agreement either way")
     p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
                    help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
-                        "model's when --masks predicted runs it), person (run it always), simulated (the scene's "
+                        "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "
                         "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],

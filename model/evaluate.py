@@ -258,6 +258,9 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     if landmarks not in LANDMARKS:
         raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
     person_model = None
+    # auto: the person model's landmarks wherever the refinement uses them, as the service does
+    if landmarks == "auto" and refine in ("human", "pose", "all") and masks != "predicted":
+        landmarks = "person" if bundle.manifest.get("person_model") else "none"
     if landmarks == "person" and masks != "predicted":
         found = [s for s in build_chain(bundle, threads=threads, use_bundled=False).segmenters
                  if s.source == "person_model"]

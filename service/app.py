@@ -331,7 +331,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         # decoding and warping take tens of ms on a photo: off the event loop
         prep, masks, mask_info, t_decode = await s.off_loop(
             left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-            st.max_megapixels, object_id, s.segmenter, object_box, keypoints)
+            st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"))
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())

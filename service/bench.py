@@ -6,7 +6,8 @@ Starts ``hoitg serve`` on a bundle (loopback only), then measures
 3. end-to-end latency of a request with only the photo (the person model and the segmenter make
    the masks), what the segment stage adds to the rest of that request, and the person model's
    own time on a 1080p photo of a person;
-3b. the refinement (``refine=all``) stage's time (the other requests send ``refine=none``);
+3b. the refinement (``refine=all``) stage's time (the other requests send ``refine=none``), with
+   masks only and, on the photo-only requests, with the person model's landmarks (pose stage);
 4. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
 """
 from __future__ import annotations
@@ -153,8 +154,8 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
             image_only = {"image": ("p.jpg", photo, "image/jpeg")}
             seg = None
             if person_jpg is not None or not pm_entry:  # noise has no person: a person model refuses it
-                one(c, image_only)
-                seg = [one(c, image_only) for _ in range(runs)]
+                one(c, image_only, "all")
+                seg = [one(c, image_only, "all") for _ in range(runs)]
         lat = [x[0] for x in e2e]
         stages = {k: statistics.median(x[1][k] for x in e2e)
                   for k in ("decode", "preprocess", "inference", "refine", "postprocess")}
@@ -191,6 +192,8 @@ def _image_only_summary(seg, person_jpg, person_ms) -> dict:
                  else "1920x1080 noise JPEG", "mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1),
                  "segment_stage_ms_median": round(seg_stage, 1),
                  "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1),
+                 # refine=all with the person model's landmarks: the human, pose and object stages
+                 "refine_all_with_landmarks_ms_p50": round(statistics.median(x[1]["refine"] for x in seg), 1),
                  "person_model_ms": person_ms}
 
 

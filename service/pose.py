@@ -90,6 +90,7 @@ class PoseFit:
     root_rotation: np.ndarray | None = None
     pivot: np.ndarray | None = None
     shift: np.ndarray | None = None
+    kind: str = ""  # "articulated" (joints bent) or "rigid" (the body turned and moved as a whole)
 
     def move_rigidly(self, r: np.ndarray, t: np.ndarray):
         """An object's R, T carried along with the body's rigid change."""
@@ -216,24 +217,32 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     # first the body as a whole (pelvis rotation and placement: where the network's camera and the
     # photo's disagree), then every joint from there, so that limbs do not bend to fix a misplacement
     rigid = np.r_[0:3, 3 * nf:n]
-    x = solve(np.arange(n), solve(rigid, x0, 15), max_nfev)
+    x_rigid = solve(rigid, x0, 15)
+    x = solve(np.arange(n), x_rigid, max_nfev)
     proj = lambda p: p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * f + c  # noqa: E731
-    e_net = _reproj_error(proj(points(x0[None])[0][lm_slots]), obs, wts)
-    e_fit = _reproj_error(proj(points(x[None])[0][lm_slots]), obs, wts)
-    change = float(np.degrees(np.linalg.norm(x[:3 * nf].reshape(nf, 3), axis=1).max()))
+    err = lambda y: _reproj_error(proj(points(y[None])[0][lm_slots]), obs, wts)  # noqa: E731
+    e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
         return PoseFit(False, "no landmark with score >= 0.5", e_net, e_fit)
-    if not (e_fit <= GATE_RATIO * e_net and e_net - e_fit >= GATE_HEIGHT_FRACTION * height):
+    better = lambda a, b: a <= GATE_RATIO * b and b - a >= GATE_HEIGHT_FRACTION * height  # noqa: E731
+    kind = "articulated"
+    if not better(e_fit, e_rigid):
+        # bending the joints adds too little over turning and moving the body as a whole: the
+        # network's articulation stays (on renders, where the network is good, the person model's
+        # landmarks would otherwise bend it toward their own noise)
+        x, e_fit, kind = x_rigid, e_rigid, "rigid"
+    change = float(np.degrees(np.linalg.norm(x[:3 * nf].reshape(nf, 3), axis=1).max()))
+    if not better(e_fit, e_net):
         return PoseFit(False, "the network's pose agrees with the landmarks as well", e_net, e_fit,
                        pose_change_deg=change)
     verts, joints = deform(body, betas, rot_net, x, verts_cam, joints_cam, att)
     if silhouette_iou is not None:
-        before, after = silhouette_iou(np.asarray(verts_cam)), silhouette_iou(verts)
+        before, after = silhouette_iou(verts_cam), silhouette_iou(verts)  # the fitted one last
         if before is not None and after is not None and after < before - GATE_IOU_DROP:
             return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
                            e_net, e_fit, pose_change_deg=change)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
-    return PoseFit(True, "", e_net, e_fit, verts, joints, change, rodrigues(x[:3]), pelvis, x[3 * nf:].copy())
+    return PoseFit(True, "", e_net, e_fit, verts, joints, change, rodrigues(x[:3]), pelvis, x[3 * nf:].copy(), kind)
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):

@@ -298,11 +298,13 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
 
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
-                   object_box=None, keypoints=None):
+                   object_box=None, keypoints=None, want_landmarks: bool = False):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
-    segmenter runs; the parsed keypoints are in ``info["keypoints"]``.
+    segmenter runs; the parsed keypoints are in ``info["keypoints"]``. ``want_landmarks`` (the
+    refinement will use them): without ``keypoints`` the person model runs for its landmarks even
+    when both masks were given (its mask is then not used).
 
     The one path from uploaded files to the network input: the service and the batch CLI use it
     (``hoitg evaluate`` runs the same MaskChain on its scenes' photos). Masks, in this order: given masks, given instances, then for the
@@ -342,6 +344,11 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     seg_s = 0.0
     if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
         seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
+    pm = getattr(segmenter, "person_model", None)
+    if want_landmarks and kps is None and st.person is None and not st.person_model_ran and pm is not None:
+        t = time.perf_counter()
+        st.person = pm.run(img)
+        seg_s += time.perf_counter() - t
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")

@@ -408,12 +408,12 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             t = obj_t + d
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     if mode in ("pose", "all"):
-        pose_report, fit = _pose_stage(pose_ctx, human_v + d, joints + d, landmarks_px, focal, principal,
-                                       human_f, hw, ow, valid, view)
+        pose_report, fit, fit_sil = _pose_stage(pose_ctx, human_v + d, joints + d, landmarks_px, focal, principal,
+                                                human_f, hw, ow, valid, view, h_sil)
         if fit is not None:
             new_v, new_j = fit.vertices, fit.joints
             used["pose"] = True
-            h_sil = silhouette(new_v, human_f, view)
+            h_sil = fit_sil if fit_sil is not None else silhouette(new_v, human_f, view)
             r, t = fit.move_rigidly(r, t)
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     if mode in ("object", "all") and ow is not None and ow.any():
@@ -433,25 +433,28 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report)
 
 
-def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view):
-    """-> (report for the answer, (vertices, joints) or None)."""
+def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
+    """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
     from hoitg.service.pose import fit_pose
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
-        return {"ran": False, "reason": why}, None
+        return {"ran": False, "reason": why}, None, None
     if not landmarks_px:
-        return {"ran": False, "reason": "no landmarks (the person model found none; or send keypoints)"}, None
-    iou = None
+        return {"ran": False, "reason": "no landmarks (the person model found none; or send keypoints)"}, None, None
+    iou, sils = None, {}
     if hw is not None and hw.any():
-        iou = lambda v: masked_iou(silhouette(v, faces, view), hw, ow, valid)  # noqa: E731
+        def iou(v):  # the gate's person-mask agreement; the current mesh's silhouette is known
+            sil = sil_now if v is verts else silhouette(v, faces, view)
+            sils["last"] = sil
+            return masked_iou(sil, hw, ow, valid)
     fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal,
                    ctx.get("bones", ()), iou)
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
     report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
-              "largest_joint_change_deg": rnd(fit.pose_change_deg)}
-    return report, (fit if fit.accepted else None)
+              "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None}
+    return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
 
 # ------------------------------------------------------------------ requests
@@ -516,7 +519,8 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
                  masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
                  landmarks if mode in ("human", "pose", "all") else None, ctx)
     a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
-    a["human"]["pose_source"] = "landmarks" if ref.used["pose"] else "network"
+    articulated = ref.used["pose"] and (ref.pose or {}).get("kind") == "articulated"
+    a["human"]["pose_source"] = "landmarks" if articulated else "network"
     if ref.pose is not None:
         a["refine"]["pose_stage"] = ref.pose
         err = ref.pose.get("landmark_error_px")

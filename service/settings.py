@@ -44,5 +44,5 @@ class Settings(BaseSettings):
     bundled_segmenter: bool = True
     # the bundle's person model (MediaPipe BlazePose on ONNX): the person's mask and landmarks
     person_model: bool = True
-    # refinement after the network (docs/SERVICE.md, "Refinement"): none|object|human|all
+    # refinement after the network (docs/SERVICE.md, "Refinement"): none|object|human|pose|all
     refine: str = "all"
