@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from hoitg.service.instances import rle_encode
-from test_service import png, post, start_server
+from test_service import blur_photo, png, post, start_server
 
 W, H = 640, 480
 BIG = 4611686018427387904
@@ -44,13 +44,7 @@ def hostile(lite_bundle):
 
 @pytest.fixture(scope="module")
 def scene():
-    rng = np.random.default_rng(3)
-    img = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (9, 9), 3)
-    hm = np.zeros((H, W), np.uint8)
-    hm[100:420, 250:380] = 255
-    om = np.zeros((H, W), np.uint8)
-    om[250:430, 340:520] = 255
-    return cv2.imencode(".jpg", img)[1].tobytes(), hm, om
+    return blur_photo(W, H, 3, (100, 420, 250, 380), (250, 430, 340, 520))
 
 
 def inst(label, seg, **kw):

@@ -42,15 +42,21 @@ def png(a):
     return cv2.imencode(".png", a)[1].tobytes()
 
 
+def blur_photo(w, h, seed, human_yx, object_yx):
+    """A blurred-noise JPEG and two rectangle masks ([y0, y1, x0, x1] each)."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
+    masks = []
+    for y0, y1, x0, x1 in (human_yx, object_yx):
+        m = np.zeros((h, w), np.uint8)
+        m[y0:y1, x0:x1] = 255
+        masks.append(m)
+    return cv2.imencode(".jpg", img)[1].tobytes(), masks[0], masks[1]
+
+
 @pytest.fixture(scope="module")
 def photo():
-    rng = np.random.default_rng(0)
-    img = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (9, 9), 3)
-    hm = np.zeros((H, W), np.uint8)
-    hm[300:900, 800:1100] = 255
-    om = np.zeros((H, W), np.uint8)
-    om[600:900, 1000:1300] = 255
-    return cv2.imencode(".jpg", img)[1].tobytes(), hm, om
+    return blur_photo(W, H, 0, (300, 900, 800, 1100), (600, 900, 1000, 1300))
 
 
 def post(url, files, data, params=None, headers=None):
