@@ -93,7 +93,7 @@ class MicroBatcher:
         try:
             self.queue.put_nowait(_Item(crop, object_id, fut))
         except asyncio.QueueFull:
-            raise QueueFull(f"the inference queue is full ({self.queue.maxsize} waiting)")
+            raise QueueFull(f"the server is busy: the inference queue is full ({self.queue.maxsize} waiting)")
         return await fut
 
     async def _worker(self):
