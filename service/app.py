@@ -93,6 +93,7 @@ class State:
         self.error: str | None = None
         self.phase = "starting"
         self.admitted = 0  # /v1/reconstruct requests between admission and their answer
+        self.before_inference = 0  # of those, the ones not yet through the network
         # request work (decoding, masks, refinement, GLB) runs here, apart from the inference thread,
         # so a deadline can give up on it (the thread finishes its bounded step; the answer is a 503)
         self._trimmed = 0.0
@@ -156,7 +157,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                 None, build_chain, state.bundle, settings.segmenter, settings.segmenter_config,
                 settings.bundled_segmenter, settings.threads, settings.person_model)
             state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
-                                         lambda n, dt: state.metrics.batch.observe(n))
+                                         lambda n, dt: state.metrics.batch.observe(n), lambda: state.before_inference)
             state.batcher.start()
             if settings.warmup:
                 state.phase = "warming up"
@@ -299,19 +300,23 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(503, f"the server is busy ({s.admitted} requests in progress); retry shortly",
                           {"Retry-After": "1"})
         s.admitted += 1
+        s.before_inference += 1
+        ticket = {"inferred": False}
         try:
             return await _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                                      keypoints, refine or refine_form, format, include, return_masks)
+                                      keypoints, refine or refine_form, format, include, return_masks, ticket)
         except asyncio.TimeoutError:
             return _error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
                           {"Retry-After": "5"})
         finally:
             s.admitted -= 1
+            if not ticket["inferred"]:
+                s.before_inference -= 1
             if s.admitted == 0:
                 s.trim_memory()
 
     async def _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                           keypoints, refine, format, include, return_masks):
+                           keypoints, refine, format, include, return_masks, ticket):
         t0 = time.perf_counter()
         st = s.settings
         deadline = t0 + st.request_timeout_s
@@ -331,12 +336,15 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         # decoding and warping take tens of ms on a photo: off the event loop
         prep, masks, mask_info, t_decode = await s.off_loop(
             left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-            st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"))
+            st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"),
+            st.reduced_decode)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())
         except QueueFull as e:
             return _error(503, f"{e}; retry shortly", {"Retry-After": "1"})
+        ticket["inferred"] = True
+        s.before_inference -= 1
         t_inf = time.perf_counter()
         result = build_result(s.bundle, prep, out, object_id, mask_info)
         await s.off_loop(left(), refine_result, result, prep, masks, mode,

@@ -28,6 +28,9 @@ import httpx
 import numpy as np
 
 
+STAGES = ("decode", "preprocess", "queue_wait", "inference", "refine", "postprocess")
+
+
 def _pct(xs, q):
     return float(np.percentile(np.asarray(xs) * 1000, q))
 
@@ -156,9 +159,14 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
             if person_jpg is not None or not pm_entry:  # noise has no person: a person model refuses it
                 one(c, image_only, "all")
                 seg = [one(c, image_only, "all") for _ in range(runs)]
+            # a 12-megapixel phone photo (4000x3000) with its masks, the same way
+            jpg12, hm12, om12 = _photo(4000, 3000)
+            files12 = {"image": ("p.jpg", jpg12, "image/jpeg"), "human_mask": ("h.png", hm12, "image/png"),
+                       "object_mask": ("o.png", om12, "image/png")}
+            one(c, files12)
+            big = [one(c, files12) for _ in range(max(5, runs // 2))]
         lat = [x[0] for x in e2e]
-        stages = {k: statistics.median(x[1][k] for x in e2e)
-                  for k in ("decode", "preprocess", "inference", "refine", "postprocess")}
+        stages = {k: statistics.median(x[1][k] for x in e2e) for k in STAGES}
         refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
                      "p95": round(_pct([x[1]["refine"] / 1000 for x in refined], 95), 1),
                      "end_to_end_p50": round(_pct([x[0] for x in refined], 50), 1)}
@@ -182,7 +190,12 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         segmenter = {"skipped": "no photo with a person (install scikit-image) for a bundle with a person model"}
     else:
         segmenter = _image_only_summary(seg, person_jpg, person_ms)
-    return _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
+    res = _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
+    p50_big = _pct([x[0] for x in big], 50)
+    res["photo_12mp"] = {"image": "4000x3000 JPEG + 2 PNG masks", "e2e_p50_ms": round(p50_big, 1),
+                         "overhead_ratio": round(p50_big / _pct(bare, 50), 3),
+                         "stage_median_ms": {k: round(statistics.median(x[1][k] for x in big), 1) for k in STAGES}}
+    return res
 
 
 def _image_only_summary(seg, person_jpg, person_ms) -> dict:
@@ -205,6 +218,9 @@ def _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wa
             "bare_ort_ms": {"p50": round(p50_bare, 1), "p95": round(_pct(bare, 95), 1)},
             "end_to_end_ms": {"p50": round(p50_e2e, 1), "p95": round(_pct(lat, 95), 1)},
             "overhead_p50_percent": round(100 * (p50_e2e - p50_bare) / p50_bare, 1),
+            # the names the overhead issue reads
+            "e2e_p50_ms": round(p50_e2e, 1), "bare_p50_ms": round(p50_bare, 1),
+            "overhead_ratio": round(p50_e2e / p50_bare, 3),
             "stage_median_ms": {k: round(v, 1) for k, v in stages.items()},
             "refine_all_ms": refine_ms, "image_only": segmenter, "throughput": tput,
             "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}

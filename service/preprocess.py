@@ -78,19 +78,60 @@ def _header_size(data: bytes, kind: str):
     return None
 
 
+def check_pixels(w: int, h: int, what: str, max_megapixels: float) -> None:
+    if w * h > max_megapixels * 1e6:
+        raise InputError(413, f"{what} is {w}x{h} = {w * h / 1e6:.1f} megapixels; the limit is {max_megapixels:g} "
+                              "megapixels: downscale it")
+
+
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def jpeg_reduction(crop_side_px: float, crop_px: int = 0) -> int:
+    """The largest of 8, 4, 2 (else 1) by which a JPEG may be decoded smaller while the crop of
+    ``crop_side_px`` photo pixels still has at least ``crop_px`` (the network's input) of them."""
+    crop_px = crop_px or CROP_PX
+    for r in (8, 4, 2):
+        if crop_side_px / r >= crop_px:
+            return r
+    return 1
+
+
 def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0, grayscale: bool = False,
-                 header=None) -> np.ndarray:
+                 header=None, reduce: int = 1) -> np.ndarray:
     """JPEG/PNG bytes -> RGB uint8 [H,W,3] upright by its EXIF orientation (or, with
     ``grayscale``, [H,W]: the brightest colour channel, so a red or blue mask is not dark).
     The pixel count is checked from the header before any pixel is decoded (413)."""
     kind, (w, h), _ = header or image_header(data, what)
-    if w * h > max_megapixels * 1e6:
-        raise InputError(413, f"{what} is {w}x{h} = {w * h / 1e6:.1f} megapixels; the limit is {max_megapixels:g} "
-                              "megapixels: downscale it")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    check_pixels(w, h, what, max_megapixels)
+    if reduce > 1 and not grayscale and kind == "jpeg":
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[reduce])
+        if img is None:
+            raise InputError(400, f"{what} could not be decoded as JPEG: the file is corrupt or truncated")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    # masks: as stored (a gray PNG stays one channel: no conversion), then the brightest colour
+    # channel with OpenCV (numpy's max over a 1080p x 3 array costs ~90 ms; this, ~1 ms)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if grayscale else cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(400, f"{what} could not be decoded as {kind.upper()}: the file is corrupt or truncated")
-    return img.max(-1) if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if not grayscale:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return brightest_channel(img)
+
+
+def brightest_channel(img: np.ndarray) -> np.ndarray:
+    """uint8/uint16 gray or colour (alpha ignored) -> uint8 [H, W]: the largest colour channel."""
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        return img
+    chans = cv2.split(img[..., :3] if img.shape[2] >= 3 else img[..., :1])
+    out = chans[0]
+    for c in chans[1:]:
+        out = cv2.max(out, c)
+    return out
 
 
 def orient_like_photo(mask: np.ndarray, orientation: int) -> np.ndarray:
@@ -124,7 +165,7 @@ def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 
     """A decoded mask (gray or RGB) -> bool [H,W]; any colour channel >= 128 is foreground.
     A mask of the photo's stored size (before its EXIF orientation) is turned like the photo."""
     if mask.ndim == 3:
-        mask = mask.max(-1)
+        mask = brightest_channel(mask)
     # a quarter-turn tag swaps width and height, so a mask of the stored size is recognisable; where
     # the sizes agree either way (flips, half turns, square photos) masks are taken as drawn on the
     # upright photo, as OpenCV and Detectron2 read it (docs/SERVICE.md)
@@ -202,17 +243,36 @@ def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0) -> np.ndarray:
     return warp
 
 
-def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray) -> np.ndarray:
-    """RGB uint8 image and bool masks (or None) -> [5, 512, 512] float32 (RGB/255, masks {0,1})."""
-    rgb = cv2.warpAffine(image, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    chans = [rgb.astype(np.float32).transpose(2, 0, 1) / 255.0]
-    for m in (human_mask, object_mask):
+def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, image_warp=None) -> np.ndarray:
+    """RGB uint8 image and bool masks (or None) -> [5, 512, 512] float32 (RGB/255, masks {0,1}).
+    ``image_warp``: the image's own map when it was decoded at another scale than the masks."""
+    rgb = cv2.warpAffine(image, warp if image_warp is None else image_warp, (CROP_PX, CROP_PX),
+                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    out = np.empty((5, CROP_PX, CROP_PX), np.float32)
+    for k in range(3):
+        np.multiply(rgb[..., k], np.float32(1 / 255.0), out=out[k], casting="unsafe")
+    for k, m in ((3, human_mask), (4, object_mask)):
         if m is None:
-            chans.append(np.zeros((1, CROP_PX, CROP_PX), np.float32))
+            out[k] = 0
         else:
-            mw = cv2.warpAffine(m.astype(np.uint8) * 255, warp, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR)
-            chans.append((mw >= MASK_THRESHOLD).astype(np.float32)[None])
-    return np.concatenate(chans, 0)
+            out[k] = _warp_mask(np.asarray(m, bool), warp) >= MASK_THRESHOLD
+    return out
+
+
+def _warp_mask(mask: np.ndarray, warp: np.ndarray) -> np.ndarray:
+    """A bool photo-sized mask through ``warp`` to the crop, as uint8 0/255 (bilinear); only the
+    part of the photo the crop sees is scaled to 0/255 and read."""
+    inv = cv2.invertAffineTransform(warp)
+    corners = np.array([[0, 0, 1], [CROP_PX, 0, 1], [0, CROP_PX, 1], [CROP_PX, CROP_PX, 1]], np.float64) @ inv.T
+    h, w = mask.shape
+    x0, y0 = (max(0, int(np.floor(v)) - 2) for v in corners.min(0))
+    x1, y1 = min(w, int(np.ceil(corners[:, 0].max())) + 3), min(h, int(np.ceil(corners[:, 1].max())) + 3)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((CROP_PX, CROP_PX), np.uint8)
+    roi = mask[y0:y1, x0:x1].view(np.uint8) * np.uint8(255)
+    shifted = warp.copy()
+    shifted[:, 2] += warp[:, :2] @ np.array([x0, y0], np.float64)
+    return cv2.warpAffine(roi, shifted, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR)
 
 
 def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarray:
@@ -225,11 +285,18 @@ def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarr
 
 
 def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
-            bbox=None) -> Prepared:
-    """RGB image and bool masks (or None) -> the network input and the crop box."""
-    h, w = image.shape[:2]
-    crop_box = square_crop_box(interaction_box(image.shape, human_mask, object_mask, bbox))
-    crop = warp_to_crop(image, human_mask, object_mask, crop_warp(crop_box))
+            bbox=None, reduce: int = 1, shape=None) -> Prepared:
+    """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
+    image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's."""
+    h, w = shape[:2] if shape is not None else image.shape[:2]
+    crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox))
+    warp = crop_warp(crop_box)
+    image_warp = warp
+    if reduce > 1:
+        # reduced pixel i covers photo pixels [r i, r i + r): its centre is at r i + (r - 1) / 2
+        r = float(reduce)
+        image_warp = warp @ np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1]])
+    crop = warp_to_crop(image, human_mask, object_mask, warp, image_warp)
     return Prepared(crop, crop_box, (w, h))
 
 
@@ -289,16 +356,46 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
         out.append(f"the person model is unsure of the person (score {confidence[0]:.2f})")
     if masks[0] is not None and masks[1] is not None:
         d = int(max(3, APART_FRACTION * np.hypot(h, w)))
-        near = cv2.dilate(masks[0].astype(np.uint8), np.ones((2 * d + 1, 2 * d + 1), np.uint8))
-        if not (near.astype(bool) & masks[1]).any():
+        if not _within(masks[0], masks[1], d):
             out.append(f"the human and object masks barely touch (more than {d} px apart): is this the object "
                        "the person is using?")
     return out
 
 
+_POOL = None
+EARLY_DECODE_MAX_SIDE = 2048
+
+
+def _decoder_pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(2, thread_name_prefix="hoitg-decode")
+    return _POOL
+
+
+def _within(a: np.ndarray, b: np.ndarray, d: int) -> bool:
+    """Whether any pixel of ``b`` lies within ``d`` px (a square) of ``a``: a dilation, but only
+    over the part of the photo where both boxes, grown by ``d``, meet."""
+    ax, ay, aw, ah = (int(v) for v in mask_box(a))
+    bx, by, bw, bh = (int(v) for v in mask_box(b))
+    x0, y0 = max(ax - d, bx), max(ay - d, by)
+    x1, y1 = min(ax + aw + d, bx + bw), min(ay + ah + d, by + bh)
+    if x1 <= x0 or y1 <= y0:
+        return False
+    if (a[y0:y1, x0:x1] & b[y0:y1, x0:x1]).any():  # they overlap: no need to grow a
+        return True
+    # the part of a that can reach the window, and the window
+    sx0, sy0 = max(0, x0 - d), max(0, y0 - d)
+    sub = a[sy0:y1 + d, sx0:x1 + d].astype(np.uint8)
+    near = cv2.dilate(sub, np.ones((2 * d + 1, 2 * d + 1), np.uint8))[y0 - sy0:y1 - sy0, x0 - sx0:x1 - sx0]
+    return bool((near.astype(bool) & b[y0:y1, x0:x1]).any())
+
+
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
-                   object_box=None, keypoints=None, want_landmarks: bool = False):
+                   object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
@@ -320,32 +417,57 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     from hoitg.service.refine import parse_keypoints
 
     header = image_header(data, "image")
-    img = decode_image(data, "image", max_megapixels, header=header)
-    t_decode = time.perf_counter()
-    obox = parse_box(object_box, "object_box", img.shape)
-    box = parse_box(bbox, "bbox", img.shape)
+    kind, (sw, sh), orient = header
+    check_pixels(sw, sh, "image", max_megapixels)
+    shape = (sw, sh) if orient in (5, 6, 7, 8) else (sh, sw)  # (h, w) upright
+    obox = parse_box(object_box, "object_box", shape)
+    box = parse_box(bbox, "bbox", shape)
     try:
-        kps = parse_keypoints(keypoints, img.shape[:2])
+        kps = parse_keypoints(keypoints, shape[:2])
     except ValueError as e:
         raise InputError(422, str(e)) from None
     st = MaskState()
+    # a photo too small for a reduced decode to matter (at most 1/2, only for a crop over 1024 px)
+    # decodes at once, beside the masks
+    early = _decoder_pool().submit(decode_image, data, "image", max_megapixels, False, header) \
+        if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
     if hm_bytes is not None or om_bytes is not None:
-        for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
-            if raw is not None:
-                m = decode_image(raw, what, max_megapixels, grayscale=True)
-                st.set(k, binarise_mask(m, img.shape, what, header[2]), "given", 1.0)
+        given = [(k, raw, what) for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask")))
+                 if raw is not None]
+        # two PNG masks decode at once (OpenCV lets go of the GIL): ~6 ms each at 1080p
+        decode = lambda g: binarise_mask(decode_image(g[1], g[2], max_megapixels, grayscale=True), shape,  # noqa: E731
+                                         g[2], orient)
+        decoded = [decode(g) for g in given] if early is not None or len(given) == 1 else \
+            list(_decoder_pool().map(decode, given))
+        for (k, _, _), m in zip(given, decoded):
+            st.set(k, m, "given", 1.0)
     elif instances:
-        found = list(inst.pick_masks(inst.parse_instances(instances), object_name, img.shape))
+        found = list(inst.pick_masks(inst.parse_instances(instances), object_name, shape))
         if found[0] is None and found[1] is None:
             raise InputError(422, "instances hold neither a person nor an object mask")
         for k in range(2):
             if found[k] is not None:
                 st.set(k, found[k], "instances", 1.0)
+    pm = getattr(segmenter, "person_model", None)
+    wants_person = want_landmarks and kps is None and pm is not None
+    # The photo is decoded only now. With ``reduced_decode``, where nothing else reads it (no mask
+    # to make, no landmarks to find), a JPEG is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its
+    # size when the crop still gets at least its 512 px from it: much faster on 12 MP photos, but the
+    # crop is then an averaged one instead of a bilinear sample, which moves the answers by a few mm
+    # (docs/SERVICE.md, "Cost"); off by default
+    reduce = 1
+    if early is not None:
+        img = early.result()
+    else:
+        if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks) and not wants_person:
+            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box))[2]
+            reduce = jpeg_reduction(side)
+        img = decode_image(data, "image", max_megapixels, header=header, reduce=reduce)
+    t_decode = time.perf_counter()
     seg_s = 0.0
     if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
         seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
-    pm = getattr(segmenter, "person_model", None)
-    if want_landmarks and kps is None and st.person is None and not st.person_model_ran and pm is not None:
+    if wants_person and st.person is None and not st.person_model_ran:
         t = time.perf_counter()
         st.person = pm.run(img)
         seg_s += time.perf_counter() - t
@@ -355,13 +477,14 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
-            "warnings": mask_warnings(st.masks, st.sources, st.confidence, img.shape), "keypoints": kps}
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape), "keypoints": kps,
+            "decoded_at": f"1/{reduce}"}
     if st.person_fallback:
         info["warnings"].insert(0, "the person model found no person; the person's mask comes from the bundled "
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
     if st.person is not None:
         info["person"] = person_summary(st.person)
-    return prepare(img, st.masks[0], st.masks[1], box), st.masks, info, t_decode
+    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape), st.masks, info, t_decode
 
 
 def person_summary(p) -> dict:

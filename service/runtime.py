@@ -65,12 +65,15 @@ class _Item:
 
 class MicroBatcher:
     def __init__(self, runtime: Runtime, max_batch: int = 4, max_wait_ms: float = 5.0, queue_size: int = 32,
-                 on_batch=None):
+                 on_batch=None, in_progress=None):
         self.runtime = runtime
         self.max_batch = max(1, max_batch)
         self.max_wait = max_wait_ms / 1000.0
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self.on_batch = on_batch  # callback(batch_size, seconds)
+        # () -> requests in progress (being prepared, queued or inferred): a batch waits to fill only
+        # while more are on their way than it holds (a lone request is never kept waiting)
+        self.in_progress = in_progress
         self._task = None
 
     def start(self):
@@ -102,6 +105,8 @@ class MicroBatcher:
             items = [await self.queue.get()]
             deadline = loop.time() + self.max_wait
             while len(items) < self.max_batch:
+                if self.in_progress is not None and self.queue.empty() and self.in_progress() <= len(items):
+                    break
                 timeout = deadline - loop.time()
                 if timeout <= 0:
                     break

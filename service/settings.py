@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     max_upload_mb: float = 25.0  # the whole request body (image, masks, fields); beyond it: 413
     drain_mb: float = 64.0  # past the limit, how much more body is read (and dropped) so the 413 reaches the client
     max_megapixels: float = 20.0  # checked from the image's header, before decoding: 413
+    reduced_decode: bool = False  # JPEGs decoded at 1/2-1/8 where the crop allows (faster; answers move a few mm)
     request_timeout_s: float = 60.0  # every stage of a request together; beyond it: 503
     warmup: bool = True
     warmup_runs: int = 1  # inferences before /readyz says ready
