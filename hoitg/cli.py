@@ -9,6 +9,8 @@ import argparse
 import json
 import sys
 
+from hoitg import __version__
+
 
 def _objects(args) -> int:
     from hoitg.core.catalog import load_catalog
@@ -75,7 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hoitg",
         description="HOI-TG: 3D human-object interaction from one image. Train, export to ONNX, serve.",
         epilog="Run 'hoitg COMMAND --help' for the options of each command.")
+    ap.add_argument("--version", action="version", version=f"hoitg {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    _add = sub.add_parser
+
+    def add_parser(name, **kw):  # every command's help shows its defaults
+        return _add(name, formatter_class=argparse.ArgumentDefaultsHelpFormatter, **kw)
+
+    sub.add_parser = add_parser
 
     p = sub.add_parser("objects", help="list the object catalog (names, ids, keypoints, sizes)")
     p.add_argument("--catalog", help="a folder with _info.json (default: the shipped procedural catalog)")
@@ -319,7 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--server")
     g.add_argument("--export")
     p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="folder for <name>.json, <name>.glb and <name>_overlay.png")
+    p.add_argument("--json", action="store_true", help="print the whole JSON answer instead of a one-line summary")
     seg_args(p)
     p.set_defaults(func=_predict)
 
@@ -345,9 +355,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-size", type=int)
     p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
+    p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "
+                   "(HOITG_LOG_FORMAT; default text)")
     seg_args(p)
     p.set_defaults(func=_serve)
     return ap
+
+
+TRAIN_ONLY = ("torch", "onnx", "onnxscript", "smplx", "fast_simplification", "rtree", "skimage", "tflite")
 
 
 def main(argv=None) -> int:
@@ -358,6 +373,12 @@ def main(argv=None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] in TRAIN_ONLY:
+            print(f"hoitg {args.command}: needs {e.name}, which the base install (serving) leaves out: install the "
+                  "train extra with  pip install torch==2.13.0 && pip install -e '.[train]'", file=sys.stderr)
+            return 2
+        raise
     except (FileNotFoundError, ValueError, KeyError, ConnectionError) as e:
         print(f"hoitg {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -22,6 +22,11 @@ if [ ! -x .venv-mediapipe/bin/python ] || ! .venv-mediapipe/bin/python -c "impor
     (python3 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install -q "mediapipe==0.10.14" scikit-image) \
         >/dev/null 2>&1 || echo "warning: mediapipe 0.10.14 could not be installed; its comparison test will skip" >&2
 fi
+# Khronos' glTF validator (npm) checks the GLBs the service writes
+if command -v npm >/dev/null 2>&1 && [ ! -d .npm-tools/node_modules/gltf-validator ]; then
+    (mkdir -p .npm-tools && cd .npm-tools && npm install --silent --no-audit --no-fund gltf-validator@2.0.0-dev.3.10) \
+        >/dev/null 2>&1 || echo "warning: gltf-validator could not be installed; the GLB validation will skip" >&2
+fi
 venv=.venv
 [ "$latest" = 1 ] && venv=.venv-latest
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"

@@ -38,7 +38,8 @@ from hoitg.service.settings import Settings
 
 log = logging.getLogger("hoitg.service")
 STATIC = Path(__file__).resolve().parent / "static"
-ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/")
+ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/", "/v2/health/live",
+             "/v2/health/ready", "/v2/models", "/v1/body/faces")
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2, 3, 5, 10, 30)
 
 
@@ -122,6 +123,7 @@ class ErrorBody(BaseModel):
 def _errors(*codes: int) -> dict:
     why = {400: "the upload could not be read (empty, corrupt or truncated)",
            401: "an API key is needed (HOITG_API_KEY is set)", 404: "unknown object name or id",
+           406: "the Accept header allows neither application/json nor model/gltf-binary",
            413: "the upload or the image is too large", 415: "the image is not a JPEG or PNG",
            422: "a field is malformed or out of bounds (the message names it)",
            500: "an unexpected error; the message has the request id to report",
@@ -264,6 +266,68 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                            extents_m=[round(e, 4) for e in o.extents], vertex_count=len(o.vertices))
                 for i, o in enumerate(s.bundle.catalog.objects)]
 
+    @app.get("/v1/objects/{name}/mesh", summary="one object's template mesh (metres, its own frame)",
+             responses=_errors(401, 404, 500, 503))
+    async def object_mesh(name: str, s: State = Depends(get_state)):
+        if s.bundle is None:
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+        try:
+            o = s.bundle.catalog[name]
+        except UnknownObjectError as e:
+            return _error(404, str(e))
+        return {"name": o.name, "vertices": np.round(o.vertices, 6).tolist(), "faces": np.asarray(o.faces).tolist()}
+
+    @app.get("/v1/body/faces", summary="the human mesh's triangles (the same for every answer)",
+             responses=_errors(401, 500, 503))
+    async def body_faces(s: State = Depends(get_state)):
+        if s.bundle is None:
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+        return {"body": s.bundle.manifest["body"]["model"], "vertex_count": int(s.bundle.manifest["body"]["vertex_count"]),
+                "faces": np.asarray(s.bundle.faces).tolist()}
+
+    # ---------------------------------------------------------------- Open Inference Protocol (v2)
+    # health and metadata as KServe / Triton clients expect them; inference stays /v1/reconstruct
+    @app.get("/v2/health/live", summary="OIP liveness", responses=_errors(500))
+    async def v2_live():
+        return {"live": True}
+
+    @app.get("/v2/health/ready", summary="OIP readiness", responses=_errors(500, 503))
+    async def v2_ready(s: State = Depends(get_state)):
+        if not s.ready:
+            return JSONResponse({"ready": False, "detail": f"not ready: {s.error or s.phase}"}, 503,
+                                {"Retry-After": "1"})
+        return {"ready": True}
+
+    @app.get("/v2", summary="OIP server metadata", responses=_errors(401, 500))
+    async def v2_server():
+        return {"name": "hoitg", "version": __version__, "extensions": []}
+
+    @app.get("/v2/models", summary="the models this server serves", responses=_errors(401, 500, 503))
+    async def v2_models(s: State = Depends(get_state)):
+        if s.bundle is None:
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+        m = oip_metadata(s.bundle)
+        return {"models": [{"name": m["name"], "versions": m["versions"], "platform": m["platform"],
+                            "ready": s.ready}]}
+
+    @app.get("/v2/models/{name}", summary="OIP model metadata: inputs and outputs of the network",
+             responses=_errors(401, 404, 500, 503))
+    async def v2_model(name: str, s: State = Depends(get_state)):
+        if s.bundle is None:
+            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+        if name != s.bundle.name:
+            return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
+        return oip_metadata(s.bundle)
+
+    @app.get("/v2/models/{name}/ready", summary="OIP model readiness", responses=_errors(401, 404, 500, 503))
+    async def v2_model_ready(name: str, s: State = Depends(get_state)):
+        if s.bundle is not None and name != s.bundle.name:
+            return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
+        if not s.ready:
+            return JSONResponse({"name": name, "ready": False, "detail": f"not ready: {s.error or s.phase}"}, 503,
+                                {"Retry-After": "1"})
+        return {"name": name, "ready": True}
+
     @app.get("/", include_in_schema=False)
     async def index():
         return FileResponse(STATIC / "index.html")
@@ -271,7 +335,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     @app.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
               responses={200: {"content": {"application/json": {}, "model/gltf-binary": {}},
                                "description": "the answer as JSON, or the GLB (format=glb or Accept)"},
-                         **_errors(400, 401, 404, 413, 415, 422, 500, 503)})
+                         **_errors(400, 401, 404, 406, 413, 415, 422, 500, 503)})
     async def reconstruct(
         request: Request,
         image: Annotated[UploadFile, File(description="JPEG or PNG photo")],
@@ -288,12 +352,20 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
                                                            "none|object|human|pose|all (default: the server's)")] = None,
         format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
-        include: Annotated[Optional[str], Query(description="'glb' embeds the GLB (base64) in the JSON")] = None,
+        include: Annotated[Optional[str], Query(description="comma-separated: 'glb' embeds the GLB (base64) in "
+                                                            "the JSON; 'vertices' adds both meshes' vertices "
+                                                            "(faces: /v1/objects/{name}/mesh, /v1/body/faces)")] = None,
         return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
         s: State = Depends(get_state),
     ):
         if not s.ready:
             return _error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
+        if format is None and negotiate(request.headers.get("accept")) is None:
+            return _error(406, f"cannot answer as {request.headers.get('accept')!r}: this endpoint gives "
+                               f"{JSON} or {GLB} (or send format=json|glb)")
+        bad = {x.strip() for x in (include or "").split(",") if x.strip()} - {"glb", "vertices"}
+        if bad:
+            return _error(422, f"include takes glb and/or vertices (comma-separated), not {sorted(bad)}")
         st = s.settings
         # admission before any decoding: requests being prepared, queued or inferred count
         if s.admitted >= st.queue_size + s.batcher.max_batch:
@@ -352,10 +424,14 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                          mask_info.get("person"))
         t_ref = time.perf_counter()
         answer = result.answer
-        want_glb = format == "glb" or (format is None and "model/gltf-binary" in request.headers.get("accept", ""))
+        want_glb = format == "glb" if format is not None else negotiate(request.headers.get("accept")) == GLB
         glb = None
-        if want_glb or include == "glb":
+        includes = {x.strip() for x in (include or "").split(",") if x.strip()}
+        if want_glb or "glb" in includes:
             glb = await s.off_loop(left(), result.glb)
+        if "vertices" in includes:
+            answer["human"]["vertices"] = np.round(result.human_vertices, 5).tolist()
+            answer["object"]["vertices"] = np.round(result.object_vertices, 5).tolist()
         if return_masks:
             answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
                                     for k, m in zip(("human_png", "object_png"), masks)})
@@ -373,7 +449,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return Response(glb, media_type="model/gltf-binary",
                             headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
                                      "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
-        if include == "glb":
+        if "glb" in includes:
             answer["glb_base64"] = b64(glb)
         return answer
 
@@ -387,14 +463,77 @@ async def _read(f: UploadFile, what: str, limit: int) -> bytes:
     return data
 
 
+JSON, GLB = "application/json", "model/gltf-binary"
+_OIP_TYPES = {"float32": "FP32", "float16": "FP16", "int64": "INT64", "int32": "INT32", "uint8": "UINT8",
+              "bool": "BOOL"}
+
+
+def oip_metadata(bundle) -> dict:
+    """The Open Inference Protocol's model metadata from the bundle's manifest (dynamic axes: -1)."""
+    m = bundle.manifest
+
+    def tensors(d):
+        return [{"name": k, "datatype": _OIP_TYPES.get(v.get("dtype", "float32"), v.get("dtype", "")).upper(),
+                 "shape": [x if isinstance(x, int) else -1 for x in v.get("shape", [])]} for k, v in d.items()]
+
+    return {"name": bundle.name, "versions": [str(m.get("version", __version__))], "platform": "onnxruntime_onnx",
+            "inputs": tensors(m.get("inputs", {})), "outputs": tensors(m.get("outputs", {})),
+            "parameters": {"config": m.get("config"), "body": m["body"]["model"], "precision": m.get("precision")}}
+
+
+def negotiate(accept: str | None) -> str | None:
+    """The answer's type for an Accept header, by q-values (RFC 9110): JSON or GLB, JSON on a
+    tie or without a header; None when neither is acceptable (406)."""
+    if not accept or not accept.strip():
+        return JSON
+    best, best_q = None, 0.0
+    for cand in (JSON, GLB):
+        q = _q_for(accept, cand)
+        if q > best_q:
+            best, best_q = cand, q
+    return best
+
+
+def _q_for(accept: str, media: str) -> float:
+    main, sub_ = media.split("/")
+    best, spec = 0.0, -1
+    for part in accept.split(","):
+        bits = [b.strip() for b in part.split(";")]
+        rng = bits[0].lower()
+        q = 1.0
+        for b in bits[1:]:
+            if b.lower().startswith("q="):
+                try:
+                    q = max(0.0, min(1.0, float(b[2:])))
+                except ValueError:
+                    q = 0.0
+        m, _, sb = rng.partition("/")
+        match = 2 if (m, sb) == (main, sub_) else 1 if (m == main and sb == "*") else 0 if rng == "*/*" else -1
+        if match > spec:  # the most specific range decides
+            spec, best = match, q
+    return best if spec >= 0 else 0.0
+
+
 def _error(code: int, message: str, headers=None) -> JSONResponse:
     return JSONResponse({"detail": message}, status_code=code, headers=headers)
 
 
-def configure_logging() -> None:
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: time, level, logger, request id, message (and the traceback)."""
+
+    def format(self, record):
+        out = {"time": self.formatTime(record, "%Y-%m-%dT%H:%M:%S%z"), "level": record.levelname,
+               "logger": record.name, "request_id": getattr(record, "request_id", "-"), "message": record.getMessage()}
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def configure_logging(fmt: str = "text") -> None:
     handler = logging.StreamHandler()
     handler.addFilter(RequestIdFilter())
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"))
+    handler.setFormatter(JsonFormatter() if fmt == "json" else
+                         logging.Formatter("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
@@ -406,13 +545,13 @@ def serve_cli(args) -> int:
     overrides = {"export_dir": args.export, "host": args.host, "port": args.port, "threads": args.threads,
                  "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size,
                  "segmenter": args.segmenter, "segmenter_config": args.segmenter_config,
-                 "refine": getattr(args, "refine", None)}
+                 "refine": getattr(args, "refine", None), "log_format": getattr(args, "log_format", None)}
     if args.no_bundled_segmenter:
         overrides["bundled_segmenter"] = False
     if getattr(args, "no_person_model", False):
         overrides["person_model"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
-    configure_logging()
+    configure_logging(settings.log_format)
     limit_malloc_arenas()
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
     try:  # fail fast on a bad segmenter too; the app uses this chain

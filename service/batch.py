@@ -552,13 +552,22 @@ def predict_cli(args) -> int:
 
         scene = trimesh.load(io.BytesIO(glb), file_type="glb")
         img = cv2.cvtColor(cv2.imread(r.image), cv2.COLOR_BGR2RGB)
-        meshes = [(scene.geometry["human"].vertices, scene.geometry["human"].faces, (90, 140, 230)),
-                  (scene.geometry["object"].vertices, scene.geometry["object"].faces, (230, 140, 60))]
+        from hoitg.service.results import GLTF_FROM_OPENCV  # the GLB is in glTF's frame: back to the camera's
+
+        meshes = [(scene.geometry["human"].vertices * GLTF_FROM_OPENCV, scene.geometry["human"].faces, (90, 140, 230)),
+                  (scene.geometry["object"].vertices * GLTF_FROM_OPENCV, scene.geometry["object"].faces, (230, 140, 60))]
         ov = overlay(img, meshes, answer["camera"]["focal_px"], answer["camera"]["principal_px"])
         cv2.imwrite(str(out / f"{r.name}_overlay.png"), cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
         o = answer["object"]
         for w in answer.get("warnings", []):
             print(f"warning: {w}", file=sys.stderr)
-        print(json.dumps({"object": o["name"], "rotation": o["rotation"], "translation": o["translation"],
-                          "outputs": [str(out / f"{r.name}{s}") for s in (".json", ".glb", "_overlay.png")]}, indent=2))
+        if getattr(args, "json", False):
+            print(json.dumps(answer, indent=2))
+        else:
+            t = ", ".join(f"{v:.3f}" for v in o["translation"])
+            ag = answer.get("agreement", {})
+            iou = "/".join("-" if ag.get(k) is None else f"{ag[k]:.2f}" for k in ("human_mask_iou", "object_mask_iou"))
+            print(f"{r.name}: {o['name']} at T = [{t}] m, human pose from {answer['human'].get('pose_source', 'network')}, "
+                  f"mask IoU {iou}, masks {answer['masks']['source']}; wrote {out / r.name}.json, .glb, "
+                  "_overlay.png")
     return 0

@@ -90,16 +90,44 @@ def pose_body(bundle):
     return _POSE_BODIES[key]
 
 
+# glTF's frame: +Y up, +Z toward the viewer, a camera looking down -Z. The answer's OpenCV camera frame
+# (x right, y down, z forward) turned 180 degrees about X: (x, y, z)_gltf = (x, -y, -z)_opencv.
+GLTF_FROM_OPENCV = np.array([1.0, -1.0, -1.0])
+COLOURS = {"human": (0.35, 0.55, 0.9, 1.0), "object": (0.9, 0.55, 0.24, 1.0)}
+FRAME_NOTE = ("glTF: +Y up, metres, the photo's camera at the origin looking down -Z (node 'camera'). This is the "
+              "JSON answer's OpenCV camera frame (x right, y down, z forward) turned 180 degrees about X: "
+              "(x, y, z)_gltf = (x, -y, -z)_opencv. object_rotation/object_translation are the JSON's, in the OpenCV "
+              "frame: p_opencv = R p_template + T; in this file: p_gltf = F R p_template + F T, F = diag(1, -1, -1)")
+
+
 def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:
+    """Both meshes in glTF's frame, with vertex normals, one plain material each, and a perspective
+    camera node matching the answer's intrinsics (``extras["camera"]``)."""
+    from trimesh.visual.material import PBRMaterial
+    from trimesh.visual.texture import TextureVisuals
+
     scene = trimesh.Scene()
-    scene.add_geometry(trimesh.Trimesh(human_v, human_f, process=False), node_name="human", geom_name="human")
-    scene.add_geometry(trimesh.Trimesh(obj_v, obj_f, process=False), node_name="object", geom_name="object")
+    for name, v, f in (("human", human_v, human_f), ("object", obj_v, obj_f)):
+        mat = PBRMaterial(name=name, baseColorFactor=COLOURS[name], metallicFactor=0.0, roughnessFactor=0.8)
+        mesh = trimesh.Trimesh(np.asarray(v, np.float64) * GLTF_FROM_OPENCV, f, process=False,
+                               visual=TextureVisuals(material=mat))
+        scene.add_geometry(mesh, node_name=name, geom_name=name)
+    cam = extras.get("camera") or {}
 
     def put_extras(tree):
         tree["extras"] = extras  # top-level glTF extras: R, T, intrinsics
         tree["scenes"][0]["extras"] = extras
+        tree.setdefault("asset", {})["extras"] = {"frame": FRAME_NOTE, "units": "metres"}
+        if cam.get("focal_px") and cam.get("image_size"):
+            w, h = cam["image_size"]
+            fy = cam["focal_px"][1]
+            tree["cameras"] = [{"type": "perspective", "name": "photo",
+                                "perspective": {"yfov": float(2 * np.arctan(h / (2 * fy))),
+                                                "aspectRatio": float(w / h), "znear": 0.01}}]
+            tree["nodes"].append({"name": "camera", "camera": 0})
+            tree["scenes"][0]["nodes"].append(len(tree["nodes"]) - 1)
 
-    return trimesh.exchange.gltf.export_glb(scene, tree_postprocessor=put_extras)
+    return trimesh.exchange.gltf.export_glb(scene, include_normals=True, tree_postprocessor=put_extras)
 
 
 def b64(data: bytes) -> str:

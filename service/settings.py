@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     # security (docs/SERVICE.md, "Security"): an API key on every endpoint but the health probes;
     # CORS only for the origins listed (comma-separated; "*" for any)
     api_key: str | None = None
+    log_format: str = "text"  # text | json (one JSON object a line, with the request id)
     cors_origins: str = ""
     # masks when a request has none (docs/SERVICE.md, "Masks"): an external Detectron-style
     # ONNX instance segmenter (with its JSON description), then the bundle's segmenter.onnx

@@ -87,7 +87,8 @@ def test_json_answer_for_a_photo_with_masks(server, photo):
     from hoitg.core.catalog import load_catalog
 
     tmpl = load_catalog()["chairblack"].vertices
-    assert np.allclose(obj, tmpl @ rot.T + np.array(a["object"]["translation"]), atol=1e-4)
+    # (in glTF's frame: the camera frame turned 180 degrees about X)
+    assert np.allclose(obj, (tmpl @ rot.T + np.array(a["object"]["translation"])) * [1, -1, -1], atol=1e-4)
 
 
 def test_glb_by_accept_header_and_extras(server, photo):
