@@ -255,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", default="none", choices=["none", "object", "human", "pose", "all"],
                    help="with --export: fit each answer to the masks used, as the service does (default none: "
                         "the network's answer); silhouette_iou_* report the agreement either way")
+    p.add_argument("--camera", default="virtual", choices=["virtual", "scene"],
+                   help="the answer's camera: the crop's virtual one, or the scene's own intrinsics (K), which "
+                        "adds pelvis_error_cm and object_translation_error_abs_cm in the photo's camera")
     p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
                    help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
                         "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "

@@ -77,9 +77,10 @@ def aggregate(rows: list[dict]) -> dict:
     for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
               "object_translation_error_cm", "silhouette_iou_human", "silhouette_iou_object",
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
-              "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted"):
+              "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
+              "object_translation_error_abs_cm"):
         vals = [r[k] for r in rows if r.get(k) is not None]
-        if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_")):
+        if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_")):
             continue
         out[k] = float(np.mean(vals)) if vals else None
         if k.startswith("contact"):
@@ -99,7 +100,8 @@ def _gt_meshes(body, batch):
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
              batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
-             contact_on: str = "vertices", refine: str = "none", landmarks: str = "auto") -> dict:
+             contact_on: str = "vertices", refine: str = "none", landmarks: str = "auto",
+             camera: str = "virtual") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data import SynthDataset, list_samples
@@ -143,7 +145,7 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         raise ValueError("--refine runs the service's refinement: evaluate a bundle (--export)")
     if runtime is not None:
         rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on, refine,
-                                      landmarks)
+                                      landmarks, camera)
     else:
         rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on), {}
     res = aggregate(rows)
@@ -237,7 +239,7 @@ def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
 
 
 def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices",
-                    refine: str = "none", landmarks: str = "auto"):
+                    refine: str = "none", landmarks: str = "auto", camera: str = "virtual"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
     the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
     and translation errors, the segmenter's mask IoU and the time of each stage."""
@@ -248,7 +250,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import person_summary, prepare
+    from hoitg.service.preprocess import parse_camera, person_summary, prepare
     from hoitg.service.refine import landmarks_for_fit, refine_result
     from hoitg.service.results import build_result
     from hoitg.service.segment import MaskChain, MaskState, build_chain
@@ -300,7 +302,11 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         t = time.perf_counter()
         out = runtime.run(prep.crop[None], np.array([oid]))
         t_net.append(time.perf_counter() - t)
-        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, {"source": masks})
+        info = {"source": masks}
+        if camera == "scene":  # the scene's own intrinsics: the answer in the photo's camera
+            k = np.asarray(gt["K"], np.float64)
+            info["camera"] = parse_camera({"intrinsics": [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]}, img.shape, None)
+        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, info)
         t = time.perf_counter()
         cam = res.answer["camera"]
         joints_network = np.asarray(res.answer["human"]["joints"], np.float64)
@@ -337,6 +343,10 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                         landmark_error_px_network=landmark_error_px(joints_network, lms, cam["focal_px"],
                                                                     cam["principal_px"]),
                         pose_fitted=float(ans["human"].get("pose_source") == "landmarks"))
+        if camera == "scene":  # placement in the photo's camera, absolute
+            rows[-1].update(
+                pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
+                object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
     if masks == "predicted":
@@ -409,7 +419,7 @@ def evaluate_cli(args) -> int:
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
                    args.masks, args.limit, threads=args.threads, seg_options=seg_options(args),
                    smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on,
-                   refine=args.refine, landmarks=args.landmarks)
+                   refine=args.refine, landmarks=args.landmarks, camera=args.camera)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 

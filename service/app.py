@@ -43,6 +43,23 @@ ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics"
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2, 3, 5, 10, 30)
 
 
+def mount_docs(app: FastAPI) -> None:
+    """Swagger UI at /docs from the swagger-ui-bundle package's own files (Apache-2.0), not a CDN:
+    the page works offline."""
+    from fastapi.openapi.docs import get_swagger_ui_html
+    from fastapi.staticfiles import StaticFiles
+    from swagger_ui_bundle import swagger_ui_path
+
+    app.mount("/docs-assets", StaticFiles(directory=swagger_ui_path), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs():
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title="HOI-TG API",
+                                   swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-assets/swagger-ui.css",
+                                   swagger_favicon_url="/docs-assets/favicon-32x32.png")
+
+
 def _libc():
     """glibc, for mallopt/malloc_trim; None elsewhere (musl, macOS): nothing is tuned there."""
     import ctypes
@@ -80,6 +97,12 @@ class Metrics:
                                registry=r)
         self.queue = Gauge("hoitg_queue_depth", "requests waiting for inference", registry=r)
         self.errors = Counter("hoitg_errors", "error answers", ["code"], registry=r)
+        # the process (memory, CPU, open files) and the interpreter (version, garbage collection)
+        from prometheus_client import GCCollector, PlatformCollector, ProcessCollector
+
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
+        GCCollector(registry=r)
 
 
 class State:
@@ -185,8 +208,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             await state.batcher.stop()
         state.pool.shutdown(wait=False, cancel_futures=True)
 
-    app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan,
+    app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="3D human-object interaction from one image: human mesh, object R and T, GLB.")
+    mount_docs(app)
     app.state.hoitg = state
 
     def get_state() -> State:
@@ -349,6 +373,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
                                                              "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
         refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all")] = None,
+        focal_px: Annotated[Optional[str], Form(description="the photo camera's focal length, px: f or [fx, fy] "
+                                                            "(the answer is then in that camera)")] = None,
+        intrinsics: Annotated[Optional[str], Form(description="[fx, fy, cx, cy] of the photo's camera, px")] = None,
+        focal_35mm: Annotated[Optional[str], Form(description="35 mm-equivalent focal length, mm (as phones "
+                                                              "report it)")] = None,
         refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
                                                            "none|object|human|pose|all (default: the server's)")] = None,
         format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
@@ -375,8 +404,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         s.before_inference += 1
         ticket = {"inferred": False}
         try:
+            cam = {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm}
             return await _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                                      keypoints, refine or refine_form, format, include, return_masks, ticket)
+                                      keypoints, refine or refine_form, format, include, return_masks, ticket, cam)
         except asyncio.TimeoutError:
             return _error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
                           {"Retry-After": "5"})
@@ -388,7 +418,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                 s.trim_memory()
 
     async def _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                           keypoints, refine, format, include, return_masks, ticket):
+                           keypoints, refine, format, include, return_masks, ticket, camera=None):
         t0 = time.perf_counter()
         st = s.settings
         deadline = t0 + st.request_timeout_s
@@ -409,7 +439,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         prep, masks, mask_info, t_decode = await s.off_loop(
             left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
             st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"),
-            st.reduced_decode)
+            st.reduced_decode, camera)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -395,11 +396,14 @@ def _within(a: np.ndarray, b: np.ndarray, d: int) -> bool:
 
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
-                   object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False):
+                   object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False,
+                   camera: dict | None = None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
-    segmenter runs; the parsed keypoints are in ``info["keypoints"]``. ``want_landmarks`` (the
+    segmenter runs; the parsed keypoints are in ``info["keypoints"]``. ``camera``: the request's
+    intrinsics fields (``intrinsics``, ``focal_px``, ``focal_35mm``, as sent); with them, or an EXIF
+    35 mm-equivalent focal length, ``info["camera"]`` is the real camera the answer is put in. ``want_landmarks`` (the
     refinement will use them): without ``keypoints`` the person model runs for its landmarks even
     when both masks were given (its mask is then not used).
 
@@ -422,6 +426,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     shape = (sw, sh) if orient in (5, 6, 7, 8) else (sh, sw)  # (h, w) upright
     obox = parse_box(object_box, "object_box", shape)
     box = parse_box(bbox, "bbox", shape)
+    real_camera = parse_camera(camera or {}, shape, data if kind == "jpeg" else None)
     try:
         kps = parse_keypoints(keypoints, shape[:2])
     except ValueError as e:
@@ -478,13 +483,91 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
             "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape), "keypoints": kps,
-            "decoded_at": f"1/{reduce}"}
+            "decoded_at": f"1/{reduce}", "camera": real_camera}
     if st.person_fallback:
         info["warnings"].insert(0, "the person model found no person; the person's mask comes from the bundled "
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
     if st.person is not None:
         info["person"] = person_summary(st.person)
     return prepare(img, st.masks[0], st.masks[1], box, reduce, shape), st.masks, info, t_decode
+
+
+SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame
+
+
+def exif_focal_35mm(data: bytes) -> float | None:
+    """A JPEG's EXIF FocalLengthIn35mmFilm (tag 0xA405, in the Exif IFD), or None."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            v = im.getexif().get_ifd(0x8769).get(0xA405)
+        v = float(v) if v is not None else None
+    except Exception:
+        return None
+    return v if v and math.isfinite(v) and 4 <= v <= 2000 else None
+
+
+def _number(value, what: str):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        v = value
+    elif isinstance(value, str) and value.strip():
+        try:
+            v = load_json_field(value, what, 1)
+        except InputError:
+            raise InputError(422, f"{what} must be a number or a JSON list of numbers, got {value[:40]!r}") from None
+    else:
+        return None
+    vals = v if isinstance(v, list) else [v]
+    if not vals or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
+        raise InputError(422, f"{what} must be finite numbers, got {str(value)[:40]!r}")
+    return [float(x) for x in vals]
+
+
+def parse_camera(fields: dict, shape, jpeg: bytes | None) -> dict | None:
+    """The request's intrinsics (``intrinsics`` [fx, fy, cx, cy] > ``focal_px`` f or [fx, fy] >
+    ``focal_35mm``), else the photo's EXIF 35 mm-equivalent focal length, else None (the crop's
+    virtual camera). Photo px; the principal point defaults to the photo's centre."""
+    h, w = shape[:2]
+    centre = [w / 2.0, h / 2.0]
+    diag = math.hypot(w, h)
+    got = None
+    intr = _number(fields.get("intrinsics"), "intrinsics")
+    if intr is not None:
+        if len(intr) != 4:
+            raise InputError(422, f"intrinsics must be [fx, fy, cx, cy], got {len(intr)} numbers")
+        got = (intr[:2], intr[2:], "request", "intrinsics [fx, fy, cx, cy] sent with the request")
+    if got is None:
+        f = _number(fields.get("focal_px"), "focal_px")
+        if f is not None:
+            if len(f) not in (1, 2):
+                raise InputError(422, "focal_px must be one number or [fx, fy]")
+            got = (f * (3 - len(f)), centre, "request", "focal_px sent with the request; principal point at the "
+                                                        "photo's centre")
+    if got is None:
+        f35 = _number(fields.get("focal_35mm"), "focal_35mm")
+        if f35 is not None:
+            if len(f35) != 1:
+                raise InputError(422, "focal_35mm must be one number (mm)")
+            fp = f35[0] * diag / SENSOR_35MM_DIAGONAL_MM
+            got = ([fp, fp], centre, "request", f"focal_35mm = {f35[0]:g} mm sent with the request (35 mm-"
+                                                 "equivalent, on the photo's diagonal)")
+    if got is None and jpeg is not None:
+        f35 = exif_focal_35mm(jpeg)
+        if f35 is not None:
+            fp = f35 * diag / SENSOR_35MM_DIAGONAL_MM
+            got = ([fp, fp], centre, "exif", f"the photo's EXIF FocalLengthIn35mmFilm = {f35:g} mm (on its "
+                                              "diagonal); principal point at its centre")
+    if got is None:
+        return None
+    focal, principal, source, why = got
+    side = max(w, h)
+    if not all(0.05 * side <= f <= 50 * side for f in focal):
+        raise InputError(422, f"the focal length {focal} px is implausible for a {w}x{h} photo (between "
+                              f"{0.05 * side:g} and {50 * side:g} px)")
+    if not (-0.5 * w <= principal[0] <= 1.5 * w and -0.5 * h <= principal[1] <= 1.5 * h):
+        raise InputError(422, f"the principal point {principal} lies far outside the {w}x{h} photo")
+    return {"focal_px": focal, "principal_px": principal, "source": source, "why": why}
 
 
 def person_summary(p) -> dict:

@@ -51,18 +51,41 @@ def model_info(bundle) -> dict:
             "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
 
 
+def into_camera(pelvis, focal_v, principal_v, focal_r, principal_r) -> np.ndarray:
+    """The translation that moves an answer from the crop's virtual camera into a real one: the
+    pelvis keeps its pixel and its apparent size (depth scaled by the focal lengths' ratio); the
+    meshes move rigidly, so the person's and the object's shapes and their relative placement (in
+    metres, as the network predicted them) are kept."""
+    p = np.asarray(pelvis, np.float64)
+    fv, cv_ = np.asarray(focal_v, np.float64), np.asarray(principal_v, np.float64)
+    fr, cr = np.asarray(focal_r, np.float64), np.asarray(principal_r, np.float64)
+    u = p[:2] / p[2] * fv + cv_
+    z = p[2] * float(np.mean(fr / fv))
+    return np.array([(u[0] - cr[0]) * z / fr[0], (u[1] - cr[1]) * z / fr[1], z]) - p
+
+
 def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Result:
     """Network outputs of one image + its crop -> the answer (the service's and the batch CLI's)."""
     template = bundle.catalog.objects[object_id]
     human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
     cam = bundle.manifest["camera"]
     focal, principal = prep.intrinsics(cam["focal_px_at_body_input"], cam["body_input_px"])
+    camera = {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
+              "image_size": list(prep.image_size), "source": "virtual",
+              "why": "no intrinsics were given and the photo has no EXIF focal length: the crop's virtual camera "
+                     "(focal 1000 px at the network's 256 px input), in which depths are not the photo camera's"}
+    real = mask_info.get("camera")
+    if real is not None:
+        delta = into_camera(joints[0], focal, principal, real["focal_px"], real["principal_px"])
+        human_v, joints, obj_v, trans = human_v + delta, joints + delta, obj_v + delta, trans + delta
+        camera = {"focal_px": [float(v) for v in real["focal_px"]], "principal_px": [float(v) for v in real["principal_px"]],
+                  "image_size": list(prep.image_size), "source": real["source"], "why": real["why"],
+                  "moved_from_virtual_m": [round(float(v), 5) for v in delta]}
     answer = {
         "object": {"name": template.name, "id": int(object_id), "rotation": rot.tolist(), "translation": trans.tolist()},
         "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
-        "camera": {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
-                   "image_size": list(prep.image_size)},
-        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints")},
+        "camera": camera,
+        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints", "camera")},
         "crop_box_px": [float(v) for v in prep.crop_box],
         "model": model_info(bundle),
         "warnings": list(mask_info.get("warnings", [])),

@@ -131,6 +131,27 @@ def test_content_negotiation_by_q_values(default_server, scene_request):
     assert r.status_code == 422 and "include" in r.json()["detail"]
 
 
+def test_metrics_have_process_python_and_queue_wait(default_server, scene_request):
+    url, _ = default_server
+    files, name, _ = scene_request
+    post(url, files, {"object": name, "refine": "none"})
+    m = httpx.get(url + "/metrics").text
+    assert "process_resident_memory_bytes" in m and "python_info{" in m and "python_gc_collections_total" in m
+    assert 'hoitg_stage_latency_seconds_count{stage="queue_wait"}' in m
+
+
+def test_docs_are_served_offline(default_server):
+    url, _ = default_server
+    html = httpx.get(url + "/docs").text
+    assert "/docs-assets/swagger-ui-bundle.js" in html and "cdn" not in html.lower()
+    assert httpx.get(url + "/docs-assets/swagger-ui-bundle.js").status_code == 200
+    spec = httpx.get(url + "/openapi.json").json()
+    responses = spec["paths"]["/v1/reconstruct"]["post"]["responses"]
+    assert {"200", "400", "404", "406", "413", "415", "422", "503"} <= set(responses)
+    assert responses["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorBody")
+    assert "text/plain" in spec["paths"]["/metrics"]["get"]["responses"]["200"]["content"]
+
+
 def test_json_logs_carry_the_request_id(default_server):
     url, proc = default_server
     httpx.get(url + "/v1/objects", headers={"X-Request-ID": "log-check-7"})
@@ -177,3 +198,43 @@ def test_dockerfile_is_lint_clean():
     text = (ROOT / "Dockerfile").read_text()
     assert "USER 10001" in text and 'CMD ["python"' in text  # numeric user, exec-form health check
     assert (ROOT / ".dockerignore").is_file()
+
+
+def test_real_intrinsics_put_the_answer_in_the_photos_camera(default_server, scene_request):
+    url, _ = default_server
+    files, name, shape = scene_request
+    h, w = shape[:2]
+    data = {"object": name, "refine": "none"}
+    virtual = post(url, files, data).json()
+    assert virtual["camera"]["source"] == "virtual"
+    real = post(url, files, {**data, "intrinsics": json.dumps([600.0, 600.0, w / 2, h / 2])}).json()
+    cam = real["camera"]
+    assert cam["source"] == "request" and cam["focal_px"] == [600.0, 600.0]
+
+    def pix(a, p):
+        f, c = np.array(a["camera"]["focal_px"]), np.array(a["camera"]["principal_px"])
+        return p[:2] / p[2] * f + c
+
+    pv, pr = np.array(virtual["human"]["joints"][0]), np.array(real["human"]["joints"][0])
+    assert np.allclose(pix(virtual, pv), pix(real, pr), atol=1e-3)  # the pelvis keeps its pixel
+    # and its apparent size: depth scaled by the focal lengths' ratio
+    assert pr[2] == pytest.approx(pv[2] * 600.0 / virtual["camera"]["focal_px"][0], rel=1e-6)
+    # the meshes moved rigidly: the object relative to the pelvis is the network's
+    rel = lambda a: np.array(a["object"]["translation"]) - np.array(a["human"]["joints"][0])  # noqa: E731
+    assert np.allclose(rel(virtual), rel(real), atol=1e-6)
+    f35 = post(url, files, {**data, "focal_35mm": "26"}).json()["camera"]
+    assert f35["focal_px"][0] == pytest.approx(26 * np.hypot(w, h) / 43.2666, rel=1e-6)
+    # EXIF: a phone's FocalLengthIn35mmFilm
+    from PIL import Image
+
+    img = cv2.imdecode(np.frombuffer(files["image"][1], np.uint8), cv2.IMREAD_COLOR)
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 28
+    buf = io.BytesIO()
+    Image.fromarray(img[..., ::-1]).save(buf, "JPEG", exif=exif.tobytes(), quality=95)
+    e = post(url, {**files, "image": ("e.jpg", buf.getvalue(), "image/jpeg")}, data).json()["camera"]
+    assert e["source"] == "exif" and e["focal_px"][0] == pytest.approx(28 * np.hypot(w, h) / 43.2666, rel=1e-6)
+    for bad, word in (({"focal_px": "abc"}, "focal_px"), ({"focal_px": "1e9"}, "implausible"),
+                      ({"intrinsics": "[1, 2, 3]"}, "[fx, fy, cx, cy]"), ({"focal_px": "[NaN]"}, "focal_px")):
+        r = post(url, files, {**data, **bad})
+        assert r.status_code == 422 and word in r.json()["detail"], (bad, r.text)
