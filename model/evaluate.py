@@ -320,7 +320,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
         # (the network's own pelvis-relative translation is T minus its camera translation)
         # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
-        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + joints_final[0] - joints_network[0])
+        moved = np.asarray(ans["camera"].get("moved_from_virtual_m", [0.0, 0.0, 0.0]), np.float64)  # real intrinsics
+        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
         t_err = float(np.linalg.norm(rel - (gt["object_translation"] - gt["pelvis_cam"])) * 100)
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),

@@ -509,8 +509,8 @@ def exif_focal_35mm(data: bytes) -> float | None:
 
 
 def _number(value, what: str):
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        v = value
+    if isinstance(value, (int, float, list, tuple)) and not isinstance(value, bool):
+        v = list(value) if isinstance(value, tuple) else value
     elif isinstance(value, str) and value.strip():
         try:
             v = load_json_field(value, what, 1)
