@@ -34,6 +34,7 @@ from hoitg.service.refine import MODES, landmarks_for_fit, refine_result
 from hoitg.service.segment import SegmenterError, build_chain
 from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
+from hoitg.service.schemas import Answer
 from hoitg.service.settings import Settings
 
 log = logging.getLogger("hoitg.service")
@@ -291,7 +292,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                 for i, o in enumerate(s.bundle.catalog.objects)]
 
     @app.get("/v1/objects/{name}/mesh", summary="one object's template mesh (metres, its own frame)",
-             responses=_errors(401, 404, 500, 503))
+             responses=_errors(401, 404, 422, 500, 503))
     async def object_mesh(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -335,7 +336,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                             "ready": s.ready}]}
 
     @app.get("/v2/models/{name}", summary="OIP model metadata: inputs and outputs of the network",
-             responses=_errors(401, 404, 500, 503))
+             responses=_errors(401, 404, 422, 500, 503))
     async def v2_model(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -343,7 +344,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
         return oip_metadata(s.bundle)
 
-    @app.get("/v2/models/{name}/ready", summary="OIP model readiness", responses=_errors(401, 404, 500, 503))
+    @app.get("/v2/models/{name}/ready", summary="OIP model readiness", responses=_errors(401, 404, 422, 500, 503))
     async def v2_model_ready(name: str, s: State = Depends(get_state)):
         if s.bundle is not None and name != s.bundle.name:
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
@@ -357,7 +358,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         return FileResponse(STATIC / "index.html")
 
     @app.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
-              responses={200: {"content": {"application/json": {}, "model/gltf-binary": {}},
+              responses={200: {"model": Answer,
+                               "content": {"model/gltf-binary": {"schema": {"type": "string", "format": "binary"}}},
                                "description": "the answer as JSON, or the GLB (format=glb or Accept)"},
                          **_errors(400, 401, 404, 406, 413, 415, 422, 500, 503)})
     async def reconstruct(

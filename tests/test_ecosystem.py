@@ -63,6 +63,9 @@ def test_glb_is_in_gltfs_frame_with_camera_normals_and_materials(default_server,
     assert "translation" not in cam_node and "rotation" not in cam_node  # at the origin, looking down -Z
     assert all("NORMAL" in m["primitives"][0]["attributes"] for m in tree["meshes"])
     assert {m["name"] for m in tree["materials"]} == {"human", "object"}
+    from hoitg.service.schemas import Answer
+
+    Answer.model_validate(a)  # the answer keeps its published schema (OpenAPI's components/schemas/Answer)
     sc = trimesh.load(io.BytesIO(glb), file_type="glb")
     human = sc.geometry["human"].vertices
     # the JSON's vertices are the GLB's, back in the camera frame

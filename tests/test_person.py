@@ -140,6 +140,9 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
     model's landmarks, the answer's joints land on them (refine=all), and with refine=none the
     network's pose is returned and says so."""
     a = post(default_server, astronaut(), {"object": "backpack"}).json()
+    from hoitg.service.schemas import Answer
+
+    Answer.model_validate(a)  # a photo-only answer, with the person model's landmarks, keeps the schema
     stage = a["refine"]["pose_stage"]
     assert a["human"]["pose_source"] == "landmarks" and stage["accepted"], stage
     assert stage["landmark_error_px"]["network"] > 30  # the generic pose is far off (measured 70 px)
