@@ -313,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--runtime", default="ort", choices=["auto", "ort", "openvino", "openvino-bf16"],
+                   help="with --export or --ray: the inference runtime (auto: the fastest here within 1 mm of "
+                        "onnxruntime fp32, as 'hoitg serve')")
     seg_args(p)
     p.set_defaults(func=_batch)
 
@@ -360,6 +363,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
     p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "
                    "(HOITG_LOG_FORMAT; default text)")
+    p.add_argument("--runtime", choices=["auto", "ort", "openvino", "openvino-bf16"],
+                   help="inference runtime (HOITG_RUNTIME; default auto: the fastest here within 1 mm of "
+                        "onnxruntime fp32 on the bundle's probe inputs, reported in /readyz)")
+    p.add_argument("--allow-deviation", action="store_true",
+                   help="run an explicit --runtime even when it deviates from onnxruntime fp32 beyond the tolerance")
     seg_args(p)
     p.set_defaults(func=_serve)
     return ap

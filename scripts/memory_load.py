@@ -33,7 +33,7 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=8, help="concurrent clients (default: %(default)s)")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     a = ap.parse_args()
-    proc, url = spawn_server(Path(a.export), {"queue_size": 64}, quiet_stderr=True)
+    proc, url = spawn_server(Path(a.export), {"queue_size": 64, "runtime": "ort"}, quiet_stderr=True)
     jpg, hm, om = _photo()
     person = _person_photo()
     samples, stop = [], threading.Event()

@@ -163,7 +163,8 @@ class ObjectInfo(BaseModel):
     vertex_count: int
 
 
-def create_app(settings: Settings | None = None, bundle: Bundle | None = None, segmenter=None) -> FastAPI:
+def create_app(settings: Settings | None = None, bundle: Bundle | None = None, segmenter=None,
+               runtime=None) -> FastAPI:
     """The app; ``bundle`` (already loaded and verified) and ``segmenter`` (its MaskChain, already
     built from the settings) save loading them again at start-up."""
     settings = settings or Settings()
@@ -177,7 +178,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             state.phase = "loading the bundle"
             state.bundle = bundle or await loop.run_in_executor(None, Bundle.load, settings.export_dir)
             state.phase = "opening the inference session"
-            state.runtime = await loop.run_in_executor(None, Runtime, state.bundle, settings.threads)
+            state.phase = "choosing the runtime" if settings.runtime == "auto" else state.phase
+            state.runtime = runtime or await loop.run_in_executor(
+                None, functools.partial(Runtime, state.bundle, settings.threads, runtime=settings.runtime,
+                                        tolerance_mm=settings.runtime_tolerance_mm,
+                                        allow_deviation=settings.allow_deviation))
             state.phase = "opening the segmenters"
             state.segmenter = segmenter if segmenter is not None else await loop.run_in_executor(
                 None, build_chain, state.bundle, settings.segmenter, settings.segmenter_config,
@@ -270,6 +275,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
         pm = s.bundle.manifest.get("person_model") if (s.segmenter and s.segmenter.person_model) else None
         return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth,
+                "runtime": s.runtime.report,
                 "segmenters": s.segmenter.names if s.segmenter else [],
                 "person_model": None if pm is None else {
                     "kind": pm["kind"], "mediapipe_version": pm["mediapipe_version"], "licence": pm["licence"],
@@ -342,7 +348,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
         if name != s.bundle.name:
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
-        return oip_metadata(s.bundle)
+        return oip_model(s)
 
     @app.get("/v2/models/{name}/ready", summary="OIP model readiness", responses=_errors(401, 404, 422, 500, 503))
     async def v2_model_ready(name: str, s: State = Depends(get_state)):
@@ -513,6 +519,13 @@ def oip_metadata(bundle) -> dict:
             "parameters": {"config": m.get("config"), "body": m["body"]["model"], "precision": m.get("precision")}}
 
 
+def oip_model(state) -> dict:
+    meta = oip_metadata(state.bundle)
+    if state.runtime is not None:
+        meta["parameters"]["runtime"] = state.runtime.report.get("chosen")
+    return meta
+
+
 def negotiate(accept: str | None) -> str | None:
     """The answer's type for an Accept header, by q-values (RFC 9110): JSON or GLB, JSON on a
     tie or without a header; None when neither is acceptable (406)."""
@@ -577,7 +590,10 @@ def serve_cli(args) -> int:
     overrides = {"export_dir": args.export, "host": args.host, "port": args.port, "threads": args.threads,
                  "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms, "queue_size": args.queue_size,
                  "segmenter": args.segmenter, "segmenter_config": args.segmenter_config,
-                 "refine": getattr(args, "refine", None), "log_format": getattr(args, "log_format", None)}
+                 "refine": getattr(args, "refine", None), "log_format": getattr(args, "log_format", None),
+                 "runtime": getattr(args, "runtime", None)}
+    if getattr(args, "allow_deviation", False):
+        overrides["allow_deviation"] = True
     if args.no_bundled_segmenter:
         overrides["bundled_segmenter"] = False
     if getattr(args, "no_person_model", False):
@@ -593,7 +609,16 @@ def serve_cli(args) -> int:
         raise SystemExit(f"hoitg serve: {e}")
     # no access log of uvicorn's own: the guard logs each request with its id; no "server" header;
     # on SIGTERM uvicorn stops accepting and lets in-flight requests finish (up to the grace period)
-    uvicorn.run(create_app(settings, bundle, chain), host=settings.host, port=settings.port, log_level="info",
+    runtime = None
+    if settings.runtime not in ("auto", "ort"):  # an explicit runtime: refuse to start if it deviates
+        from hoitg.service.runtime import Runtime as _Runtime, RuntimeDeviates
+
+        try:
+            runtime = _Runtime(bundle, settings.threads, runtime=settings.runtime,
+                               tolerance_mm=settings.runtime_tolerance_mm, allow_deviation=settings.allow_deviation)
+        except (RuntimeDeviates, RuntimeError, ValueError) as e:
+            raise SystemExit(f"hoitg serve: {e}")
+    uvicorn.run(create_app(settings, bundle, chain, runtime), host=settings.host, port=settings.port, log_level="info",
                 access_log=False, server_header=False, timeout_graceful_shutdown=settings.shutdown_grace_s,
                 log_config=None)
     return 0

@@ -219,13 +219,13 @@ class LocalRunner:
     """In-process: the bundle's ORT session, images batched through the service's preprocessing."""
 
     def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None,
-                 refine: str = "all"):
+                 refine: str = "all", runtime: str = "ort"):
         from hoitg.core.bundle import Bundle
         from hoitg.service.runtime import Runtime
         from hoitg.service.segment import build_chain
 
         self.bundle = Bundle.load(export)
-        self.runtime = Runtime(self.bundle, threads)
+        self.runtime = Runtime(self.bundle, threads, runtime=runtime)
         self.segmenter = build_chain(self.bundle, threads=threads, **(seg or {}))
         self.batch_size = batch_size
         self.refine = refine
@@ -360,8 +360,9 @@ class ServerRunner:
 class _RayPredictor:
     """One ORT session per Ray actor; a batch of rows in, JSON answers and GLBs out."""
 
-    def __init__(self, export: str, threads: int = 1, seg: dict | None = None, refine: str = "all"):
-        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30, seg=seg, refine=refine)
+    def __init__(self, export: str, threads: int = 1, seg: dict | None = None, refine: str = "all",
+                 runtime: str = "ort"):
+        self.runner = LocalRunner(Path(export), threads, batch_size=1 << 30, seg=seg, refine=refine, runtime=runtime)
 
     def __call__(self, batch: dict) -> dict:
         rows = [Row(**json.loads(s)) for s in batch["row"]]
@@ -379,7 +380,7 @@ class RayRunner:
     """Ray Data: ``map_batches`` with an actor pool of ORT sessions (local Ray without an address)."""
 
     def __init__(self, export: Path, address: str | None = None, actors: int = 2, batch_size: int = 4,
-                 threads: int = 1, seg: dict | None = None, refine: str = "all"):
+                 threads: int = 1, seg: dict | None = None, refine: str = "all", runtime: str = "ort"):
         try:
             import ray
         except ImportError as e:
@@ -389,6 +390,7 @@ class RayRunner:
         self.export = str(Path(export).resolve())
         self.catalog_names = Bundle.load(export).catalog.names
         self.actors, self.batch_size, self.threads, self.seg, self.refine = actors, batch_size, threads, seg, refine
+        self.runtime = runtime
         if not ray.is_initialized():
             ray.init(address=address or None, num_cpus=None if address else max(actors, os.cpu_count() or 1),
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
@@ -397,7 +399,7 @@ class RayRunner:
         import ray
 
         ds = ray.data.from_items([{"row": json.dumps(asdict(r))} for r in rows])
-        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads, self.seg, self.refine), batch_size=self.batch_size,
+        ds = ds.map_batches(_RayPredictor, fn_constructor_args=(self.export, self.threads, self.seg, self.refine, self.runtime), batch_size=self.batch_size,
                             concurrency=self.actors, num_cpus=1, batch_format="numpy")
         by_name = {r.name: r for r in rows}
         for rec in ds.iter_rows():
@@ -493,9 +495,9 @@ def make_runner(args):
         return ServerRunner(args.server, args.concurrency, args.retries, refine=args.refine)
     if args.ray is not None:
         return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size,
-                         seg=seg_options(args), refine=args.refine or "all")
+                         seg=seg_options(args), refine=args.refine or "all", runtime=getattr(args, "runtime", "ort"))
     return LocalRunner(Path(args.export or _default_export()), args.threads, args.batch_size, seg_options(args),
-                       refine=args.refine or "all")
+                       refine=args.refine or "all", runtime=getattr(args, "runtime", "ort"))
 
 
 def _default_export():

@@ -38,10 +38,11 @@ def _pct(xs, q):
 def _photo(w=1920, h=1080, seed=0):
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
+    sy, sx = h / 1080, w / 1920  # the boxes scale with the photo
     hm = np.zeros((h, w), np.uint8)
-    hm[300:900, 800:1100] = 255
+    hm[int(300 * sy):int(900 * sy), int(800 * sx):int(1100 * sx)] = 255
     om = np.zeros((h, w), np.uint8)
-    om[600:900, 1000:1300] = 255
+    om[int(600 * sy):int(900 * sy), int(1000 * sx):int(1300 * sx)] = 255
     enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
     return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
 
@@ -134,7 +135,9 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         person_ms = {"p50": round(_pct(times, 50), 1), "p95": round(_pct(times, 95), 1)}
         del pm
 
-    proc, url = spawn_server(export, {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": 64}, threads,
+    # onnxruntime, as the bare call it is compared with
+    proc, url = spawn_server(export, {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": 64,
+                                      "runtime": "ort"}, threads,
                              quiet_stderr=True)
     try:
         files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", hm, "image/png"),

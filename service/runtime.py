@@ -23,23 +23,187 @@ class QueueFull(RuntimeError):
     pass
 
 
-class Runtime:
-    """A bundle and its ORT session; ``run`` takes stacked numpy inputs."""
+RUNTIMES = ("auto", "ort", "openvino", "openvino-bf16")
+DEFAULT_TOLERANCE_MM = 1.0
 
-    def __init__(self, bundle: Bundle, threads: int = 0, providers=None):
-        import onnxruntime as ort
 
-        self.bundle = bundle
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(bundle.onnx_path), so,
-                                            providers=providers or ["CPUExecutionProvider"])
+class RuntimeDeviates(RuntimeError):
+    pass
+
+
+class _OrtEngine:
+    name = "ort"
+
+    def __init__(self, bundle: Bundle, threads: int, providers=None):
+        from hoitg.core.onnx_session import open_session
+
+        self.session = open_session(bundle.onnx_path, threads, RuntimeError, providers)
         self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def run(self, feeds: dict) -> list:
+        return self.session.run(self.output_names, feeds)
+
+
+class _OpenVinoEngine:
+    """OpenVINO's CPU plugin on the same ONNX file; ``precision`` f32 or bf16 (its inference
+    precision hint: bf16 runs the AMX / AVX-512-BF16 units)."""
+
+    def __init__(self, bundle: Bundle, threads: int, precision: str = "f32"):
+        import openvino as ov
+
+        self.name = "openvino" if precision == "f32" else f"openvino-{precision}"
+        cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+        if threads:
+            cfg["INFERENCE_NUM_THREADS"] = int(threads)
+        self.compiled = ov.Core().compile_model(str(bundle.onnx_path), "CPU", cfg)
+        self.output_names = [o.get_any_name() for o in self.compiled.outputs]
+        self._outputs = list(self.compiled.outputs)
+        import threading
+
+        self._local = threading.local()  # an infer request per thread
+
+    def run(self, feeds: dict) -> list:
+        req = getattr(self._local, "req", None)
+        if req is None:
+            req = self._local.req = self.compiled.create_infer_request()
+        res = req.infer(feeds)
+        return [np.array(res[o]) for o in self._outputs]
+
+
+def bf16_cpu() -> bool:
+    from hoitg.core.machine import cpu_info
+
+    isa = set(cpu_info()["isa"])
+    return bool(isa & {"avx512_bf16", "amx_bf16"})
+
+
+def make_engine(name: str, bundle: Bundle, threads: int = 0, providers=None):
+    if name == "ort":
+        return _OrtEngine(bundle, threads, providers)
+    if name in ("openvino", "openvino-bf16"):
+        try:
+            import openvino  # noqa: F401
+        except ImportError:
+            raise RuntimeError("OpenVINO is not installed: pip install -e '.[openvino]'") from None
+        return _OpenVinoEngine(bundle, threads, "f32" if name == "openvino" else "bf16")
+    raise ValueError(f"unknown runtime {name!r}: choose one of {'|'.join(RUNTIMES)}")
+
+
+def probe_feeds(bundle: Bundle) -> list[dict]:
+    """Two real network inputs made without torch: blurred-noise photos with a person's and an
+    object's masks through the service's own preprocessing (the deviation of a runtime is measured
+    on these)."""
+    from hoitg.service.bench import _photo
+    from hoitg.service.preprocess import prepare_inputs
+
+    out = []
+    for seed, oid in ((0, 7), (1, 15 % len(bundle.catalog))):
+        jpg, hm, om = _photo(960, 720, seed)
+        prep, _, _, _ = prepare_inputs(jpg, hm, om, None, None, bundle.catalog.names[oid], 20, oid)
+        out.append((prep.crop[None], np.array([oid])))
+    return out
+
+
+def measure(engine, feeds_list, reference=None, runs: int = 5) -> dict:
+    """Median ms at batch 1 and, against ``reference`` outputs, the human vertices' and object
+    keypoints' mean deviation (mm)."""
+    outs, times = [], []
+    for feeds in feeds_list:
+        outs.append(dict(zip(engine.output_names, engine.run(feeds))))
+    for _ in range(runs):
+        t = time.perf_counter()
+        engine.run(feeds_list[0])
+        times.append(time.perf_counter() - t)
+    res = {"runtime": engine.name, "median_ms": round(1000 * float(np.median(times)), 1)}
+    if reference is not None:
+        dv = [np.linalg.norm(o["human_vertices"] - r["human_vertices"], axis=-1).mean() for o, r in zip(outs, reference)]
+        dk = [np.linalg.norm(o["object_keypoints_refined"] - r["object_keypoints_refined"], axis=-1).mean()
+              for o, r in zip(outs, reference)]
+        res.update(mean_vertex_dev_mm=round(1000 * float(np.mean(dv)), 3),
+                   mean_object_keypoint_dev_mm=round(1000 * float(np.mean(dk)), 3))
+    return res, outs
+
+
+def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolerance_mm: float | None = None,
+                  allow_deviation: bool = False, runs: int = 5):
+    """-> (engine, report). ``auto``: every runtime available here on the bundle's probe inputs;
+    the fastest whose mean vertex deviation from onnxruntime fp32 is under the tolerance (the
+    bundle's ``runtime_tolerance_mm``, else 1 mm). An explicit runtime that deviates is refused
+    (RuntimeDeviates) unless ``allow_deviation``."""
+    if wanted not in RUNTIMES:
+        raise ValueError(f"unknown runtime {wanted!r}: choose one of {'|'.join(RUNTIMES)}")
+    tol = tolerance_mm if tolerance_mm is not None else float(bundle.manifest.get("runtime_tolerance_mm",
+                                                                                  DEFAULT_TOLERANCE_MM))
+    ort_engine = make_engine("ort", bundle, threads)
+    if wanted == "ort":
+        return ort_engine, {"chosen": "ort", "why": "asked for (--runtime ort)", "tolerance_mm": tol, "table": []}
+    import importlib.util
+
+    if wanted == "auto" and importlib.util.find_spec("openvino") is None:
+        return ort_engine, {"chosen": "ort", "why": "the only runtime installed here (pip install -e '.[openvino]' "
+                                                    "adds OpenVINO)", "tolerance_mm": tol, "table": []}
+    feeds = [ort_engine_feeds(bundle, c, i) for c, i in probe_feeds(bundle)]
+    ref_stats, ref = measure(ort_engine, feeds, None, runs)
+    ref_stats.update(mean_vertex_dev_mm=0.0, mean_object_keypoint_dev_mm=0.0, status="reference")
+    table = [ref_stats]
+    names = ["openvino"] + (["openvino-bf16"] if bf16_cpu() else []) if wanted == "auto" else [wanted]
+    engines = {"ort": ort_engine}
+    for name in names:
+        try:
+            eng = make_engine(name, bundle, threads)
+            stats, _ = measure(eng, feeds, ref, runs)
+        except Exception as e:  # not installed, fails to load or to run: skipped with the reason
+            table.append({"runtime": name, "status": f"skipped: {str(e).splitlines()[0][:160]}"})
+            if wanted != "auto":
+                raise RuntimeError(f"runtime {name} cannot run this bundle: {e}") from e
+            continue
+        ok = stats["mean_vertex_dev_mm"] <= tol
+        stats["status"] = "ok" if ok else f"deviates ({stats['mean_vertex_dev_mm']:.2f} mm > {tol:g} mm)"
+        table.append(stats)
+        if ok or allow_deviation:
+            engines[name] = eng
+        elif wanted != "auto":
+            raise RuntimeDeviates(f"runtime {name} deviates from onnxruntime fp32 by {stats['mean_vertex_dev_mm']:.2f} "
+                                  f"mm (mean vertex) on this bundle, over the {tol:g} mm tolerance; use --runtime auto, "
+                                  "or --allow-deviation to run it anyway")
+    usable = [t for t in table if t["runtime"] in engines]
+    best = min(usable, key=lambda t: t["median_ms"])
+    why = ("asked for" if wanted != "auto" else
+           f"the fastest of {', '.join(t['runtime'] for t in usable)} within {tol:g} mm of onnxruntime fp32")
+    for t in table:
+        log.info("runtime %-14s %8s ms  dev %s mm  %s", t["runtime"], t.get("median_ms", "-"),
+                 t.get("mean_vertex_dev_mm", "-"), t.get("status", ""))
+    log.info("runtime chosen: %s (%s)", best["runtime"], why)
+    return engines[best["runtime"]], {"chosen": best["runtime"], "why": why, "tolerance_mm": tol, "table": table}
+
+
+def ort_engine_feeds(bundle: Bundle, crops, ids) -> dict:
+    ids = np.asarray(ids, np.int64)
+    return {"image": np.ascontiguousarray(crops, np.float32), "object_id": ids,
+            "object_keypoints": bundle.catalog.keypoints_array()[ids],
+            "object_adjacency": bundle.catalog.graphs_array()[ids]}
+
+
+class Runtime:
+    """A bundle and its inference engine (onnxruntime by default; ``runtime`` picks another, or
+    ``auto`` measures them, see :func:`choose_engine`); ``run`` takes stacked numpy inputs."""
+
+    def __init__(self, bundle: Bundle, threads: int = 0, providers=None, runtime: str = "ort",
+                 tolerance_mm: float | None = None, allow_deviation: bool = False):
+        self.bundle = bundle
+        if runtime == "ort" or providers:
+            self.engine = make_engine("ort", bundle, threads, providers)
+            self.report = {"chosen": "ort", "why": "the default" if runtime == "ort" else "providers given",
+                           "table": []}
+        else:
+            self.engine, self.report = choose_engine(bundle, threads, runtime, tolerance_mm, allow_deviation)
+        self.output_names = self.engine.output_names
         self.keypoints = bundle.catalog.keypoints_array()
         self.graphs = bundle.catalog.graphs_array()
+
+    @property
+    def session(self):  # the onnxruntime session, where the engine is onnxruntime
+        return getattr(self.engine, "session", None)
 
     def feeds(self, crops: np.ndarray, object_ids: np.ndarray) -> dict:
         ids = np.asarray(object_ids, np.int64)
@@ -47,7 +211,7 @@ class Runtime:
                 "object_keypoints": self.keypoints[ids], "object_adjacency": self.graphs[ids]}
 
     def run(self, crops: np.ndarray, object_ids: np.ndarray) -> dict:
-        outs = self.session.run(self.output_names, self.feeds(crops, object_ids))
+        outs = self.engine.run(self.feeds(crops, object_ids))
         return dict(zip(self.output_names, outs))
 
     def warmup(self) -> float:

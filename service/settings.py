@@ -23,6 +23,11 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     threads: int = 0  # onnxruntime intra-op threads, 0 = all cores
+    # the inference runtime (docs/SERVICE.md, "Runtime"): auto measures those available here on the
+    # bundle's probe inputs and keeps the fastest within the tolerance of onnxruntime fp32
+    runtime: str = "auto"
+    runtime_tolerance_mm: float | None = None  # None: the bundle's, else 1 mm (mean vertex deviation)
+    allow_deviation: bool = False
     max_batch: int = 4  # micro-batch size of one ORT call
     max_wait_ms: float = 5.0  # how long the batcher waits to fill a batch
     queue_size: int = 32  # requests waiting for inference; beyond it: 503

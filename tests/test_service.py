@@ -19,7 +19,8 @@ W, H = 1920, 1080
 
 
 def start_server(bundle, **env):
-    return spawn_server(bundle, env, threads=2)
+    # onnxruntime unless a test asks for another: the runtime choice (auto) measures at start-up
+    return spawn_server(bundle, {"runtime": "ort", **env}, threads=2)
 
 
 @pytest.fixture(scope="module")
