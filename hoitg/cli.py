@@ -135,12 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="time the network on every available runtime")
     model_args(p)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--checkpoint")
-    g.add_argument("--random-init", action="store_true", default=True)
-    p.add_argument("--export", help="use this bundle's weights (and its model.onnx for the ORT runtimes)")
+    g.add_argument("--checkpoint", help="a training checkpoint's weights (without it and --export: random weights)")
+    g.add_argument("--export", help="a bundle: its own model.onnx on ort, openvino, openvino-bf16 (deviation from "
+                                    "onnxruntime fp32 and Chamfer distances on synthetic scenes made on the fly)")
     p.add_argument("--batch", default="1", help="comma-separated batch sizes, e.g. 1,4")
     p.add_argument("--runs", type=int, default=5, help="timed runs per runtime (median reported)")
-    p.add_argument("--runtimes", help="comma-separated subset of torch-fp32,torch-bf16,ort-fp32,ort-int8,ort-openvino")
+    p.add_argument("--runtimes", help="comma-separated subset: torch-fp32,torch-bf16,ort-fp32,ort-fp16w,ort-fp16,ort-int8,"
+                                      "ort-openvino,openvino (with --export: ort,openvino,openvino-bf16)")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_bench)

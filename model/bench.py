@@ -10,6 +10,7 @@ deviation from torch-fp32 on the same input (mean and max, mm).
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import tempfile
@@ -159,24 +160,102 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, scenes: int = 6,
+                 runtimes=("ort", "openvino", "openvino-bf16")) -> dict:
+    """A bundle's own ONNX on every runtime here: median ms per batch size, and on crops of
+    ``scenes`` synthetic scenes made on the fly (their ground-truth masks, the service's
+    preprocessing) the mean vertex / object-keypoint deviation from onnxruntime fp32 of the same
+    file and the Chamfer distances (human, object) against the scenes' ground truth."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.model.body import load_body_model
+    from hoitg.model.data import SynthDataset
+    from hoitg.model.evaluate import score_one
+    from hoitg.model.synth import synthesize
+    from hoitg.service.preprocess import prepare
+    from hoitg.service.results import build_result
+    from hoitg.service.runtime import make_engine, ort_engine_feeds
+
+    bundle = Bundle.load(export)
+    tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-scenes-"))
+    synthesize(scenes, tmp, seed=0, workers=1)
+    ds = SynthDataset(tmp)
+    body = load_body_model(bundle.manifest["body"]["model"], real=True)
+    items = []
+    for i in range(len(ds)):
+        img, hm, om, gt = ds.load_raw(i)
+        prep = prepare(img, hm, om)
+        oid = int(gt["object_id"])
+        with torch.no_grad():
+            gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
+                      torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
+        tmpl = bundle.catalog.objects[oid]
+        items.append((prep, oid, gt, gv.numpy().astype(np.float64) + gt["pelvis_cam"],
+                      tmpl.vertices @ gt["object_rotation"].T + gt["object_translation"]))
+    results, skipped, ref = [], {}, None
+    for name in runtimes:
+        try:
+            eng = make_engine(name, bundle, threads)
+        except Exception as e:
+            skipped[name] = str(e).splitlines()[0][:200]
+            continue
+        outs, cds = [], []
+        for prep, oid, gt, gv, go in items:
+            o = dict(zip(eng.output_names, eng.run(ort_engine_feeds(bundle, prep.crop[None], [oid]))))
+            outs.append(o)
+            res = build_result(bundle, prep, {k: v[0] for k, v in o.items()}, oid, {"source": "gt"})
+            tm = bundle.catalog.objects[oid]
+            cds.append(score_one(res.human_vertices, gv, bundle.faces, res.object_vertices, go, tm.faces, None, seed=0))
+        if ref is None:
+            ref = outs
+        dv = [np.linalg.norm(o["human_vertices"] - r["human_vertices"], axis=-1).mean() for o, r in zip(outs, ref)]
+        dk = [np.linalg.norm(o["object_keypoints_refined"] - r["object_keypoints_refined"], axis=-1).mean()
+              for o, r in zip(outs, ref)]
+        for batch in batches:
+            k = [items[j % len(items)] for j in range(batch)]
+            feeds = ort_engine_feeds(bundle, np.concatenate([x[0].crop[None] for x in k]), [x[1] for x in k])
+            med, _ = _timed(lambda: eng.run(feeds), runs)
+            results.append({"runtime": name, "batch": batch, "median_ms": round(med * 1000, 1),
+                            "images_per_s": round(batch / med, 2),
+                            "mean_vertex_dev_mm": round(1000 * float(np.mean(dv)), 3),
+                            "mean_object_keypoint_dev_mm": round(1000 * float(np.mean(dk)), 3),
+                            "cd_human_cm": round(float(np.mean([c["cd_human_cm"] for c in cds])), 3),
+                            "cd_object_cm": round(float(np.mean([c["cd_object_cm"] for c in cds])), 3)})
+    return {"bundle": str(export), "precision": bundle.manifest.get("precision"), "scenes": len(items),
+            "reference": "ort (onnxruntime CPU, the same file)", "results": results, "skipped": skipped,
+            "machine": dict(machine_info(), threads=threads or os.cpu_count())}
+
+
+def format_bundle_table(report: dict) -> str:
+    m = report["machine"]
+    lines = [f"{report['bundle']} ({report['precision']}), {report['scenes']} synthetic scenes; machine {m['cpu']} "
+             f"({', '.join(m['isa'])}), {m['threads']} threads",
+             "| runtime | batch | median ms | images/s | mean vertex dev mm | object kp dev mm | CD human cm | CD object cm |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in report["results"]:
+        lines.append(f"| {r['runtime']} | {r['batch']} | {r['median_ms']} | {r['images_per_s']} | "
+                     f"{r['mean_vertex_dev_mm']} | {r['mean_object_keypoint_dev_mm']} | {r['cd_human_cm']} | "
+                     f"{r['cd_object_cm']} |")
+    for k, v in report["skipped"].items():
+        lines.append(f"| {k} | skipped: {v} | | | | | | |")
+    return "\n".join(lines)
+
+
 def bench_cli(args) -> int:
     from hoitg.model.export import load_checkpoint_into
     from hoitg.model.network import build_network
 
+    batches = [int(b) for b in str(args.batch).split(",") if b]
+    if args.export:  # the bundle's own weights, on the runtimes the service can run
+        rts = tuple(args.runtimes.split(",")) if args.runtimes else ("ort", "openvino", "openvino-bf16")
+        report = bench_bundle(Path(args.export), batches, args.runs, args.threads, runtimes=rts)
+        print(json.dumps(report, indent=2) if args.json else format_bundle_table(report))
+        return 0
     torch.manual_seed(0)
     net = build_network(args.config, args.body, args.smplh_dir)
     onnx_path = None
     if args.checkpoint:
         load_checkpoint_into(net, Path(args.checkpoint))
-    if args.export:
-        from hoitg.core.bundle import Bundle
-
-        b = Bundle.load(args.export)
-        onnx_path = b.onnx_path if b.manifest.get("precision") == "fp32" else None
-        ckpt = b.root / "checkpoint.pt"
-        if ckpt.is_file():
-            load_checkpoint_into(net, ckpt)
-    batches = [int(b) for b in str(args.batch).split(",") if b]
     runtimes = args.runtimes.split(",") if args.runtimes else None
     report = bench(net, batches, args.runs, runtimes, args.threads, onnx_path)
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -241,3 +241,18 @@ def test_real_intrinsics_put_the_answer_in_the_photos_camera(default_server, sce
                       ({"intrinsics": "[1, 2, 3]"}, "[fx, fy, cx, cy]"), ({"focal_px": "[NaN]"}, "focal_px")):
         r = post(url, files, {**data, **bad})
         assert r.status_code == 422 and word in r.json()["detail"], (bad, r.text)
+
+
+def test_serve_runtime_auto_says_what_it_chose(lite_bundle):
+    proc, url = start_server(lite_bundle[0], runtime="auto")
+    try:
+        rt = httpx.get(url + "/readyz").json()["runtime"]
+        assert rt["chosen"] in ("ort", "openvino", "openvino-bf16") and rt["why"]
+        name = httpx.get(url + "/v2/models").json()["models"][0]["name"]
+        assert httpx.get(url + f"/v2/models/{name}").json()["parameters"]["runtime"] == rt["chosen"]
+        if rt["table"]:  # OpenVINO installed: every candidate measured, the chosen within the tolerance
+            chosen = next(t for t in rt["table"] if t["runtime"] == rt["chosen"])
+            assert chosen["mean_vertex_dev_mm"] <= rt["tolerance_mm"]
+    finally:
+        proc.terminate()
+        proc.wait(10)

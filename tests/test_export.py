@@ -110,3 +110,23 @@ def test_export_cli(tmp_path):
     assert info["catalog"]["sha256"] == load_catalog().sha256() and info["catalog"]["objects"] == 20
     assert info["configuration"]["name"] == "lite" and info["configuration"]["hand_box_signed_sizes"] is False
     assert info["preprocessing"]["box_expansion"] == 1.3 and info["trained"] is False
+
+
+def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bundle):
+    """auto: every runtime here on the bundle's probe inputs; the chosen one is the fastest of
+    those within the tolerance; an explicit runtime over the tolerance is refused."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.service.runtime import Runtime, RuntimeDeviates, choose_engine
+
+    b = Bundle.load(lite_bundle[0])
+    pytest.importorskip("openvino")
+    engine, report = choose_engine(b, threads=1, wanted="auto", runs=2)
+    table = {t["runtime"]: t for t in report["table"]}
+    assert table["ort"]["status"] == "reference" and "openvino" in table
+    assert table["openvino"]["mean_vertex_dev_mm"] < 1.0  # fp32 in both: the same numbers within float noise
+    usable = [t for t in report["table"] if t["status"] in ("ok", "reference")]
+    assert report["chosen"] == min(usable, key=lambda t: t["median_ms"])["runtime"] == engine.name
+    with pytest.raises(RuntimeDeviates, match="deviates"):
+        choose_engine(b, threads=1, wanted="openvino", tolerance_mm=-1.0, runs=1)
+    rt = Runtime(b, 1, runtime="openvino", tolerance_mm=-1.0, allow_deviation=True)
+    assert rt.report["chosen"] == "openvino" and rt.session is None
