@@ -250,7 +250,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import parse_camera, person_summary, prepare
+    from hoitg.service.preprocess import LANDMARKS_ON_MASK, landmarks_on_mask, parse_camera, person_summary, prepare
     from hoitg.service.refine import landmarks_for_fit, refine_result
     from hoitg.service.results import build_result
     from hoitg.service.segment import MaskChain, MaskState, build_chain
@@ -294,6 +294,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             hm = om = None
         if person_model is not None:
             person = person_model(img)
+            if person is not None and hm is not None and landmarks_on_mask(person, hm) < LANDMARKS_ON_MASK:
+                person = None  # as the service: landmarks mostly off the person's mask are not hers
         psum = person_summary(person) if person is not None and landmarks in ("auto", "person") else None
         if landmarks == "simulated":
             psum = simulated_person(gt, i)

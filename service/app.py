@@ -34,6 +34,7 @@ from hoitg.service.refine import MODES, landmarks_for_fit, refine_result
 from hoitg.service.segment import SegmenterError, build_chain
 from hoitg.service.results import b64, build_result, mask_png, model_info
 from hoitg.service.runtime import MicroBatcher, QueueFull, Runtime
+from hoitg.service import schemas as S
 from hoitg.service.schemas import Answer
 from hoitg.service.settings import Settings
 
@@ -263,11 +264,12 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     async def http_error(request, exc: StarletteHTTPException):
         return _error(exc.status_code, str(exc.detail), exc.headers)
 
-    @app.get("/healthz", summary="liveness: the process answers", responses=_errors(500))
+    @app.get("/healthz", summary="liveness: the process answers", response_model=S.Health, responses=_errors(500))
     async def healthz():
         return {"status": "alive"}
 
-    @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done", responses=_errors(500, 503))
+    @app.get("/readyz", summary="readiness: bundle loaded and warm-up inference done", response_model=S.Ready,
+             responses=_errors(500, 503))
     async def readyz(s: State = Depends(get_state)):
         if not s.ready:
             if s.error:
@@ -298,7 +300,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                 for i, o in enumerate(s.bundle.catalog.objects)]
 
     @app.get("/v1/objects/{name}/mesh", summary="one object's template mesh (metres, its own frame)",
-             responses=_errors(401, 404, 422, 500, 503))
+             response_model=S.Mesh, responses=_errors(401, 404, 422, 500, 503))
     async def object_mesh(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -309,7 +311,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         return {"name": o.name, "vertices": np.round(o.vertices, 6).tolist(), "faces": np.asarray(o.faces).tolist()}
 
     @app.get("/v1/body/faces", summary="the human mesh's triangles (the same for every answer)",
-             responses=_errors(401, 500, 503))
+             response_model=S.BodyFaces, responses=_errors(401, 500, 503))
     async def body_faces(s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -318,22 +320,23 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
 
     # ---------------------------------------------------------------- Open Inference Protocol (v2)
     # health and metadata as KServe / Triton clients expect them; inference stays /v1/reconstruct
-    @app.get("/v2/health/live", summary="OIP liveness", responses=_errors(500))
+    @app.get("/v2/health/live", summary="OIP liveness", response_model=S.Live, responses=_errors(500))
     async def v2_live():
         return {"live": True}
 
-    @app.get("/v2/health/ready", summary="OIP readiness", responses=_errors(500, 503))
+    @app.get("/v2/health/ready", summary="OIP readiness", response_model=S.ReadyFlag, responses=_errors(500, 503))
     async def v2_ready(s: State = Depends(get_state)):
         if not s.ready:
             return JSONResponse({"ready": False, "detail": f"not ready: {s.error or s.phase}"}, 503,
                                 {"Retry-After": "1"})
         return {"ready": True}
 
-    @app.get("/v2", summary="OIP server metadata", responses=_errors(401, 500))
+    @app.get("/v2", summary="OIP server metadata", response_model=S.ServerMeta, responses=_errors(401, 500))
     async def v2_server():
         return {"name": "hoitg", "version": __version__, "extensions": []}
 
-    @app.get("/v2/models", summary="the models this server serves", responses=_errors(401, 500, 503))
+    @app.get("/v2/models", summary="the models this server serves", response_model=S.ModelList,
+             responses=_errors(401, 500, 503))
     async def v2_models(s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -342,7 +345,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                             "ready": s.ready}]}
 
     @app.get("/v2/models/{name}", summary="OIP model metadata: inputs and outputs of the network",
-             responses=_errors(401, 404, 422, 500, 503))
+             response_model=S.OipModel, responses=_errors(401, 404, 422, 500, 503))
     async def v2_model(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
             return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
@@ -350,7 +353,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
         return oip_model(s)
 
-    @app.get("/v2/models/{name}/ready", summary="OIP model readiness", responses=_errors(401, 404, 422, 500, 503))
+    @app.get("/v2/models/{name}/ready", summary="OIP model readiness", response_model=S.ModelReady,
+             responses=_errors(401, 404, 422, 500, 503))
     async def v2_model_ready(name: str, s: State = Depends(get_state)):
         if s.bundle is not None and name != s.bundle.name:
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")

@@ -472,10 +472,17 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     seg_s = 0.0
     if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
         seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
+    landmark_warning = None
     if wants_person and st.person is None and not st.person_model_ran:
         t = time.perf_counter()
         st.person = pm.run(img)
         seg_s += time.perf_counter() - t
+        if st.person is not None and st.masks[0] is not None:
+            share = landmarks_on_mask(st.person, st.masks[0])
+            if share < LANDMARKS_ON_MASK:  # another person, or a wrong detection: not this person's pose
+                st.person = None
+                landmark_warning = (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% "
+                                    "on it): another person? They were not used; send keypoints for this person")
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
@@ -484,6 +491,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
             "segment_ms": round(seg_s * 1000, 2),
             "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape), "keypoints": kps,
             "decoded_at": f"1/{reduce}", "camera": real_camera}
+    if landmark_warning:
+        info["warnings"].append(landmark_warning)
     if st.person_fallback:
         info["warnings"].insert(0, "the person model found no person; the person's mask comes from the bundled "
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
@@ -493,6 +502,26 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
 
 SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame
+LANDMARKS_ON_MASK = 0.6  # share of the visible landmarks that must lie on (near) the given person mask
+
+
+def landmarks_on_mask(person, mask: np.ndarray, margin_fraction: float = 0.03) -> float:
+    """The share of the person model's visible landmarks (visibility >= 0.5) within a margin (3%
+    of the mask's box size) of ``mask``; 1.0 when none is visible."""
+    pts = [(x, y) for (x, y, _), v in zip(person.landmarks_px, person.visibility) if v >= 0.5]
+    if not pts:
+        return 1.0
+    bx, by, bw, bh = mask_box(mask)
+    d = max(2, int(margin_fraction * max(bw, bh)))
+    h, w = mask.shape
+    sub_x0, sub_y0 = max(0, int(bx) - d), max(0, int(by) - d)
+    sub = mask[sub_y0:min(h, int(by + bh) + d), sub_x0:min(w, int(bx + bw) + d)].astype(np.uint8)
+    near = cv2.dilate(sub, np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool)
+    hits = 0
+    for x, y in pts:
+        u, v = int(round(x)) - sub_x0, int(round(y)) - sub_y0
+        hits += 0 <= v < near.shape[0] and 0 <= u < near.shape[1] and bool(near[v, u])
+    return hits / len(pts)
 
 
 def exif_focal_35mm(data: bytes) -> float | None:

@@ -85,7 +85,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
         "object": {"name": template.name, "id": int(object_id), "rotation": rot.tolist(), "translation": trans.tolist()},
         "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
         "camera": camera,
-        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints", "camera")},
+        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints", "camera", "decoded_at")},
         "crop_box_px": [float(v) for v in prep.crop_box],
         "model": model_info(bundle),
         "warnings": list(mask_info.get("warnings", [])),

@@ -98,3 +98,73 @@ class Answer(_Open):
         "model": {"name": "default", "version": "0.1.0", "config": "lite", "body": "anny", "precision": "fp16w",
                   "trained": True},
         "warnings": [], "timings_ms": {"total": 160.0}}]})
+
+
+class Health(_Open):
+    status: str = Field(description="alive")
+
+
+class Ready(_Open):
+    status: str = Field(description="ready")
+    model: ModelInfo
+    queue_depth: int
+    runtime: dict = Field(description="the inference runtime chosen at start-up: chosen, why, tolerance_mm, table")
+    segmenters: list[str]
+    person_model: Optional[dict] = None
+
+
+class Live(_Open):
+    live: bool
+
+
+class ReadyFlag(_Open):
+    ready: bool
+
+
+class ServerMeta(_Open):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class OipTensor(_Open):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class OipModel(_Open):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[OipTensor]
+    outputs: list[OipTensor]
+    parameters: dict
+
+
+class ModelEntry(_Open):
+    name: str
+    versions: list[str]
+    platform: str
+    ready: bool
+
+
+class ModelList(_Open):
+    models: list[ModelEntry]
+
+
+class ModelReady(_Open):
+    name: str
+    ready: bool
+
+
+class Mesh(_Open):
+    name: str
+    vertices: list[Vec3]
+    faces: list[list[int]]
+
+
+class BodyFaces(_Open):
+    body: str
+    vertex_count: int
+    faces: list[list[int]]

@@ -163,6 +163,29 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
     assert n["human"]["pose_source"] == "network" and "pose_stage" not in n["refine"]
 
 
+def test_landmarks_of_someone_else_are_not_used(default_server):
+    """Masks sent with the photo: the person model runs for landmarks only; landmarks that lie off
+    the given person mask (another person, a wrong detection) are dropped, with a warning."""
+    import httpx
+
+    img = astronaut()
+    h, w = img.shape[:2]
+    elsewhere = np.zeros((h, w), np.uint8)
+    elsewhere[380:500, 400:500] = 255  # a "person" in the corner: not her
+    files = {"image": ("p.jpg", cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()),
+             "human_mask": ("h.png", cv2.imencode(".png", elsewhere)[1].tobytes())}
+    a = httpx.post(default_server + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
+    assert "person" not in a and a["human"]["pose_source"] == "network"
+    assert any("off the given human mask" in x for x in a["warnings"])
+    # her own mask (the person model's, returned earlier): her landmarks are used
+    first = post(default_server, img, {"object": "backpack", "refine": "none"}, {"return_masks": "1"}).json()
+    import base64
+
+    files["human_mask"] = ("h.png", base64.b64decode(first["masks"]["human_png"]))
+    a = httpx.post(default_server + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
+    assert "person" in a and a["human"]["pose_source"] == "landmarks"
+
+
 def test_photo_without_a_person_is_refused(default_server):
     noise = (np.random.default_rng(1).random((480, 640, 3)) * 255).astype(np.uint8)
     r = post(default_server, noise, {"object": "backpack"})
