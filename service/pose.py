@@ -55,8 +55,19 @@ def attachments(body: BodyLBS) -> np.ndarray:
     it most (the head for the face, the feet for toes and heels)."""
     att = np.array([max(p, 0) for p in body.parents] + [0] * (len(JOINT_NAMES) - len(body.parents)))
     w = body.keypoint_regressor @ body.lbs_weights.astype(np.float64)  # [21, J]
-    att[len(body.parents):] = np.argmax(w[:, :BODY_JOINTS], 1)
+    att[len(body.parents):] = np.argmax(w, 1)  # finger tips: their last finger joint
     return att
+
+
+def within_fit(body: BodyLBS, att: np.ndarray) -> np.ndarray:
+    """Attachments moved up the tree into the joints the fit's kinematics covers (a finger's to
+    its wrist)."""
+    out = att.copy()
+    for k, j in enumerate(out):
+        while j >= BODY_JOINTS:
+            j = body.parents[j]
+        out[k] = j
+    return out
 
 
 def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
@@ -118,6 +129,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     _, j_rest = body.rest(betas)
     j0 = j_rest[0]
     att = attachments(body)
+    att_fit = within_fit(body, att)
     g_rot_net, g_t_net = body.global_transforms(rot_net[:BODY_JOINTS], j_rest)
     a_net = g_t_net - np.einsum("jab,jb->ja", g_rot_net, j_rest[:BODY_JOINTS])
 
@@ -128,7 +140,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     pts = np.unique(np.concatenate([li, np.array(bi, int)])).astype(int)
     slot = {int(j): k for k, j in enumerate(pts)}
     p_rel = np.asarray(joints_cam, np.float64)[pts] - pelvis
-    b_of = att[pts]
+    b_of = att_fit[pts]
     # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
     q = np.einsum("kba,kb->ka", g_rot_net[b_of], p_rel + j0 - a_net[b_of])
     height = float(np.ptp(obs[:, 1])) or 1.0

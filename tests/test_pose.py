@@ -115,6 +115,8 @@ def test_the_deformation_keeps_the_networks_detail(body):
     moved = np.linalg.norm(j4 - j, axis=1)
     assert moved[JOINT_NAMES.index("left_wrist")] > 0.05
     assert moved[JOINT_NAMES.index("right_wrist")] < 1e-9 and moved[JOINT_NAMES.index("nose")] < 1e-9
+    # the finger-tip keypoints go with their hand (not with the pelvis)
+    assert moved[JOINT_NAMES.index("left_index_tip")] > 0.05 and moved[JOINT_NAMES.index("right_index_tip")] < 1e-9
     # the offsets of the hand's vertices, seen from the wrist's frame, are what they were
     w = body.lbs_weights[:, JOINT_NAMES.index("left_wrist")] > 0.99
     assert w.sum() > 20
