@@ -604,7 +604,8 @@ def serve_cli(args) -> int:
         overrides["person_model"] = False
     settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     configure_logging(settings.log_format)
-    limit_malloc_arenas()
+    if settings.malloc_arenas:
+        limit_malloc_arenas(settings.malloc_arenas)
     bundle = Bundle.load(settings.export_dir)  # fail fast, with the bundle's own message
     try:  # fail fast on a bad segmenter too; the app uses this chain
         chain = build_chain(bundle, settings.segmenter, settings.segmenter_config, settings.bundled_segmenter,

@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     reduced_decode: bool = False  # JPEGs decoded at 1/2-1/8 where the crop allows (faster; answers move a few mm)
     request_timeout_s: float = 60.0  # every stage of a request together; beyond it: 503
     warmup: bool = True
+    malloc_arenas: int = 2  # glibc malloc arenas (0: glibc's default, 8 per core); fewer hold less freed memory
     warmup_runs: int = 1  # inferences before /readyz says ready
     shutdown_grace_s: float = 30.0  # on SIGTERM: how long in-flight requests may take to finish
     # security (docs/SERVICE.md, "Security"): an API key on every endpoint but the health probes;
