@@ -46,7 +46,7 @@ USER_ARRAYS = ("smplh_layer.",)
 FROM_BASE_DATA = ("body.", "down_1723.", "down_431.", "up_1723.", "up_full.", "human_adjacency")
 
 
-class ImportError_(ValueError):
+class CheckpointImportError(ValueError):
     """The checkpoint or a base-data file does not fit (the message names it)."""
 
 
@@ -61,14 +61,14 @@ def read_checkpoint(path: Path) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:
-        raise ImportError_(f"checkpoint {path} is unreadable ({e}): truncated or not a torch file") from e
+        raise CheckpointImportError(f"checkpoint {path} is unreadable ({e}): truncated or not a torch file") from e
     if isinstance(ck, dict):
         for k in ("model_state_dict", "network", "state_dict", "model"):
             if k in ck and isinstance(ck[k], dict):
                 ck = ck[k]
                 break
     if not isinstance(ck, dict) or not all(torch.is_tensor(v) for v in ck.values()):
-        raise ImportError_(f"checkpoint {path}: expected a state dict (or a dict holding 'model_state_dict')")
+        raise CheckpointImportError(f"checkpoint {path}: expected a state dict (or a dict holding 'model_state_dict')")
     return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in ck.items()}
 
 
@@ -82,9 +82,9 @@ def map_state_dict(net, ref: dict) -> tuple[dict, dict]:
             continue
         rk = to_reference_key(k)
         if rk not in ref:
-            raise ImportError_(f"checkpoint lacks {rk!r} (for {k}, shape {tuple(v.shape)})")
+            raise CheckpointImportError(f"checkpoint lacks {rk!r} (for {k}, shape {tuple(v.shape)})")
         if tuple(ref[rk].shape) != tuple(v.shape):
-            raise ImportError_(f"checkpoint tensor {rk!r} has shape {tuple(ref[rk].shape)}, "
+            raise CheckpointImportError(f"checkpoint tensor {rk!r} has shape {tuple(ref[rk].shape)}, "
                                f"the paper network needs {tuple(v.shape)}")
         mapped[k] = ref[rk].to(v.dtype)
         used.add(rk)
@@ -102,14 +102,14 @@ def map_state_dict(net, ref: dict) -> tuple[dict, dict]:
         else:
             unexpected.append(rk)
     if unexpected:
-        raise ImportError_(f"checkpoint has {len(unexpected)} tensors the reference layout does not: "
+        raise CheckpointImportError(f"checkpoint has {len(unexpected)} tensors the reference layout does not: "
                            f"{unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
     return mapped, {k: len(v) for k, v in dropped.items()} | {"mapped": len(used), "dropped_keys": dropped}
 
 
 def _need(path: Path, what: str) -> Path:
     if not path.is_file():
-        raise ImportError_(f"{path} not found: {what}")
+        raise CheckpointImportError(f"{path} not found: {what}")
     return path
 
 
@@ -127,17 +127,17 @@ def load_base_data(base: Path):
         d = np.load(down_p, allow_pickle=True, encoding="latin1")
         dmats = [sp.csr_matrix(m if sp.issparse(m) else np.asarray(m)) for m in d["D"]]
     except Exception as e:
-        raise ImportError_(f"{down_p}: not a METRO mesh_downsampling file with D ({e})") from e
+        raise CheckpointImportError(f"{down_p}: not a METRO mesh_downsampling file with D ({e})") from e
     if [m.shape for m in dmats[:2]] != [(1723, 6890), (431, 1723)]:
-        raise ImportError_(f"{down_p}: D has shapes {[m.shape for m in dmats[:2]]}, expected 1723x6890 and 431x1723")
+        raise CheckpointImportError(f"{down_p}: D has shapes {[m.shape for m in dmats[:2]]}, expected 1723x6890 and 431x1723")
     try:
         u = np.load(up_p, allow_pickle=True)
         by_shape = {np.asarray(u[k]).shape: np.asarray(u[k]) for k in u.files}
         u1, u2 = by_shape[(1723, 431)], by_shape[(6890, 1723)]
     except KeyError:
-        raise ImportError_(f"{up_p}: needs a 1723x431 and a 6890x1723 array")
+        raise CheckpointImportError(f"{up_p}: needs a 1723x431 and a 6890x1723 array")
     except Exception as e:
-        raise ImportError_(f"{up_p}: unreadable ({e})") from e
+        raise CheckpointImportError(f"{up_p}: unreadable ({e})") from e
     g = base / "graph"
     parts = {}
     for name in ("indices", "values", "size"):
@@ -145,10 +145,10 @@ def load_base_data(base: Path):
         try:
             parts[name] = torch.load(p, map_location="cpu", weights_only=False)
         except Exception as e:
-            raise ImportError_(f"{p}: unreadable ({e})") from e
+            raise CheckpointImportError(f"{p}: unreadable ({e})") from e
     size = tuple(int(s) for s in torch.as_tensor(parts["size"]).tolist())
     if size != (431, 431):
-        raise ImportError_(f"{g / 'smpl_431_adjmat_size.pt'}: size {size}, expected (431, 431)")
+        raise CheckpointImportError(f"{g / 'smpl_431_adjmat_size.pt'}: size {size}, expected (431, 431)")
     adj = torch.sparse_coo_tensor(torch.as_tensor(parts["indices"]), torch.as_tensor(parts["values"]), size)
     hier = MeshHierarchy([SparseRows.from_dense(dmats[0]), SparseRows.from_dense(dmats[1])],
                          [SparseRows.from_dense(u2), SparseRows.from_dense(u1)],

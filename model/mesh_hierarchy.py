@@ -170,7 +170,7 @@ def anny_hierarchy_path() -> Path:
     return DATA_DIR / "body" / "anny_hierarchy.npz"
 
 
-def hierarchy_for(body, cache: bool = True) -> MeshHierarchy:
+def hierarchy_for(body) -> MeshHierarchy:
     """The hierarchy of a body model: Anny's is shipped; others are built from the faces."""
     if body.name == "anny" and anny_hierarchy_path().is_file():
         return MeshHierarchy.load(anny_hierarchy_path())

@@ -315,6 +315,8 @@ class TransformerLayer(nn.Module):
 
     def __init__(self, d: int, heads: int):
         super().__init__()
+        # self-attention; named cross_attn because the reference checkpoint's keys are (the importer
+        # maps them one to one)
         self.cross_attn = nn.MultiheadAttention(d, heads, batch_first=True)
         self.linear1 = nn.Linear(d, d)
         self.linear2 = nn.Linear(d, d)

@@ -164,8 +164,4 @@ def mask_png(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def project(points: np.ndarray, focal, principal) -> np.ndarray:
-    return points[:, :2] / points[:, 2:3] * np.asarray(focal) + np.asarray(principal)
-
-
-__all__ = ["to_camera_frame", "make_glb", "b64", "mask_png", "project", "io"]
+__all__ = ["to_camera_frame", "make_glb", "b64", "mask_png", "io"]

@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from hoitg.model.import_official import ImportError_, import_official, map_state_dict, read_checkpoint
+from hoitg.model.import_official import CheckpointImportError, import_official, map_state_dict, read_checkpoint
 from test_body import make_fake_smplh
 
 # the reference layout lives in shared/, beside the repository (never in it)
@@ -187,14 +187,14 @@ def test_missing_or_misshaped_tensor_is_named(tmp_path, user_files):
     ok = read_checkpoint(root / "hoitg_behave.pth.tar")
     bad = dict(ok)
     del bad["tgformer.graphResBlock2.1.conv.weight"]
-    with pytest.raises(ImportError_, match="tgformer.graphResBlock2.1.conv.weight"):
+    with pytest.raises(CheckpointImportError, match="tgformer.graphResBlock2.1.conv.weight"):
         map_state_dict(net, bad)
     bad = dict(ok)
     bad["hand4whole.box_net.lhand_size.0.weight"] = torch.zeros(257, 256)
-    with pytest.raises(ImportError_, match=r"hand4whole.box_net.lhand_size.0.weight.*\(257, 256\)"):
+    with pytest.raises(CheckpointImportError, match=r"hand4whole.box_net.lhand_size.0.weight.*\(257, 256\)"):
         map_state_dict(net, bad)
     bad = dict(ok, **{"hand4whole.extra_head.weight": torch.zeros(3)})
-    with pytest.raises(ImportError_, match="extra_head"):
+    with pytest.raises(CheckpointImportError, match="extra_head"):
         map_state_dict(net, bad)
     # the user's SMPL-H buffers inside the file are ignored, not imported
     with_smplh = dict(ok, **{"smplh_layer.shapedirs": torch.zeros(6890, 3, 10)})
@@ -203,7 +203,7 @@ def test_missing_or_misshaped_tensor_is_named(tmp_path, user_files):
 
 def test_missing_base_data_file_is_named(tmp_path, user_files):
     root, _ = user_files
-    with pytest.raises(ImportError_, match="smpl_downsampling.npz"):
+    with pytest.raises(CheckpointImportError, match="smpl_downsampling.npz"):
         import_official(root / "hoitg_behave.pth.tar", root / "smplh", tmp_path, tmp_path / "b")
 
 
