@@ -38,11 +38,16 @@ def demo(tmp_path_factory):
 def test_in_process_and_server_give_the_same_answers(demo, lite_bundle, tmp_path):
     rows = load_rows(demo)
     assert [r.name for r in rows] == ["im0", "im1", "im2", "im3"] and rows[3].bbox == [350, 80, 500, 600]
-    local = run_batch(rows, LocalRunner(lite_bundle[0], 2, batch_size=3), tmp_path / "local", progress=False)
+    # refine=none on both sides: the refinement's optimiser is not a smooth function of its start, and
+    # float noise between batch 3 in-process and batch 1-3 on the server moved a random-weight answer's
+    # refined R by up to 13 degrees (the Ray test below compares refined answers made in equal batches: equal)
+    local = run_batch(rows, LocalRunner(lite_bundle[0], 2, batch_size=3, refine="none"), tmp_path / "local",
+                      progress=False)
     assert local["done"] == 4 and local["failed"] == 0
     proc, url = start_server(lite_bundle[0])
     try:
-        remote = run_batch(load_rows(demo), ServerRunner(url, concurrency=3), tmp_path / "server", progress=False)
+        remote = run_batch(load_rows(demo), ServerRunner(url, concurrency=3, refine="none"), tmp_path / "server",
+                           progress=False)
     finally:
         proc.terminate()
         proc.wait(10)
@@ -52,15 +57,11 @@ def test_in_process_and_server_give_the_same_answers(demo, lite_bundle, tmp_path
     for i in range(4):
         a = json.loads((tmp_path / "local" / f"im{i}.json").read_text())
         b = json.loads((tmp_path / "server" / f"im{i}.json").read_text())
-        # the network's answers agree to float noise (batch 3 in-process, batch 1-3 on the server);
-        # the refinement's optimiser turns that noise into differences of a fraction of a degree
-        assert np.allclose(a["object"]["network"]["rotation"], b["object"]["network"]["rotation"], atol=1e-5)
-        assert np.allclose(a["object"]["network"]["translation"], b["object"]["network"]["translation"], atol=1e-5)
-        # (measured up to 1.3 degrees and a few mm; the refinement's result is not a smooth function of its start)
-        ra, rb = np.array(a["object"]["rotation"]), np.array(b["object"]["rotation"])
-        assert np.degrees(np.arccos(np.clip((np.trace(ra.T @ rb) - 1) / 2, -1, 1))) < 2.5
-        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=0.02)
-        assert a["masks"]["source"] == "given" and a["refine"]["mode"] == "all"
+        # the answers agree to float noise (batch 3 in-process, batch 1-3 on the server)
+        assert np.allclose(a["object"]["rotation"], b["object"]["rotation"], atol=1e-5)
+        assert np.allclose(a["object"]["translation"], b["object"]["translation"], atol=1e-5)
+        assert np.allclose(a["human"]["joints"], b["human"]["joints"], atol=1e-5)
+        assert a["masks"]["source"] == "given" and a["refine"]["mode"] == "none"
         scene = trimesh.load(tmp_path / "local" / f"im{i}.glb")
         assert set(scene.geometry) == {"human", "object"}
     summary = json.loads((tmp_path / "local" / "summary.json").read_text())
