@@ -67,6 +67,10 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
         assert painted > 1000
+        # the GLB is in glTF's frame (-Z ahead); the page turns it back to the camera's (+Z ahead)
+        zmin = page.evaluate("() => { const v = meshes.human.v; let m = Infinity; "
+                             "for (let i = 2; i < v.length; i += 3) m = Math.min(m, v[i]); return m; }")
+        assert zmin > 0
         page.screenshot(path=str(tmp_path / "page.png"))
         browser.close()
 
