@@ -132,7 +132,8 @@ class State:
         if now - self._trimmed < every_s or _LIBC is None:
             return
         self._trimmed = now
-        _LIBC.malloc_trim(0)
+        # on a worker thread: trimming a large heap takes milliseconds the event loop should not wait
+        self.pool.submit(_LIBC.malloc_trim, 0)
 
     async def off_loop(self, timeout: float, fn, *args):
         ctx = contextvars.copy_context()  # the request id follows into the thread's log lines
