@@ -184,7 +184,7 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
     items = []
     for i in range(len(ds)):
         img, hm, om, gt = ds.load_raw(i)
-        prep = prepare(img, hm, om)
+        prep = prepare(img, hm, om, pre=bundle.preprocessing)
         oid = int(gt["object_id"])
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),

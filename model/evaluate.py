@@ -300,7 +300,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         if landmarks == "simulated":
             psum = simulated_person(gt, i)
         lms = landmarks_for_fit(None, psum)
-        prep = prepare(img, hm, om)
+        prep = prepare(img, hm, om, pre=bundle.preprocessing)
         t = time.perf_counter()
         out = runtime.run(prep.crop[None], np.array([oid]))
         t_net.append(time.perf_counter() - t)

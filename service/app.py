@@ -452,7 +452,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         prep, masks, mask_info, t_decode = await s.off_loop(
             left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
             st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"),
-            st.reduced_decode, camera)
+            st.reduced_decode, camera, s.bundle.preprocessing)
         t_pre = time.perf_counter()
         try:
             out = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())

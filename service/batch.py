@@ -251,7 +251,8 @@ class LocalRunner:
                     prep, masks, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox,
                                                                self.catalog_names[oid], object_id=oid,
                                                                segmenter=self.segmenter, object_box=r.object_box,
-                                                               want_landmarks=self.refine in ("pose", "all"))
+                                                               want_landmarks=self.refine in ("pose", "all"),
+                                                               pre=self.bundle.preprocessing)
                     ready.append((r, oid, prep, mask_info, masks))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0

@@ -108,7 +108,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     rt = Runtime(bundle, threads)
     img = decode_image(jpg)
     prep = prepare(img, binarise_mask(decode_image(hm, grayscale=True), img.shape, "h"),
-                   binarise_mask(decode_image(om, grayscale=True), img.shape, "o"))
+                   binarise_mask(decode_image(om, grayscale=True), img.shape, "o"), pre=bundle.preprocessing)
     crop = prep.crop[None]
     rt.run(crop, np.array([7]))
     bare = []

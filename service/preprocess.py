@@ -232,48 +232,49 @@ class Prepared:
         return [f, f], [x0 + side / 2, y0 + side / 2]
 
 
-def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0) -> np.ndarray:
-    """The 2x3 affine map from image pixels to the 512 crop of ``crop_box`` [x0, y0, side]
+def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0, crop_px: int = CROP_PX) -> np.ndarray:
+    """The 2x3 affine map from image pixels to the ``crop_px`` crop of ``crop_box`` [x0, y0, side]
     (optionally rotated about the crop centre, for training augmentation)."""
     x0, y0, side = crop_box
-    s = CROP_PX / side
+    s = crop_px / side
     warp = np.array([[s, 0, -x0 * s], [0, s, -y0 * s]], np.float64)
     if rotation_deg:
-        rot = cv2.getRotationMatrix2D((CROP_PX / 2, CROP_PX / 2), rotation_deg, 1.0)
+        rot = cv2.getRotationMatrix2D((crop_px / 2, crop_px / 2), rotation_deg, 1.0)
         warp = rot @ np.vstack([warp, [0, 0, 1]])
     return warp
 
 
-def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, image_warp=None) -> np.ndarray:
-    """RGB uint8 image and bool masks (or None) -> [5, 512, 512] float32 (RGB/255, masks {0,1}).
+def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, image_warp=None,
+                 crop_px: int = CROP_PX, threshold: int = MASK_THRESHOLD) -> np.ndarray:
+    """RGB uint8 image and bool masks (or None) -> [5, crop_px, crop_px] float32 (RGB/255, masks {0,1}).
     ``image_warp``: the image's own map when it was decoded at another scale than the masks."""
-    rgb = cv2.warpAffine(image, warp if image_warp is None else image_warp, (CROP_PX, CROP_PX),
+    rgb = cv2.warpAffine(image, warp if image_warp is None else image_warp, (crop_px, crop_px),
                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    out = np.empty((5, CROP_PX, CROP_PX), np.float32)
+    out = np.empty((5, crop_px, crop_px), np.float32)
     for k in range(3):
         np.multiply(rgb[..., k], np.float32(1 / 255.0), out=out[k], casting="unsafe")
     for k, m in ((3, human_mask), (4, object_mask)):
         if m is None:
             out[k] = 0
         else:
-            out[k] = _warp_mask(np.asarray(m, bool), warp) >= MASK_THRESHOLD
+            out[k] = _warp_mask(np.asarray(m, bool), warp, crop_px) >= threshold
     return out
 
 
-def _warp_mask(mask: np.ndarray, warp: np.ndarray) -> np.ndarray:
+def _warp_mask(mask: np.ndarray, warp: np.ndarray, crop_px: int = CROP_PX) -> np.ndarray:
     """A bool photo-sized mask through ``warp`` to the crop, as uint8 0/255 (bilinear); only the
     part of the photo the crop sees is scaled to 0/255 and read."""
     inv = cv2.invertAffineTransform(warp)
-    corners = np.array([[0, 0, 1], [CROP_PX, 0, 1], [0, CROP_PX, 1], [CROP_PX, CROP_PX, 1]], np.float64) @ inv.T
+    corners = np.array([[0, 0, 1], [crop_px, 0, 1], [0, crop_px, 1], [crop_px, crop_px, 1]], np.float64) @ inv.T
     h, w = mask.shape
     x0, y0 = (max(0, int(np.floor(v)) - 2) for v in corners.min(0))
     x1, y1 = min(w, int(np.ceil(corners[:, 0].max())) + 3), min(h, int(np.ceil(corners[:, 1].max())) + 3)
     if x1 <= x0 or y1 <= y0:
-        return np.zeros((CROP_PX, CROP_PX), np.uint8)
+        return np.zeros((crop_px, crop_px), np.uint8)
     roi = mask[y0:y1, x0:x1].view(np.uint8) * np.uint8(255)
     shifted = warp.copy()
     shifted[:, 2] += warp[:, :2] @ np.array([x0, y0], np.float64)
-    return cv2.warpAffine(roi, shifted, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR)
+    return cv2.warpAffine(roi, shifted, (crop_px, crop_px), flags=cv2.INTER_LINEAR)
 
 
 def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarray:
@@ -286,18 +287,22 @@ def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarr
 
 
 def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
-            bbox=None, reduce: int = 1, shape=None) -> Prepared:
+            bbox=None, reduce: int = 1, shape=None, pre=None) -> Prepared:
     """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
-    image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's."""
+    image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's.
+    ``pre``: the bundle's preprocessing (``Bundle.preprocessing``; default: the reference's)."""
+    from hoitg.core.bundle import Preprocessing
+
+    pre = pre or Preprocessing()
     h, w = shape[:2] if shape is not None else image.shape[:2]
-    crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox))
-    warp = crop_warp(crop_box)
+    crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox), pre.box_expansion)
+    warp = crop_warp(crop_box, crop_px=pre.crop_px)
     image_warp = warp
     if reduce > 1:
         # reduced pixel i covers photo pixels [r i, r i + r): its centre is at r i + (r - 1) / 2
         r = float(reduce)
         image_warp = warp @ np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1]])
-    crop = warp_to_crop(image, human_mask, object_mask, warp, image_warp)
+    crop = warp_to_crop(image, human_mask, object_mask, warp, image_warp, pre.crop_px, pre.mask_threshold)
     return Prepared(crop, crop_box, (w, h))
 
 
@@ -397,7 +402,7 @@ def _within(a: np.ndarray, b: np.ndarray, d: int) -> bool:
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
                    object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False,
-                   camera: dict | None = None):
+                   camera: dict | None = None, pre=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
@@ -465,8 +470,9 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         img = early.result()
     else:
         if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks) and not wants_person:
-            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box))[2]
-            reduce = jpeg_reduction(side)
+            exp = pre.box_expansion if pre is not None else BOX_EXPANSION
+            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box), exp)[2]
+            reduce = jpeg_reduction(side, pre.crop_px if pre is not None else 0)
         img = decode_image(data, "image", max_megapixels, header=header, reduce=reduce)
     t_decode = time.perf_counter()
     seg_s = 0.0
@@ -498,7 +504,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
     if st.person is not None:
         info["person"] = person_summary(st.person)
-    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape), st.masks, info, t_decode
+    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre), st.masks, info, t_decode
 
 
 SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame

@@ -99,7 +99,8 @@ def probe_feeds(bundle: Bundle) -> list[dict]:
     out = []
     for seed, oid in ((0, 7), (1, 15 % len(bundle.catalog))):
         jpg, hm, om = _photo(960, 720, seed)
-        prep, _, _, _ = prepare_inputs(jpg, hm, om, None, None, bundle.catalog.names[oid], 20, oid)
+        prep, _, _, _ = prepare_inputs(jpg, hm, om, None, None, bundle.catalog.names[oid], 20, oid,
+                                       pre=bundle.preprocessing)
         out.append((prep.crop[None], np.array([oid])))
     return out
 

@@ -222,3 +222,27 @@ def test_the_service_side_never_imports_torch():
     code = ("import sys, hoitg.service.app, hoitg.service.batch, hoitg.service.bench, hoitg.core.render, hoitg.cli; "
             "assert 'torch' not in sys.modules, 'torch was imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_crop_follows_the_bundles_preprocessing(lite_bundle, photo, tmp_path):
+    """A bundle made with another box expansion is served with its own: the service reads the
+    manifest's preprocessing, not a constant of its own."""
+    import shutil
+
+    from hoitg.core.bundle import write_manifest
+
+    b = tmp_path / "wide"
+    shutil.copytree(lite_bundle[0], b)
+    manifest = json.loads((b / "manifest.json").read_text())
+    manifest["preprocessing"]["box_expansion"] = 1.5
+    write_manifest(b, manifest)
+    jpg, hm, om = photo
+    proc, url = start_server(b)
+    try:
+        a = post(url, {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png(hm), "image/png"),
+                       "object_mask": ("o.png", png(om), "image/png")}, {"object": "stool", "refine": "none"}).json()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    x0, y0, side = a["crop_box_px"]
+    assert side == pytest.approx(600 * 1.5) and x0 + side / 2 == pytest.approx(1050)  # 1.3 would give 780

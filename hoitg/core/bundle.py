@@ -31,6 +31,19 @@ class BundleError(ValueError):
     """A bundle is missing a file, or a file does not match its manifest."""
 
 
+@dataclass(frozen=True)
+class Preprocessing:
+    crop_px: int = 512
+    box_expansion: float = 1.3
+    mask_threshold: int = 128
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> "Preprocessing":
+        p = manifest.get("preprocessing", {}) or {}
+        return cls(int(p.get("crop_px", cls.crop_px)), float(p.get("box_expansion", cls.box_expansion)),
+                   int(p.get("mask_threshold", cls.mask_threshold)))
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -58,6 +71,12 @@ class Bundle:
     manifest: dict
     catalog: Catalog
     faces: np.ndarray
+
+    @property
+    def preprocessing(self) -> "Preprocessing":
+        """The crop the network was trained on, as the manifest records it (every consumer reads it
+        from here: a bundle made with other values is served with its own)."""
+        return Preprocessing.from_manifest(self.manifest)
 
     @property
     def onnx_path(self) -> Path:
