@@ -228,16 +228,6 @@ def simulated_person(gt: dict, seed: int) -> dict:
     return {"model": "simulated", "landmarks_px": px, "world_landmarks_m": world, "landmark_names": BLAZEPOSE_NAMES}
 
 
-def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
-    """Mean distance (px) of the projected answer's joints to the landmarks with score >= 0.5."""
-    pts = [(j, x, y) for j, x, y, w in landmarks if w >= 0.5]
-    if not pts:
-        return None
-    p = np.asarray(joints_cam, np.float64)[[j for j, _, _ in pts]]
-    uv = p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * np.asarray(focal) + np.asarray(principal)
-    return float(np.linalg.norm(uv - np.array([[x, y] for _, x, y in pts]), axis=1).mean())
-
-
 def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices",
                     refine: str = "none", landmarks: str = "auto", camera: str = "virtual"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
@@ -255,7 +245,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.service.results import build_result
     from hoitg.service.segment import MaskChain, MaskState, build_chain
 
-    from hoitg.service.pose import pa_mpjpe
+    from hoitg.service.pose import landmark_error_px, pa_mpjpe
 
     if landmarks not in LANDMARKS:
         raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")

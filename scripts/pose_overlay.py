@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from hoitg.core.bundle import Bundle
+from hoitg.core.geometry import project_points
 from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 from hoitg.core.render import overlay
 from hoitg.service.preprocess import prepare_inputs
@@ -45,7 +46,7 @@ def main() -> int:
         f, c = ans["camera"]["focal_px"], ans["camera"]["principal_px"]
         img = overlay(rgb, [(res.human_vertices, res.human_faces, (90, 140, 230))], f, c, alpha=0.5)
         j = np.asarray(ans["human"]["joints"])
-        uv = j[:, :2] / j[:, 2:3] * np.asarray(f) + np.asarray(c)
+        uv = project_points(j, f, c)
         lm = np.asarray(info["person"]["landmarks_px"])
         errs = []
         for i, jj in landmark_joint_pairs(BLAZEPOSE_NAMES):

@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hoitg.core.body import BodyLBS, rodrigues, rot6d_to_matrix
+from hoitg.core.body import BodyLBS
+from hoitg.core.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
 from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
@@ -108,11 +109,22 @@ class PoseFit:
         return self.root_rotation @ r, self.root_rotation @ (t - self.pivot) + self.pivot + self.shift
 
 
-def _reproj_error(uv, obs, w, min_w=0.5):
-    keep = w >= min_w
+def mean_landmark_error(uv, obs, w, min_w: float = 0.5) -> float | None:
+    """Mean pixel distance of projected points ``uv`` to landmarks ``obs`` whose weight is >= ``min_w``."""
+    keep = np.asarray(w) >= min_w
     if not keep.any():
         return None
-    return float(np.linalg.norm(uv[keep] - obs[keep], axis=1).mean())
+    return float(np.linalg.norm(np.asarray(uv)[keep] - np.asarray(obs)[keep], axis=1).mean())
+
+
+def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
+    """The answer's joints projected with its camera against landmarks [(joint, x, y, weight)]:
+    the mean distance (px) over those with weight >= 0.5."""
+    if not landmarks:
+        return None
+    j = np.array([lm[0] for lm in landmarks])
+    uv = project_points(np.asarray(joints_cam, np.float64)[j], focal, principal)
+    return mean_landmark_error(uv, [lm[1:3] for lm in landmarks], [lm[3] for lm in landmarks])
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
@@ -158,7 +170,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         """X [P, 3*nf+3] -> the tracked points, camera frame [P, K, 3]."""
         P = X.shape[0]
         rot = np.broadcast_to(rot_net[:BODY_JOINTS], (P, BODY_JOINTS, 3, 3)).copy()
-        rot[:, FIT_JOINTS] = rodrigues(X[:, :3 * nf].reshape(P, nf, 3)) @ rot_net[FIT_JOINTS]
+        rot[:, FIT_JOINTS] = axis_angle_to_matrix(X[:, :3 * nf].reshape(P, nf, 3)) @ rot_net[FIT_JOINTS]
         g_rot, g_t = body.global_transforms(rot, j_rest[:BODY_JOINTS])
         a_fit = g_t - np.einsum("pjab,jb->pja", g_rot, j_rest[:BODY_JOINTS])
         p = np.einsum("pkab,kb->pka", g_rot[:, b_of], q) + a_fit[:, b_of] - j0
@@ -231,8 +243,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     rigid = np.r_[0:3, 3 * nf:n]
     x_rigid = solve(rigid, x0, 15)
     x = solve(np.arange(n), x_rigid, max_nfev)
-    proj = lambda p: p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * f + c  # noqa: E731
-    err = lambda y: _reproj_error(proj(points(y[None])[0][lm_slots]), obs, wts)  # noqa: E731
+    err = lambda y: mean_landmark_error(project_points(points(y[None])[0][lm_slots], f, c), obs, wts)  # noqa: E731
     e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
         return PoseFit(False, "no landmark with score >= 0.5", e_net, e_fit)
@@ -254,7 +265,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
             return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
                            e_net, e_fit, pose_change_deg=change)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
-    return PoseFit(True, "", e_net, e_fit, verts, joints, change, rodrigues(x[:3]), pelvis, x[3 * nf:].copy(), kind)
+    return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis, x[3 * nf:].copy(), kind)
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
@@ -264,7 +275,7 @@ def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
     _, j_rest = body.rest(betas)
     j0 = j_rest[0]
     rot = rot_net.copy()
-    rot[FIT_JOINTS] = rodrigues(x[:3 * nf].reshape(nf, 3)) @ rot_net[FIT_JOINTS]
+    rot[FIT_JOINTS] = axis_angle_to_matrix(x[:3 * nf].reshape(nf, 3)) @ rot_net[FIT_JOINTS]
     g_net, t_net = body.global_transforms(rot_net, j_rest)
     g_fit, t_fit = body.global_transforms(rot, j_rest)
     a_net = t_net - np.einsum("jab,jb->ja", g_net, j_rest)
@@ -285,15 +296,8 @@ def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
 
 def pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:
     """Mean joint error after the best similarity transform (Procrustes), in the inputs' units."""
-    mp, mg = pred.mean(0), gt.mean(0)
-    p, g = pred - mp, gt - mg
-    u, s, vt = np.linalg.svd(p.T @ g)
-    d = np.sign(np.linalg.det(u @ vt))
-    s[-1] *= d
-    u[:, -1] *= d
-    r = u @ vt
-    scale = s.sum() / (p ** 2).sum()
-    return float(np.linalg.norm(scale * p @ r - g, axis=1).mean())
+    s, r, t = procrustes(pred, gt, scale=True)
+    return float(np.linalg.norm(apply_similarity(pred, s, r, t) - gt, axis=1).mean())
 
 
-__all__ = ["fit_pose", "deform", "world_bones", "attachments", "pa_mpjpe", "PoseFit"]
+__all__ = ["fit_pose", "deform", "world_bones", "attachments", "pa_mpjpe", "landmark_error_px", "PoseFit"]

@@ -6,7 +6,8 @@ answer is the same body with some joints turned away; the fit must bring it back
 import numpy as np
 import pytest
 
-from hoitg.core.body import SHIPPED, BodyLBS, rodrigues
+from hoitg.core.body import SHIPPED, BodyLBS
+from hoitg.core.geometry import axis_angle_to_matrix
 from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
 from hoitg.service.pose import BONES, deform, fit_pose, pa_mpjpe
 
@@ -29,7 +30,7 @@ def scene(body, rng, perturb: bool):
     w = rng.normal(size=(52, 3)) * 0.25
     w[0] = [np.pi, 0, 0]  # upright in the camera frame (y down)
     w[0] += rng.normal(size=3) * 0.2
-    rot_gt = rodrigues(w)
+    rot_gt = axis_angle_to_matrix(w)
     pelvis = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(3.0, 4.5)])
     v, j = body.forward(betas, rot_gt)
     v_gt, j_gt = v + pelvis, j + pelvis
@@ -37,7 +38,7 @@ def scene(body, rng, perturb: bool):
     if perturb:
         for name in PERTURBED:
             k = JOINT_NAMES.index(name)
-            rot_net[k] = rodrigues(rng.normal(size=3) * 0.35) @ rot_net[k]
+            rot_net[k] = axis_angle_to_matrix(rng.normal(size=3) * 0.35) @ rot_net[k]
     v, j = body.forward(betas, rot_net)
     uv = j_gt[:, :2] / j_gt[:, 2:3] * F + C
     lms = [(jj, *(uv[jj] + rng.normal(size=2) * 2.0), 0.9) for _, jj in landmark_joint_pairs(BLAZEPOSE_NAMES)
@@ -59,7 +60,7 @@ def test_numpy_skinning_equals_the_torch_body_model(body):
     rng = np.random.default_rng(1)
     betas, p6 = rng.normal(size=10), rng.normal(size=(52, 6))
     out = m(torch.tensor(betas[None], dtype=torch.float32), torch.tensor(p6[None], dtype=torch.float32))
-    from hoitg.core.body import rot6d_to_matrix
+    from hoitg.core.geometry import rot6d_to_matrix
 
     v, j = body.forward(betas, rot6d_to_matrix(p6))
     assert np.abs(v - out["vertices"][0].numpy()).max() < 1e-5

@@ -17,31 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hoitg.core.geometry import rot6d_to_matrix
+
 ARRAYS = ("v_template", "shapedirs", "j_template", "j_shapedirs", "lbs_weights", "keypoint_regressor", "faces",
           "posedirs", "pose_mean")
 SHIPPED = {"anny": Path(__file__).resolve().parent.parent / "data" / "body" / "anny_lbs.npz"}
-
-
-def rot6d_to_matrix(x: np.ndarray) -> np.ndarray:
-    """[..., 6] -> [..., 3, 3]: 3x2 read row-major, Gram-Schmidt on its columns (as the network)."""
-    m = np.asarray(x, np.float64).reshape(*np.shape(x)[:-1], 3, 2)
-    a1, a2 = m[..., 0], m[..., 1]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-12)
-    a2 = a2 - (b1 * a2).sum(-1, keepdims=True) * b1
-    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-12)
-    return np.stack([b1, b2, np.cross(b1, b2)], -1)
-
-
-def rodrigues(w: np.ndarray) -> np.ndarray:
-    """Axis-angle [..., 3] -> rotation matrices [..., 3, 3] (batched)."""
-    w = np.asarray(w, np.float64)
-    a = np.linalg.norm(w, axis=-1, keepdims=True)
-    k = w / np.maximum(a, 1e-12)
-    kx = np.zeros(w.shape[:-1] + (3, 3))
-    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    kx[..., 1, 0], kx[..., 2, 0], kx[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    s, c = np.sin(a)[..., None], np.cos(a)[..., None]
-    return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
 
 
 class BodyLBS:

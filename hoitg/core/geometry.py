@@ -80,3 +80,9 @@ def apply_similarity(points: np.ndarray, s, rot, t) -> np.ndarray:
     """s * points @ R.T + t for batched points [..., N, 3]."""
     s = np.asarray(s)[..., None, None]
     return s * (points @ np.swapaxes(rot, -1, -2)) + np.asarray(t)[..., None, :]
+
+
+def project_points(points: np.ndarray, focal, principal) -> np.ndarray:
+    """Camera-frame points [N, 3] -> pixels [N, 2] (OpenCV pinhole; depths clamped at 1 mm)."""
+    p = np.asarray(points, np.float64)
+    return p[:, :2] / np.maximum(p[:, 2:3], 1e-3) * np.asarray(focal, np.float64) + np.asarray(principal, np.float64)
