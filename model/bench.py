@@ -174,7 +174,7 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
     from hoitg.model.synth import synthesize
     from hoitg.service.preprocess import prepare
     from hoitg.service.results import build_result
-    from hoitg.service.runtime import make_engine, ort_engine_feeds
+    from hoitg.service.runtime import make_engine, network_feeds
 
     bundle = Bundle.load(export)
     tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-scenes-"))
@@ -201,7 +201,7 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
             continue
         outs, cds = [], []
         for prep, oid, gt, gv, go in items:
-            o = dict(zip(eng.output_names, eng.run(ort_engine_feeds(bundle, prep.crop[None], [oid]))))
+            o = dict(zip(eng.output_names, eng.run(network_feeds(bundle, prep.crop[None], [oid]))))
             outs.append(o)
             res = build_result(bundle, prep, {k: v[0] for k, v in o.items()}, oid, {"source": "gt"})
             tm = bundle.catalog.objects[oid]
@@ -213,7 +213,7 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
               for o, r in zip(outs, ref)]
         for batch in batches:
             k = [items[j % len(items)] for j in range(batch)]
-            feeds = ort_engine_feeds(bundle, np.concatenate([x[0].crop[None] for x in k]), [x[1] for x in k])
+            feeds = network_feeds(bundle, np.concatenate([x[0].crop[None] for x in k]), [x[1] for x in k])
             med, _ = _timed(lambda: eng.run(feeds), runs)
             results.append({"runtime": name, "batch": batch, "median_ms": round(med * 1000, 1),
                             "images_per_s": round(batch / med, 2),

@@ -143,7 +143,7 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
     if wanted == "auto" and importlib.util.find_spec("openvino") is None:
         return ort_engine, {"chosen": "ort", "why": "the only runtime installed here (pip install -e '.[openvino]' "
                                                     "adds OpenVINO)", "tolerance_mm": tol, "table": []}
-    feeds = [ort_engine_feeds(bundle, c, i) for c, i in probe_feeds(bundle)]
+    feeds = [network_feeds(bundle, c, i) for c, i in probe_feeds(bundle)]
     ref_stats, ref = measure(ort_engine, feeds, None, runs)
     ref_stats.update(mean_vertex_dev_mm=0.0, mean_object_keypoint_dev_mm=0.0, status="reference")
     table = [ref_stats]
@@ -178,11 +178,12 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
     return engines[best["runtime"]], {"chosen": best["runtime"], "why": why, "tolerance_mm": tol, "table": table}
 
 
-def ort_engine_feeds(bundle: Bundle, crops, ids) -> dict:
+def network_feeds(bundle: Bundle, crops, ids) -> dict:
+    """The network's four inputs for stacked crops of the given objects."""
+    keypoints, graphs = bundle.catalog.network_arrays()
     ids = np.asarray(ids, np.int64)
     return {"image": np.ascontiguousarray(crops, np.float32), "object_id": ids,
-            "object_keypoints": bundle.catalog.keypoints_array()[ids],
-            "object_adjacency": bundle.catalog.graphs_array()[ids]}
+            "object_keypoints": keypoints[ids], "object_adjacency": graphs[ids]}
 
 
 class Runtime:
@@ -199,17 +200,13 @@ class Runtime:
         else:
             self.engine, self.report = choose_engine(bundle, threads, runtime, tolerance_mm, allow_deviation)
         self.output_names = self.engine.output_names
-        self.keypoints = bundle.catalog.keypoints_array()
-        self.graphs = bundle.catalog.graphs_array()
 
     @property
     def session(self):  # the onnxruntime session, where the engine is onnxruntime
         return getattr(self.engine, "session", None)
 
     def feeds(self, crops: np.ndarray, object_ids: np.ndarray) -> dict:
-        ids = np.asarray(object_ids, np.int64)
-        return {"image": np.ascontiguousarray(crops, np.float32), "object_id": ids,
-                "object_keypoints": self.keypoints[ids], "object_adjacency": self.graphs[ids]}
+        return network_feeds(self.bundle, crops, object_ids)
 
     def run(self, crops: np.ndarray, object_ids: np.ndarray) -> dict:
         outs = self.engine.run(self.feeds(crops, object_ids))

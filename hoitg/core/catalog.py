@@ -117,6 +117,13 @@ class Catalog:
     def graphs_array(self) -> np.ndarray:
         return np.stack([o.graph for o in self.objects]).astype(np.float32)
 
+    def network_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoints [O, 64, 3], adjacency [O, 64, 64]) float32, stacked once: the network's
+        per-object inputs, indexed by object id for every request (treat them as read-only)."""
+        if getattr(self, "_network_arrays", None) is None:
+            self._network_arrays = (self.keypoints_array(), self.graphs_array())
+        return self._network_arrays
+
     def sha256(self) -> str:
         """SHA-256 of what the network and the evaluation read: names in order, keypoints,
         adjacency and template meshes (float32/int64), independent of file layout."""
