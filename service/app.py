@@ -179,8 +179,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         try:
             state.phase = "loading the bundle"
             state.bundle = bundle or await loop.run_in_executor(None, Bundle.load, settings.export_dir)
-            state.phase = "opening the inference session"
-            state.phase = "choosing the runtime" if settings.runtime == "auto" else state.phase
+            state.phase = "choosing the runtime" if settings.runtime == "auto" else "opening the inference session"
             state.runtime = runtime or await loop.run_in_executor(
                 None, functools.partial(Runtime, state.bundle, settings.threads, runtime=settings.runtime,
                                         tolerance_mm=settings.runtime_tolerance_mm,
@@ -275,7 +274,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         if not s.ready:
             if s.error:
                 return _error(503, f"not ready: start-up failed ({s.error}); see the server's log", {"Retry-After": "30"})
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         pm = s.bundle.manifest.get("person_model") if (s.segmenter and s.segmenter.person_model) else None
         return {"status": "ready", "model": model_info(s.bundle), "queue_depth": s.batcher.depth,
                 "runtime": s.runtime.report,
@@ -295,7 +294,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
              responses=_errors(401, 500, 503))
     async def objects(s: State = Depends(get_state)):
         if s.bundle is None:
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         return [ObjectInfo(name=o.name, id=i, keypoints=np.round(o.keypoints, 6).tolist(),
                            extents_m=[round(e, 4) for e in o.extents], vertex_count=len(o.vertices))
                 for i, o in enumerate(s.bundle.catalog.objects)]
@@ -304,7 +303,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
              response_model=S.Mesh, responses=_errors(401, 404, 422, 500, 503))
     async def object_mesh(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         try:
             o = s.bundle.catalog[name]
         except UnknownObjectError as e:
@@ -315,7 +314,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
              response_model=S.BodyFaces, responses=_errors(401, 500, 503))
     async def body_faces(s: State = Depends(get_state)):
         if s.bundle is None:
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         return {"body": s.bundle.manifest["body"]["model"], "vertex_count": int(s.bundle.manifest["body"]["vertex_count"]),
                 "faces": np.asarray(s.bundle.faces).tolist()}
 
@@ -340,7 +339,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
              responses=_errors(401, 500, 503))
     async def v2_models(s: State = Depends(get_state)):
         if s.bundle is None:
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         m = oip_metadata(s.bundle)
         return {"models": [{"name": m["name"], "versions": m["versions"], "platform": m["platform"],
                             "ready": s.ready}]}
@@ -349,7 +348,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
              response_model=S.OipModel, responses=_errors(401, 404, 422, 500, 503))
     async def v2_model(name: str, s: State = Depends(get_state)):
         if s.bundle is None:
-            return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
+            return _not_ready(s)
         if name != s.bundle.name:
             return _error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
         return oip_model(s)
@@ -402,10 +401,13 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     ):
         if not s.ready:
             return _error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
-        if format is None and negotiate(request.headers.get("accept")) is None:
+        answer_type = (GLB if format == "glb" else JSON) if format is not None else negotiate(
+            request.headers.get("accept"))
+        if answer_type is None:
             return _error(406, f"cannot answer as {request.headers.get('accept')!r}: this endpoint gives "
                                f"{JSON} or {GLB} (or send format=json|glb)")
-        bad = {x.strip() for x in (include or "").split(",") if x.strip()} - {"glb", "vertices"}
+        includes = {x.strip() for x in (include or "").split(",") if x.strip()}
+        bad = includes - {"glb", "vertices"}
         if bad:
             return _error(422, f"include takes glb and/or vertices (comma-separated), not {sorted(bad)}")
         st = s.settings
@@ -418,8 +420,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         ticket = {"inferred": False}
         try:
             cam = {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm}
-            return await _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                                      keypoints, refine or refine_form, format, include, return_masks, ticket, cam)
+            return await _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                                      keypoints, refine or refine_form, answer_type == GLB, includes, return_masks,
+                                      ticket, cam)
         except asyncio.TimeoutError:
             return _error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
                           {"Retry-After": "5"})
@@ -430,8 +433,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             if s.admitted == 0:
                 s.trim_memory()
 
-    async def _reconstruct(request, s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                           keypoints, refine, format, include, return_masks, ticket, camera=None):
+    async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                           keypoints, refine, want_glb, includes, return_masks, ticket, camera=None):
         t0 = time.perf_counter()
         st = s.settings
         deadline = t0 + st.request_timeout_s
@@ -467,9 +470,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                          mask_info.get("person"))
         t_ref = time.perf_counter()
         answer = result.answer
-        want_glb = format == "glb" if format is not None else negotiate(request.headers.get("accept")) == GLB
         glb = None
-        includes = {x.strip() for x in (include or "").split(",") if x.strip()}
         if want_glb or "glb" in includes:
             glb = await s.off_loop(left(), result.glb)
         if "vertices" in includes:
@@ -562,6 +563,10 @@ def _q_for(accept: str, media: str) -> float:
         if match > spec:  # the most specific range decides
             spec, best = match, q
     return best if spec >= 0 else 0.0
+
+
+def _not_ready(s) -> JSONResponse:
+    return _error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
 
 
 def _error(code: int, message: str, headers=None) -> JSONResponse:
