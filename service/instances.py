@@ -81,7 +81,7 @@ def _exact_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _finite_number(v) -> bool:
+def finite_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
@@ -178,7 +178,7 @@ def polygon_points(polys, shape) -> list[np.ndarray]:
         n += len(p) // 2
         if n > MAX_POLYGON_POINTS:
             raise InputError(422, f"polygons have more than {MAX_POLYGON_POINTS} points")
-        if not all(_finite_number(v) for v in p):
+        if not all(finite_number(v) for v in p):
             raise InputError(422, "polygon coordinates must be finite numbers")
         a = np.asarray(p, np.float64).reshape(-1, 2)
         if (a[:, 0] < -w).any() or (a[:, 0] > 2 * w).any() or (a[:, 1] < -h).any() or (a[:, 1] > 2 * h).any():
@@ -238,11 +238,11 @@ def parse_instances(text: str) -> list[dict]:
             raise InputError(422, f"instance {i}: 'label' must be a string")
         if "category_id" in inst and not _exact_int(inst["category_id"]):
             raise InputError(422, f"instance {i}: 'category_id' must be an integer")
-        if "score" in inst and not _finite_number(inst["score"]):
+        if "score" in inst and not finite_number(inst["score"]):
             raise InputError(422, f"instance {i}: 'score' must be a finite number")
         if "bbox" in inst:
             b = inst["bbox"]
-            if not (isinstance(b, list) and len(b) == 4 and all(_finite_number(v) for v in b) and b[2] >= 0
+            if not (isinstance(b, list) and len(b) == 4 and all(finite_number(v) for v in b) and b[2] >= 0
                     and b[3] >= 0):
                 raise InputError(422, f"instance {i}: 'bbox' must be four finite numbers [x, y, w, h], w, h >= 0")
         if not isinstance(inst["segmentation"], (dict, list)):

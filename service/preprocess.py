@@ -44,7 +44,8 @@ _ORIENT = {2: (False, 1), 3: (False, -1), 4: (False, 0), 5: (True, None), 6: (Tr
 
 
 def image_header(data: bytes, what: str = "image"):
-    """-> (kind, (w, h) as stored, EXIF orientation 1..8) from the header alone (PIL reads no pixels)."""
+    """-> (kind, (w, h) as stored, EXIF orientation 1..8, EXIF 35 mm-equivalent focal length in mm
+    or None) from the header alone (PIL reads no pixels)."""
     if not data:
         raise InputError(400, f"{what} is empty: send a JPEG or PNG file")
     kind = sniff_image_type(data)
@@ -57,18 +58,34 @@ def image_header(data: bytes, what: str = "image"):
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(data)) as im:
                 size = im.size
-                try:
-                    orient = int(im.getexif().get(0x0112, 1)) if kind == "jpeg" else 1
-                except Exception:
-                    orient = 1
+                orient, f35 = _exif_orientation_and_focal(im) if kind == "jpeg" else (1, None)
     except Image.DecompressionBombError:
         # PIL refuses to open past 2x its pixel limit; the header still says the size
-        size, orient = _header_size(data, kind), 1
+        size, orient, f35 = _header_size(data, kind), 1, None
         if size is None:
             raise InputError(413, f"{what} has too many pixels: downscale it")
     except Exception:
         raise InputError(400, f"{what} could not be read as {kind.upper()}: the file is corrupt or truncated")
-    return kind, size, orient if orient in range(1, 9) else 1
+    return kind, size, orient if orient in range(1, 9) else 1, f35
+
+
+def _exif_orientation_and_focal(im):
+    """EXIF orientation (tag 0x0112, default 1) and FocalLengthIn35mmFilm (0xA405 in the Exif IFD,
+    mm, None when absent or implausible) of an open PIL image; unreadable EXIF counts as absent."""
+    try:
+        exif = im.getexif()
+    except Exception:
+        return 1, None
+    try:
+        orient = int(exif.get(0x0112, 1))
+    except Exception:
+        orient = 1
+    try:
+        v = exif.get_ifd(0x8769).get(0xA405)
+        f35 = float(v) if v is not None else None
+    except Exception:
+        f35 = None
+    return orient, (f35 if f35 and math.isfinite(f35) and 4 <= f35 <= 2000 else None)
 
 
 def _header_size(data: bytes, kind: str):
@@ -103,7 +120,7 @@ def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0,
     """JPEG/PNG bytes -> RGB uint8 [H,W,3] upright by its EXIF orientation (or, with
     ``grayscale``, [H,W]: the brightest colour channel, so a red or blue mask is not dark).
     The pixel count is checked from the header before any pixel is decoded (413)."""
-    kind, (w, h), _ = header or image_header(data, what)
+    kind, (w, h) = (header or image_header(data, what))[:2]
     check_pixels(w, h, what, max_megapixels)
     if reduce > 1 and not grayscale and kind == "jpeg":
         img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[reduce])
@@ -425,20 +442,23 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
     from hoitg.service.refine import parse_keypoints
 
+    from hoitg.core.bundle import Preprocessing
+
+    pre = pre or Preprocessing()
     header = image_header(data, "image")
-    kind, (sw, sh), orient = header
+    kind, (sw, sh), orient, exif_f35 = header
     check_pixels(sw, sh, "image", max_megapixels)
     shape = (sw, sh) if orient in (5, 6, 7, 8) else (sh, sw)  # (h, w) upright
     obox = parse_box(object_box, "object_box", shape)
     box = parse_box(bbox, "bbox", shape)
-    real_camera = parse_camera(camera or {}, shape, data if kind == "jpeg" else None)
+    real_camera = parse_camera(camera or {}, shape, exif_f35)
     try:
         kps = parse_keypoints(keypoints, shape[:2])
     except ValueError as e:
         raise InputError(422, str(e)) from None
     st = MaskState()
-    # a photo too small for a reduced decode to matter (at most 1/2, only for a crop over 1024 px)
-    # decodes at once, beside the masks
+    # the photo decodes at once, beside the masks, unless a reduced decode may apply (it needs the
+    # masks' box first; below 2048 px it would save at most a 1/2 reduction)
     early = _decoder_pool().submit(decode_image, data, "image", max_megapixels, False, header) \
         if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
     if hm_bytes is not None or om_bytes is not None:
@@ -470,9 +490,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         img = early.result()
     else:
         if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks) and not wants_person:
-            exp = pre.box_expansion if pre is not None else BOX_EXPANSION
-            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box), exp)[2]
-            reduce = jpeg_reduction(side, pre.crop_px if pre is not None else 0)
+            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box), pre.box_expansion)[2]
+            reduce = jpeg_reduction(side, pre.crop_px)
         img = decode_image(data, "image", max_megapixels, header=header, reduce=reduce)
     t_decode = time.perf_counter()
     seg_s = 0.0
@@ -530,20 +549,9 @@ def landmarks_on_mask(person, mask: np.ndarray, margin_fraction: float = 0.03) -
     return hits / len(pts)
 
 
-def exif_focal_35mm(data: bytes) -> float | None:
-    """A JPEG's EXIF FocalLengthIn35mmFilm (tag 0xA405, in the Exif IFD), or None."""
-    from PIL import Image
-
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            v = im.getexif().get_ifd(0x8769).get(0xA405)
-        v = float(v) if v is not None else None
-    except Exception:
-        return None
-    return v if v and math.isfinite(v) and 4 <= v <= 2000 else None
-
-
 def _number(value, what: str):
+    from hoitg.service.instances import finite_number
+
     if isinstance(value, (int, float, list, tuple)) and not isinstance(value, bool):
         v = list(value) if isinstance(value, tuple) else value
     elif isinstance(value, str) and value.strip():
@@ -554,12 +562,12 @@ def _number(value, what: str):
     else:
         return None
     vals = v if isinstance(v, list) else [v]
-    if not vals or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
+    if not vals or not all(finite_number(x) for x in vals):
         raise InputError(422, f"{what} must be finite numbers, got {str(value)[:40]!r}")
     return [float(x) for x in vals]
 
 
-def parse_camera(fields: dict, shape, jpeg: bytes | None) -> dict | None:
+def parse_camera(fields: dict, shape, exif_focal_35mm: float | None = None) -> dict | None:
     """The request's intrinsics (``intrinsics`` [fx, fy, cx, cy] > ``focal_px`` f or [fx, fy] >
     ``focal_35mm``), else the photo's EXIF 35 mm-equivalent focal length, else None (the crop's
     virtual camera). Photo px; the principal point defaults to the photo's centre."""
@@ -587,12 +595,10 @@ def parse_camera(fields: dict, shape, jpeg: bytes | None) -> dict | None:
             fp = f35[0] * diag / SENSOR_35MM_DIAGONAL_MM
             got = ([fp, fp], centre, "request", f"focal_35mm = {f35[0]:g} mm sent with the request (35 mm-"
                                                  "equivalent, on the photo's diagonal)")
-    if got is None and jpeg is not None:
-        f35 = exif_focal_35mm(jpeg)
-        if f35 is not None:
-            fp = f35 * diag / SENSOR_35MM_DIAGONAL_MM
-            got = ([fp, fp], centre, "exif", f"the photo's EXIF FocalLengthIn35mmFilm = {f35:g} mm (on its "
-                                              "diagonal); principal point at its centre")
+    if got is None and exif_focal_35mm is not None:
+        fp = exif_focal_35mm * diag / SENSOR_35MM_DIAGONAL_MM
+        got = ([fp, fp], centre, "exif", f"the photo's EXIF FocalLengthIn35mmFilm = {exif_focal_35mm:g} mm (on its "
+                                          "diagonal); principal point at its centre")
     if got is None:
         return None
     focal, principal, source, why = got
