@@ -32,6 +32,13 @@ def launch(p):
         "--disable-background-networking", "--disable-component-update", "--disable-sync"])
 
 
+def write_photo_and_mask(folder, img, hm, photo_name="photo.jpg"):
+    """The photo (BGR) and the person's mask as files the page's inputs can take."""
+    cv2.imwrite(str(folder / photo_name), img)
+    cv2.imwrite(str(folder / "human.png"), hm)
+    return folder / photo_name, folder / "human.png"
+
+
 def open_with_files(p, url, photo, human_mask=None):
     """Chromium on the page, the catalog loaded, the photo (and a human mask) chosen."""
     browser = launch(p)
@@ -52,10 +59,9 @@ def test_upload_and_see_the_reconstruction(web_server, tmp_path):
     img = cv2.GaussianBlur((rng.random((480, 640, 3)) * 255).astype(np.uint8), (7, 7), 2)
     hm = np.zeros((480, 640), np.uint8)
     hm[100:400, 250:380] = 255
-    cv2.imwrite(str(tmp_path / "photo.jpg"), img)
-    cv2.imwrite(str(tmp_path / "human.png"), hm)
+    files = write_photo_and_mask(tmp_path, img, hm)
     with sync_playwright() as p:
-        browser, page = open_with_files(p, web_server, tmp_path / "photo.jpg", tmp_path / "human.png")
+        browser, page = open_with_files(p, web_server, *files)
         page.select_option("#object", "yogaball")
         page.click("#run")
         page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
@@ -86,10 +92,9 @@ def test_drag_an_object_box_on_the_photo(web_server, tmp_path):
     img[100:420, 250:360] = (90, 120, 60)
     hm = np.zeros((480, 640), np.uint8)
     hm[100:420, 250:360] = 255
-    cv2.imwrite(str(tmp_path / "photo.png"), img)
-    cv2.imwrite(str(tmp_path / "human.png"), hm)
+    files = write_photo_and_mask(tmp_path, img, hm, "photo.png")
     with sync_playwright() as p:
-        browser, page = open_with_files(p, web_server, tmp_path / "photo.png", tmp_path / "human.png")
+        browser, page = open_with_files(p, web_server, *files)
         page.wait_for_function("document.getElementById('overlay').getContext('2d')"
                                ".getImageData(10, 10, 1, 1).data[3] > 0")  # the photo is drawn
         box = page.locator("#overlay").bounding_box()
