@@ -56,7 +56,11 @@ class _OpenVinoEngine:
         if threads:
             cfg["INFERENCE_NUM_THREADS"] = int(threads)
         self.compiled = ov.Core().compile_model(str(bundle.onnx_path), "CPU", cfg)
-        self.output_names = [o.get_any_name() for o in self.compiled.outputs]
+        # an output tensor can carry several names (OpenVINO may pick an internal one as "any"
+        # name): the bundle's own output names, as onnxruntime reports them
+        wanted = set(bundle.manifest.get("outputs", {}))
+        self.output_names = [next((n for n in sorted(o.get_names()) if n in wanted), o.get_any_name())
+                             for o in self.compiled.outputs]
         self._outputs = list(self.compiled.outputs)
         import threading
 

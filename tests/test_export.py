@@ -130,3 +130,5 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
         choose_engine(b, threads=1, wanted="openvino", tolerance_mm=-1.0, runs=1)
     rt = Runtime(b, 1, runtime="openvino", tolerance_mm=-1.0, allow_deviation=True)
     assert rt.report["chosen"] == "openvino" and rt.session is None
+    # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
+    assert rt.output_names == Runtime(b, 1).output_names
