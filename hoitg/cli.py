@@ -37,7 +37,7 @@ def _info(args) -> int:
         out = describe_bundle(Bundle.load(args.export))
         print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
         return 0
-    from hoitg.model.network import describe
+    from hoitg.model.network.hoi_tg import describe
 
     out = describe(args.config, args.body, args.smplh_dir)
     print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
@@ -55,21 +55,21 @@ def _lazy(module: str, func: str):
     return run
 
 
-_export = _lazy("hoitg.model.export", "export_cli")
-_bench = _lazy("hoitg.model.bench", "bench_cli")
-_synth = _lazy("hoitg.model.synth", "synth_cli")
-_train = _lazy("hoitg.model.train", "train_cli")
-_evaluate = _lazy("hoitg.model.evaluate", "evaluate_cli")
-_score = _lazy("hoitg.model.evaluate", "score_cli")
+_export = _lazy("hoitg.model.export.export", "export_cli")
+_bench = _lazy("hoitg.model.export.bench", "bench_cli")
+_synth = _lazy("hoitg.model.data.synth", "synth_cli")
+_train = _lazy("hoitg.model.training.train", "train_cli")
+_evaluate = _lazy("hoitg.model.training.evaluate", "evaluate_cli")
+_score = _lazy("hoitg.model.training.evaluate", "score_cli")
 _bench_service = _lazy("hoitg.service.bench", "bench_service_cli")
 _batch = _lazy("hoitg.service.batch", "batch_cli")
 _predict = _lazy("hoitg.service.batch", "predict_cli")
-_import_official = _lazy("hoitg.model.import_official", "import_cli")
+_import_official = _lazy("hoitg.model.export.import_official", "import_cli")
 _serve = _lazy("hoitg.service.app", "serve_cli")
-_behave = _lazy("hoitg.model.behave", "behave_cli")
-_intercap = _lazy("hoitg.model.annotations", "intercap_cli")
-_train_segmenter = _lazy("hoitg.model.segmenter", "train_cli")
-_export_segmenter = _lazy("hoitg.model.segmenter", "export_cli")
+_behave = _lazy("hoitg.model.data.behave", "behave_cli")
+_intercap = _lazy("hoitg.model.data.annotations", "intercap_cli")
+_train_segmenter = _lazy("hoitg.model.training.segmenter", "train_cli")
+_export_segmenter = _lazy("hoitg.model.training.segmenter", "export_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,11 +15,12 @@ import torch
 from torch.utils.data import DataLoader
 
 from hoitg.model.body import load_body_model
-from hoitg.model.data import SynthDataset, list_samples, targets_from_batch
-from hoitg.model.evaluate import score_pelvis_relative
-from hoitg.model.export import load_checkpoint_into
-from hoitg.model.network import build_network
-from hoitg.model.train import pa_vertex_error
+from hoitg.model.data.dataset import SynthDataset, list_samples, targets_from_batch
+from hoitg.model.training.evaluate import score_pelvis_relative
+from hoitg.model.checkpoint import read_torch_file
+from hoitg.model.export.export import load_checkpoint_into
+from hoitg.model.network.hoi_tg import build_network
+from hoitg.model.training.train import pa_vertex_error
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("checkpoint")
@@ -29,7 +30,7 @@ ap.add_argument("--config", default="lite")
 ap.add_argument("--threads", type=int, default=2)
 args = ap.parse_args()
 torch.set_num_threads(args.threads)
-state = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("state", {})
+state = read_torch_file(args.checkpoint).get("state", {})
 body = load_body_model("anny")
 net = build_network(args.config, "anny", refine_residual=bool(state.get("refine_residual", False))).eval()
 load_checkpoint_into(net, args.checkpoint)

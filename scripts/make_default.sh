@@ -46,4 +46,4 @@ hoitg export --config lite --body anny --checkpoint "$CKPT" --precision fp16w --
     --baseline-data "$RUNS/synth_train" --metrics "$RUNS/metrics.json" --segmenter "$RUNS/seg/segmenter.pt"
 # the person model: MediaPipe's BlazePose from the mediapipe 0.10.14 wheel, converted to ONNX
 [ -x .venv-mediapipe/bin/python ] || (python3 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install mediapipe==0.10.14)
-python -m hoitg.model.build_person --export exports/default --mediapipe-python .venv-mediapipe/bin/python
+python -m hoitg.model.export.build_person --export exports/default --mediapipe-python .venv-mediapipe/bin/python

@@ -31,11 +31,11 @@ def main(argv=None) -> int:
 
     from hoitg.core.bundle import Bundle
     from hoitg.core.machine import cpu_info
-    from hoitg.model.data import SynthDataset
-    from hoitg.model.segmenter import iou
-    from hoitg.service.person import PersonModel
-    from hoitg.service.preprocess import mask_box
-    from hoitg.service.segment import BundledSegmenter, grabcut_object
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.training.segmenter import iou
+    from hoitg.core.person import PersonModel
+    from hoitg.core.preprocess import mask_box
+    from hoitg.core.segment import BundledSegmenter, grabcut_object
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(args.export or default_export_dir())
@@ -43,10 +43,9 @@ def main(argv=None) -> int:
     seg_path = b.path("segmenter")
     if args.segmenter:
         seg_path = Path(args.segmenter)
-        import onnxruntime as ort
+        from hoitg.core.onnx_session import open_session
 
-        meta["person_mask_input"] = any(i.name == "human_mask" for i in
-                                        ort.InferenceSession(str(seg_path), providers=["CPUExecutionProvider"]).get_inputs())
+        meta["person_mask_input"] = any(i.name == "human_mask" for i in open_session(seg_path).get_inputs())
     unet = BundledSegmenter(seg_path, meta, args.threads)
     pmf = b.manifest.get("person_model", {}).get("files")
     pm = PersonModel(b.root / pmf["detector"], b.root / pmf["landmarks"], args.threads) if pmf else None

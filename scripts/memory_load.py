@@ -16,7 +16,8 @@ from pathlib import Path
 import httpx
 
 from hoitg.core.machine import cpu_info
-from hoitg.service.bench import _person_photo, _photo, spawn_server
+from hoitg.core.probe import masked_photo, person_photo
+from hoitg.service.bench import spawn_server
 
 
 def rss_mb(pid: int) -> float:
@@ -34,8 +35,8 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     a = ap.parse_args()
     proc, url = spawn_server(Path(a.export), {"queue_size": 64, "runtime": "ort"}, quiet_stderr=True)
-    jpg, hm, om = _photo()
-    person = _person_photo()
+    jpg, hm, om = masked_photo()
+    person = person_photo()
     samples, stop = [], threading.Event()
 
     def sample():

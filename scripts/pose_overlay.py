@@ -15,11 +15,11 @@ from hoitg.core.bundle import Bundle
 from hoitg.core.geometry import project_points
 from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 from hoitg.core.render import overlay
-from hoitg.service.preprocess import prepare_inputs
-from hoitg.service.refine import landmarks_for_fit, refine_result
-from hoitg.service.results import build_result
-from hoitg.service.runtime import Runtime
-from hoitg.service.segment import build_chain
+from hoitg.core.preprocess import prepare_inputs
+from hoitg.core.refine import landmarks_for_fit, refine_result
+from hoitg.core.results import build_result
+from hoitg.core.runtime import Runtime
+from hoitg.core.segment import build_chain
 from hoitg.service.settings import default_export_dir
 
 

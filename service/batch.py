@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hoitg.core.segment import seg_options
+
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
@@ -221,8 +223,8 @@ class LocalRunner:
     def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None,
                  refine: str = "all", runtime: str = "ort"):
         from hoitg.core.bundle import Bundle
-        from hoitg.service.runtime import Runtime
-        from hoitg.service.segment import build_chain
+        from hoitg.core.runtime import Runtime
+        from hoitg.core.segment import build_chain
 
         self.bundle = Bundle.load(export)
         self.runtime = Runtime(self.bundle, threads, runtime=runtime)
@@ -234,9 +236,9 @@ class LocalRunner:
     def run(self, rows: list[Row], stop=None):
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
         ``stop`` (a threading.Event) is set, no new batch is started."""
-        from hoitg.service.preprocess import InputError, prepare_inputs
-        from hoitg.service.refine import landmarks_for_fit, refine_result
-        from hoitg.service.results import build_result
+        from hoitg.core.preprocess import InputError, prepare_inputs
+        from hoitg.core.refine import landmarks_for_fit, refine_result
+        from hoitg.core.results import build_result
 
         for k in range(0, len(rows), self.batch_size):
             if stop is not None and stop.is_set():
@@ -484,13 +486,6 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
     return summary("interrupted" if interrupted or stop.is_set() else "finished")
 
 
-def seg_options(args) -> dict:
-    """The CLI's segmenter flags -> keyword arguments of ``hoitg.service.segment.build_chain``."""
-    return {"external": getattr(args, "segmenter", None), "external_config": getattr(args, "segmenter_config", None),
-            "use_bundled": not getattr(args, "no_bundled_segmenter", False),
-            "use_person_model": not getattr(args, "no_person_model", False)}
-
-
 def make_runner(args):
     if args.server:
         return ServerRunner(args.server, args.concurrency, args.retries, refine=args.refine)
@@ -555,7 +550,7 @@ def predict_cli(args) -> int:
 
         scene = trimesh.load(io.BytesIO(glb), file_type="glb")
         img = cv2.cvtColor(cv2.imread(r.image), cv2.COLOR_BGR2RGB)
-        from hoitg.service.results import GLTF_FROM_OPENCV  # the GLB is in glTF's frame: back to the camera's
+        from hoitg.core.results import GLTF_FROM_OPENCV  # the GLB is in glTF's frame: back to the camera's
 
         meshes = [(scene.geometry["human"].vertices * GLTF_FROM_OPENCV, scene.geometry["human"].faces, (90, 140, 230)),
                   (scene.geometry["object"].vertices * GLTF_FROM_OPENCV, scene.geometry["object"].faces, (230, 140, 60))]

@@ -23,9 +23,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
+
+from hoitg.core.probe import masked_photo, person_photo
 
 
 STAGES = ("decode", "preprocess", "queue_wait", "inference", "refine", "postprocess")
@@ -33,33 +34,6 @@ STAGES = ("decode", "preprocess", "queue_wait", "inference", "refine", "postproc
 
 def _pct(xs, q):
     return float(np.percentile(np.asarray(xs) * 1000, q))
-
-
-def _photo(w=1920, h=1080, seed=0):
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
-    sy, sx = h / 1080, w / 1920  # the boxes scale with the photo
-    hm = np.zeros((h, w), np.uint8)
-    hm[int(300 * sy):int(900 * sy), int(800 * sx):int(1100 * sx)] = 255
-    om = np.zeros((h, w), np.uint8)
-    om[int(600 * sy):int(900 * sy), int(1000 * sx):int(1300 * sx)] = 255
-    enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
-    return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
-
-
-def _person_photo(w=1920, h=1080):
-    """A 1080p JPEG with a real person in it (scikit-image's astronaut, scaled to the height, on a
-    blurred copy of itself), or None without scikit-image (it comes with the train/dev extras)."""
-    try:
-        from skimage import data
-    except ImportError:
-        return None
-    a = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
-    canvas = cv2.GaussianBlur(cv2.resize(a, (w, h)), (0, 0), 25)
-    side = min(w, h)
-    x0 = (w - side) // 2
-    canvas[:, x0:x0 + side] = cv2.resize(a, (side, side), interpolation=cv2.INTER_CUBIC)
-    return cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
 
 
 def free_port() -> int:
@@ -100,10 +74,10 @@ def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeou
 def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int = 0, max_batch: int = 4,
                   max_wait_ms: float = 5.0) -> dict:
     from hoitg.core.bundle import Bundle
-    from hoitg.service.preprocess import binarise_mask, decode_image, prepare
-    from hoitg.service.runtime import Runtime
+    from hoitg.core.preprocess import binarise_mask, decode_image, prepare
+    from hoitg.core.runtime import Runtime
 
-    jpg, hm, om = _photo()
+    jpg, hm, om = masked_photo()
     bundle = Bundle.load(export)
     rt = Runtime(bundle, threads)
     img = decode_image(jpg)
@@ -117,11 +91,11 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         rt.run(crop, np.array([7]))
         bare.append(time.perf_counter() - t)
     del rt
-    person_jpg = _person_photo()
+    person_jpg = person_photo()
     person_ms = None
     pm_entry = bundle.manifest.get("person_model")
     if pm_entry and person_jpg is not None:
-        from hoitg.service.person import PersonModel
+        from hoitg.core.person import PersonModel
 
         pm = PersonModel(bundle.root / pm_entry["files"]["detector"], bundle.root / pm_entry["files"]["landmarks"],
                          threads)
@@ -163,7 +137,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                 one(c, image_only, "all")
                 seg = [one(c, image_only, "all") for _ in range(runs)]
             # a 12-megapixel phone photo (4000x3000) with its masks, the same way
-            jpg12, hm12, om12 = _photo(4000, 3000)
+            jpg12, hm12, om12 = masked_photo(4000, 3000)
             files12 = {"image": ("p.jpg", jpg12, "image/jpeg"), "human_mask": ("h.png", hm12, "image/png"),
                        "object_mask": ("o.png", om12, "image/png")}
             one(c, files12)

@@ -12,7 +12,7 @@ def anny():
 
 @pytest.fixture(scope="session")
 def lite_net():
-    from hoitg.model.network import build_network
+    from hoitg.model.network.hoi_tg import build_network
 
     torch.manual_seed(0)
     return randomise_encoder_head(build_network("lite", "anny")).eval()
@@ -32,7 +32,7 @@ def randomise_encoder_head(net):
 @pytest.fixture(scope="session")
 def lite_bundle(tmp_path_factory, lite_net):
     """A fp32 bundle of the (random) lite network, exported once for the session."""
-    from hoitg.model.export import write_bundle
+    from hoitg.model.export.export import write_bundle
 
     out = tmp_path_factory.mktemp("bundles") / "lite"
     manifest = write_bundle(lite_net, out, "fp32", provenance={"trained": False}, check_parity=False)
@@ -42,7 +42,7 @@ def lite_bundle(tmp_path_factory, lite_net):
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory):
     """Six synthetic scenes (seed 5), made once for the session."""
-    from hoitg.model.synth import synthesize
+    from hoitg.model.data.synth import synthesize
 
     out = tmp_path_factory.mktemp("synth")
     synthesize(6, out, seed=5, workers=1)

@@ -63,9 +63,9 @@ def behave(tmp_path_factory):
 def test_behave_frames_convert_to_the_camera_frame(behave, tmp_path):
     smplx = pytest.importorskip("smplx")
     from hoitg.core.catalog import load_catalog
-    from hoitg.model.behave import convert
+    from hoitg.model.data.behave import convert
     from hoitg.model.body import load_body_model
-    from hoitg.model.data import SynthDataset
+    from hoitg.model.data.dataset import SynthDataset
 
     root, r_ext, t_ext, fits = behave
     meta = convert(root, tmp_path / "out", root / "smplh", split="train", kinects=(1,))
@@ -102,7 +102,7 @@ def test_behave_frames_convert_to_the_camera_frame(behave, tmp_path):
 
 
 def test_behave_layout_errors_name_the_file(behave, tmp_path):
-    from hoitg.model.behave import BehaveError, convert, list_frames
+    from hoitg.model.data.behave import BehaveError, convert, list_frames
 
     root = behave[0]
     with pytest.raises(BehaveError, match="sequences not found"):
@@ -200,8 +200,8 @@ def test_contho_annotations_convert_to_the_camera_frame(behave, tmp_path, datase
 
 
 def test_annotation_errors_name_what_is_wrong(behave, tmp_path):
-    from hoitg.model.annotations import convert_annotations
-    from hoitg.model.behave import BehaveError
+    from hoitg.model.data.annotations import convert_annotations
+    from hoitg.model.data.behave import BehaveError
 
     smplh = behave[0] / "smplh"
     bad = tmp_path / "bad.json"

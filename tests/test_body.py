@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from hoitg import DATA_DIR
 from hoitg.model.body import load_body_model
 from hoitg.model.body.joints import JOINT_NAMES, SMPLH_JOINT_NAMES
-from hoitg.model.geometry import matrix_to_rot6d
+from hoitg.model.network.geometry import matrix_to_rot6d
 
 
 def identity_pose(b=1):
@@ -25,7 +25,7 @@ def test_zero_pose_mean_shape_is_the_template(anny):
 
 def test_pose_formats_agree(anny):
     rots = torch.tensor(Rotation.random(52, random_state=0).as_rotvec() * 0.3, dtype=torch.float32)[None]
-    from hoitg.model.geometry import axis_angle_to_matrix
+    from hoitg.model.network.geometry import axis_angle_to_matrix
 
     mats = axis_angle_to_matrix(rots)
     betas = torch.randn(1, 10)

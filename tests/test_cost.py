@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-import hoitg.service.preprocess as pre
+import hoitg.core.preprocess as pre
 from hoitg.core.bundle import Bundle
-from hoitg.model.data import SynthDataset
-from hoitg.service.results import build_result
-from hoitg.service.runtime import Runtime
+from hoitg.model.data.dataset import SynthDataset
+from hoitg.core.results import build_result
+from hoitg.core.runtime import Runtime
 from hoitg.service.settings import default_export_dir
 
 

@@ -24,7 +24,7 @@ VALIDATOR = ROOT / ".npm-tools" / "node_modules" / "gltf-validator"
 
 @pytest.fixture(scope="module")
 def scene_request(tiny_data):
-    from hoitg.model.data import SynthDataset
+    from hoitg.model.data.dataset import SynthDataset
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
     files = {"image": ("p.jpg", cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes(), "image/jpeg"),
@@ -178,7 +178,7 @@ def test_cli_version_defaults_and_extras(tmp_path):
 
 
 def test_predict_prints_one_line(tiny_data, lite_bundle, tmp_path):
-    from hoitg.model.data import list_samples
+    from hoitg.model.data.dataset import list_samples
 
     f = str(list_samples(tiny_data)[0])[:-4]
     cmd = [sys.executable, "-m", "hoitg.cli", "predict", "--image", f + ".jpg", "--human-mask", f + "_human.png",

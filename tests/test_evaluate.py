@@ -4,7 +4,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from hoitg.model.evaluate import aggregate, chamfer_cm, score_one
+from hoitg.model.training.evaluate import aggregate, chamfer_cm, score_one
 
 
 def grid(n=60, z=0.0):
@@ -46,7 +46,7 @@ def test_contact_precision_and_recall_by_hand():
     o = obj.vertices - [0.6 - 0.2 - 0.31, 0, 0]  # the box spans x 0.31..0.71: 1 cm from the sphere's pole
     from scipy.spatial import cKDTree
 
-    from hoitg.model.evaluate import sample_surface
+    from hoitg.model.training.evaluate import sample_surface
 
     pred_c = cKDTree(sample_surface(o, obj.faces, seed=2)).query(v)[0] < 0.05
     gt = pred_c.copy()
@@ -107,7 +107,7 @@ def test_score_files(tmp_path):
 
 
 def test_rotation_error_of_a_known_rotation():
-    from hoitg.model.evaluate import rotation_error_deg
+    from hoitg.model.training.evaluate import rotation_error_deg
 
     r = Rotation.random(random_state=1).as_matrix()
     turn = Rotation.from_rotvec(np.radians(30) * np.array([0.6, 0, 0.8])).as_matrix()

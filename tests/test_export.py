@@ -9,14 +9,15 @@ import pytest
 import torch
 
 from hoitg.core.bundle import Bundle, BundleError
-from hoitg.model.export import export_onnx, ort_session, parity
+from hoitg.core.onnx_session import open_session
+from hoitg.model.export.export import export_onnx, parity
 
 
 def test_bundle_runs_in_onnxruntime(lite_bundle):
     path, manifest = lite_bundle
     b = Bundle.load(path)
     assert manifest["provenance"]["trained"] is False and b.num_vertices == 13718
-    sess = ort_session(b.onnx_path, 2)
+    sess = open_session(b.onnx_path, 2)
     rng = np.random.default_rng(1)
     kps, adj = b.catalog.keypoints_array()[:1], b.catalog.graphs_array()[:1]
     feed = {"image": rng.random((1, 5, 512, 512), dtype=np.float32), "object_id": np.array([0]),
@@ -38,7 +39,7 @@ def test_fp32_parity_within_a_tenth_of_a_millimetre(lite_net, lite_bundle, batch
 
 
 def test_paper_smplh_parity(tmp_path):
-    from hoitg.model.network import build_network
+    from hoitg.model.network.hoi_tg import build_network
 
     torch.manual_seed(0)
     net = build_network("paper", "smplh").eval()
@@ -116,7 +117,7 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     """auto: every runtime here on the bundle's probe inputs; the chosen one is the fastest of
     those within the tolerance; an explicit runtime over the tolerance is refused."""
     from hoitg.core.bundle import Bundle
-    from hoitg.service.runtime import Runtime, RuntimeDeviates, choose_engine
+    from hoitg.core.runtime import Runtime, RuntimeDeviates, choose_engine
 
     b = Bundle.load(lite_bundle[0])
     pytest.importorskip("openvino")

@@ -5,7 +5,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from hoitg.core import geometry as gnp
-from hoitg.model import geometry as gt
+from hoitg.model.network import geometry as gt
 
 
 def known_transform(rng, n=50):

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from hoitg.service.instances import rle_encode
+from hoitg.core.instances import rle_encode
 from test_service import blur_photo, png, post, start_server
 
 W, H = 640, 480

@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from hoitg.model.import_official import CheckpointImportError, import_official, map_state_dict, read_checkpoint
+from hoitg.model.export.import_official import CheckpointImportError, import_official, map_state_dict, read_checkpoint
 from test_body import make_fake_smplh
 
 # the reference layout lives in shared/, beside the repository (never in it)
@@ -136,7 +136,7 @@ def test_the_rigid_fit_is_the_same_in_onnx(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from hoitg.core.catalog import load_catalog
-    from hoitg.model.geometry import procrustes
+    from hoitg.model.network.geometry import procrustes
 
     class Fit(torch.nn.Module):
         def forward(self, src, dst):
@@ -159,8 +159,8 @@ def test_the_rigid_fit_is_the_same_in_onnx(tmp_path):
 
 def test_parameters_equal_the_checkpoint_one_for_one(user_files):
     from hoitg.model.body import load_body_model
-    from hoitg.model.import_official import load_base_data, to_reference_key
-    from hoitg.model.network import HOITG, get_config
+    from hoitg.model.export.import_official import load_base_data, to_reference_key
+    from hoitg.model.network.hoi_tg import HOITG, get_config
 
     root, sd = user_files
     hier, _ = load_base_data(root / "base_data")
@@ -178,8 +178,8 @@ def test_parameters_equal_the_checkpoint_one_for_one(user_files):
 
 def test_missing_or_misshaped_tensor_is_named(tmp_path, user_files):
     from hoitg.model.body import load_body_model
-    from hoitg.model.import_official import load_base_data
-    from hoitg.model.network import HOITG, get_config
+    from hoitg.model.export.import_official import load_base_data
+    from hoitg.model.network.hoi_tg import HOITG, get_config
 
     root, _ = user_files
     hier, _ = load_base_data(root / "base_data")
@@ -208,7 +208,7 @@ def test_missing_base_data_file_is_named(tmp_path, user_files):
 
 
 def test_metro_downsampling_file_reads_as_a_hierarchy(user_files):
-    from hoitg.model.mesh_hierarchy import from_metro_npz
+    from hoitg.model.network.mesh_hierarchy import from_metro_npz
 
     root, _ = user_files
     h = from_metro_npz(root / "base_data" / "human_models" / "smpl_downsampling.npz")
@@ -223,9 +223,9 @@ def test_paper_hand_boxes_follow_the_reference_rule_in_torch_and_onnx(user_files
     reference does (x2 < x1 where the reference's rule gives it), not from magnitudes."""
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
-    from hoitg.model.import_official import load_base_data
-    from hoitg.model.network import HOITG, example_inputs, get_config
-    from hoitg.service.runtime import Runtime
+    from hoitg.model.export.import_official import load_base_data
+    from hoitg.model.network.hoi_tg import HOITG, example_inputs, get_config
+    from hoitg.core.runtime import Runtime
 
     root, _ = user_files
     hier, _ = load_base_data(root / "base_data")

@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-from hoitg.model.mesh_hierarchy import SparseRows, build_hierarchy, hierarchy_for, normalized_adjacency
+from hoitg.model.network.mesh_hierarchy import SparseRows, build_hierarchy, hierarchy_for, normalized_adjacency
 
 
 def test_levels_and_rows(anny):

@@ -6,7 +6,7 @@ import sys
 import pytest
 import torch
 
-from hoitg.model.network import HOITG, build_network, count_params, example_inputs, get_config, per_module_params
+from hoitg.model.network.hoi_tg import HOITG, build_network, count_params, example_inputs, get_config, per_module_params
 
 
 def test_paper_config_has_the_reference_parameter_count():
@@ -54,7 +54,7 @@ def test_zero_masks_are_accepted_and_deterministic(lite_net):
 
 
 def test_object_rotation_is_the_fit_of_the_template_to_the_refined_keypoints(lite_net):
-    from hoitg.model.geometry import procrustes
+    from hoitg.model.network.geometry import procrustes
 
     image, ids, kps, adj = example_inputs(lite_net, 1)
     with torch.no_grad():
@@ -64,8 +64,8 @@ def test_object_rotation_is_the_fit_of_the_template_to_the_refined_keypoints(lit
 
 
 def test_every_parameter_gets_a_gradient():
-    from hoitg.model.geometry import rot6d_to_matrix
-    from hoitg.model.losses import HOITGLoss
+    from hoitg.model.network.geometry import rot6d_to_matrix
+    from hoitg.model.training.losses import HOITGLoss
 
     from conftest import randomise_encoder_head
 
@@ -97,7 +97,7 @@ def test_every_parameter_gets_a_gradient():
 @pytest.mark.parametrize("blocks", [(1,), (3,), (1, 2, 3)])
 def test_object_graph_block_placement(blocks):
     from hoitg.model.body import load_body_model
-    from hoitg.model.mesh_hierarchy import hierarchy_for
+    from hoitg.model.network.mesh_hierarchy import hierarchy_for
 
     body = load_body_model("anny")
     h = hierarchy_for(body)

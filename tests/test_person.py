@@ -25,7 +25,7 @@ def astronaut():
 @pytest.fixture(scope="module")
 def person_model():
     from hoitg.core.bundle import Bundle
-    from hoitg.service.person import PersonModel
+    from hoitg.core.person import PersonModel
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(default_export_dir())
@@ -47,7 +47,7 @@ def mediapipe_answer(tmp_path, photo="astronaut"):
 
 
 def test_ssd_anchor_layout():
-    from hoitg.service.person import ssd_anchors
+    from hoitg.core.person import ssd_anchors
 
     a = ssd_anchors()
     # 28x28 cells x 2 (stride 8) + 14x14 x 2 (16) + 7x7 x 6 (three stride-32 layers)
@@ -62,7 +62,7 @@ def test_ssd_anchor_layout():
 def test_region_turns_the_body_upright():
     """Keypoint 1 straight above keypoint 0 (an upright person): no rotation, side 2.5x the distance;
     lying to the right: a quarter turn."""
-    from hoitg.service.person import PersonModel
+    from hoitg.core.person import PersonModel
 
     r = PersonModel.region_from_keypoints(np.array([[0.5, 0.6], [0.5, 0.4]]), 200, 100)
     assert r.cx == pytest.approx(100) and r.cy == pytest.approx(60) and r.rotation == pytest.approx(0, abs=1e-6)
@@ -210,10 +210,10 @@ def test_noise_photo_fails_in_batch_with_the_reason(tmp_path):
 def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
     """A box around the object (its true box, 10% margin) and the true person mask: GrabCut finds the
     object with IoU >= 0.8 on synthetic scenes."""
-    from hoitg.model.data import SynthDataset
-    from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import mask_box
-    from hoitg.service.segment import grabcut_object
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.training.segmenter import iou
+    from hoitg.core.preprocess import mask_box
+    from hoitg.core.segment import grabcut_object
 
     ds = SynthDataset(tiny_data)
     ious = []
@@ -231,9 +231,9 @@ def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
 def test_object_box_in_a_request(default_server, tiny_data):
     """The service takes object_box: the object mask then comes from GrabCut in it."""
     from hoitg.core.catalog import load_catalog
-    from hoitg.model.data import SynthDataset
-    from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import mask_box
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.training.segmenter import iou
+    from hoitg.core.preprocess import mask_box
     import base64
 
     ds = SynthDataset(tiny_data)
@@ -257,7 +257,7 @@ def test_object_box_in_a_request(default_server, tiny_data):
 
 
 def test_warnings_for_tiny_and_distant_masks():
-    from hoitg.service.preprocess import mask_warnings
+    from hoitg.core.preprocess import mask_warnings
 
     shape = (400, 600, 3)
     hm = np.zeros(shape[:2], bool)
@@ -281,9 +281,9 @@ def test_unet_person_counts_only_when_sure(tiny_data):
     """Where the person model sees no one, the U-Net's person is used only above the bar (with a
     warning), and a photo-only noise image is still refused."""
     from hoitg.core.bundle import Bundle
-    from hoitg.model.data import SynthDataset
-    from hoitg.service.preprocess import InputError, prepare_inputs
-    from hoitg.service.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.core.preprocess import InputError, prepare_inputs
+    from hoitg.core.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
     from hoitg.service.settings import default_export_dir
 
     class SeesNoOne(PersonSegmenter):  # the real class's interface, a person model that finds nobody
@@ -313,7 +313,7 @@ def test_unet_person_counts_only_when_sure(tiny_data):
 
 
 def test_unet_masks_drop_specks_but_keep_split_objects():
-    from hoitg.service.segment import _main_parts
+    from hoitg.core.segment import _main_parts
 
     m = np.zeros((100, 100), bool)
     m[20:60, 10:40] = True  # the object's left half (1200 px)

@@ -9,7 +9,7 @@ import pytest
 from hoitg.core.body import SHIPPED, BodyLBS
 from hoitg.core.geometry import axis_angle_to_matrix
 from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
-from hoitg.service.pose import BONES, deform, fit_pose, pa_mpjpe
+from hoitg.core.pose import BONES, deform, fit_pose, pa_mpjpe
 
 F, C = np.array([900.0, 900.0]), np.array([320.0, 240.0])
 PERTURBED = ["left_hip", "right_hip", "left_knee", "right_knee", "left_shoulder", "right_shoulder", "left_elbow",
@@ -108,7 +108,7 @@ def test_the_deformation_keeps_the_networks_detail(body):
     # turning the left elbow moves the left hand, not the right one nor the head
     x = x0.copy()
     k = 16 * 0  # index of left_elbow among FIT_JOINTS
-    from hoitg.service.pose import FIT_JOINTS
+    from hoitg.core.pose import FIT_JOINTS
 
     k = FIT_JOINTS.index(JOINT_NAMES.index("left_elbow"))
     x[3 * k:3 * k + 3] = [0.0, 0.0, 0.8]

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from hoitg.service.refine import View, _rot, fit_human, fit_object, masked_iou, silhouette
+from hoitg.core.refine import View, _rot, fit_human, fit_object, masked_iou, silhouette
 
 W, H = 640, 480
 FOCAL = 600.0
@@ -93,11 +93,11 @@ def test_the_human_translation_is_recovered(anny):
 
 def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     from hoitg.core.bundle import Bundle
-    from hoitg.model.data import SynthDataset
+    from hoitg.model.data.dataset import SynthDataset
     from hoitg.service.batch import LocalRunner, Row
-    from hoitg.service.preprocess import prepare
-    from hoitg.service.results import build_result
-    from hoitg.service.runtime import Runtime
+    from hoitg.core.preprocess import prepare
+    from hoitg.core.results import build_result
+    from hoitg.core.runtime import Runtime
     import cv2
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
@@ -133,7 +133,7 @@ def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     ("[[1, 2]", "JSON"),
 ])
 def test_bad_keypoints_are_refused(kps, message):
-    from hoitg.service.refine import parse_keypoints
+    from hoitg.core.refine import parse_keypoints
 
     with pytest.raises(ValueError, match=message):
         parse_keypoints(kps if isinstance(kps, str) else json.dumps(kps).replace("NaN", "NaN"), (480, 640))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from hoitg.service.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, letterbox, paste_box_mask,
+from hoitg.core.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, letterbox, paste_box_mask,
                                    unletterbox)
 from test_service import png, post, start_server
 
@@ -123,8 +123,8 @@ def test_external_config_errors(tmp_path):
 
 def test_segmenter_trains_and_exports_with_parity(tiny_data, lite_bundle, tmp_path):
     from hoitg.core.bundle import Bundle, BundleError
-    from hoitg.model.segmenter import export_segmenter, load_segmenter, train_segmenter
-    from hoitg.service.segment import BundledSegmenter
+    from hoitg.model.training.segmenter import export_segmenter, load_segmenter, train_segmenter
+    from hoitg.core.segment import BundledSegmenter
 
     s = train_segmenter(tiny_data, tmp_path / "run", max_steps=40, batch_size=4, lr=3e-3, progress=False)
     losses = np.loadtxt(tmp_path / "run" / "log.csv", delimiter=",", skiprows=1, usecols=2)
@@ -158,7 +158,7 @@ def test_segmenter_trains_and_exports_with_parity(tiny_data, lite_bundle, tmp_pa
 @pytest.fixture(scope="module")
 def seg_bundle(tiny_data, lite_bundle, tmp_path_factory):
     """The random lite bundle with a segmenter trained a few steps (its masks are not empty)."""
-    from hoitg.model.segmenter import export_segmenter, train_segmenter
+    from hoitg.model.training.segmenter import export_segmenter, train_segmenter
 
     tmp = tmp_path_factory.mktemp("segbundle")
     train_segmenter(tiny_data, tmp / "run", max_steps=30, batch_size=4, lr=3e-3, progress=False)
@@ -218,7 +218,7 @@ def test_serve_refuses_a_bad_segmenter(seg_bundle, tmp_path):
 def test_evaluate_through_the_service_path_matches_torch(tiny_data, lite_bundle, lite_net, seg_bundle, tmp_path):
     """``evaluate --export`` (camera frame, the service's crop and answer) and ``--checkpoint``
     (torch, pelvis-relative) score the same weights alike; predicted masks report their IoU."""
-    from hoitg.model.evaluate import evaluate
+    from hoitg.model.training.evaluate import evaluate
 
     torch.save({"model": lite_net.state_dict()}, tmp_path / "net.pt")
     a = evaluate(tiny_data, export=lite_bundle[0], masks="gt")
@@ -254,9 +254,9 @@ def test_the_bundled_default_segments_unseen_scenes(tiny_data):
     training used 101): the person alone, and the object given the true person mask (its fourth
     input, as the person model gives it in the service)."""
     from hoitg.core.bundle import Bundle
-    from hoitg.model.data import SynthDataset
-    from hoitg.model.segmenter import iou
-    from hoitg.service.segment import BundledSegmenter
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.training.segmenter import iou
+    from hoitg.core.segment import BundledSegmenter
     from hoitg.service.settings import default_export_dir
 
     bundle = Bundle.load(default_export_dir())

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from hoitg.service.bench import spawn_server
-from hoitg.service.instances import rle_counts_to_string, rle_decode, rle_encode
+from hoitg.core.instances import rle_counts_to_string, rle_decode, rle_encode
 
 W, H = 1920, 1080
 

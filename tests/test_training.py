@@ -6,7 +6,7 @@ import torch
 
 
 def test_synth_is_reproducible_and_resumable(tiny_data, tmp_path):
-    from hoitg.model.synth import synthesize
+    from hoitg.model.data.synth import synthesize
 
     meta = synthesize(3, tmp_path, seed=5, workers=1)
     assert meta["last_run"]["made"] == 3
@@ -23,7 +23,7 @@ def test_samples_are_consistent(tiny_data):
     import cv2
 
     from hoitg.model.body import load_body_model
-    from hoitg.model.data import SynthDataset, targets_from_batch
+    from hoitg.model.data.dataset import SynthDataset, targets_from_batch
 
     body = load_body_model("anny")
     ds = SynthDataset(tiny_data)
@@ -44,7 +44,7 @@ def test_samples_are_consistent(tiny_data):
 
 
 def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_path):
-    from hoitg.model.train import train
+    from hoitg.model.training.train import train
 
     kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
               ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False)
@@ -75,9 +75,9 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
     """A checkpoint of the reference's absolute-output encoder, fine-tuned into the residual lite:
     its encoder head restarts at zero (one Adam step of lr 1e-4 moves it at most ~1e-4), the rest
     is kept; exporting such a checkpoint as lite is refused with what to do."""
-    from hoitg.model.export import load_checkpoint_into
-    from hoitg.model.network import build_network
-    from hoitg.model.train import train
+    from hoitg.model.export.export import load_checkpoint_into
+    from hoitg.model.network.hoi_tg import build_network
+    from hoitg.model.training.train import train
 
     kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
               ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False, lr=1e-4)
@@ -101,7 +101,7 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
 
 def test_pa_vertex_error_ignores_similarity_and_measures_the_rest():
     from hoitg.core.geometry import axis_angle_to_matrix
-    from hoitg.model.train import pa_vertex_error
+    from hoitg.model.training.train import pa_vertex_error
 
     g = torch.Generator().manual_seed(0)
     gt = torch.randn(2, 500, 3, generator=g, dtype=torch.float64)
@@ -127,7 +127,7 @@ def test_smplh_without_its_files_is_refused_naming_the_flag(tmp_path):
 
 
 def test_checkpoint_of_other_body_arrays_is_refused(lite_net, tmp_path):
-    from hoitg.model.export import load_checkpoint_into
+    from hoitg.model.export.export import load_checkpoint_into
 
     ck = tmp_path / "other_body.pt"
     torch.save({"model": {k: v for k, v in lite_net.state_dict().items() if not k.startswith("body.")},
@@ -138,7 +138,7 @@ def test_checkpoint_of_other_body_arrays_is_refused(lite_net, tmp_path):
 
 def test_appearance_changes_the_look_not_the_geometry(anny, tmp_path):
     from hoitg.core.catalog import load_catalog
-    from hoitg.model.synth import make_sample, synthesize
+    from hoitg.model.data.synth import make_sample, synthesize
 
     cat = load_catalog()
     for i in (0, 1):

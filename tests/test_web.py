@@ -124,8 +124,8 @@ def test_photo_only_shows_the_segmenter_masks(tiny_data):
 
     from hoitg.core.bundle import Bundle
     from hoitg.core.catalog import load_catalog
-    from hoitg.model.data import SynthDataset
-    from hoitg.service.person import PersonModel
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.core.person import PersonModel
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(default_export_dir())

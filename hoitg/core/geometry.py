@@ -1,6 +1,6 @@
 """Rotation conversions and Procrustes in numpy (the service's side; no torch).
 
-Conventions, shared with ``hoitg.model.geometry`` (its torch twin):
+Conventions, shared with ``hoitg.model.network.geometry`` (its torch twin):
 - 6D rotation: the six numbers are a 3x2 matrix read row-major; its columns a1, a2
   are Gram-Schmidt orthonormalised into b1, b2 and b3 = b1 x b2; R = [b1 b2 b3].
 - Axis-angle: a 3-vector whose direction is the axis and whose norm is the angle (rad).

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from hoitg.model.body.joints import NUM_BODY_JOINTS
-from hoitg.model.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rot6d_to_matrix
+from hoitg.model.network.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rot6d_to_matrix
 
 
 class LBSBodyModel(nn.Module):

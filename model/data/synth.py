@@ -211,7 +211,7 @@ def body_vertex_colors(rng, verts_rest: np.ndarray, joints_rest: np.ndarray) -> 
 
 
 def make_sample(i: int, seed: int, body, catalog, objects=None, appearance: bool = False) -> dict:
-    """Sample i of seed S. ``appearance`` varies the look (``hoitg.model.appearance``) from its own
+    """Sample i of seed S. ``appearance`` varies the look (``hoitg.model.data.appearance``) from its own
     random stream: the geometry, masks and ground truth are the same either way."""
     import torch
 
@@ -256,7 +256,7 @@ def make_sample(i: int, seed: int, body, catalog, objects=None, appearance: bool
     face_col_o = np.tile(rng.uniform(30, 240, 3), (len(obj.faces), 1))
     rng_app = np.random.default_rng([seed, i, 1]) if appearance else None
     if appearance:
-        from hoitg.model import appearance as app
+        from hoitg.model.data import appearance as app
 
         skin = rng_app.uniform(0, 1)
         colors_v = _recolour(rng_app, colors_v, skin, rest["vertices"][0, :, 1].numpy())

@@ -1,6 +1,6 @@
 """A small TFLite -> ONNX converter for the float convolutional graphs of MediaPipe's BlazePose.
 
-Build-time only (``python -m hoitg.model.build_person``): the service runs the ONNX files with
+Build-time only (``python -m hoitg.model.export.build_person``): the service runs the ONNX files with
 onnxruntime and never imports this. It reads the flatbuffer with the ``tflite`` schema package
 and covers what those graphs use: CONV_2D, DEPTHWISE_CONV_2D, ADD, PAD, RESIZE_BILINEAR,
 DEPTH_TO_SPACE, MAX_POOL_2D, RESHAPE, CONCATENATION, LOGISTIC, with fused activations, and the
@@ -333,7 +333,7 @@ def convert(tflite_path: Path, onnx_path: Path, opset: int = 17, keep_fp16: bool
     graph = helper.make_graph(nodes, Path(tflite_path).stem, graph_inputs, graph_outputs,
                               [t for t in inits.values() if t is not None])
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)],
-                          producer_name="hoitg.model.tflite_onnx")
+                          producer_name="hoitg.model.export.tflite_onnx")
     m.ir_version = 8
     onnx.checker.check_model(m)
     onnx.save(m, str(onnx_path))

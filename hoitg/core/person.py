@@ -1,7 +1,7 @@
 """The person model: MediaPipe BlazePose (detector -> rotated region -> landmarks + mask), on ONNX.
 
 Torch-free and mediapipe-free: onnxruntime runs the two networks converted from MediaPipe's own
-TFLite files (``python -m hoitg.model.build_person``), and this module reproduces the steps of
+TFLite files (``python -m hoitg.model.export.build_person``), and this module reproduces the steps of
 MediaPipe's CPU pose graph around them (``pose_detection_cpu``, ``pose_detection_to_roi``,
 ``pose_landmark_by_roi_cpu`` with static images):
 
@@ -116,7 +116,7 @@ class PersonModel:
 
     def __init__(self, detector: Path, landmarks: Path, threads: int = 1):
         from hoitg.core.onnx_session import open_session
-        from hoitg.service.segment import SegmenterError
+        from hoitg.core.segment import SegmenterError
 
         self.detector_path, self.landmarks_path = Path(detector), Path(landmarks)
         self.detector = open_session(self.detector_path, threads, SegmenterError)

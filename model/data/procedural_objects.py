@@ -3,7 +3,7 @@
 Each object is built at roughly the real object's size, in the camera-style object
 frame (x right, y down: the object's up is -y, z away from the viewer), centred on its
 64 keypoints (farthest-point samples of the surface), so a rigid fit's translation is
-the keypoint centroid. Rebuild with ``python -m hoitg.model.procedural_objects``.
+the keypoint centroid. Rebuild with ``python -m hoitg.model.data.procedural_objects``.
 Needs only numpy and trimesh.
 """
 from __future__ import annotations

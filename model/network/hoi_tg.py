@@ -22,8 +22,8 @@ from torch import nn
 from hoitg.model.body.joints import (
     HAND_MCP_INDICES, NUM_JOINTS,
 )
-from hoitg.model.geometry import procrustes, rot6d_to_matrix
-from hoitg.model.resnet import ResNet
+from hoitg.model.network.geometry import procrustes, rot6d_to_matrix
+from hoitg.model.network.resnet import ResNet
 
 FOCAL_PX256 = 1000.0  # focal length of the virtual camera at the 256 body input
 INPUT_PX = 256
@@ -507,7 +507,7 @@ class HOITG(nn.Module):
 def build_network(config: str | HOITGConfig = "lite", body="anny", smplh_dir=None, **overrides) -> HOITG:
     """``body``: a name ('anny', 'smplh' with ``smplh_dir``) or a loaded body model."""
     from hoitg.model.body import load_body_model
-    from hoitg.model.mesh_hierarchy import hierarchy_for
+    from hoitg.model.network.mesh_hierarchy import hierarchy_for
 
     cfg = config if isinstance(config, HOITGConfig) else get_config(config, **overrides)
     body_model = load_body_model(body, smplh_dir) if isinstance(body, str) else body

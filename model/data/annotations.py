@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.model.behave import BehaveError, sample_from_fits
+from hoitg.model.data.behave import BehaveError, sample_from_fits
 
 log = logging.getLogger("hoitg.annotations")
 DATASETS = ("behave", "intercap")
@@ -113,7 +113,7 @@ def convert_annotations(root: Path, annotations: Path, out: Path, smplh_dir: Pat
 
     from hoitg.core.catalog import load_catalog
     from hoitg.model.body import load_body_model
-    from hoitg.model.synth import write_sample
+    from hoitg.model.data.synth import write_sample
 
     if dataset not in DATASETS:
         raise ValueError(f"unknown data set {dataset!r}: choose one of {DATASETS}")

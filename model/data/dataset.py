@@ -1,5 +1,5 @@
 """Training samples from a synthetic folder (``hoitg synth``), through the service's own
-preprocessing (``hoitg.service.preprocess``), with the reference's augmentations.
+preprocessing (``hoitg.core.preprocess``), with the reference's augmentations.
 
 A sample gives the network input (the 5-channel 512 crop), the object id/keypoints/graph,
 and the targets of ``losses.HOITGLoss`` except the meshes, which ``targets_from_batch``
@@ -16,7 +16,7 @@ from torch.utils.data import Dataset
 
 from hoitg.core.catalog import load_catalog
 from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_rot6d
-from hoitg.service.preprocess import crop_warp, interaction_box, square_crop_box, warp_to_crop
+from hoitg.core.preprocess import crop_warp, interaction_box, square_crop_box, warp_to_crop
 
 INPUT_PX = 256
 

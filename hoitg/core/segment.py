@@ -9,7 +9,7 @@ An external segmenter is any ONNX instance segmentation model with Detectron2-st
 outputs: boxes [N,4] (x0, y0, x1, y1 in input pixels), classes [N], scores [N] and masks,
 either full-image [N,(1,)H,W] or per-box [N,(1,)M,M] (Mask R-CNN's 28x28, pasted into
 their boxes). Its instances go through the same picker as the ``instances`` form field
-(``hoitg.service.instances.pick_masks``). A JSON file describes its input and outputs
+(``hoitg.core.instances.pick_masks``). A JSON file describes its input and outputs
 (docs/SERVICE.md, "Masks").
 """
 from __future__ import annotations
@@ -116,13 +116,13 @@ class BundledSegmenter:
 
 
 class PersonSegmenter:
-    """The bundle's person model (MediaPipe BlazePose on ONNX, ``hoitg.service.person``): the
+    """The bundle's person model (MediaPipe BlazePose on ONNX, ``hoitg.core.person``): the
     person's mask, its 33 landmarks and the detector's score."""
 
     source = "person_model"
 
     def __init__(self, detector: Path, landmarks: Path, threads: int = 0):
-        from hoitg.service.person import PersonModel
+        from hoitg.core.person import PersonModel
 
         self.model = PersonModel(detector, landmarks, threads)
 
@@ -247,7 +247,7 @@ class ExternalSegmenter:
         return insts
 
     def __call__(self, image: np.ndarray, object_id: int, object_name: str = ""):
-        from hoitg.service.instances import pick_masks
+        from hoitg.core.instances import pick_masks
 
         insts = self.instances(image)
         aliases = self.cfg.object_labels.get(object_name, [])
@@ -266,7 +266,7 @@ class MaskState:
     masks: list = field(default_factory=lambda: [None, None])
     sources: list = field(default_factory=lambda: ["none", "none"])
     confidence: list = field(default_factory=lambda: [None, None])
-    person: object = None  # hoitg.service.person.PersonResult
+    person: object = None  # hoitg.core.person.PersonResult
     person_model_ran: bool = False
     person_fallback: bool = False  # the person model saw no one; the U-Net's person mask was used
 
@@ -390,3 +390,10 @@ def build_chain(bundle=None, external: Path | None = None, external_config: Path
     if use_bundled and bundle is not None and bundle.path("segmenter") is not None:
         segs.append(BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"], threads))
     return MaskChain(segs)
+
+
+def seg_options(args) -> dict:
+    """The CLI's segmenter flags -> keyword arguments of :func:`build_chain`."""
+    return {"external": getattr(args, "segmenter", None), "external_config": getattr(args, "segmenter_config", None),
+            "use_bundled": not getattr(args, "no_bundled_segmenter", False),
+            "use_person_model": not getattr(args, "no_person_model", False)}

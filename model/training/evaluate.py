@@ -90,7 +90,7 @@ def aggregate(rows: list[dict]) -> dict:
 
 # ------------------------------------------------------------------ predictions
 def _gt_meshes(body, batch):
-    from hoitg.model.data import targets_from_batch
+    from hoitg.model.data.dataset import targets_from_batch
 
     t = targets_from_batch(body, batch)
     kps_r, kps_t = t["object_rotation"].numpy(), t["object_translation"].numpy()
@@ -104,8 +104,8 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
              camera: str = "virtual") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
-    from hoitg.model.data import SynthDataset, list_samples
-    from hoitg.model.export import check_body_matches
+    from hoitg.model.data.dataset import SynthDataset, list_samples
+    from hoitg.model.export.export import check_body_matches
 
     if contact_on not in CONTACT_ON:
         raise ValueError(f"contact_on must be one of {CONTACT_ON}, not {contact_on!r}")
@@ -128,13 +128,13 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
                                  "the mean baseline needs the training data's means")
             base = dict(np.load(p))
         else:
-            from hoitg.service.runtime import Runtime
+            from hoitg.core.runtime import Runtime
 
             runtime = Runtime(bundle, threads)
         faces_h = bundle.faces
     elif checkpoint:
-        from hoitg.model.export import load_checkpoint_into
-        from hoitg.model.network import build_network
+        from hoitg.model.export.export import load_checkpoint_into
+        from hoitg.model.network.hoi_tg import build_network
 
         net = build_network(config, body).eval()
         load_checkpoint_into(net, Path(checkpoint))
@@ -239,13 +239,13 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from tqdm import tqdm
 
     from hoitg.core.geometry import axis_angle_to_matrix
-    from hoitg.model.segmenter import iou
-    from hoitg.service.preprocess import LANDMARKS_ON_MASK, landmarks_on_mask, parse_camera, person_summary, prepare
-    from hoitg.service.refine import landmarks_for_fit, refine_result
-    from hoitg.service.results import build_result
-    from hoitg.service.segment import MaskChain, MaskState, build_chain
+    from hoitg.model.training.segmenter import iou
+    from hoitg.core.preprocess import LANDMARKS_ON_MASK, landmarks_on_mask, parse_camera, person_summary, prepare
+    from hoitg.core.refine import landmarks_for_fit, refine_result
+    from hoitg.core.results import build_result
+    from hoitg.core.segment import MaskChain, MaskState, build_chain
 
-    from hoitg.service.pose import landmark_error_px, pa_mpjpe
+    from hoitg.core.pose import landmark_error_px, pa_mpjpe
 
     if landmarks not in LANDMARKS:
         raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
@@ -354,7 +354,7 @@ def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None,
     from torch.utils.data import DataLoader
 
     from hoitg.model.body import load_body_model
-    from hoitg.model.data import SynthDataset, list_samples
+    from hoitg.model.data.dataset import SynthDataset, list_samples
 
     body = body if body is not None else load_body_model(body_name, real=True)
     n = len(list_samples(data))
@@ -406,7 +406,7 @@ def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:
 
 
 def evaluate_cli(args) -> int:
-    from hoitg.service.batch import seg_options
+    from hoitg.core.segment import seg_options
 
     res = evaluate(Path(args.data), Path(args.export) if args.export else None,
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,

@@ -13,8 +13,8 @@ import torch
 from torch import nn
 
 from hoitg.model.body.joints import HAND_POSITION_JOINTS, JOINT_NAMES, POSITION_NET_BODY_JOINTS
-from hoitg.model.geometry import matrix_to_rot6d
-from hoitg.model.network import INPUT_PX, project_to_crop
+from hoitg.model.network.geometry import matrix_to_rot6d
+from hoitg.model.network.hoi_tg import INPUT_PX, project_to_crop
 
 DEFAULT_WEIGHTS = {
     "vertices_full": 1.0, "vertices_1723": 1.0, "vertices_431": 1.0,

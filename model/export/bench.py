@@ -55,14 +55,14 @@ def _timed(fn, runs: int) -> tuple[float, object]:
 
 
 def _ort(path: Path, threads: int, providers=None):
-    from hoitg.model.export import ort_session
+    from hoitg.core.onnx_session import open_session
 
-    return ort_session(path, threads, providers)
+    return open_session(path, threads, providers=providers)
 
 
 def bench(net, batches=(1,), runs: int = 5, runtimes=None, threads: int = 0, onnx_path: Path | None = None) -> dict:
-    from hoitg.model.export import export_onnx
-    from hoitg.model.network import count_gmacs, example_inputs
+    from hoitg.model.export.export import export_onnx
+    from hoitg.model.network.hoi_tg import count_gmacs, example_inputs
 
     if threads:
         torch.set_num_threads(threads)
@@ -100,7 +100,7 @@ class _Skip(Exception):
 
 
 def _runner(rt, net, inputs, feed, paths, fp32, tmp, threads):
-    from hoitg.model.export import quantize
+    from hoitg.model.export.export import quantize
 
     if rt == "torch-fp32":
         def fn():
@@ -169,12 +169,12 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
     from hoitg.core.bundle import Bundle
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.body import load_body_model
-    from hoitg.model.data import SynthDataset
-    from hoitg.model.evaluate import score_one
-    from hoitg.model.synth import synthesize
-    from hoitg.service.preprocess import prepare
-    from hoitg.service.results import build_result
-    from hoitg.service.runtime import make_engine, network_feeds
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.training.evaluate import score_one
+    from hoitg.model.data.synth import synthesize
+    from hoitg.core.preprocess import prepare
+    from hoitg.core.results import build_result
+    from hoitg.core.runtime import make_engine, network_feeds
 
     bundle = Bundle.load(export)
     tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-scenes-"))
@@ -242,8 +242,8 @@ def format_bundle_table(report: dict) -> str:
 
 
 def bench_cli(args) -> int:
-    from hoitg.model.export import load_checkpoint_into
-    from hoitg.model.network import build_network
+    from hoitg.model.export.export import load_checkpoint_into
+    from hoitg.model.network.hoi_tg import build_network
 
     batches = [int(b) for b in str(args.batch).split(",") if b]
     if args.export:  # the bundle's own weights, on the runtimes the service can run

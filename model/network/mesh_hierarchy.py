@@ -138,24 +138,31 @@ def build_hierarchy(vertices: np.ndarray, faces: np.ndarray, levels=LEVELS) -> M
     return MeshHierarchy(down, up, normalized_adjacency(fs[-1], levels[-1]), fs)
 
 
-def from_metro_npz(path: str | Path, adjacency_431: np.ndarray | None = None) -> MeshHierarchy:
-    """A METRO/Graphormer ``mesh_downsampling.npz`` (A, U, D: object arrays of scipy sparse).
-
-    D[0]: 6890->1723, D[1]: 1723->431; U[0]: 1723->6890, U[1]: 431->1723. The 431
-    adjacency is A[2] with self-loops, row-normalised, unless given.
-    """
+def read_metro(path: str | Path, need=("A", "U", "D"), error: type[Exception] = ValueError) -> dict:
+    """The one reader of a METRO/Graphormer ``mesh_downsampling.npz`` (object arrays of scipy sparse
+    or dense matrices, pickled with Python 2): ``{key: [csr_matrix, ...]}`` for the keys in ``need``;
+    anything else raises ``error`` naming the file."""
     import scipy.sparse as sp
 
     path = Path(path)
     try:
         d = np.load(path, allow_pickle=True, encoding="latin1")
-        a_, u_, d_ = d["A"], d["U"], d["D"]
+        return {k: [sp.csr_matrix(m if sp.issparse(m) else np.asarray(m)) for m in d[k]] for k in need}
     except Exception as e:
-        raise ValueError(f"{path}: not a METRO mesh_downsampling.npz with A, U, D ({e})") from e
-    down = [SparseRows.from_dense(sp.csr_matrix(d_[i])) for i in range(2)]
-    up = [SparseRows.from_dense(sp.csr_matrix(u_[i])) for i in range(2)]
+        raise error(f"{path}: not a METRO mesh_downsampling file with {', '.join(need)} ({e})") from e
+
+
+def from_metro_npz(path: str | Path, adjacency_431: np.ndarray | None = None) -> MeshHierarchy:
+    """A METRO/Graphormer ``mesh_downsampling.npz`` (A, U, D).
+
+    D[0]: 6890->1723, D[1]: 1723->431; U[0]: 1723->6890, U[1]: 431->1723. The 431
+    adjacency is A[2] with self-loops, row-normalised, unless given.
+    """
+    m = read_metro(path)
+    down = [SparseRows.from_dense(m["D"][i]) for i in range(2)]
+    up = [SparseRows.from_dense(m["U"][i]) for i in range(2)]
     if adjacency_431 is None:
-        a = sp.csr_matrix(a_[2]).toarray()
+        a = m["A"][2].toarray()
         a = ((a + np.eye(a.shape[0])) > 0).astype(np.float64)
         adjacency_431 = (a / a.sum(1, keepdims=True)).astype(np.float32)
     sizes = [down[0].n_cols, down[0].indices.shape[0], down[1].indices.shape[0]]

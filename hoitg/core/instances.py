@@ -22,7 +22,7 @@ import math
 import cv2
 import numpy as np
 
-from hoitg.service.preprocess import InputError
+from hoitg.core.preprocess import InputError
 
 MIN_SCORE = 0.05
 
@@ -266,7 +266,7 @@ def instance_box(inst: dict, shape) -> np.ndarray:
     if "bbox" in inst and isinstance(inst["bbox"], (list, tuple)) and len(inst["bbox"]) == 4:
         return np.asarray(inst["bbox"], np.float64)
     if "mask" in inst:
-        from hoitg.service.preprocess import mask_box
+        from hoitg.core.preprocess import mask_box
 
         return mask_box(np.asarray(inst["mask"], bool))
     seg = inst["segmentation"]

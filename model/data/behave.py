@@ -143,7 +143,7 @@ def sample_from_fits(img, hm, om, kk, body, catalog, oid, pose, betas, trans, r_
     import torch
 
     from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_axis_angle
-    from hoitg.model.synth import contacts_and_hands
+    from hoitg.model.data.synth import contacts_and_hands
 
     h, w = img.shape[:2]
     if hm.shape != (h, w) or om.shape != (h, w):
@@ -193,7 +193,7 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
 
     from hoitg.core.catalog import load_catalog
     from hoitg.model.body import load_body_model
-    from hoitg.model.synth import write_sample
+    from hoitg.model.data.synth import write_sample
 
     root, out = Path(root), Path(out)
     frames = list_frames(root, split, kinects, every, sequences)[:limit]
@@ -223,7 +223,7 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
 def behave_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.annotations:
-        from hoitg.model.annotations import annotations_cli
+        from hoitg.model.data.annotations import annotations_cli
 
         return annotations_cli(args, "behave")
     meta = convert(Path(args.root), Path(args.out), Path(args.smplh_dir), args.split,

@@ -167,7 +167,7 @@ def orient_like_photo(mask: np.ndarray, orientation: int) -> np.ndarray:
 def load_json_field(value: str, what: str, max_depth: int = 3):
     """A form field's JSON text -> its value; 422 naming the field for bad JSON or nesting
     deeper than ``max_depth`` (checked before parsing: 5,000 nested brackets never reach json)."""
-    from hoitg.service.instances import json_depth
+    from hoitg.core.instances import json_depth
 
     if json_depth(value) > max_depth:
         raise InputError(422, f"{what} nests deeper than {max_depth} levels")
@@ -431,16 +431,16 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
     The one path from uploaded files to the network input: the service and the batch CLI use it
     (``hoitg evaluate`` runs the same MaskChain on its scenes' photos). Masks, in this order: given masks, given instances, then for the
-    masks still missing the chain of ``segmenter`` (a ``hoitg.service.segment.MaskChain``: the
+    masks still missing the chain of ``segmenter`` (a ``hoitg.core.segment.MaskChain``: the
     external segmenter, the person model, GrabCut in ``object_box``, the bundled U-Net), else
     none (a zero mask channel). Mask info: ``{"source", "human", "object", "confidence",
     "segment_ms", "warnings", "person"}``. A photo-only request in which the person model finds
     no person is refused (422): the answer would have nothing to do with the photo.
     """
-    from hoitg.service import instances as inst
-    from hoitg.service.segment import MaskChain, MaskState
+    from hoitg.core import instances as inst
+    from hoitg.core.segment import MaskChain, MaskState
 
-    from hoitg.service.refine import parse_keypoints
+    from hoitg.core.refine import parse_keypoints
 
     from hoitg.core.bundle import Preprocessing
 
@@ -550,7 +550,7 @@ def landmarks_on_mask(person, mask: np.ndarray, margin_fraction: float = 0.03) -
 
 
 def _number(value, what: str):
-    from hoitg.service.instances import finite_number
+    from hoitg.core.instances import finite_number
 
     if isinstance(value, (int, float, list, tuple)) and not isinstance(value, bool):
         v = list(value) if isinstance(value, tuple) else value
@@ -613,7 +613,7 @@ def parse_camera(fields: dict, shape, exif_focal_35mm: float | None = None) -> d
 
 def person_summary(p) -> dict:
     """The person model's answer in JSON terms (33 BlazePose landmarks, photo px)."""
-    from hoitg.service.person import LANDMARK_NAMES
+    from hoitg.core.person import LANDMARK_NAMES
 
     return {"model": "mediapipe-blazepose", "score": round(p.score, 4), "presence": round(p.presence, 4),
             "box_xyxy": [round(float(v), 2) for v in p.box_xyxy], "landmark_names": LANDMARK_NAMES,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from hoitg.model.checkpoint import read_torch_file
 
 log = logging.getLogger("hoitg.import")
 
@@ -58,10 +59,7 @@ def to_reference_key(ours: str) -> str:
 
 
 def read_checkpoint(path: Path) -> dict:
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise CheckpointImportError(f"checkpoint {path} is unreadable ({e}): truncated or not a torch file") from e
+    ck = read_torch_file(path, "checkpoint", CheckpointImportError)
     if isinstance(ck, dict):
         for k in ("model_state_dict", "network", "state_dict", "model"):
             if k in ck and isinstance(ck[k], dict):
@@ -115,19 +113,13 @@ def _need(path: Path, what: str) -> Path:
 
 def load_base_data(base: Path):
     """The reference's base data -> (MeshHierarchy, catalog folder)."""
-    import scipy.sparse as sp
-
-    from hoitg.model.mesh_hierarchy import MeshHierarchy, SparseRows
+    from hoitg.model.network.mesh_hierarchy import MeshHierarchy, SparseRows, read_metro
 
     base = Path(base)
     hm = base / "human_models"
     down_p = _need(hm / "smpl_downsampling.npz", "the reference's human_models/smpl_downsampling.npz (METRO's A, U, D)")
     up_p = _need(hm / "smpl_upsampling.npz", "the reference's human_models/smpl_upsampling.npz (dense up-sampling)")
-    try:
-        d = np.load(down_p, allow_pickle=True, encoding="latin1")
-        dmats = [sp.csr_matrix(m if sp.issparse(m) else np.asarray(m)) for m in d["D"]]
-    except Exception as e:
-        raise CheckpointImportError(f"{down_p}: not a METRO mesh_downsampling file with D ({e})") from e
+    dmats = read_metro(down_p, ("D",), CheckpointImportError)["D"]
     if [m.shape for m in dmats[:2]] != [(1723, 6890), (431, 1723)]:
         raise CheckpointImportError(f"{down_p}: D has shapes {[m.shape for m in dmats[:2]]}, expected 1723x6890 and 431x1723")
     try:
@@ -142,10 +134,7 @@ def load_base_data(base: Path):
     parts = {}
     for name in ("indices", "values", "size"):
         p = _need(g / f"smpl_431_adjmat_{name}.pt", "the reference's graph/smpl_431_adjmat_*.pt (431-vertex adjacency)")
-        try:
-            parts[name] = torch.load(p, map_location="cpu", weights_only=False)
-        except Exception as e:
-            raise CheckpointImportError(f"{p}: unreadable ({e})") from e
+        parts[name] = read_torch_file(p, "the reference's graph file", CheckpointImportError)
     size = tuple(int(s) for s in torch.as_tensor(parts["size"]).tolist())
     if size != (431, 431):
         raise CheckpointImportError(f"{g / 'smpl_431_adjmat_size.pt'}: size {size}, expected (431, 431)")
@@ -163,8 +152,8 @@ def import_official(checkpoint: Path, smplh_dir: Path, base_data: Path, out: Pat
     from hoitg.core.bundle import sha256_file
     from hoitg.core.catalog import load_catalog
     from hoitg.model.body import load_body_model
-    from hoitg.model.export import write_bundle
-    from hoitg.model.network import HOITG, get_config
+    from hoitg.model.export.export import write_bundle
+    from hoitg.model.network.hoi_tg import HOITG, get_config
 
     ref = read_checkpoint(Path(checkpoint))
     hier, catalog_dir = load_base_data(Path(base_data))

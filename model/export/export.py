@@ -22,6 +22,7 @@ from torch import nn
 
 from hoitg.core.bundle import INPUTS, write_manifest
 from hoitg.core.catalog import load_catalog
+from hoitg.core.onnx_session import open_session
 
 log = logging.getLogger("hoitg.export")
 OUTPUTS = ["human_vertices", "human_joints", "object_keypoints_refined", "object_rotation", "object_translation",
@@ -42,7 +43,7 @@ class ExportWrapper(nn.Module):
 
 
 def export_onnx(net, path: Path, batch: int = 2) -> Path:
-    from hoitg.model.network import example_inputs
+    from hoitg.model.network.hoi_tg import example_inputs
 
     net = net.eval()
     wrapper = ExportWrapper(net)
@@ -109,25 +110,15 @@ def fp16_weights(src: Path, dst: Path, min_size: int = 1024) -> Path:
     return dst
 
 
-def ort_session(path: Path, threads: int = 0, providers=None):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    if threads:
-        so.intra_op_num_threads = threads
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), so, providers=providers or ["CPUExecutionProvider"])
-
-
 def parity(net, onnx_path: Path, batch: int = 2, seed: int = 123, threads: int = 0) -> dict:
     """ORT vs torch fp32 on fresh random inputs: vertex deviation in mm, and the largest absolute
     difference of every output (metres for positions, matrix entries for R, px256 for hand boxes)."""
-    from hoitg.model.network import example_inputs
+    from hoitg.model.network.hoi_tg import example_inputs
 
     inputs = example_inputs(net, batch, seed=seed)
     with torch.no_grad():
         out = net.eval()(*inputs)
-    sess = ort_session(onnx_path, threads)
+    sess = open_session(onnx_path, threads)
     feed = {k: v.numpy() for k, v in zip(INPUTS, inputs)}
     got = dict(zip(OUTPUTS, sess.run(OUTPUTS, feed)))
     ref = out["human_vertices"].numpy()
@@ -150,10 +141,9 @@ def check_body_matches(body, recorded_sha256: str | None, what: str) -> None:
 
 def load_checkpoint_into(net, checkpoint: Path) -> dict:
     """Load a training checkpoint (``{"model": state_dict, ...}`` or a bare state dict); strict."""
-    try:
-        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"checkpoint {checkpoint} is unreadable ({e}): truncated or not a torch file") from e
+    from hoitg.model.checkpoint import read_torch_file
+
+    ckpt = read_torch_file(checkpoint)
     state = ckpt.get("model", ckpt) if isinstance(ckpt, dict) else ckpt
     trained = ckpt.get("state") if isinstance(ckpt, dict) else None
     if isinstance(trained, dict) and "config" in trained:
@@ -175,7 +165,7 @@ def load_checkpoint_into(net, checkpoint: Path) -> dict:
 def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, provenance: dict | None = None,
                  check_parity: bool = True, name: str | None = None, extras: dict | None = None) -> dict:
     from hoitg.model.body.lbs import body_arrays_sha256
-    from hoitg.model.network import CAMERA_DEPTH_SCALE, CROP_PX, FOCAL_PX256, INPUT_PX, count_gmacs
+    from hoitg.model.network.hoi_tg import CAMERA_DEPTH_SCALE, CROP_PX, FOCAL_PX256, INPUT_PX, count_gmacs
 
     out = Path(out)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
@@ -249,7 +239,7 @@ def _output_spec(net) -> dict:
 
 
 def export_cli(args) -> int:
-    from hoitg.model.network import build_network
+    from hoitg.model.network.hoi_tg import build_network
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     torch.manual_seed(args.seed)
@@ -266,7 +256,7 @@ def export_cli(args) -> int:
         provenance["metrics"] = json.loads(Path(args.metrics).read_text())
     extras = {}
     if args.baseline_data:
-        from hoitg.model.evaluate import mean_baseline
+        from hoitg.model.training.evaluate import mean_baseline
 
         extras["baseline.npz"] = mean_baseline(Path(args.baseline_data), body=net.body)
     log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)
@@ -274,7 +264,7 @@ def export_cli(args) -> int:
                      extras=extras)
     res = {"bundle": str(args.out), "precision": args.precision, **m["export"]}
     if args.segmenter:
-        from hoitg.model.segmenter import export_segmenter
+        from hoitg.model.training.segmenter import export_segmenter
 
         res["segmenter"] = {k: v for k, v in export_segmenter(Path(args.segmenter), Path(args.out)).items()
                             if k in ("input_size", "parity_max_abs_logit")}

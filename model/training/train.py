@@ -21,9 +21,10 @@ from torch.utils.data import DataLoader
 
 from hoitg.core.catalog import load_catalog
 from hoitg.model.body.lbs import body_arrays_sha256, load_body_model
-from hoitg.model.data import SynthDataset, list_samples, targets_from_batch
-from hoitg.model.losses import HOITGLoss
-from hoitg.model.network import build_network, get_config
+from hoitg.model.data.dataset import SynthDataset, list_samples, targets_from_batch
+from hoitg.model.training.losses import HOITGLoss
+from hoitg.model.network.hoi_tg import build_network, get_config
+from hoitg.model.checkpoint import read_torch_file
 
 log = logging.getLogger("hoitg.train")
 VAL_COLUMNS = ("val_mpvpe_mm", "val_object_kp_mm", "val_pa_mpvpe_mm", "val_init_pa_mpvpe_mm")
@@ -31,7 +32,7 @@ VAL_COLUMNS = ("val_mpvpe_mm", "val_object_kp_mm", "val_pa_mpvpe_mm", "val_init_
 
 def bf16_supported() -> bool:
     """bf16 matrix instructions (AVX-512 BF16 or AMX): the CPU flags that ``hoitg bench`` reports."""
-    from hoitg.model.bench import machine_info
+    from hoitg.model.export.bench import machine_info
 
     return any(f in machine_info()["isa"] for f in ("avx512_bf16", "amx_bf16"))
 
@@ -54,7 +55,7 @@ def save_checkpoint(path: Path, net, opt, sched, state: dict):
 def pa_vertex_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean vertex distance [B] after one similarity Procrustes of each predicted mesh to its
     ground truth (PA-MPVPE, metres)."""
-    from hoitg.model.geometry import procrustes
+    from hoitg.model.network.geometry import procrustes
 
     p, g = pred.double(), gt.double()
     s, r, t = procrustes(p, g, scale=True)
@@ -114,7 +115,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
              "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
                             "batch_size": batch_size, "lr": lr, "epochs": epochs}}
     if init and not resume:
-        ck = torch.load(init, map_location="cpu", weights_only=False)
+        ck = read_torch_file(init, "--init checkpoint")
         net.load_state_dict(ck["model"], strict=False)
         prev = ck.get("state", {})
         state["provenance"]["init"] = {"checkpoint": str(init), "steps": prev.get("step"),
@@ -127,7 +128,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
             state["provenance"]["init"]["encoder_head_reset"] = True
             log.info("%s was trained without the residual refinement: its encoder's last linear starts at zero", init)
     if resume:
-        ck = torch.load(resume, map_location="cpu", weights_only=False)
+        ck = read_torch_file(resume, "--resume checkpoint")
         net.load_state_dict(ck["model"], strict=False)
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])

@@ -26,7 +26,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hoitg.service.segment import letterbox
+from hoitg.core.segment import letterbox
+from hoitg.core.onnx_session import open_session
+from hoitg.model.checkpoint import read_torch_file
 
 log = logging.getLogger("hoitg.segmenter")
 
@@ -86,7 +88,7 @@ def build_cache(folder: Path, size: int = INPUT_SIZE, limit: int | None = None) 
     next to the data as ``seg_cache_<size>.npz``."""
     from tqdm import tqdm
 
-    from hoitg.model.data import list_samples
+    from hoitg.model.data.dataset import list_samples
 
     folder = Path(folder)
     files = list_samples(folder)[:limit]
@@ -208,7 +210,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
     n = len(d["images"])
     net = Segmenter(len(load_catalog().names), person_input=person_input).train()
     if init:
-        ck = torch.load(init, map_location="cpu", weights_only=False)
+        ck = read_torch_file(init, "segmenter checkpoint")
         if bool(ck.get("person_input", False)) != person_input:
             raise ValueError(f"{init} was trained with person_input={ck.get('person_input', False)}")
         net.load_state_dict(ck["model"])
@@ -265,7 +267,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
 
 
 def load_segmenter(path: Path) -> Segmenter:
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = read_torch_file(path, "segmenter checkpoint")
     net = Segmenter(ck["num_objects"], person_input=bool(ck.get("person_input", False)))
     net.load_state_dict(ck["model"])
     return net.eval()
@@ -290,13 +292,11 @@ def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
     torch.onnx.export(net, args, str(path), input_names=names, output_names=["logits"],
                       dynamic_axes={**{n: {0: "B"} for n in names}, "logits": {0: "B"}},
                       opset_version=17, dynamo=False)
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sess = open_session(path)
     with torch.no_grad():
         ref = net(*args).numpy()
     got = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})[0]
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    ck = read_torch_file(checkpoint, "segmenter checkpoint")
     manifest = dict(bundle.manifest)
     manifest.setdefault("extras", {})["segmenter"] = "segmenter.onnx"
     manifest["segmenter"] = {"input_size": INPUT_SIZE, "letterbox": "top-left, zero padding", "channels": "rgb/255",

@@ -1,13 +1,13 @@
 """Build step: MediaPipe's BlazePose TFLite files -> ONNX, added to a bundle as its person model.
 
-``python -m hoitg.model.build_person --export exports/default [--tflite-dir DIR | --mediapipe-python PY]``
+``python -m hoitg.model.export.build_person --export exports/default [--tflite-dir DIR | --mediapipe-python PY]``
 
 The ``mediapipe==0.10.14`` wheel ships the two models inside the package (later releases ship
 none): ``mediapipe/modules/pose_detection/pose_detection.tflite`` and
 ``mediapipe/modules/pose_landmark/pose_landmark_full.tflite`` (Apache-2.0). mediapipe itself
 drags jax and a second OpenCV, so it lives in its own virtual environment (``scripts/test.sh``
 makes ``.venv-mediapipe``); this step only reads its files. It converts both with our own
-converter (``hoitg.model.tflite_onnx``), checks each ONNX file against the TFLite interpreter
+converter (``hoitg.model.export.tflite_onnx``), checks each ONNX file against the TFLite interpreter
 where ``ai-edge-litert`` is importable (it reports the largest difference), and writes
 ``person/pose_detection.onnx``, ``person/pose_landmark_full.onnx``, mediapipe's LICENSE and a
 NOTICE with the origin into the bundle, with a ``person_model`` manifest entry (the TFLite
@@ -34,7 +34,7 @@ and mediapipe/modules/pose_landmark/pose_landmark_full.tflite, by Google LLC (th
 Licence: Apache License 2.0 (LICENSE beside this file, copied from that wheel).
 Model card: "BlazePose GHUM 3D" (MediaPipe Pose), https://developers.google.com/mediapipe (the model card
 linked from MediaPipe's pose solution documentation).
-Modification: converted from TFLite to ONNX by hoitg.model.tflite_onnx (same weights; fp16 weights kept
+Modification: converted from TFLite to ONNX by hoitg.model.export.tflite_onnx (same weights; fp16 weights kept
 as fp16 initialisers with a Cast; sparse weights densified). SHA-256 of the source files:
 {sha}
 """
@@ -63,9 +63,9 @@ def find_mediapipe(python: str | None) -> Path:
 def litert_check(tflite: Path, onnx_path: Path, python: str | None) -> float | None:
     """Largest |ONNX - TFLite| over the outputs on a random input (None without ai-edge-litert)."""
     import numpy as np
-    import onnxruntime as ort
+    from hoitg.core.onnx_session import open_session
 
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    sess = open_session(onnx_path)
     shape = sess.get_inputs()[0].shape
     x = np.random.default_rng(0).random(shape, dtype=np.float32)
     ours = sess.run(None, {"input": x})
@@ -92,7 +92,7 @@ def litert_check(tflite: Path, onnx_path: Path, python: str | None) -> float | N
 
 def build(export: Path, tflite_dir: Path | None = None, python: str | None = None) -> dict:
     from hoitg.core.bundle import Bundle, sha256_file, write_manifest
-    from hoitg.model.tflite_onnx import convert
+    from hoitg.model.export.tflite_onnx import convert
 
     export = Path(export)
     bundle = Bundle.load(export)
@@ -100,7 +100,7 @@ def build(export: Path, tflite_dir: Path | None = None, python: str | None = Non
     out = export / "person"
     out.mkdir(exist_ok=True)
     entry = {"kind": "mediapipe-blazepose", "mediapipe_version": MEDIAPIPE_VERSION, "licence": "Apache-2.0",
-             "converter": "hoitg.model.tflite_onnx", "files": {}, "tflite_sha256": {}, "max_rel_dev_vs_tflite": {}}
+             "converter": "hoitg.model.export.tflite_onnx", "files": {}, "tflite_sha256": {}, "max_rel_dev_vs_tflite": {}}
     for key, (module, name) in FILES.items():
         src = Path(tflite_dir) / name if tflite_dir else mp_dir / "modules" / module / name
         if not src.is_file():
@@ -129,7 +129,7 @@ def build(export: Path, tflite_dir: Path | None = None, python: str | None = Non
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hoitg.model.build_person", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m hoitg.model.export.build_person", description=__doc__.split("\n\n")[0])
     ap.add_argument("--export", required=True, help="the bundle folder to add person/ to")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--tflite-dir", help="a folder holding pose_detection.tflite and pose_landmark_full.tflite")

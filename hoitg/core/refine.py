@@ -383,7 +383,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
     [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
     (their interaction as the network predicted it); the object's own fit starts from there.
-    ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.service.pose``);
+    ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.pose``);
     without it ``pose`` does nothing."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
@@ -435,7 +435,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.service.pose import fit_pose
+    from hoitg.core.pose import fit_pose
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -461,7 +461,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
 def parse_keypoints(value, image_hw) -> tuple[list, str] | None:
     """A request's ``keypoints``: JSON [[x, y, score], ...] with 17 (COCO) or 33 (BlazePose) rows,
     photo px -> (rows, "coco17" | "blazepose33"); ValueError with what is wrong."""
-    from hoitg.service.preprocess import load_json_field
+    from hoitg.core.preprocess import load_json_field
 
     if value is None or (isinstance(value, str) and not value.strip()):
         return None
@@ -501,7 +501,7 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
 
 
 def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None):
-    """Refine a ``hoitg.service.results.Result`` in place: meshes, R, T, joints; the answer gains
+    """Refine a ``hoitg.core.results.Result`` in place: meshes, R, T, joints; the answer gains
     ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
     (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
     a = result.answer
@@ -512,7 +512,7 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     w, h = prep.image_size
     ctx = None
     if mode in ("pose", "all"):
-        from hoitg.service.pose import world_bones
+        from hoitg.core.pose import world_bones
 
         ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
     ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,

@@ -1,0 +1,34 @@
+"""Photos made on the fly, for the runtime's probe inputs and the service benchmark (nothing downloaded)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def masked_photo(w=1920, h=1080, seed=0):
+    """A blurred-noise JPEG of ``w`` x ``h`` with a person's and an object's box masks (PNG), the
+    boxes scaled with the photo: bytes as a client would send them."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
+    sy, sx = h / 1080, w / 1920  # the boxes scale with the photo
+    hm = np.zeros((h, w), np.uint8)
+    hm[int(300 * sy):int(900 * sy), int(800 * sx):int(1100 * sx)] = 255
+    om = np.zeros((h, w), np.uint8)
+    om[int(600 * sy):int(900 * sy), int(1000 * sx):int(1300 * sx)] = 255
+    enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
+    return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
+
+
+def person_photo(w=1920, h=1080):
+    """A 1080p JPEG with a real person in it (scikit-image's astronaut, scaled to the height, on a
+    blurred copy of itself), or None without scikit-image (it comes with the train/dev extras)."""
+    try:
+        from skimage import data
+    except ImportError:
+        return None
+    a = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    canvas = cv2.GaussianBlur(cv2.resize(a, (w, h)), (0, 0), 25)
+    side = min(w, h)
+    x0 = (w - side) // 2
+    canvas[:, x0:x0 + side] = cv2.resize(a, (side, side), interpolation=cv2.INTER_CUBIC)
+    return cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()

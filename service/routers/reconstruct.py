@@ -1,0 +1,163 @@
+"""POST /v1/reconstruct: one photo (and its masks, or none) -> the human mesh, the object's R and T,
+and the GLB. The request's path: admission (before any decoding), decode and crop (off the event
+loop), the micro-batcher, the answer in the photo's camera, the refinement, the GLB; one deadline
+over all of it."""
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from typing import Annotated, Optional
+
+import numpy as np
+from fastapi import APIRouter, File, Form, Query, Request, UploadFile
+from fastapi.responses import Response
+
+from hoitg.core.catalog import UnknownObjectError
+from hoitg.core.preprocess import InputError, prepare_inputs
+from hoitg.core.refine import MODES, landmarks_for_fit, refine_result
+from hoitg.core.results import b64, build_result, mask_png
+from hoitg.service.batcher import QueueFull
+from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
+from hoitg.service.schemas import Answer
+from hoitg.service.state import StateDep
+
+router = APIRouter(tags=["reconstruct"])
+
+
+@router.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
+          responses={200: {"model": Answer,
+                           "content": {"model/gltf-binary": {"schema": {"type": "string", "format": "binary"}}},
+                           "description": "the answer as JSON, or the GLB (format=glb or Accept)"},
+                     **error_responses(400, 401, 404, 406, 413, 415, 422, 500, 503)})
+async def reconstruct(
+    request: Request,
+    s: StateDep,
+    image: Annotated[UploadFile, File(description="JPEG or PNG photo")],
+    object: Annotated[str, Form(min_length=1, description="catalog name (e.g. chairblack) or id")],
+    human_mask: Annotated[Optional[UploadFile], File(description="mask of the person, image-sized")] = None,
+    object_mask: Annotated[Optional[UploadFile], File(description="mask of the object, image-sized")] = None,
+    instances: Annotated[Optional[str], Form(description="Detectron2/COCO-style instances JSON")] = None,
+    bbox: Annotated[Optional[str], Form(description="[x, y, w, h] of the interaction region")] = None,
+    object_box: Annotated[Optional[str], Form(description="[x, y, w, h] around the object: its mask is cut "
+                                                          "out of the box by GrabCut when no object mask is sent")] = None,
+    keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
+                                                         "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
+    refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all")] = None,
+    focal_px: Annotated[Optional[str], Form(description="the photo camera's focal length, px: f or [fx, fy] "
+                                                        "(the answer is then in that camera)")] = None,
+    intrinsics: Annotated[Optional[str], Form(description="[fx, fy, cx, cy] of the photo's camera, px")] = None,
+    focal_35mm: Annotated[Optional[str], Form(description="35 mm-equivalent focal length, mm (as phones "
+                                                          "report it)")] = None,
+    refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
+                                                       "none|object|human|pose|all (default: the server's)")] = None,
+    format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
+    include: Annotated[Optional[str], Query(description="comma-separated: 'glb' embeds the GLB (base64) in "
+                                                        "the JSON; 'vertices' adds both meshes' vertices "
+                                                        "(faces: /v1/objects/{name}/mesh, /v1/body/faces)")] = None,
+    return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
+):
+    if not s.ready:
+        return error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
+    answer_type = (GLB if format == "glb" else JSON) if format is not None else negotiate(
+        request.headers.get("accept"))
+    if answer_type is None:
+        return error(406, f"cannot answer as {request.headers.get('accept')!r}: this endpoint gives "
+                           f"{JSON} or {GLB} (or send format=json|glb)")
+    includes = {x.strip() for x in (include or "").split(",") if x.strip()}
+    bad = includes - {"glb", "vertices"}
+    if bad:
+        return error(422, f"include takes glb and/or vertices (comma-separated), not {sorted(bad)}")
+    st = s.settings
+    # admission before any decoding: requests being prepared, queued or inferred count
+    if s.admitted >= st.queue_size + s.batcher.max_batch:
+        return error(503, f"the server is busy ({s.admitted} requests in progress); retry shortly",
+                      {"Retry-After": "1"})
+    s.admitted += 1
+    s.before_inference += 1
+    ticket = {"inferred": False}
+    try:
+        cam = {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm}
+        return await _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                                  keypoints, refine or refine_form, answer_type == GLB, includes, return_masks,
+                                  ticket, cam)
+    except asyncio.TimeoutError:
+        return error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
+                      {"Retry-After": "5"})
+    finally:
+        s.admitted -= 1
+        if not ticket["inferred"]:
+            s.before_inference -= 1
+        if s.admitted == 0:
+            s.trim_memory()
+
+async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
+                       keypoints, refine, want_glb, includes, return_masks, ticket, camera=None):
+    t0 = time.perf_counter()
+    st = s.settings
+    deadline = t0 + st.request_timeout_s
+    left = lambda: max(0.001, deadline - time.perf_counter())  # noqa: E731
+    limit = int(st.max_upload_mb * 1024 * 1024)
+    data = await _read(image, "image", limit)
+    try:
+        object_id = s.bundle.catalog.index(object)
+    except UnknownObjectError as e:
+        return error(404, str(e))
+    # an empty file part (a form submitted without choosing a mask) means "no mask"
+    hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
+    om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
+    mode = (refine or st.refine).strip().lower()
+    if mode not in MODES:
+        return error(422, f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
+    # decoding and warping take tens of ms on a photo: off the event loop
+    prep, masks, mask_info, t_decode = await s.off_loop(
+        left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
+        st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"),
+        st.reduced_decode, camera, s.bundle.preprocessing)
+    t_pre = time.perf_counter()
+    try:
+        out, batch = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())
+    except QueueFull as e:
+        return error(503, f"{e}; retry shortly", {"Retry-After": "1"})
+    ticket["inferred"] = True
+    s.before_inference -= 1
+    t_inf = time.perf_counter()
+    result = build_result(s.bundle, prep, out, object_id, mask_info)
+    await s.off_loop(left(), refine_result, result, prep, masks, mode,
+                     landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
+                     mask_info.get("person"))
+    t_ref = time.perf_counter()
+    answer = result.answer
+    glb = None
+    if want_glb or "glb" in includes:
+        glb = await s.off_loop(left(), result.glb)
+    if "vertices" in includes:
+        answer["human"]["vertices"] = np.round(result.human_vertices, 5).tolist()
+        answer["object"]["vertices"] = np.round(result.object_vertices, 5).tolist()
+    if return_masks:
+        answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
+                                for k, m in zip(("human_png", "object_png"), masks)})
+    t_post = time.perf_counter()
+    t_ort = min(batch.inference_s, t_inf - t_pre)
+    timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
+               "preprocess": t_pre - t_decode - mask_info["segment_ms"] / 1000,
+               "queue_wait": t_inf - t_pre - t_ort, "inference": t_ort,
+               "refine": t_ref - t_inf, "postprocess": t_post - t_ref, "total": t_post - t0}
+    for k, v in timings.items():
+        s.metrics.stage.labels(k).observe(v)
+    answer["timings_ms"] = {k: round(v * 1000, 2) for k, v in timings.items()}
+    answer["timings_ms"]["ort_batch"] = batch.size
+    if want_glb:
+        return Response(glb, media_type="model/gltf-binary",
+                        headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
+                                 "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
+    if "glb" in includes:
+        answer["glb_base64"] = b64(glb)
+    return Answer.model_validate(answer)
+
+
+async def _read(f: UploadFile, what: str, limit: int) -> bytes:
+    data = await f.read(limit + 1)
+    if len(data) > limit:
+        raise InputError(413, f"{what} is larger than {limit / 2**20:g} MB: send a smaller file")
+    return data
