@@ -181,6 +181,29 @@ def configure_logging(fmt: str = "text") -> None:
     root.setLevel(logging.INFO)
 
 
+def serve_arguments(p) -> None:
+    """``hoitg serve``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import seg_args
+
+    p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")
+    p.add_argument("--host", help="bind address (default 127.0.0.1; HOITG_HOST)")
+    p.add_argument("--port", type=int, help="port (default 8000; HOITG_PORT)")
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
+    p.add_argument("--max-batch", type=int)
+    p.add_argument("--max-wait-ms", type=float)
+    p.add_argument("--queue-size", type=int)
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+                   help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
+    p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "
+                   "(HOITG_LOG_FORMAT; default text)")
+    p.add_argument("--runtime", choices=["auto", "ort", "openvino", "openvino-bf16"],
+                   help="inference runtime (HOITG_RUNTIME; default auto: the fastest here within 1 mm of "
+                        "onnxruntime fp32 on the bundle's probe inputs, reported in /readyz)")
+    p.add_argument("--allow-deviation", action="store_true",
+                   help="run an explicit --runtime even when it deviates from onnxruntime fp32 beyond the tolerance")
+    seg_args(p)
+
+
 def serve_cli(args) -> int:
     import uvicorn
 

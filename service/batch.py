@@ -502,6 +502,35 @@ def _default_export():
     return default_export_dir()
 
 
+def batch_arguments(p) -> None:
+    """``hoitg batch``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import seg_args
+
+    p.add_argument("--input", required=True, help="a folder with img/ [mask_h/ mask_o/ bbox/ obj_name/], or a .jsonl/.csv "
+                                                  "manifest (columns: image, object, human_mask, object_mask, bbox, instances, name)")
+    p.add_argument("--out", required=True)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--server", help="URL of a running 'hoitg serve'")
+    g.add_argument("--export", help="run this bundle in-process (default: the bundled one)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run on Ray Data (local Ray without ADDRESS) with --export's bundle")
+    p.add_argument("--object", help="object for rows that do not name one")
+    p.add_argument("--concurrency", type=int, default=4, help="parallel requests to the server")
+    p.add_argument("--retries", type=int, default=5, help="retries on 503 / connection errors (not on 4xx)")
+    p.add_argument("--batch-size", type=int, default=4, help="images per ORT call (in-process and Ray)")
+    p.add_argument("--actors", type=int, default=2, help="Ray actors (one ORT session each)")
+    p.add_argument("--threads", type=int, default=0, help="ORT threads in-process")
+    p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
+    p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+                   help="fit the answers to the masks after the network (default all; with --server: the server's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--runtime", default="ort", choices=["auto", "ort", "openvino", "openvino-bf16"],
+                   help="with --export or --ray: the inference runtime (auto: the fastest here within 1 mm of "
+                        "onnxruntime fp32, as 'hoitg serve')")
+    seg_args(p)
+
+
 def batch_cli(args) -> int:
     rows = load_rows(Path(args.input), args.object)
     runner = make_runner(args)
@@ -519,6 +548,29 @@ def batch_cli(args) -> int:
         print("interrupted: finished images are kept, re-run to continue", file=sys.stderr)
         return 130
     return 1 if summary["failed"] else 0
+
+
+def predict_arguments(p) -> None:
+    """``hoitg predict``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import seg_args
+
+    p.add_argument("--image", required=True)
+    p.add_argument("--object", required=True)
+    p.add_argument("--human-mask")
+    p.add_argument("--object-mask")
+    p.add_argument("--instances", help="a JSON file of Detectron2/COCO-style instances")
+    p.add_argument("--bbox", help="[x, y, w, h]")
+    p.add_argument("--object-box", help="[x, y, w, h] around the object: its mask is cut out by GrabCut "
+                   "when no object mask is given")
+    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+                   help="fit the answer to the masks after the network (default all; with --server: the server's)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--server")
+    g.add_argument("--export")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--out", required=True, help="folder for <name>.json, <name>.glb and <name>_overlay.png")
+    p.add_argument("--json", action="store_true", help="print the whole JSON answer instead of a one-line summary")
+    seg_args(p)
 
 
 def predict_cli(args) -> int:

@@ -203,6 +203,16 @@ def _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wa
             "settings": {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "threads": threads}}
 
 
+def bench_service_arguments(p) -> None:
+    """``hoitg bench-service``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--export", default=None, help="bundle folder (default: the bundled exports/default)")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--clients", default="1,4,16", help="concurrent clients to measure throughput with")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--max-batch", type=int, default=4)
+    p.add_argument("--max-wait-ms", type=float, default=5.0)
+
+
 def bench_service_cli(args) -> int:
     from hoitg.service.settings import default_export_dir
 

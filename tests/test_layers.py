@@ -1,11 +1,14 @@
-"""The layers import one way (docs/ARCHITECTURE.md's rule, as far as it holds today): hoitg/core
-imports neither the service nor the model nor torch; the service never imports torch or the
-model. (model/ still reads the service's preprocessing and refinement for training and
-evaluation: the architecture issue moves those into core.)"""
+"""The layers import one way (docs/ARCHITECTURE.md): hoitg/core imports neither the service, the
+model nor torch; model/ never imports the service; the service never imports torch or the model.
+And one place for each job: one onnxruntime session factory, one reader of torch files, the
+preprocessing values written down once (in core's Preprocessing, read from the bundle), no CLI
+function over 120 lines."""
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ("hoitg", "model", "service")
 
 
 def imports(path: Path) -> set[str]:
@@ -28,9 +31,69 @@ def offenders(folder: str, banned: tuple) -> list:
     return bad
 
 
+def package_files():
+    for folder in PACKAGE:
+        yield from sorted((ROOT / folder).rglob("*.py"))
+
+
 def test_core_imports_nothing_above_it():
     assert offenders("hoitg/core", ("torch", "hoitg.service", "hoitg.model")) == []
 
 
+def test_the_model_never_imports_the_service():
+    assert offenders("model", ("hoitg.service",)) == []
+
+
 def test_the_service_never_imports_torch_or_the_model():
     assert offenders("service", ("torch", "hoitg.model")) == []
+
+
+def test_the_walk_sees_a_wrong_arrow(tmp_path):
+    # the checker itself: a file that imports the service from the model side is caught
+    (tmp_path / "m.py").write_text("from hoitg.service.app import create_app\nimport torch.nn\n")
+    assert imports(tmp_path / "m.py") == {"hoitg.service.app", "torch.nn"}
+
+
+def calls(pattern: str) -> list[str]:
+    rx = re.compile(pattern)
+    return [f"{f.relative_to(ROOT)}:{i + 1}" for f in package_files()
+            for i, line in enumerate(f.read_text().splitlines()) if rx.search(line) and not line.lstrip().startswith("#")]
+
+
+def test_one_session_factory_and_one_torch_file_reader():
+    assert calls(r"InferenceSession\(") == ["hoitg/core/onnx_session.py:19"]
+    assert [c.split(":")[0] for c in calls(r"torch\.load\(")] == ["model/checkpoint.py"]
+
+
+def test_no_preprocessing_constant_in_the_service():
+    # the crop's size, its box expansion and the mask threshold come from the bundle
+    # (Bundle.preprocessing); core writes the defaults down once, in hoitg/core/bundle.py
+    number = re.compile(r"(?<![\w.])(512|256|1\.3|128)(?![\w.])")
+    about = re.compile(r"crop|mask|expan|threshold|input_px", re.I)
+    named = re.compile(r"CROP_PX|BOX_EXPANSION|MASK_THRESHOLD|INPUT_PX")
+    bad = []
+    for folder in ("service", "hoitg/core"):
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            if f.name == "bundle.py":
+                continue
+            for i, line in enumerate(f.read_text().splitlines()):
+                code = line.split("#")[0]
+                if named.search(code) or (number.search(code) and about.search(code) and '"""' not in code):
+                    bad.append(f"{f.relative_to(ROOT)}:{i + 1}: {line.strip()}")
+    assert bad == []
+
+
+def test_no_cli_function_over_120_lines():
+    tree = ast.parse((ROOT / "hoitg" / "cli.py").read_text())
+    long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 120]
+    assert long == []
+    # and every command declares its flags in its own module
+    from hoitg.cli import COMMANDS, build_parser
+
+    assert len({c.name for c in COMMANDS}) == len(COMMANDS) >= 17
+    ap = build_parser(every=True)
+    sub = next(a for a in ap._actions if a.dest == "command")
+    assert sorted(sub.choices) == sorted(c.name for c in COMMANDS)
+    for name, p in sub.choices.items():
+        assert any(a.option_strings for a in p._actions if a.dest != "help"), name

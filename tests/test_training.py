@@ -1,5 +1,7 @@
 """Synthetic data, the dataset, and a short training run that learns and resumes exactly."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -43,21 +45,29 @@ def test_samples_are_consistent(tiny_data):
                               torch.from_numpy(gt["joints_cam"]), atol=2e-3)
 
 
-def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_path):
-    from hoitg.model.training.train import train
+def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_path, capsys):
+    from hoitg.model.training.train import TrainConfig, train
 
     kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
               ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False)
-    train(out=tmp_path / "a", max_steps=6, **kw)
+    train(TrainConfig(out=tmp_path / "a", max_steps=6, **kw))
     log = (tmp_path / "a" / "log.csv").read_text().splitlines()
     header = log[0].split(",")
     totals = [float(r.split(",")[header.index("total")]) for r in log[1:]]
     assert len(totals) == 6
-    train(out=tmp_path / "b", max_steps=3, **kw)
-    train(out=tmp_path / "b", max_steps=6, resume=tmp_path / "b" / "last.pt", **kw)
+    train(TrainConfig(out=tmp_path / "b", max_steps=3, **kw))
+    train(TrainConfig(out=tmp_path / "b", max_steps=6, resume=tmp_path / "b" / "last.pt", **kw))
     a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
     assert a["state"]["step"] == b["state"]["step"] == 6
+    # the run's configuration rides in the checkpoint, and `hoitg info --checkpoint` prints it
+    assert a["state"]["train_config"]["max_steps"] == 6 and a["state"]["train_config"]["batch_size"] == 2
+    assert b["state"]["train_config"]["resume"] == str(tmp_path / "b" / "last.pt")
+    from hoitg.cli import main
+
+    assert main(["info", "--checkpoint", str(tmp_path / "a" / "last.pt"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["train_config"]["data"] == str(tiny_data) and info["step"] == 6
     # the checkpoint records the body arrays and the catalog it was trained with
     from hoitg.core.catalog import load_catalog
     from hoitg.model.body import load_body_model
@@ -77,11 +87,11 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
     is kept; exporting such a checkpoint as lite is refused with what to do."""
     from hoitg.model.export.export import load_checkpoint_into
     from hoitg.model.network.hoi_tg import build_network
-    from hoitg.model.training.train import train
+    from hoitg.model.training.train import TrainConfig, train
 
     kw = dict(config="lite", body="anny", data=tiny_data, epochs=100, batch_size=2, val_fraction=0.0, workers=0,
               ckpt_every=100, val_every=1000, seed=1, precision="fp32", progress=False, augment=False, lr=1e-4)
-    train(out=tmp_path / "a", max_steps=1, **kw)
+    train(TrainConfig(out=tmp_path / "a", max_steps=1, **kw))
     old = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
     head = "tgformer.trans_linear4.weight"
     old["model"][head] = torch.ones_like(old["model"][head])
@@ -90,7 +100,7 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
     torch.save(old, tmp_path / "old.pt")
     with pytest.raises(ValueError, match="refine_residual=False.*hoitg train --init"):
         load_checkpoint_into(build_network("lite", "anny"), tmp_path / "old.pt")
-    train(out=tmp_path / "b", max_steps=1, init=tmp_path / "old.pt", **kw)
+    train(TrainConfig(out=tmp_path / "b", max_steps=1, init=tmp_path / "old.pt", **kw))
     new = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
     assert new["state"]["provenance"]["init"]["encoder_head_reset"] is True
     assert float(new["model"][head].abs().max()) < 1e-3

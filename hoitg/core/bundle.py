@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -33,15 +33,93 @@ class BundleError(ValueError):
 
 @dataclass(frozen=True)
 class Preprocessing:
-    crop_px: int = 512
-    box_expansion: float = 1.3
-    mask_threshold: int = 128
+    """How a photo becomes the network's input. The defaults are the paper's (and the only place
+    they are written down); a bundle records its own values and every consumer reads them."""
+    crop_px: int = 512  # the 5-channel crop's side
+    body_input_px: int = 256  # the body branch's input (the crop resized)
+    box_expansion: float = 1.3  # the interaction box, squared, grows by this
+    mask_threshold: int = 128  # mask pixels with a colour channel >= this are foreground
 
     @classmethod
     def from_manifest(cls, manifest: dict) -> "Preprocessing":
         p = manifest.get("preprocessing", {}) or {}
-        return cls(int(p.get("crop_px", cls.crop_px)), float(p.get("box_expansion", cls.box_expansion)),
-                   int(p.get("mask_threshold", cls.mask_threshold)))
+        return cls(int(p.get("crop_px", cls.crop_px)), int(p.get("body_input_px", cls.body_input_px)),
+                   float(p.get("box_expansion", cls.box_expansion)), int(p.get("mask_threshold", cls.mask_threshold)))
+
+    def to_manifest(self) -> dict:
+        e = f"{self.box_expansion:g}"
+        return {"crop_px": self.crop_px, "body_input_px": self.body_input_px, "box_expansion": self.box_expansion,
+                "box_aspect": 1.0, "normalisation": "RGB / 255, no mean or std", "mask_threshold": self.mask_threshold,
+                "channels": ["R", "G", "B", "human_mask", "object_mask"],
+                "box_default": f"union of the two masks' boxes (or the whole image without masks), squared, expanded {e}x"}
+
+
+@dataclass(frozen=True)
+class BodySpec:
+    model: str  # anny | smplh
+    vertex_count: int
+    joint_count: int = 73
+    arrays_sha256: str | None = None  # of the body arrays the weights were trained with
+    faces_file: str = "body/faces.npy"
+    frame: str = "pelvis-relative, metres, camera axes (x right, y down, z forward)"
+
+
+@dataclass(frozen=True)
+class RuntimeHints:
+    """What a runtime other than onnxruntime fp32 may deviate by and still be chosen."""
+    tolerance_mm: float = 1.0  # mean human-vertex deviation from onnxruntime fp32 on the probe inputs
+
+
+@dataclass(frozen=True)
+class BundleSpec:
+    """The bundle's contract, as ``hoitg export`` writes it and every consumer reads it: the
+    network's inputs and outputs, how inputs are prepared, the body and catalog the weights belong
+    to, the numeric precision and the runtime hints. ``manifest.json`` holds it (with provenance
+    and every file's SHA-256 beside it)."""
+    name: str
+    config: str
+    body: BodySpec
+    outputs: dict
+    preprocessing: Preprocessing = field(default_factory=Preprocessing)
+    inputs: dict = field(default_factory=lambda: dict(INPUTS))
+    camera: dict = field(default_factory=dict)
+    precision: str = "fp32"
+    catalog: dict = field(default_factory=dict)
+    runtime: RuntimeHints = field(default_factory=RuntimeHints)
+    model_file: str = "model.onnx"
+    extras: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_manifest(cls, manifest: dict, where: str = "manifest.json") -> "BundleSpec":
+        for key in ("body", "outputs", "preprocessing", "camera"):
+            if key not in manifest:
+                raise BundleError(f"{where}: the manifest lacks {key!r}; re-export the bundle")
+        missing = [o for o in REQUIRED_OUTPUTS if o not in manifest["outputs"]]
+        if missing:
+            raise BundleError(f"{where}: outputs {missing} are missing from the manifest")
+        b = manifest["body"]
+        known = {f.name for f in fields(BodySpec)}
+        try:
+            body = BodySpec(**{k: v for k, v in b.items() if k in known})
+        except TypeError as e:
+            raise BundleError(f"{where}: the manifest's body is incomplete ({e}); re-export the bundle") from e
+        hints = manifest.get("runtime", {}) or {}
+        tol = hints.get("tolerance_mm", manifest.get("runtime_tolerance_mm", RuntimeHints.tolerance_mm))
+        return cls(name=manifest.get("name", ""), config=manifest.get("config", ""), body=body,
+                   outputs=manifest["outputs"], preprocessing=Preprocessing.from_manifest(manifest),
+                   inputs=manifest.get("inputs", dict(INPUTS)), camera=manifest["camera"],
+                   precision=manifest.get("precision", "fp32"), catalog=manifest.get("catalog", {}),
+                   runtime=RuntimeHints(float(tol)), model_file=manifest.get("model_file", "model.onnx"),
+                   extras=manifest.get("extras", {}))
+
+    def to_manifest(self) -> dict:
+        """The manifest's fields for this spec (export adds provenance, configuration, export report
+        and, on writing, ``files``)."""
+        return {"name": self.name, "model_file": self.model_file, "config": self.config,
+                "body": {k: v for k, v in asdict(self.body).items() if v is not None},
+                "inputs": self.inputs, "outputs": self.outputs, "preprocessing": self.preprocessing.to_manifest(),
+                "camera": self.camera, "precision": self.precision, "catalog": self.catalog,
+                "runtime": asdict(self.runtime), "extras": self.extras}
 
 
 def sha256_file(path: Path) -> str:
@@ -71,20 +149,21 @@ class Bundle:
     manifest: dict
     catalog: Catalog
     faces: np.ndarray
+    spec: BundleSpec
 
     @property
-    def preprocessing(self) -> "Preprocessing":
+    def preprocessing(self) -> Preprocessing:
         """The crop the network was trained on, as the manifest records it (every consumer reads it
         from here: a bundle made with other values is served with its own)."""
-        return Preprocessing.from_manifest(self.manifest)
+        return self.spec.preprocessing
 
     @property
     def onnx_path(self) -> Path:
-        return self.root / self.manifest.get("model_file", "model.onnx")
+        return self.root / self.spec.model_file
 
     @property
     def name(self) -> str:
-        return self.manifest.get("name", self.root.name)
+        return self.spec.name or self.root.name
 
     @property
     def trained(self) -> bool:
@@ -92,7 +171,7 @@ class Bundle:
 
     @property
     def num_vertices(self) -> int:
-        return int(self.manifest["body"]["vertex_count"])
+        return int(self.spec.body.vertex_count)
 
     def path(self, key: str) -> Path | None:
         rel = self.manifest.get("extras", {}).get(key)
@@ -114,12 +193,9 @@ class Bundle:
         if version != FORMAT_VERSION:
             raise BundleError(f"{mpath}: format_version {version!r}, this hoitg reads {FORMAT_VERSION}; "
                               "re-export the bundle with this version")
-        for key in ("files", "body", "outputs", "preprocessing", "camera"):
-            if key not in manifest:
-                raise BundleError(f"{mpath}: the manifest lacks {key!r}; re-export the bundle")
-        missing = [o for o in REQUIRED_OUTPUTS if o not in manifest["outputs"]]
-        if missing:
-            raise BundleError(f"{mpath}: outputs {missing} are missing from the manifest")
+        if "files" not in manifest:
+            raise BundleError(f"{mpath}: the manifest lacks 'files'; re-export the bundle")
+        spec = BundleSpec.from_manifest(manifest, str(mpath))
         if verify:
             for rel, meta in manifest["files"].items():
                 p = root / rel
@@ -128,17 +204,16 @@ class Bundle:
                 if p.stat().st_size != meta["bytes"] or sha256_file(p) != meta["sha256"]:
                     raise BundleError(f"bundle file {rel} does not match its SHA-256 in manifest.json: "
                                       "the file was changed or truncated; re-export or re-download the bundle")
-        model_file = manifest.get("model_file", "model.onnx")
-        if model_file not in manifest["files"]:
-            raise BundleError(f"{mpath}: {model_file} is not listed in files")
+        if spec.model_file not in manifest["files"]:
+            raise BundleError(f"{mpath}: {spec.model_file} is not listed in files")
         try:
             catalog = Catalog.load(root / "objects")
         except CatalogError as e:
             raise BundleError(f"bundle catalog: {e}") from e
-        faces = np.load(root / "body" / "faces.npy")
-        if faces.ndim != 2 or faces.shape[1] != 3 or faces.max() >= manifest["body"]["vertex_count"]:
-            raise BundleError(f"{root / 'body' / 'faces.npy'}: not triangles of a {manifest['body']['vertex_count']}-vertex mesh")
-        return cls(root, manifest, catalog, faces)
+        faces = np.load(root / spec.body.faces_file)
+        if faces.ndim != 2 or faces.shape[1] != 3 or faces.max() >= spec.body.vertex_count:
+            raise BundleError(f"{root / 'body' / 'faces.npy'}: not triangles of a {spec.body.vertex_count}-vertex mesh")
+        return cls(root, manifest, catalog, faces, spec)
 
 
 def describe_bundle(bundle: Bundle) -> dict:

@@ -41,7 +41,7 @@ ROI_SCALE = 1.25
 MIN_POSE_PRESENCE = 0.5
 HEATMAP_KERNEL = 7
 HEATMAP_MIN_CONFIDENCE = 0.5
-MASK_THRESHOLD = 0.5
+PERSON_PROBABILITY = 0.5
 LANDMARK_BORDER = cv2.BORDER_REPLICATE
 
 
@@ -104,7 +104,7 @@ class PersonResult:
 
     @property
     def mask(self) -> np.ndarray:
-        return self.mask_prob > MASK_THRESHOLD
+        return self.mask_prob > PERSON_PROBABILITY
 
 
 def _sigmoid(x):

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-CROP_PX = 512
-BOX_EXPANSION = 1.3
-MASK_THRESHOLD = 128
+from hoitg.core.bundle import Preprocessing
+
+DEFAULT = Preprocessing()  # the paper's values; a bundle's own come from Bundle.preprocessing
 
 
 class InputError(ValueError):
@@ -108,7 +108,7 @@ _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2
 def jpeg_reduction(crop_side_px: float, crop_px: int = 0) -> int:
     """The largest of 8, 4, 2 (else 1) by which a JPEG may be decoded smaller while the crop of
     ``crop_side_px`` photo pixels still has at least ``crop_px`` (the network's input) of them."""
-    crop_px = crop_px or CROP_PX
+    crop_px = crop_px or DEFAULT.crop_px
     for r in (8, 4, 2):
         if crop_side_px / r >= crop_px:
             return r
@@ -179,8 +179,9 @@ def load_json_field(value: str, what: str, max_depth: int = 3):
         raise InputError(422, f"{what} could not be read as JSON ({type(e).__name__})")
 
 
-def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 1) -> np.ndarray:
-    """A decoded mask (gray or RGB) -> bool [H,W]; any colour channel >= 128 is foreground.
+def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 1,
+                  threshold: int = DEFAULT.mask_threshold) -> np.ndarray:
+    """A decoded mask (gray or RGB) -> bool [H,W]; any colour channel >= ``threshold`` is foreground.
     A mask of the photo's stored size (before its EXIF orientation) is turned like the photo."""
     if mask.ndim == 3:
         mask = brightest_channel(mask)
@@ -192,9 +193,9 @@ def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 
     if mask.shape[:2] != tuple(shape[:2]):
         raise InputError(422, f"{what} is {mask.shape[1]}x{mask.shape[0]} but the image is {shape[1]}x{shape[0]}: "
                               "masks must have the image's size")
-    out = mask >= MASK_THRESHOLD
+    out = mask >= threshold
     if not out.any():
-        raise InputError(422, f"{what} is empty (no pixel with a colour channel >= {MASK_THRESHOLD}); send a "
+        raise InputError(422, f"{what} is empty (no pixel with a colour channel >= {threshold}); send a "
                               "mask with the foreground in white (or any bright colour), or leave it out")
     return out
 
@@ -229,7 +230,7 @@ def validate_bbox(bbox, image_shape) -> np.ndarray:
     return b
 
 
-def square_crop_box(bbox: np.ndarray, expansion: float = BOX_EXPANSION) -> np.ndarray:
+def square_crop_box(bbox: np.ndarray, expansion: float = DEFAULT.box_expansion) -> np.ndarray:
     """[x, y, w, h] -> square [x0, y0, side] about its centre, expanded."""
     x, y, w, h = bbox
     cx, cy = x + w / 2, y + h / 2
@@ -243,13 +244,13 @@ class Prepared:
     crop_box: np.ndarray  # [x0, y0, side] in original pixels
     image_size: tuple  # (w, h)
 
-    def intrinsics(self, focal_px256: float = 1000.0, input_px: int = 256):
+    def intrinsics(self, focal_px256: float, input_px: int):
         x0, y0, side = self.crop_box
         f = focal_px256 * side / input_px
         return [f, f], [x0 + side / 2, y0 + side / 2]
 
 
-def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0, crop_px: int = CROP_PX) -> np.ndarray:
+def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0, crop_px: int = DEFAULT.crop_px) -> np.ndarray:
     """The 2x3 affine map from image pixels to the ``crop_px`` crop of ``crop_box`` [x0, y0, side]
     (optionally rotated about the crop centre, for training augmentation)."""
     x0, y0, side = crop_box
@@ -262,7 +263,7 @@ def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0, crop_px: int = CR
 
 
 def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, image_warp=None,
-                 crop_px: int = CROP_PX, threshold: int = MASK_THRESHOLD) -> np.ndarray:
+                 crop_px: int = DEFAULT.crop_px, threshold: int = DEFAULT.mask_threshold) -> np.ndarray:
     """RGB uint8 image and bool masks (or None) -> [5, crop_px, crop_px] float32 (RGB/255, masks {0,1}).
     ``image_warp``: the image's own map when it was decoded at another scale than the masks."""
     rgb = cv2.warpAffine(image, warp if image_warp is None else image_warp, (crop_px, crop_px),
@@ -278,7 +279,7 @@ def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, i
     return out
 
 
-def _warp_mask(mask: np.ndarray, warp: np.ndarray, crop_px: int = CROP_PX) -> np.ndarray:
+def _warp_mask(mask: np.ndarray, warp: np.ndarray, crop_px: int = DEFAULT.crop_px) -> np.ndarray:
     """A bool photo-sized mask through ``warp`` to the crop, as uint8 0/255 (bilinear); only the
     part of the photo the crop sees is scaled to 0/255 and read."""
     inv = cv2.invertAffineTransform(warp)
@@ -308,7 +309,6 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
     """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
     image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's.
     ``pre``: the bundle's preprocessing (``Bundle.preprocessing``; default: the reference's)."""
-    from hoitg.core.bundle import Preprocessing
 
     pre = pre or Preprocessing()
     h, w = shape[:2] if shape is not None else image.shape[:2]
@@ -442,7 +442,6 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
     from hoitg.core.refine import parse_keypoints
 
-    from hoitg.core.bundle import Preprocessing
 
     pre = pre or Preprocessing()
     header = image_header(data, "image")
@@ -466,7 +465,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                  if raw is not None]
         # two PNG masks decode at once (OpenCV lets go of the GIL): ~6 ms each at 1080p
         decode = lambda g: binarise_mask(decode_image(g[1], g[2], max_megapixels, grayscale=True), shape,  # noqa: E731
-                                         g[2], orient)
+                                         g[2], orient, pre.mask_threshold)
         decoded = [decode(g) for g in given] if early is not None or len(given) == 1 else \
             list(_decoder_pool().map(decode, given))
         for (k, _, _), m in zip(given, decoded):

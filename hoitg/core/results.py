@@ -46,9 +46,9 @@ class Result:
 def model_info(bundle) -> dict:
     from hoitg import __version__
 
-    m = bundle.manifest
-    return {"name": bundle.name, "version": m.get("version", __version__), "config": m.get("config"),
-            "body": m["body"]["model"], "precision": m.get("precision"), "trained": bundle.trained}
+    spec = bundle.spec
+    return {"name": bundle.name, "version": bundle.manifest.get("version", __version__), "config": spec.config,
+            "body": spec.body.model, "precision": spec.precision, "trained": bundle.trained}
 
 
 def into_camera(pelvis, focal_v, principal_v, focal_r, principal_r) -> np.ndarray:
@@ -68,7 +68,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
     """Network outputs of one image + its crop -> the answer (the service's and the batch CLI's)."""
     template = bundle.catalog.objects[object_id]
     human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
-    cam = bundle.manifest["camera"]
+    cam = bundle.spec.camera
     focal, principal = prep.intrinsics(cam["focal_px_at_body_input"], cam["body_input_px"])
     camera = {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
               "image_size": list(prep.image_size), "source": "virtual",

@@ -127,12 +127,11 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
                   allow_deviation: bool = False, runs: int = 5):
     """-> (engine, report). ``auto``: every runtime available here on the bundle's probe inputs;
     the fastest whose mean vertex deviation from onnxruntime fp32 is under the tolerance (the
-    bundle's ``runtime_tolerance_mm``, else 1 mm). An explicit runtime that deviates is refused
+    bundle spec's ``runtime.tolerance_mm``, 1 mm by default). An explicit runtime that deviates is refused
     (RuntimeDeviates) unless ``allow_deviation``."""
     if wanted not in RUNTIMES:
         raise ValueError(f"unknown runtime {wanted!r}: choose one of {'|'.join(RUNTIMES)}")
-    tol = tolerance_mm if tolerance_mm is not None else float(bundle.manifest.get("runtime_tolerance_mm",
-                                                                                  DEFAULT_TOLERANCE_MM))
+    tol = tolerance_mm if tolerance_mm is not None else bundle.spec.runtime.tolerance_mm
     ort_engine = make_engine("ort", bundle, threads)
     if wanted == "ort":
         return ort_engine, {"chosen": "ort", "why": "asked for (--runtime ort)", "tolerance_mm": tol, "table": []}

@@ -220,6 +220,23 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
     return meta
 
 
+def behave_arguments(p) -> None:
+    """``hoitg behave``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--root", required=True, help="the BEHAVE folder (with --annotations: the folder the annotation "
+                   "file's file_name entries are relative to)")
+    p.add_argument("--smplh-dir", "--smplh", dest="smplh_dir", required=True,
+                   help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
+    p.add_argument("--annotations", help="a CONTHO-style COCO annotation file (data/base_data/annotations/"
+                   "behave_{train,test}.json) to read instead of the raw release layout")
+    p.add_argument("--out", required=True)
+    p.add_argument("--split", help="train or test: the sequences of split.json")
+    p.add_argument("--kinects", default="1", help="cameras to use, e.g. 0,1,2,3 (default 1)")
+    p.add_argument("--every", type=int, default=1, help="every Nth frame")
+    p.add_argument("--limit", type=int, help="at most N samples")
+    p.add_argument("--catalog", help="object templates (_info.json folder), BEHAVE's for real fits")
+    p.add_argument("--image-long-side", type=int, default=640, help="downscale photos to this (0: keep)")
+
+
 def behave_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.annotations:

@@ -14,11 +14,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from hoitg.core.bundle import Preprocessing
 from hoitg.core.catalog import load_catalog
 from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_rot6d
 from hoitg.core.preprocess import crop_warp, interaction_box, square_crop_box, warp_to_crop
 
-INPUT_PX = 256
+PRE = Preprocessing()  # training prepares crops as the bundle will record them
+INPUT_PX = PRE.body_input_px
 
 
 def list_samples(folder: Path) -> list[Path]:
@@ -55,8 +57,8 @@ class SynthDataset(Dataset):
         f = self.files[i]
         base = str(f)[:-4]
         img = cv2.cvtColor(cv2.imread(base + ".jpg"), cv2.COLOR_BGR2RGB)
-        hm = cv2.imread(base + "_human.png", cv2.IMREAD_GRAYSCALE) >= 128
-        om = cv2.imread(base + "_object.png", cv2.IMREAD_GRAYSCALE) >= 128
+        hm = cv2.imread(base + "_human.png", cv2.IMREAD_GRAYSCALE) >= PRE.mask_threshold
+        om = cv2.imread(base + "_object.png", cv2.IMREAD_GRAYSCALE) >= PRE.mask_threshold
         gt = dict(np.load(f))
         return img, (hm if hm.any() else None), (om if om.any() else None), gt
 

@@ -398,6 +398,20 @@ def synthesize(n: int, out: Path, seed: int = 0, objects=None, workers: int = 2,
     return meta
 
 
+def synth_arguments(p) -> None:
+    """``hoitg synth``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--n", type=int, required=True, help="number of samples (existing ones are kept: resumable)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="sample i is made from the seed (S, i)")
+    p.add_argument("--objects", nargs="+", help="restrict to these catalog names")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes")
+    p.add_argument("--catalog", help="object catalog folder (default: the shipped one)")
+    p.add_argument("--appearance", default="on", choices=["on", "off"],
+                   help="on (default): textured/photo backgrounds and floors, skin/cloth/object colours and "
+                        "textures, lighting, blur, noise, white balance, JPEG quality vary; off: the flat renders "
+                        "of earlier data. The geometry of a seed is the same either way")
+
+
 def synth_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     meta = synthesize(args.n, Path(args.out), args.seed, args.objects, args.workers, args.catalog,

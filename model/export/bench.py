@@ -180,7 +180,7 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
     tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-scenes-"))
     synthesize(scenes, tmp, seed=0, workers=1)
     ds = SynthDataset(tmp)
-    body = load_body_model(bundle.manifest["body"]["model"], real=True)
+    body = load_body_model(bundle.spec.body.model, real=True)
     items = []
     for i in range(len(ds)):
         img, hm, om, gt = ds.load_raw(i)
@@ -239,6 +239,23 @@ def format_bundle_table(report: dict) -> str:
     for k, v in report["skipped"].items():
         lines.append(f"| {k} | skipped: {v} | | | | | | |")
     return "\n".join(lines)
+
+
+def bench_arguments(p) -> None:
+    """``hoitg bench``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import model_args
+
+    model_args(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--checkpoint", help="a training checkpoint's weights (without it and --export: random weights)")
+    g.add_argument("--export", help="a bundle: its own model.onnx on ort, openvino, openvino-bf16 (deviation from "
+                                    "onnxruntime fp32 and Chamfer distances on synthetic scenes made on the fly)")
+    p.add_argument("--batch", default="1", help="comma-separated batch sizes, e.g. 1,4")
+    p.add_argument("--runs", type=int, default=5, help="timed runs per runtime (median reported)")
+    p.add_argument("--runtimes", help="comma-separated subset: torch-fp32,torch-bf16,ort-fp32,ort-fp16w,ort-fp16,ort-int8,"
+                                      "ort-openvino,openvino (with --export: ort,openvino,openvino-bf16)")
+    p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
+    p.add_argument("--json", action="store_true")
 
 
 def bench_cli(args) -> int:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hoitg.core.bundle import INPUTS, write_manifest
+from hoitg.core.bundle import INPUTS, BodySpec, BundleSpec, Preprocessing, write_manifest
 from hoitg.core.catalog import load_catalog
 from hoitg.core.onnx_session import open_session
 
@@ -165,7 +165,7 @@ def load_checkpoint_into(net, checkpoint: Path) -> dict:
 def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, provenance: dict | None = None,
                  check_parity: bool = True, name: str | None = None, extras: dict | None = None) -> dict:
     from hoitg.model.body.lbs import body_arrays_sha256
-    from hoitg.model.network.hoi_tg import CAMERA_DEPTH_SCALE, CROP_PX, FOCAL_PX256, INPUT_PX, count_gmacs
+    from hoitg.model.network.hoi_tg import CAMERA_DEPTH_SCALE, FOCAL_PX256, INPUT_PX, count_gmacs
 
     out = Path(out)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
@@ -190,36 +190,26 @@ def write_bundle(net, out: Path, precision: str = "fp32", catalog_dir=None, prov
             p.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(p, **data) if rel.endswith(".npz") else p.write_text(json.dumps(data))
         cfg = net.cfg
-        manifest = {
-            "name": name or out.name,
-            "model_file": "model.onnx",
-            "config": cfg.name,
-            "configuration": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
-            "body": {"model": net.body.name, "vertex_count": net.body.num_vertices, "joint_count": 73,
-                     "arrays_sha256": body_arrays_sha256(net.body),
-                     "faces_file": "body/faces.npy", "frame": "pelvis-relative, metres, camera axes (x right, y down, z forward)"},
-            "inputs": INPUTS,
-            "outputs": _output_spec(net),
-            "preprocessing": {
-                "crop_px": CROP_PX, "body_input_px": INPUT_PX, "box_expansion": 1.3, "box_aspect": 1.0,
-                "normalisation": "RGB / 255, no mean or std", "mask_threshold": 128,
-                "channels": ["R", "G", "B", "human_mask", "object_mask"],
-                "box_default": "union of the two masks' boxes (or the whole image without masks), squared, expanded 1.3x",
-            },
-            "camera": {
+        spec = BundleSpec(
+            name=name or out.name, config=cfg.name,
+            body=BodySpec(net.body.name, net.body.num_vertices, 73, body_arrays_sha256(net.body)),
+            outputs=_output_spec(net), preprocessing=Preprocessing(),
+            camera={
                 "focal_px_at_body_input": FOCAL_PX256, "body_input_px": INPUT_PX,
                 "principal_point": "centre of the crop", "depth_scale": CAMERA_DEPTH_SCALE,
                 "projection": "x_px256 = (X + t_x) / (Z + t_z) * 1000 + 128, likewise y",
                 "to_original_image": "with the crop box (x0, y0, side s px): focal = 1000 * s / 256, "
                                      "principal = (x0 + s / 2, y0 + s / 2); camera-frame points are (X, Y, Z) + t",
             },
-            "precision": precision,
-            "catalog": {"folder": "objects", "objects": catalog.names, "sha256": catalog.sha256(),
-                        "source": str(catalog_dir) if catalog_dir else "shipped procedural catalog"},
-            "extras": {k: k for k in (extras or {})},
-            "provenance": dict({"trained": False}, **(provenance or {})),
-            "export": dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__),
-        }
+            precision=precision,
+            catalog={"folder": "objects", "objects": catalog.names, "sha256": catalog.sha256(),
+                     "source": str(catalog_dir) if catalog_dir else "shipped procedural catalog"},
+            extras={k: k for k in (extras or {})})
+        manifest = dict(
+            spec.to_manifest(),
+            configuration={k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
+            provenance=dict({"trained": False}, **(provenance or {})),
+            export=dict(report, gmacs=round(count_gmacs(net), 2), opset=OPSET, torch=torch.__version__))
         manifest = json.loads(write_manifest(tmp, manifest).read_text())
         if out.exists():
             shutil.rmtree(out)
@@ -236,6 +226,26 @@ def _output_spec(net) -> dict:
               "object_rotation": ["B", 3, 3], "object_translation": ["B", 3], "camera_translation": ["B", 3],
               "hand_boxes_px256": ["B", 2, 4], "betas": ["B", 10], "pose6d": ["B", 52, 6]}
     return {k: {"shape": shapes[k], "dtype": "float32"} for k in OUTPUTS}
+
+
+def export_arguments(p) -> None:
+    """``hoitg export``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import model_args
+
+    model_args(p)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint", help="a training checkpoint (.pt)")
+    g.add_argument("--random-init", action="store_true", help="export random weights (trained: false)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16w", "fp16", "int8"],
+                   help="fp16w: fp16 weights, fp32 arithmetic (half the size, near-fp32 accuracy)")
+    p.add_argument("--catalog", help="object catalog folder to bundle (default: the shipped one)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random-init")
+    p.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch parity check")
+    p.add_argument("--baseline-data", help="training data folder: store its mean human mesh and object poses "
+                                           "(baseline.npz, for 'hoitg evaluate --baseline mean')")
+    p.add_argument("--metrics", help="a JSON file of evaluation metrics to record in the manifest's provenance")
+    p.add_argument("--segmenter", help="a segmenter checkpoint ('hoitg train-segmenter') to add as segmenter.onnx")
 
 
 def export_cli(args) -> int:

@@ -180,6 +180,16 @@ def import_official(checkpoint: Path, smplh_dir: Path, base_data: Path, out: Pat
     return {"bundle": str(out), "report": report, "export": manifest["export"]}
 
 
+def import_arguments(p) -> None:
+    """``hoitg import-official``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--checkpoint", required=True, help="the released .pth.tar (model_state_dict inside, or bare)")
+    p.add_argument("--smplh-dir", required=True, help="folder of SMPLH_NEUTRAL.pkl/.npz (or its parent)")
+    p.add_argument("--base-data", required=True, help="the reference's data/base_data folder")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"])
+    p.add_argument("--no-parity", action="store_true")
+
+
 def import_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     res = import_official(Path(args.checkpoint), Path(args.smplh_dir), Path(args.base_data), Path(args.out),

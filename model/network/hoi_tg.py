@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hoitg.core.bundle import Preprocessing
 from hoitg.model.body.joints import (
     HAND_MCP_INDICES, NUM_JOINTS,
 )
@@ -26,8 +27,8 @@ from hoitg.model.network.geometry import procrustes, rot6d_to_matrix
 from hoitg.model.network.resnet import ResNet
 
 FOCAL_PX256 = 1000.0  # focal length of the virtual camera at the 256 body input
-INPUT_PX = 256
-CROP_PX = 512
+INPUT_PX = Preprocessing.body_input_px  # the paper's input sizes, written down once (hoitg.core.bundle)
+CROP_PX = Preprocessing.crop_px
 CAMERA_DEPTH_SCALE = math.sqrt(FOCAL_PX256 * FOCAL_PX256 * 2 * 2 / (INPUT_PX * INPUT_PX))  # 7.8125
 
 

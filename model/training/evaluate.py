@@ -117,10 +117,10 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     runtime = net = base = None
     if export:
         bundle = Bundle.load(export)
-        if bundle.manifest["body"]["model"].split("-")[0] != body.name.split("-")[0]:
+        if bundle.spec.body.model.split("-")[0] != body.name.split("-")[0]:
             raise ValueError(f"{export} holds a {bundle.manifest['body']['model']!r} network; evaluate it with "
                              f"--body {bundle.manifest['body']['model'].split('-')[0]}")
-        check_body_matches(body, bundle.manifest["body"].get("arrays_sha256"), f"bundle {export}")
+        check_body_matches(body, bundle.spec.body.arrays_sha256, f"bundle {export}")
         if baseline == "mean":
             p = bundle.path("baseline.npz")
             if p is None or not p.is_file():
@@ -405,6 +405,40 @@ def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:
     return dict(aggregate(rows), contact_on=contact_on)
 
 
+def evaluate_arguments(p) -> None:
+    """``hoitg evaluate``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.cli_args import seg_args
+
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--export", help="a bundle, run with onnxruntime")
+    g.add_argument("--checkpoint", help="a training checkpoint, run with torch (with --config/--body)")
+    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--config", default="lite")
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
+    p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
+                   help="contact to the predicted object's vertices (the reference's protocol) or to 6000 "
+                        "samples of its surface (for coarse object meshes)")
+    p.add_argument("--refine", default="none", choices=["none", "object", "human", "pose", "all"],
+                   help="with --export: fit each answer to the masks used, as the service does (default none: "
+                        "the network's answer); silhouette_iou_* report the agreement either way")
+    p.add_argument("--camera", default="virtual", choices=["virtual", "scene"],
+                   help="the answer's camera: the crop's virtual one, or the scene's own intrinsics (K), which "
+                        "adds pelvis_error_cm and object_translation_error_abs_cm in the photo's camera")
+    p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
+                   help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
+                        "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "
+                        "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s)")
+    p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
+    p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
+                   help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
+                        "the image goes the service's way (crop from the masks used, whole image without)")
+    p.add_argument("--limit", type=int, help="only the first N samples")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    seg_args(p)
+
+
 def evaluate_cli(args) -> int:
     from hoitg.core.segment import seg_options
 
@@ -415,6 +449,15 @@ def evaluate_cli(args) -> int:
                    refine=args.refine, landmarks=args.landmarks, camera=args.camera)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
+
+
+def score_arguments(p) -> None:
+    """``hoitg score``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--pred", required=True, help="npz: human_vertices [N,V,3], object_vertices [N,Vo,3]")
+    p.add_argument("--gt", required=True, help="npz: the same, with human_faces, object_faces, contacts [N,V]")
+    p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
+                   help="contact to the predicted object's vertices (the reference's protocol) or to its surface")
+    p.add_argument("--json", action="store_true")
 
 
 def score_cli(args) -> int:

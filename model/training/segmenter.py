@@ -309,6 +309,23 @@ def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
     return manifest["segmenter"]
 
 
+def train_arguments(p) -> None:
+    """``hoitg train-segmenter``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--data", required=True, nargs="+", help="one or more 'hoitg synth' folders (pooled)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--val-data", help="a held-out 'hoitg synth' folder: mask IoU on its first 200 samples")
+    p.add_argument("--init", help="fine-tune from this segmenter.pt instead of starting from scratch")
+    p.add_argument("--minutes", type=float, default=20.0, help="training time budget (cosine schedule over it)")
+    p.add_argument("--max-steps", type=int, help="a step budget instead of --minutes")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-person-input", action="store_true",
+                   help="the earlier 3-channel segmenter (by default the person's mask is a fourth input channel, "
+                        "perturbed in training like a person model's)")
+
+
 def train_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     s = train_segmenter([Path(d) for d in args.data], Path(args.out), args.minutes, args.batch_size, args.lr,
@@ -317,6 +334,12 @@ def train_cli(args) -> int:
                         init=Path(args.init) if getattr(args, "init", None) else None)
     print(json.dumps(s))
     return 0
+
+
+def export_arguments(p) -> None:
+    """``hoitg export-segmenter``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--checkpoint", required=True, help="segmenter.pt from 'hoitg train-segmenter'")
+    p.add_argument("--export", required=True, help="the bundle folder; its manifest is re-written")
 
 
 def export_cli(args) -> int:

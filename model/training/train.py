@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -82,12 +83,59 @@ def validate(net, loader, body) -> dict:
             "val_init_pa_mpvpe_mm": mm(pa_init)}
 
 
-def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch_size: int = 16, lr: float = 1e-4,
-          val_fraction: float = 0.05, workers: int = 1, resume: Path | None = None, max_steps: int | None = None,
-          max_minutes: float | None = None, ckpt_every: int = 200, val_every: int = 500, seed: int = 0,
-          precision: str = "auto", threads: int = 0, loss_weights: dict | None = None, progress: bool = True,
-          augment: bool = True, init: Path | None = None, smplh_dir: Path | None = None,
-          catalog_dir: Path | None = None) -> dict:
+@dataclass
+class TrainConfig:
+    """Everything a training run is made from: ``hoitg train``'s flags, saved in every checkpoint
+    (``state["train_config"]``) and printed by ``hoitg info --checkpoint``."""
+    data: Path  # a 'hoitg synth' folder
+    out: Path  # run folder: log.csv, last.pt, best.pt, summary.json
+    config: str = "lite"  # paper | lite
+    body: str = "anny"  # anny | smplh
+    smplh_dir: Path | None = None
+    catalog_dir: Path | None = None
+    epochs: int = 10
+    batch_size: int = 16
+    lr: float = 1e-4
+    val_fraction: float = 0.05
+    workers: int = 1
+    resume: Path | None = None
+    init: Path | None = None
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    ckpt_every: int = 200
+    val_every: int = 500
+    seed: int = 0
+    precision: str = "auto"  # auto | fp32 | bf16
+    threads: int = 0
+    loss_weights: dict | None = None
+    progress: bool = True
+    augment: bool = True
+
+    def __post_init__(self):
+        for f in ("data", "out", "smplh_dir", "catalog_dir", "resume", "init"):
+            v = getattr(self, f)
+            if v is not None and not isinstance(v, Path):
+                setattr(self, f, Path(v))
+
+    def to_json(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_args(cls, args) -> "TrainConfig":
+        return cls(data=args.data, out=args.out, config=args.config, body=args.body, smplh_dir=args.smplh_dir,
+                   catalog_dir=args.catalog, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                   val_fraction=args.val_fraction, workers=args.workers, resume=args.resume, init=args.init,
+                   max_steps=args.max_steps, max_minutes=args.max_minutes, ckpt_every=args.ckpt_every,
+                   val_every=args.val_every, seed=args.seed, precision=args.precision, threads=args.threads)
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train ``cfg.config`` on ``cfg.data``; checkpoints and logs in ``cfg.out``; returns the summary."""
+    config, body, data, out, epochs, batch_size, lr = cfg.config, cfg.body, cfg.data, cfg.out, cfg.epochs, \
+        cfg.batch_size, cfg.lr
+    resume, init, max_steps, max_minutes, seed = cfg.resume, cfg.init, cfg.max_steps, cfg.max_minutes, cfg.seed
+    ckpt_every, val_every, precision, threads = cfg.ckpt_every, cfg.val_every, cfg.precision, cfg.threads
+    smplh_dir, catalog_dir, workers = cfg.smplh_dir, cfg.catalog_dir, cfg.workers
     from tqdm import tqdm
 
     out = Path(out)
@@ -99,11 +147,11 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     catalog = load_catalog(catalog_dir)
     net = build_network(get_config(config, num_objects=len(catalog)), body_model).train()
     n = len(list_samples(data))
-    tr_idx, va_idx = split_indices(n, val_fraction, seed)
-    train_ds = SynthDataset(data, tr_idx, augment=augment, seed=seed, num_vertices=net.body.num_vertices,
+    tr_idx, va_idx = split_indices(n, cfg.val_fraction, seed)
+    train_ds = SynthDataset(data, tr_idx, augment=cfg.augment, seed=seed, num_vertices=net.body.num_vertices,
                             catalog_dir=catalog_dir)
     val_ds = SynthDataset(data, va_idx, augment=False, num_vertices=net.body.num_vertices, catalog_dir=catalog_dir)
-    loss_fn = HOITGLoss(net, loss_weights)
+    loss_fn = HOITGLoss(net, cfg.loss_weights)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr, betas=(0.5, 0.999))
     steps_per_epoch = max(1, len(train_ds) // batch_size)
     total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
@@ -135,6 +183,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
         state = ck["state"]
         torch.set_rng_state(ck["rng"])
         log.info("resumed from %s at step %d", resume, state["step"])
+    state["train_config"] = cfg.to_json()  # the run's flags, in every checkpoint it writes
     use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
     log.info("training %s/%s on %d samples (%d val), %d steps/epoch, %s", config, body, len(train_ds), len(val_ds),
              steps_per_epoch, "bf16 autocast" if use_bf16 else "fp32")
@@ -142,7 +191,7 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     csv_path = out / "log.csv"
     fields = None
     t_start = time.time()
-    bar = tqdm(total=total, initial=state["step"], desc="train", unit="step", disable=not progress)
+    bar = tqdm(total=total, initial=state["step"], desc="train", unit="step", disable=not cfg.progress)
     done = state["step"] >= total
     while not done:
         train_ds.epoch = state["epoch"]
@@ -207,13 +256,34 @@ def train(config: str, body: str, data: Path, out: Path, epochs: int = 10, batch
     return summary
 
 
+def train_arguments(p) -> None:
+    """``hoitg train``'s flags (hoitg/cli.py lists the command)."""
+    p.add_argument("--config", default="lite", help="paper or lite (default lite)")
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
+    p.add_argument("--catalog", help="object templates (_info.json folder): BEHAVE's or InterCap's for converted "
+                   "data (default: the shipped procedural catalog)")
+    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--out", required=True, help="run folder: log.csv, last.pt, best.pt, summary.json")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--val-fraction", type=float, default=0.05, help="held-out share of the folder for validation")
+    p.add_argument("--workers", type=int, default=1, help="data-loading processes")
+    p.add_argument("--resume", help="a checkpoint (last.pt) to continue from, optimizer state included")
+    p.add_argument("--init", help="start from the weights of this checkpoint (fine-tune) with a new optimizer and "
+                   "schedule; ignored with --resume")
+    p.add_argument("--max-steps", type=int)
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="auto: bf16 autocast where the CPU has bf16 kernels, else fp32")
+    p.add_argument("--threads", type=int, default=0)
+
+
 def train_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    summary = train(args.config, args.body, Path(args.data), Path(args.out), args.epochs, args.batch_size, args.lr,
-                    args.val_fraction, args.workers, Path(args.resume) if args.resume else None, args.max_steps,
-                    args.max_minutes, args.ckpt_every, args.val_every, args.seed, args.precision, args.threads,
-                    init=Path(args.init) if args.init else None,
-                    smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None,
-                    catalog_dir=Path(args.catalog) if args.catalog else None)
-    print(json.dumps(summary))
+    print(json.dumps(train(TrainConfig.from_args(args))))
     return 0

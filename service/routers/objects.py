@@ -49,5 +49,5 @@ async def object_mesh(name: str, s: StateDep):
 async def body_faces(s: StateDep):
     if s.bundle is None:
         return not_ready(s)
-    return {"body": s.bundle.manifest["body"]["model"], "vertex_count": int(s.bundle.manifest["body"]["vertex_count"]),
+    return {"body": s.bundle.spec.body.model, "vertex_count": s.bundle.spec.body.vertex_count,
             "faces": np.asarray(s.bundle.faces).tolist()}

@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import numpy as np
 from fastapi import APIRouter, File, Form, Query, Request, UploadFile
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse, Response
 
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.core.preprocess import InputError, prepare_inputs
@@ -153,7 +153,8 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
                                  "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
     if "glb" in includes:
         answer["glb_base64"] = b64(glb)
-    return Answer.model_validate(answer)
+    # the answer as its typed model (the OpenAPI schema), sent with exactly the fields it was given
+    return JSONResponse(Answer.model_validate(answer).model_dump(mode="json", exclude_unset=True))
 
 
 async def _read(f: UploadFile, what: str, limit: int) -> bytes:

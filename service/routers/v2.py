@@ -19,15 +19,15 @@ _OIP_TYPES = {"float32": "FP32", "float16": "FP16", "int64": "INT64", "int32": "
 
 def oip_metadata(bundle) -> dict:
     """The Open Inference Protocol's model metadata from the bundle's manifest (dynamic axes: -1)."""
-    m = bundle.manifest
+    spec = bundle.spec
 
     def tensors(d):
         return [{"name": k, "datatype": _OIP_TYPES.get(v.get("dtype", "float32"), v.get("dtype", "")).upper(),
                  "shape": [x if isinstance(x, int) else -1 for x in v.get("shape", [])]} for k, v in d.items()]
 
-    return {"name": bundle.name, "versions": [str(m.get("version", __version__))], "platform": "onnxruntime_onnx",
-            "inputs": tensors(m.get("inputs", {})), "outputs": tensors(m.get("outputs", {})),
-            "parameters": {"config": m.get("config"), "body": m["body"]["model"], "precision": m.get("precision")}}
+    return {"name": bundle.name, "versions": [str(bundle.manifest.get("version", __version__))],
+            "platform": "onnxruntime_onnx", "inputs": tensors(spec.inputs), "outputs": tensors(spec.outputs),
+            "parameters": {"config": spec.config, "body": spec.body.model, "precision": spec.precision}}
 
 
 def oip_model(state) -> dict:
