@@ -211,6 +211,24 @@ def bench_service_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--max-batch", type=int, default=4)
     p.add_argument("--max-wait-ms", type=float, default=5.0)
+    p.add_argument("--json", action="store_true", help="print the whole result as JSON (default: a table)")
+
+
+def print_table(res: dict) -> None:
+    """The headline numbers: end to end against the bare runtime call, and where the time goes."""
+    cpu = res.get("cpu", {})
+    print(f"bundle {res['bundle']} on {cpu.get('cpu')} ({cpu.get('cores')} cores; {', '.join(cpu.get('isa', []))})")
+    rows = [("1080p JPEG + 2 PNG masks", res)]
+    if "photo_12mp" in res:
+        rows.append(("12 MP JPEG + 2 PNG masks", dict(res["photo_12mp"], bare_p50_ms=res["bare_p50_ms"])))
+    stages = list(res["stage_median_ms"])
+    print(f"{'photo':<26}{'e2e p50':>9}{'bare p50':>10}{'ratio':>7}  " + "".join(f"{s:>12}" for s in stages))
+    for name, r in rows:
+        print(f"{name:<26}{r['e2e_p50_ms']:>9.1f}{r['bare_p50_ms']:>10.1f}{r['overhead_ratio']:>7.2f}  "
+              + "".join(f"{r['stage_median_ms'].get(s, float('nan')):>12.1f}" for s in stages))
+    for tp in res.get("throughput", []):
+        print(f"{tp['clients']:>3} clients: {tp['images_per_s']:.2f} images/s, p50 {tp['p50_ms']:.0f} ms, "
+              f"mean batch {tp['mean_ort_batch']}")
 
 
 def bench_service_cli(args) -> int:
@@ -218,5 +236,8 @@ def bench_service_cli(args) -> int:
 
     res = bench_service(Path(args.export or default_export_dir()), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,
                         args.max_batch, args.max_wait_ms)
-    print(json.dumps(res, indent=2))
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_table(res)
     return 0

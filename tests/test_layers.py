@@ -61,7 +61,7 @@ def calls(pattern: str) -> list[str]:
 
 
 def test_one_session_factory_and_one_torch_file_reader():
-    assert calls(r"InferenceSession\(") == ["hoitg/core/onnx_session.py:19"]
+    assert [c.split(":")[0] for c in calls(r"InferenceSession\(")] == ["hoitg/core/onnx_session.py"]
     assert [c.split(":")[0] for c in calls(r"torch\.load\(")] == ["model/checkpoint.py"]
 
 

@@ -119,8 +119,8 @@ class PersonModel:
         from hoitg.core.segment import SegmenterError
 
         self.detector_path, self.landmarks_path = Path(detector), Path(landmarks)
-        self.detector = open_session(self.detector_path, threads, SegmenterError)
-        self.landmarks = open_session(self.landmarks_path, threads, SegmenterError)
+        self.detector = open_session(self.detector_path, threads, SegmenterError, spin=False)
+        self.landmarks = open_session(self.landmarks_path, threads, SegmenterError, spin=False)
         self.anchors = ssd_anchors()
 
     # ----------------------------------------------------------------- detection

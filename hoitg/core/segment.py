@@ -58,7 +58,7 @@ def unletterbox(logits: np.ndarray, inner: tuple, shape: tuple) -> np.ndarray:
 def _session(path: Path, threads: int):
     from hoitg.core.onnx_session import open_session
 
-    return open_session(path, threads, SegmenterError)
+    return open_session(path, threads, SegmenterError, spin=False)
 
 
 def _main_parts(mask: np.ndarray, keep: float = 0.25) -> np.ndarray:
