@@ -133,3 +133,32 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     assert rt.report["chosen"] == "openvino" and rt.session is None
     # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
     assert rt.output_names == Runtime(b, 1).output_names
+
+
+def test_bundle_spec_is_what_export_writes_and_consumers_read(lite_bundle, tmp_path):
+    """The spec read back from an exported manifest gives that manifest's contract fields exactly,
+    the paper's preprocessing defaults and the runtime tolerance hint; a manifest without its body
+    is refused naming the field."""
+    import json
+    import shutil
+
+    import pytest
+
+    from hoitg.core.bundle import Bundle, BundleError, BundleSpec, Preprocessing
+
+    b = Bundle.load(lite_bundle[0])
+    spec = b.spec
+    assert spec.preprocessing == Preprocessing() == Preprocessing(512, 256, 1.3, 128)
+    assert spec.runtime.tolerance_mm == 1.0 and spec.body.vertex_count == b.num_vertices
+    written = spec.to_manifest()
+    for key in ("name", "model_file", "config", "body", "inputs", "outputs", "preprocessing", "camera",
+                "precision", "catalog", "runtime", "extras"):
+        assert written[key] == b.manifest[key], key
+    assert BundleSpec.from_manifest(written) == spec
+    bad = tmp_path / "nobody"
+    shutil.copytree(lite_bundle[0], bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    del m["body"]
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="lacks 'body'"):
+        Bundle.load(bad)

@@ -246,3 +246,59 @@ def test_the_crop_follows_the_bundles_preprocessing(lite_bundle, photo, tmp_path
         proc.wait(10)
     x0, y0, side = a["crop_box_px"]
     assert side == pytest.approx(600 * 1.5) and x0 + side / 2 == pytest.approx(1050)  # 1.3 would give 780
+
+
+def test_routes_take_the_state_as_an_overridable_dependency(lite_bundle):
+    """The routes read the server's state through ``get_state``; a test (or an embedding app)
+    replaces it with ``dependency_overrides``: here a state still starting up and one that failed."""
+    from fastapi.testclient import TestClient
+
+    from hoitg.core.bundle import Bundle
+    from hoitg.service.app import create_app
+    from hoitg.service.settings import Settings
+    from hoitg.service.state import State, get_state
+
+    settings = Settings(export_dir=lite_bundle[0], warmup=False)
+    app = create_app(settings, Bundle.load(lite_bundle[0]))
+    fake = State(settings)
+    fake.phase = "opening the segmenters (test)"
+    app.dependency_overrides[get_state] = lambda: fake
+    with TestClient(app) as c:
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json() == {"detail": "not ready: opening the segmenters (test)"}
+        assert c.get("/v1/objects").status_code == 503  # the fake has no bundle yet
+        fake.error = "BundleError: made up"
+        assert "start-up failed (BundleError: made up)" in c.get("/readyz").json()["detail"]
+        del app.dependency_overrides[get_state]
+        assert len(c.get("/v1/objects").json()) == len(Bundle.load(lite_bundle[0]).catalog)  # the real state
+
+
+def test_the_batcher_hands_each_request_its_slice_and_the_batch():
+    """Three requests submitted together ride one call: each gets its own row of every output and
+    the batch they shared (size 3, the call's time); a lone request after them rides alone."""
+    import asyncio
+    import time as _time
+
+    from hoitg.service.batcher import BatchInfo, MicroBatcher
+
+    class Doubling:  # a runtime: outputs are functions of the inputs, so the slices are checkable
+        calls = []
+
+        def run(self, crops, ids):
+            self.calls.append(len(ids))
+            _time.sleep(0.01)
+            return {"twice": crops * 2, "ids": ids.copy()}
+
+    async def go():
+        b = MicroBatcher(Doubling(), max_batch=4, max_wait_ms=50, queue_size=8)
+        b.start()
+        outs = await asyncio.gather(*(b.submit(np.full((2,), k, np.float32), 10 + k) for k in range(3)))
+        lone = await b.submit(np.ones(2, np.float32), 99)
+        await b.stop()
+        return outs, lone
+
+    outs, lone = asyncio.run(go())
+    for k, (out, info) in enumerate(outs):
+        assert np.array_equal(out["twice"], np.full(2, 2.0 * k)) and int(out["ids"]) == 10 + k
+        assert isinstance(info, BatchInfo) and info.size == 3 and info.inference_s >= 0.01
+    assert lone[1].size == 1 and Doubling.calls == [3, 1]
