@@ -146,9 +146,11 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
     stage = a["refine"]["pose_stage"]
     assert a["human"]["pose_source"] == "landmarks" and stage["accepted"], stage
     assert stage["landmark_error_px"]["network"] > 30  # the generic pose is far off (measured 70 px)
-    # measured 12 px (the face's landmarks are off by 13-15 px, see docs/SERVICE.md, "Pose")
-    assert a["human"]["landmark_error_px"] < 15 and a["human"]["landmark_error_px"] < 0.3 * stage[
+    # the bar, her upper body under 10 px: measured 3.4 px with the shape fitted (12 px with the
+    # pose alone, the face off by 13-15 px; docs/SERVICE.md, "Pose")
+    assert a["human"]["landmark_error_px"] < 10 and a["human"]["landmark_error_px"] < 0.3 * stage[
         "landmark_error_px"]["network"]
+    assert stage["largest_shape_change"] > 0  # it took her proportions
     # independently: project the answer's joints with its camera onto the person model's landmarks
     from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 
@@ -158,7 +160,7 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
     lm = np.array(a["person"]["landmarks_px"])
     d = [np.linalg.norm(uv[jj] - lm[i, :2]) for i, jj in landmark_joint_pairs(BLAZEPOSE_NAMES)
          if lm[i, 2] >= 0.5 and 0 <= lm[i, 0] < 512 and 0 <= lm[i, 1] < 512]
-    assert len(d) >= 8 and np.mean(d) < 15, d
+    assert len(d) >= 8 and np.mean(d) < 10, d
     n = post(default_server, astronaut(), {"object": "backpack", "refine": "none"}).json()
     assert n["human"]["pose_source"] == "network" and "pose_stage" not in n["refine"]
 

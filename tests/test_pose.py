@@ -131,3 +131,52 @@ def test_too_few_landmarks_are_no_fit(body):
     betas, rot_net, v, j, _, lms, _ = scene(body, rng, perturb=True)
     fit = fit_pose(body, betas, to6d(rot_net), v, j, lms[:4], F, C)
     assert not fit.accepted and "too few landmarks" in fit.reason
+
+
+def test_a_shape_off_from_the_persons_is_refitted(body):
+    """The network's shape differs from the person's (the first coefficients, height and build, off
+    by 1.2): with the joints, the shape is refitted, the landmarks agree better than with the pose
+    alone, and the fitted coefficients move toward the person's. The deformation with a shape change
+    is exact where a vertex follows one bone: it equals the body posed with the fitted pose and shape."""
+    import hoitg.core.pose as P
+
+    rng = np.random.default_rng(11)
+    gains, toward = [], []
+    for _ in range(5):
+        betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=True)
+        off = np.zeros(10)
+        off[:3] = rng.choice([-1.2, 1.2], 3)
+        b_net = betas + off  # the network's shape, posed with its pose
+        v_n, j_n = body.forward(b_net, rot_net)
+        pelvis = j[0]
+        v_n, j_n = v_n + pelvis, j_n + pelvis
+        ratio = P.SHAPE_GATE_RATIO
+        try:
+            P.SHAPE_GATE_RATIO = -1.0  # pose only
+            pose_only = fit_pose(body, b_net, to6d(rot_net), v_n, j_n, lms, F, C, bones)
+        finally:
+            P.SHAPE_GATE_RATIO = ratio
+        fit = fit_pose(body, b_net, to6d(rot_net), v_n, j_n, lms, F, C, bones)
+        assert fit.accepted and pose_only.accepted
+        gains.append(fit.error_fit_px / pose_only.error_fit_px)
+        toward.append(fit.shape_change > 0)
+    assert np.mean(gains) < 0.8 and sum(toward) >= 4, (gains, toward)
+
+
+def test_the_shape_deformation_is_exact_where_a_vertex_follows_one_bone(body):
+    rng = np.random.default_rng(5)
+    betas, rot_net, v, j, _, _, _ = scene(body, rng, perturb=False)
+    from hoitg.core.pose import FIT_JOINTS
+
+    x = np.zeros(16 * 3 + 3 + 10)
+    x[3 * FIT_JOINTS.index(JOINT_NAMES.index("left_elbow")) + 2] = 0.6
+    x[-10:] = rng.normal(size=10) * 0.8
+    v2, j2 = deform(body, betas, rot_net, x, v, j)
+    rot = rot_net.copy()
+    k = JOINT_NAMES.index("left_elbow")
+    rot[k] = axis_angle_to_matrix(np.array([0.0, 0.0, 0.6])) @ rot_net[k]
+    v_ref, j_ref = body.forward(betas + x[-10:], rot)
+    rigid = body.lbs_weights.max(1) > 0.9999
+    assert rigid.sum() > 100
+    assert np.abs(v2[rigid] - (v_ref + j[0])[rigid]).max() < 1e-6
+    assert np.abs(j2[:22] - (j_ref + j[0])[:22]).max() < 1e-6  # the skeleton too

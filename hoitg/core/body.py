@@ -73,12 +73,16 @@ class BodyLBS:
         the first joints of the tree only (parents come before their children)."""
         g_rot = np.empty_like(rot)
         g_t = np.empty(rot.shape[:-2] + (3,))
+        n = rot.shape[-3]
         g_rot[..., 0, :, :] = rot[..., 0, :, :]
-        g_t[..., 0, :] = j_rest[0]
-        for k in range(1, rot.shape[-3]):
+        g_t[..., 0, :] = j_rest[..., 0, :]
+        # each joint's offset from its parent at rest: j_rest [J, 3], or batched like rot ([..., J, 3]:
+        # a shape per pose), as a column for the matrix products
+        bone = (j_rest[..., 1:n, :] - j_rest[..., [self.parents[k] for k in range(1, n)], :])[..., None]
+        for k in range(1, n):
             p = self.parents[k]
             g_rot[..., k, :, :] = g_rot[..., p, :, :] @ rot[..., k, :, :]
-            g_t[..., k, :] = g_t[..., p, :] + (g_rot[..., p, :, :] @ (j_rest[k] - j_rest[p]))
+            g_t[..., k, :] = g_t[..., p, :] + (g_rot[..., p, :, :] @ bone[..., k - 1, :, :])[..., 0]
         return g_rot, g_t
 
     def pose_matrices(self, pose6d: np.ndarray) -> np.ndarray:

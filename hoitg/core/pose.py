@@ -15,9 +15,14 @@ Landmarks move with the joint they are attached to (a joint with its parent's bo
 foot keypoints with the head and feet), so one evaluation is forward kinematics over 22 joints,
 batched over all the finite-difference steps of the Jacobian at once.
 
+Then, where the landmarks still disagree by more than their noise, the body's 10 shape coefficients
+are fitted with the joints (a prior toward the network's shape; kept only where that lowers the
+error by a further 10%): a person's proportions (shoulder width, limb lengths, the face against the
+ears) are not the network's.
+
 The fitted change is applied to the **network's own mesh** as a deformation: every joint's rigid
-change between the network's pose and the fitted pose (both posed with the same shape), blended
-by the skinning weights, moves the network's vertices; where the evidence agrees with the network
+change between the network's pose and the fitted pose, blended by the skinning weights, moves the
+network's vertices (and a fitted shape's change of the rest mesh, turned with them); where the evidence agrees with the network
 its mesh is kept exactly. A gate keeps the fit only when it lowers the landmarks' reprojection
 error by at least 20% and 1.5% of the person's height (the landmarks' noise is about 1%), and does not lower the person mask's
 agreement by more than 0.02; the answer says which pose it returns (``human.pose_source``).
@@ -44,6 +49,9 @@ F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
 GATE_RATIO = 0.8
 GATE_HEIGHT_FRACTION = 0.015  # above the landmarks' own noise (~1% of the person's height)
 GATE_IOU_DROP = 0.02
+SHAPE_PX_PER_UNIT = 12.0  # prior toward the network's shape: px of residual per unit of each coefficient
+SHAPE_GATE_RATIO = 0.9  # the shape is refitted only where that lowers the landmark error by 10% more
+SHAPE_LIMIT = 1.5  # the largest change of a shape coefficient
 BONES = [("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
          ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
          ("right_hip", "right_knee"), ("right_knee", "right_ankle"), ("left_shoulder", "right_shoulder"),
@@ -69,6 +77,17 @@ def within_fit(body: BodyLBS, att: np.ndarray) -> np.ndarray:
             j = body.parents[j]
         out[k] = j
     return out
+
+
+def point_shapedirs(body: BodyLBS) -> np.ndarray:
+    """[73, 3, nb]: how each of the 73 joints moves at rest per shape coefficient (skeleton joints
+    by the joint regressor, vertex keypoints through the keypoint regressor), computed once a body."""
+    cached = getattr(body, "_point_shapedirs", None)
+    if cached is None:
+        v, _, nb = body.shapedirs.shape
+        kp = (body.keypoint_regressor @ body.shapedirs.reshape(v, 3 * nb)).reshape(-1, 3, nb)
+        cached = body._point_shapedirs = np.concatenate([body.j_shapedirs, kp])
+    return cached
 
 
 def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
@@ -103,6 +122,7 @@ class PoseFit:
     pivot: np.ndarray | None = None
     shift: np.ndarray | None = None
     kind: str = ""  # "articulated" (joints bent) or "rigid" (the body turned and moved as a whole)
+    shape_change: float = 0.0  # the largest change of a shape coefficient (0: the network's shape kept)
 
     def move_rigidly(self, r: np.ndarray, t: np.ndarray):
         """An object's R, T carried along with the body's rigid change."""
@@ -155,6 +175,12 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     b_of = att_fit[pts]
     # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
     q = np.einsum("kba,kb->ka", g_rot_net[b_of], p_rel + j0 - a_net[b_of])
+    # how each tracked point and joint moves in the rest pose with the shape coefficients: skeleton
+    # joints by the joint regressor, vertex keypoints by the keypoint regressor over the vertices
+    nb = body.j_shapedirs.shape[-1]
+    pt_dirs = point_shapedirs(body)[pts]  # [K, 3, nb]
+    pt_dirs_t = pt_dirs.reshape(-1, nb).T  # [nb, K*3]: a shape change's move of every point at once
+    j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
     height = float(np.ptp(obs[:, 1])) or 1.0
     nf = len(FIT_JOINTS)
     prior = np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD) for j in FIT_JOINTS])
@@ -167,14 +193,21 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     z0 = float(np.median(np.asarray(verts_cam)[:, 2]))
 
     def points(X):
-        """X [P, 3*nf+3] -> the tracked points, camera frame [P, K, 3]."""
+        """X [P, 3*nf+3+nb] -> the tracked points, camera frame [P, K, 3]."""
         P = X.shape[0]
         rot = np.broadcast_to(rot_net[:BODY_JOINTS], (P, BODY_JOINTS, 3, 3)).copy()
         rot[:, FIT_JOINTS] = axis_angle_to_matrix(X[:, :3 * nf].reshape(P, nf, 3)) @ rot_net[FIT_JOINTS]
-        g_rot, g_t = body.global_transforms(rot, j_rest[:BODY_JOINTS])
-        a_fit = g_t - np.einsum("pjab,jb->pja", g_rot, j_rest[:BODY_JOINTS])
-        p = np.einsum("pkab,kb->pka", g_rot[:, b_of], q) + a_fit[:, b_of] - j0
-        return p + X[:, None, 3 * nf:] + pelvis
+        db = X[:, 3 * nf + 3:]
+        if np.any(db):  # the rest joints and tracked points of each shape
+            jr = j_rest[:BODY_JOINTS] + (db @ j_dirs_t).reshape(P, BODY_JOINTS, 3)
+            qs = q + (db @ pt_dirs_t).reshape(P, -1, 3)
+            root = jr[:, None, 0]
+        else:  # the network's shape: one for all
+            jr, qs, root = j_rest[:BODY_JOINTS], q, j0
+        g_rot, g_t = body.global_transforms(rot, jr)
+        a_fit = g_t - (g_rot @ jr[..., None])[..., 0]
+        p = (g_rot[:, b_of] @ qs[..., None])[..., 0] + a_fit[:, b_of] - root
+        return p + X[:, None, 3 * nf:3 * nf + 3] + pelvis
 
     def residuals(X):
         p = points(X)
@@ -186,12 +219,13 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
             d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
             r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
         r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * prior[:, None]).reshape(len(X), -1))
-        r.append(X[:, 3 * nf:] * (0.05 * f[0] / z0))  # a weak pull on the placement
+        r.append(X[:, 3 * nf:3 * nf + 3] * (0.05 * f[0] / z0))  # a weak pull on the placement
+        r.append(X[:, 3 * nf + 3:] * SHAPE_PX_PER_UNIT)
         return np.concatenate(r, 1)
 
-    n = 3 * nf + 3
+    n = 3 * nf + 3 + nb
     eps = 1e-4
-    lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5)])
+    lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5), np.full(nb, SHAPE_LIMIT)])
 
     def solve(active, x_start, iters):
         """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` (the
@@ -240,9 +274,9 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     x0 = np.zeros(n)
     # first the body as a whole (pelvis rotation and placement: where the network's camera and the
     # photo's disagree), then every joint from there, so that limbs do not bend to fix a misplacement
-    rigid = np.r_[0:3, 3 * nf:n]
+    rigid = np.r_[0:3, 3 * nf:3 * nf + 3]
     x_rigid = solve(rigid, x0, 15)
-    x = solve(np.arange(n), x_rigid, max_nfev)
+    x = solve(np.arange(3 * nf + 3), x_rigid, max_nfev)
     err = lambda y: mean_landmark_error(project_points(points(y[None])[0][lm_slots], f, c), obs, wts)  # noqa: E731
     e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
@@ -258,6 +292,15 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     if not better(e_fit, e_net):
         return PoseFit(False, "the network's pose agrees with the landmarks as well", e_net, e_fit,
                        pose_change_deg=change)
+    shape_change = 0.0
+    if kind == "articulated" and e_fit > GATE_HEIGHT_FRACTION * height:
+        # then the shape with the pose (proportions: limb lengths, shoulder width, the face), where
+        # the error is still above the landmarks' noise, kept only where it lowers it by a further 10%
+        x_shape = solve(np.arange(n), x, 10)  # with the joints and the placement
+        e_shape = err(x_shape)
+        if e_shape is not None and e_shape <= SHAPE_GATE_RATIO * e_fit:
+            x, e_fit = x_shape, e_shape
+            shape_change = float(np.abs(x[3 * nf + 3:]).max())
     verts, joints = deform(body, betas, rot_net, x, verts_cam, joints_cam, att)
     if silhouette_iou is not None:
         before, after = silhouette_iou(verts_cam), silhouette_iou(verts)  # the fitted one last
@@ -265,7 +308,8 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
             return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
                            e_net, e_fit, pose_change_deg=change)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
-    return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis, x[3 * nf:].copy(), kind)
+    return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis,
+                   x[3 * nf:3 * nf + 3].copy(), kind, shape_change)
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
@@ -276,22 +320,32 @@ def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
     j0 = j_rest[0]
     rot = rot_net.copy()
     rot[FIT_JOINTS] = axis_angle_to_matrix(x[:3 * nf].reshape(nf, 3)) @ rot_net[FIT_JOINTS]
+    db = np.zeros(body.shapedirs.shape[-1]) if len(x) <= 3 * nf + 3 else x[3 * nf + 3:]
+    j_fit = j_rest + body.j_shapedirs @ db  # the fitted shape's rest joints
     g_net, t_net = body.global_transforms(rot_net, j_rest)
-    g_fit, t_fit = body.global_transforms(rot, j_rest)
+    g_fit, t_fit = body.global_transforms(rot, j_fit)
     a_net = t_net - np.einsum("jab,jb->ja", g_net, j_rest)
-    a_fit = t_fit - np.einsum("jab,jb->ja", g_fit, j_rest)
+    a_fit = t_fit - np.einsum("jab,jb->ja", g_fit, j_fit)
     r_rel = g_fit @ np.transpose(g_net, (0, 2, 1))  # [J,3,3]
-    off = a_fit - np.einsum("jab,jb->ja", r_rel, a_net)  # per joint: y -> r_rel (y + j0) + off - j0
+    off = a_fit - np.einsum("jab,jb->ja", r_rel, a_net)  # per joint: y -> r_rel (y + j0) + off - j0'
     pelvis = np.asarray(joints_cam[0], np.float64)
-    shift = x[3 * nf:]
+    shift = x[3 * nf:3 * nf + 3]
     w = body.lbs_weights.astype(np.float64)
     w = w / w.sum(1, keepdims=True)  # float32 weights sum to 1 only within 1e-7: no change must move nothing
     v = np.asarray(verts_cam, np.float64) - pelvis + j0
     wr = (w @ r_rel.reshape(-1, 9)).reshape(-1, 3, 3)
-    verts = np.einsum("vab,vb->va", wr, v) + w @ off - j0 + pelvis + shift
+    verts = np.einsum("vab,vb->va", wr, v) + w @ off
     jn = np.asarray(joints_cam, np.float64) - pelvis + j0
-    joints = np.einsum("kab,kb->ka", r_rel[att], jn) + off[att] - j0 + pelvis + shift
-    return verts, joints
+    joints = np.einsum("kab,kb->ka", r_rel[att], jn) + off[att]
+    if np.any(db):  # the shape's change of the rest mesh, turned as the fitted pose turns each vertex
+        dv = body.shapedirs @ db  # [V, 3]
+        wg = (w @ g_fit.reshape(-1, 9)).reshape(-1, 3, 3)
+        verts = verts + np.einsum("vab,vb->va", wg, dv)
+        # each joint's rest position moves with the shape (as the fit's tracked points), turned by
+        # the joint it is attached to
+        dj = point_shapedirs(body) @ db
+        joints = joints + np.einsum("kab,kb->ka", g_fit[att], dj[:len(att)])
+    return verts - j_fit[0] + pelvis + shift, joints - j_fit[0] + pelvis + shift
 
 
 def pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:

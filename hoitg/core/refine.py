@@ -453,7 +453,8 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
     report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
-              "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None}
+              "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None,
+              "largest_shape_change": rnd(fit.shape_change)}
     return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
 
