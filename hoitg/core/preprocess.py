@@ -499,14 +499,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     landmark_warning = None
     if wants_person and st.person is None and not st.person_model_ran:
         t = time.perf_counter()
-        st.person = pm.run(img)
+        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0])
         seg_s += time.perf_counter() - t
-        if st.person is not None and st.masks[0] is not None:
-            share = landmarks_on_mask(st.person, st.masks[0])
-            if share < LANDMARKS_ON_MASK:  # another person, or a wrong detection: not this person's pose
-                st.person = None
-                landmark_warning = (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% "
-                                    "on it): another person? They were not used; send keypoints for this person")
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
@@ -527,6 +521,24 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
 SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame
 LANDMARKS_ON_MASK = 0.6  # share of the visible landmarks that must lie on (near) the given person mask
+
+
+def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None):
+    """The person model's landmarks for the person of ``person_mask`` (or anyone, without one) ->
+    (PersonResult or None, a warning or None): landmarks mostly off the given mask are another
+    person's (or a wrong detection) and are not used.
+
+    (Tried in session 6: running the landmark model on the mask's own region where the detector
+    finds nobody. On the first 50 fresh renders it fitted 48% of the people instead of 30% and made
+    the 3D worse: PA-MPJPE +4.5%, Chamfer +4% / +9%, object translation +14%; not kept.)"""
+    person = person_model.run(img)
+    if person is None or person_mask is None:
+        return person, None
+    share = landmarks_on_mask(person, person_mask)
+    if share >= LANDMARKS_ON_MASK:
+        return person, None
+    return None, (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% on it): "
+                  "another person? They were not used; send keypoints for this person")
 
 
 def landmarks_on_mask(person, mask: np.ndarray, margin_fraction: float = 0.03) -> float:

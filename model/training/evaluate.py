@@ -240,7 +240,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.preprocess import LANDMARKS_ON_MASK, landmarks_on_mask, parse_camera, person_summary, prepare
+    from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary, prepare
     from hoitg.core.refine import landmarks_for_fit, refine_result
     from hoitg.core.results import build_result
     from hoitg.core.segment import MaskChain, MaskState, build_chain
@@ -258,7 +258,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                  if s.source == "person_model"]
         if not found:
             raise ValueError(f"{bundle.root} has no person model (person/): --landmarks person needs it")
-        person_model = found[0].run
+        person_model = found[0]
     chain = MaskChain()
     if masks == "predicted":
         opts = dict(seg_options or {})
@@ -282,10 +282,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             hm, om = got
         elif masks == "none":
             hm = om = None
-        if person_model is not None:
-            person = person_model(img)
-            if person is not None and hm is not None and landmarks_on_mask(person, hm) < LANDMARKS_ON_MASK:
-                person = None  # as the service: landmarks mostly off the person's mask are not hers
+        if person_model is not None:  # as the service finds them
+            person, _ = find_landmarks(person_model, img, hm)
         psum = person_summary(person) if person is not None and landmarks in ("auto", "person") else None
         if landmarks == "simulated":
             psum = simulated_person(gt, i)
