@@ -46,7 +46,10 @@ class _OpenVinoEngine:
         import openvino as ov
 
         self.name = "openvino" if precision == "f32" else f"openvino-{precision}"
-        cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+        # no pinning: the service's other thread pools (the person model, decoding) share these cores,
+        # and pinned OpenVINO threads wait for them (f32, medians of 12 interleaved runs in one
+        # process: 1.02x onnxruntime pinned, 1.17-1.20x unpinned; docs/BENCHMARKS.md)
+        cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": False}
         if threads:
             cfg["INFERENCE_NUM_THREADS"] = int(threads)
         self.compiled = ov.Core().compile_model(str(bundle.onnx_path), "CPU", cfg)
