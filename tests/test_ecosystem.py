@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -158,8 +159,13 @@ def test_docs_are_served_offline(default_server):
 def test_json_logs_carry_the_request_id(default_server):
     url, proc = default_server
     httpx.get(url + "/v1/objects", headers={"X-Request-ID": "log-check-7"})
-    lines = [json.loads(x) for x in Path(proc.log_path).read_text().splitlines() if x.startswith("{")]
-    mine = [x for x in lines if x["request_id"] == "log-check-7"]
+    # the access line is written once the answer has gone out: on a busy machine it can land a
+    # moment after the client has the answer
+    deadline, mine = time.time() + 10, []
+    while not mine and time.time() < deadline:
+        lines = [json.loads(x) for x in Path(proc.log_path).read_text().splitlines() if x.startswith("{")]
+        mine = [x for x in lines if x["request_id"] == "log-check-7"]
+        time.sleep(0.05)
     assert mine and "/v1/objects" in mine[0]["message"] and mine[0]["level"] == "INFO"
 
 
