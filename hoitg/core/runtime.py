@@ -14,7 +14,7 @@ import numpy as np
 
 from hoitg.core.bundle import Bundle
 
-log = logging.getLogger("hoitg.service")
+log = logging.getLogger("hoitg.runtime")
 
 
 RUNTIMES = ("auto", "ort", "openvino", "openvino-bf16")
