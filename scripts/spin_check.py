@@ -10,10 +10,10 @@ import argparse
 import time
 
 import numpy as np
-import onnxruntime as ort
 
 from hoitg.core.bundle import Bundle
 from hoitg.core.machine import cpu_info
+from hoitg.core.onnx_session import open_session
 from hoitg.core.runtime import network_feeds
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -24,16 +24,6 @@ ap.add_argument("--runs", type=int, default=15)
 args = ap.parse_args()
 
 
-def session(path, spin: bool):
-    # the options of hoitg.core.onnx_session.open_session, spinning chosen here
-    so = ort.SessionOptions()
-    so.inter_op_num_threads = 1
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    if not spin:
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
 def random_feed(sess):
     i = sess.get_inputs()[0]
     return {i.name: np.random.rand(*[d if isinstance(d, int) else 1 for d in i.shape]).astype(np.float32)}
@@ -41,8 +31,9 @@ def random_feed(sess):
 
 b = Bundle.load(args.export)
 files = b.manifest["person_model"]["files"]
-net = session(b.onnx_path, bool(args.main))
-det, lm = session(b.root / files["detector"], bool(args.aux)), session(b.root / files["landmarks"], bool(args.aux))
+net = open_session(b.onnx_path, spin=bool(args.main))
+det = open_session(b.root / files["detector"], spin=bool(args.aux))
+lm = open_session(b.root / files["landmarks"], spin=bool(args.aux))
 px = b.preprocessing.crop_px
 feeds = network_feeds(b, np.random.rand(1, 5, px, px).astype(np.float32), [3])
 dx, lx = random_feed(det), random_feed(lm)

@@ -232,11 +232,11 @@ def serve_cli(args) -> int:
     # on SIGTERM uvicorn stops accepting and lets in-flight requests finish (up to the grace period)
     runtime = None
     if settings.runtime not in ("auto", "ort"):  # an explicit runtime: refuse to start if it deviates
-        from hoitg.core.runtime import Runtime as _Runtime, RuntimeDeviates
+        from hoitg.core.runtime import RuntimeDeviates
 
         try:
             runtime = Runtime(bundle, settings.threads, runtime=settings.runtime,
-                               tolerance_mm=settings.runtime_tolerance_mm, allow_deviation=settings.allow_deviation)
+                              tolerance_mm=settings.runtime_tolerance_mm, allow_deviation=settings.allow_deviation)
         except (RuntimeDeviates, RuntimeError, ValueError) as e:
             raise SystemExit(f"hoitg serve: {e}")
     uvicorn.run(create_app(settings, bundle, chain, runtime), host=settings.host, port=settings.port, log_level="info",

@@ -33,7 +33,7 @@ def scene(body, rng, perturb: bool):
     rot_gt = axis_angle_to_matrix(w)
     pelvis = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(3.0, 4.5)])
     v, j = body.forward(betas, rot_gt)
-    v_gt, j_gt = v + pelvis, j + pelvis
+    j_gt = j + pelvis
     rot_net = rot_gt.copy()
     if perturb:
         for name in PERTURBED:

@@ -13,6 +13,7 @@ the Anny data this package ships; either must hash to the manifest's ``body.arra
 from __future__ import annotations
 
 import hashlib
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,7 @@ class BodyLBS:
         self.posedirs = a.get("posedirs")
         self.pose_mean = a.get("pose_mean")
         self.parents = [int(p) for p in np.asarray(parents)]
+        self._parent_index = np.asarray(self.parents)
 
     @classmethod
     def from_npz(cls, path, name: str) -> "BodyLBS":
@@ -67,6 +69,14 @@ class BodyLBS:
         b = np.asarray(betas, np.float64)
         return self.v_template + self.shapedirs @ b, self.j_template + self.j_shapedirs @ b
 
+    @cached_property
+    def joint_shapedirs(self) -> np.ndarray:
+        """[73, 3, nb]: how each of the 73 joints moves at rest per shape coefficient (skeleton joints
+        by the joint regressor, vertex keypoints through the keypoint regressor over the vertices)."""
+        v, _, nb = self.shapedirs.shape
+        kp = (self.keypoint_regressor @ self.shapedirs.reshape(v, 3 * nb)).reshape(-1, 3, nb)
+        return np.concatenate([self.j_shapedirs, kp])
+
     def global_transforms(self, rot: np.ndarray, j_rest: np.ndarray):
         """Local rotations [..., J, 3, 3] -> (G_rot [..., J, 3, 3], G_t [..., J, 3]): each joint's
         global rotation and posed position (batched over leading axes). Fewer than J rotations:
@@ -78,7 +88,7 @@ class BodyLBS:
         g_t[..., 0, :] = j_rest[..., 0, :]
         # each joint's offset from its parent at rest: j_rest [J, 3], or batched like rot ([..., J, 3]:
         # a shape per pose), as a column for the matrix products
-        bone = (j_rest[..., 1:n, :] - j_rest[..., [self.parents[k] for k in range(1, n)], :])[..., None]
+        bone = (j_rest[..., 1:n, :] - j_rest[..., self._parent_index[1:n], :])[..., None]
         for k in range(1, n):
             p = self.parents[k]
             g_rot[..., k, :, :] = g_rot[..., p, :, :] @ rot[..., k, :, :]

@@ -212,7 +212,7 @@ class Bundle:
             raise BundleError(f"bundle catalog: {e}") from e
         faces = np.load(root / spec.body.faces_file)
         if faces.ndim != 2 or faces.shape[1] != 3 or faces.max() >= spec.body.vertex_count:
-            raise BundleError(f"{root / 'body' / 'faces.npy'}: not triangles of a {spec.body.vertex_count}-vertex mesh")
+            raise BundleError(f"{root / spec.body.faces_file}: not triangles of a {spec.body.vertex_count}-vertex mesh")
         return cls(root, manifest, catalog, faces, spec)
 
 

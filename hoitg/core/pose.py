@@ -79,17 +79,6 @@ def within_fit(body: BodyLBS, att: np.ndarray) -> np.ndarray:
     return out
 
 
-def point_shapedirs(body: BodyLBS) -> np.ndarray:
-    """[73, 3, nb]: how each of the 73 joints moves at rest per shape coefficient (skeleton joints
-    by the joint regressor, vertex keypoints through the keypoint regressor), computed once a body."""
-    cached = getattr(body, "_point_shapedirs", None)
-    if cached is None:
-        v, _, nb = body.shapedirs.shape
-        kp = (body.keypoint_regressor @ body.shapedirs.reshape(v, 3 * nb)).reshape(-1, 3, nb)
-        cached = body._point_shapedirs = np.concatenate([body.j_shapedirs, kp])
-    return cached
-
-
 def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
     """[(joint a, joint b, unit direction [3], weight)] from the person model's world landmarks."""
     if not person or "world_landmarks_m" not in person:
@@ -178,7 +167,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     # how each tracked point and joint moves in the rest pose with the shape coefficients: skeleton
     # joints by the joint regressor, vertex keypoints by the keypoint regressor over the vertices
     nb = body.j_shapedirs.shape[-1]
-    pt_dirs = point_shapedirs(body)[pts]  # [K, 3, nb]
+    pt_dirs = body.joint_shapedirs[pts]  # [K, 3, nb]
     pt_dirs_t = pt_dirs.reshape(-1, nb).T  # [nb, K*3]: a shape change's move of every point at once
     j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
     height = float(np.ptp(obs[:, 1])) or 1.0
@@ -229,7 +218,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
 
     def solve(active, x_start, iters):
         """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` (the
-        others held at ``x_start``), within the bounds. Small and dense (at most 51 unknowns):
+        others held at ``x_start``), within the bounds. Small and dense (at most 61 unknowns):
         the normal equations are solved directly, the Jacobian is one batched evaluation."""
         k = len(active)
         fs = F_SCALE_PX
@@ -343,7 +332,7 @@ def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):
         verts = verts + np.einsum("vab,vb->va", wg, dv)
         # each joint's rest position moves with the shape (as the fit's tracked points), turned by
         # the joint it is attached to
-        dj = point_shapedirs(body) @ db
+        dj = body.joint_shapedirs @ db
         joints = joints + np.einsum("kab,kb->ka", g_fit[att], dj[:len(att)])
     return verts - j_fit[0] + pelvis + shift, joints - j_fit[0] + pelvis + shift
 

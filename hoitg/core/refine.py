@@ -177,7 +177,6 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
     lm = [(j, np.array([x, y]), w) for j, x, y, w in (landmarks or []) if w > 0.3]
     if not have_mask and len(lm) < 3:
         return np.zeros(3), s0
-    res_parts = []
     if have_mask:
         p_s = _contour(s0, 300, rng)
         dt_m = _dt_to(_boundary(hm))

@@ -18,7 +18,6 @@ log = logging.getLogger("hoitg.runtime")
 
 
 RUNTIMES = ("auto", "ort", "openvino", "openvino-bf16")
-DEFAULT_TOLERANCE_MM = 1.0
 
 
 class RuntimeDeviates(RuntimeError):
