@@ -91,6 +91,9 @@ COMMANDS = [
             "(--export), or how a checkpoint was trained (--checkpoint)"),
     Command("export", "hoitg.model.export.export", "export_cli", "export_arguments",
             "export a network to an ONNX bundle (model.onnx + manifest.json + assets)"),
+    Command("export-probe", "hoitg.model.export.probe_set", "export_probe_cli", "export_probe_arguments",
+            "add a probe set (crops of synthetic scenes) to a bundle: what 'serve --runtime auto' "
+            "measures each runtime's deviation on"),
     Command("bench", "hoitg.model.export.bench", "bench_cli", "bench_arguments",
             "time the network on every available runtime"),
     Command("synth", "hoitg.model.data.synth", "synth_cli", "synth_arguments",

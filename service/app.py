@@ -23,7 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.preprocess import InputError
-from hoitg.core.runtime import Runtime
+from hoitg.core.runtime import RUNTIMES, Runtime
 from hoitg.core.segment import SegmenterError, build_chain
 from hoitg.service.batcher import MicroBatcher
 from hoitg.service.guard import Guard, RequestIdFilter, request_id
@@ -196,7 +196,7 @@ def serve_arguments(p) -> None:
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
     p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "
                    "(HOITG_LOG_FORMAT; default text)")
-    p.add_argument("--runtime", choices=["auto", "ort", "openvino", "openvino-bf16"],
+    p.add_argument("--runtime", choices=list(RUNTIMES),
                    help="inference runtime (HOITG_RUNTIME; default auto: the fastest here within 1 mm of "
                         "onnxruntime fp32 on the bundle's probe inputs, reported in /readyz)")
     p.add_argument("--allow-deviation", action="store_true",

@@ -505,6 +505,7 @@ def _default_export():
 def batch_arguments(p) -> None:
     """``hoitg batch``'s flags (hoitg/cli.py lists the command)."""
     from hoitg.core.cli_args import seg_args
+    from hoitg.core.runtime import RUNTIMES
 
     p.add_argument("--input", required=True, help="a folder with img/ [mask_h/ mask_o/ bbox/ obj_name/], or a .jsonl/.csv "
                                                   "manifest (columns: image, object, human_mask, object_mask, bbox, instances, name)")
@@ -525,7 +526,7 @@ def batch_arguments(p) -> None:
     p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--runtime", default="ort", choices=["auto", "ort", "openvino", "openvino-bf16"],
+    p.add_argument("--runtime", default="ort", choices=list(RUNTIMES),
                    help="with --export or --ray: the inference runtime (auto: the fastest here within 1 mm of "
                         "onnxruntime fp32, as 'hoitg serve')")
     seg_args(p)

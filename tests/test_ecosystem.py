@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from hoitg.core.runtime import RUNTIMES
 from test_service import png, post, start_server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -253,7 +254,7 @@ def test_serve_runtime_auto_says_what_it_chose(lite_bundle):
     proc, url = start_server(lite_bundle[0], runtime="auto")
     try:
         rt = httpx.get(url + "/readyz").json()["runtime"]
-        assert rt["chosen"] in ("ort", "openvino", "openvino-bf16") and rt["why"]
+        assert rt["chosen"] in RUNTIMES[1:] and rt["why"]
         name = httpx.get(url + "/v2/models").json()["models"][0]["name"]
         assert httpx.get(url + f"/v2/models/{name}").json()["parameters"]["runtime"] == rt["chosen"]
         if rt["table"]:  # OpenVINO installed: every candidate measured, the chosen within the tolerance

@@ -3,6 +3,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -133,6 +134,105 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     assert rt.report["chosen"] == "openvino" and rt.session is None
     # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
     assert rt.output_names == Runtime(b, 1).output_names
+
+
+def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tmp_path):
+    """``export-probe``: crops of synthetic scenes, made as the service makes them, stored in the
+    bundle and sealed in its manifest; the runtime choice measures on them instead of noise."""
+    from hoitg.core.preprocess import prepare
+    from hoitg.core.probe import bundle_probe_crops
+    from hoitg.core.runtime import probe_feeds, probe_source
+    from hoitg.model.data.dataset import SynthDataset
+    from hoitg.model.data.synth import synthesize
+    from hoitg.model.export.probe_set import write_probe_set
+
+    out = tmp_path / "b"
+    shutil.copytree(lite_bundle[0], out)
+    assert "noise photos" in probe_source(Bundle.load(out))
+    entry = write_probe_set(out, scenes=2, seed=5)
+    b = Bundle.load(out)  # sealed: every probe file's hash is in the manifest
+    assert {c["image"] for c in entry["crops"]} <= set(b.manifest["files"]) and len(entry["crops"]) == 2
+    synthesize(2, tmp_path / "scenes", seed=5, workers=1)
+    ds = SynthDataset(tmp_path / "scenes")
+    crops = bundle_probe_crops(b)
+    for k, (crop, oid) in enumerate(crops):
+        img, hm, om, gt = ds.load_raw(k)
+        want = prepare(img, hm, om, pre=b.preprocessing).crop
+        assert crop.shape == (1, 5, 512, 512) and int(oid[0]) == int(gt["object_id"])
+        assert np.array_equal(crop[0, 3:], want[3:])  # the masks exactly (PNG)
+        assert np.abs(crop[0, :3] - want[:3]).mean() < 2 / 255  # the photo within JPEG's error
+    assert len(probe_feeds(b)) == 2 and "2 crops" in probe_source(b)
+    (out / "probe" / "0_masks.png").write_bytes(b"not a png")
+    with pytest.raises(BundleError, match="0_masks.png"):
+        Bundle.load(out)
+
+
+def test_mixed_engine_cuts_the_graph_into_segments_that_compute_the_same(lite_bundle):
+    """openvino-mixed's segments: every node of the bundle's graph in exactly one of them (weights
+    copied where read), the cuts where the docstring says, and, all run in f32, the same outputs
+    as onnxruntime on the whole file; a graph without the network's module names is refused."""
+    pytest.importorskip("openvino")
+    onnx = pytest.importorskip("onnx")
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.mixed import MixedEngine, _static_nodes, cut_points, partition
+    from hoitg.core.runtime import make_engine, network_feeds, probe_feeds
+
+    b = Bundle.load(lite_bundle[0])
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(b.onnx_path)))
+    segs = partition(model, cut_points(model))
+    assert [(s.name, s.precision) for s in segs] == [
+        ("body_backbone", "bf16"), ("hand_boxes", "f32"), ("hand_backbone", "bf16"), ("heads", "f32"),
+        ("encoder", "bf16"), ("tail", "f32")]
+    static = _static_nodes(model.graph)
+    computed = [n.name for i, n in enumerate(model.graph.node) if i not in static]
+    seen = [n.name for s in segs for n in s.proto.graph.node if n.name in set(computed)]
+    assert sorted(seen) == sorted(computed)  # each computing node once
+    names = {s.name: [n.name for n in s.proto.graph.node if n.name in set(computed)] for s in segs}
+    convs = {s.name: sum(n.op_type == "Conv" for n in s.proto.graph.node) for s in segs}
+    # the body's ResNet (its first conv reads the 5-channel crop) and the hand's: all their convs
+    heads = ("position_net", "box_net", "rotation_net", "objregressor", "GridSample", "tgformer", "/body/")
+    assert not any(k in n for n in names["body_backbone"] + names["hand_backbone"] for k in heads)
+    assert all(n.startswith("/net/init_stage/backbone/") for n in names["hand_backbone"])
+    assert convs["body_backbone"] >= 17 and convs["hand_backbone"] >= 17
+    assert any("box_net" in n for n in names["hand_boxes"]) and any("GridSample" in n for n in names["hand_boxes"])
+    assert any("body_rotation_net" in n for n in names["heads"]) and any("trans_linear1/" in n for n in names["heads"])
+    assert any("Transformer_layer" in n for n in names["encoder"])
+    assert not any("trans_linear1/" in n or "trans_linear4/" in n for n in names["encoder"])
+    assert any("trans_linear4/" in n for n in names["tail"])
+    # all in f32: the chain reproduces the whole graph
+    f32 = MixedEngine(b, threads=1, plan=tuple((s.name, "f32") for s in segs))
+    ort = make_engine("ort", b, 1)
+    assert f32.output_names == ort.output_names
+    for c, i in probe_feeds(b):
+        feeds = network_feeds(b, c, i)
+        for name, x, y in zip(ort.output_names, f32.run(feeds), ort.run(feeds)):
+            assert x.shape == y.shape and np.allclose(x, y, atol=1e-4), name
+    seg_model = onnx.helper.make_model(onnx.helper.make_graph(
+        [onnx.helper.make_node("Relu", ["x"], ["y"], name="/plain/Relu")], "g",
+        [onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+        [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])]))
+    with pytest.raises(ValueError, match="hand_position_net"):
+        cut_points(seg_model)
+
+
+def test_mixed_precision_is_within_the_tolerance_where_bf16_is_not():
+    """On a CPU with bf16 units, the shipped default bundle: bf16 everywhere deviates beyond 1 mm
+    (mean vertex, probe inputs), the mixed segments stay within it and the service's choice
+    keeps the mixed one over bf16."""
+    pytest.importorskip("openvino")
+    pytest.importorskip("onnx")
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.runtime import bf16_cpu, make_engine, measure, network_feeds, probe_feeds
+
+    if not bf16_cpu():
+        pytest.skip("this CPU has no bf16 units (AVX-512-BF16 / AMX): bf16 candidates are not tried here")
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "exports" / "default")
+    feeds = [network_feeds(b, c, i) for c, i in probe_feeds(b)]
+    _, ref = measure(make_engine("ort", b, 2), feeds, None, 1)
+    mixed, _ = measure(make_engine("openvino-mixed", b, 2), feeds, ref, 1)
+    bf16, _ = measure(make_engine("openvino-bf16", b, 2), feeds, ref, 1)
+    assert bf16["mean_vertex_dev_mm"] > 2.0  # ~4.9 mm: why the mixed engine exists
+    assert mixed["mean_vertex_dev_mm"] < 1.0 < bf16["mean_vertex_dev_mm"]
 
 
 def test_bundle_spec_is_what_export_writes_and_consumers_read(lite_bundle, tmp_path):

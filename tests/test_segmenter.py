@@ -227,6 +227,10 @@ def test_evaluate_through_the_service_path_matches_torch(tiny_data, lite_bundle,
     for k in ("cd_human_cm", "cd_object_cm", "contact_precision", "contact_recall", "object_rotation_error_deg",
               "object_translation_error_cm"):
         assert a[k] == pytest.approx(b[k], abs=0.05 if k.startswith(("cd", "object")) else 0.02), k
+    # the translation error's parts: along the camera's axis and across it (each row's error is the
+    # hypotenuse of the two, so the means obey max(depth, lateral) <= total <= depth + lateral)
+    t, dz, lat = (a[f"object_translation_error{s}_cm"] for s in ("", "_depth", "_lateral"))
+    assert max(dz, lat) <= t + 1e-9 and t <= dz + lat + 1e-9 and dz > 0 and lat > 0
     p = evaluate(tiny_data, export=seg_bundle, masks="predicted")
     assert p["segmenters"] == ["bundled_segmenter"] and 0 <= p["mask_iou_human"] <= 1 and p["segmenter_ms"] > 0
     with pytest.raises(ValueError, match="no segmenter.onnx"):

@@ -32,3 +32,26 @@ def person_photo(w=1920, h=1080):
     x0 = (w - side) // 2
     canvas[:, x0:x0 + side] = cv2.resize(a, (side, side), interpolation=cv2.INTER_CUBIC)
     return cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+
+
+def bundle_probe_crops(bundle) -> list | None:
+    """The bundle's probe set (``probe/``, written by ``hoitg export`` or ``hoitg export-probe``):
+    [(crop [1, 5, S, S] float32, object ids [1])], or None where the bundle has none."""
+    from hoitg.core.bundle import BundleError
+
+    entry = bundle.manifest.get("probe")
+    if not entry:
+        return None
+    out = []
+    for c in entry["crops"]:
+        bgr, masks = cv2.imread(str(bundle.root / c["image"])), cv2.imread(str(bundle.root / c["masks"]))
+        if bgr is None or masks is None or bgr.shape != masks.shape:
+            raise BundleError(f"{bundle.root}: probe crop {c['image']} or {c['masks']} is unreadable or mismatched; "
+                              "rewrite the probe set with 'hoitg export-probe'")
+        if c["object"] not in bundle.catalog.names:
+            raise BundleError(f"{bundle.root}: probe crop {c['image']} shows {c['object']!r}, not in the catalog")
+        crop = np.empty((5,) + bgr.shape[:2], np.float32)
+        crop[:3] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).transpose(2, 0, 1) / np.float32(255)
+        crop[3], crop[4] = masks[..., 2] > 127, masks[..., 1] > 127
+        out.append((crop[None], np.array([bundle.catalog.names.index(c["object"])])))
+    return out

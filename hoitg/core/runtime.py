@@ -17,7 +17,9 @@ from hoitg.core.bundle import Bundle
 log = logging.getLogger("hoitg.runtime")
 
 
-RUNTIMES = ("auto", "ort", "openvino", "openvino-bf16")
+# openvino-mixed: bf16 for the backbones and the encoder's layers, f32 where the numbers are metres
+# (hoitg.core.mixed); bf16 candidates are tried only on CPUs with bf16 units
+RUNTIMES = ("auto", "ort", "openvino", "openvino-mixed", "openvino-bf16")
 
 
 class RuntimeDeviates(RuntimeError):
@@ -80,22 +82,36 @@ def bf16_cpu() -> bool:
 def make_engine(name: str, bundle: Bundle, threads: int = 0, providers=None):
     if name == "ort":
         return _OrtEngine(bundle, threads, providers)
-    if name in ("openvino", "openvino-bf16"):
+    if name in ("openvino", "openvino-bf16", "openvino-mixed"):
         try:
             import openvino  # noqa: F401
         except ImportError:
             raise RuntimeError("OpenVINO is not installed: pip install -e '.[openvino]'") from None
+        if name == "openvino-mixed":
+            try:
+                import onnx  # noqa: F401
+            except ImportError:
+                raise RuntimeError("openvino-mixed splits the ONNX graph with the onnx package: "
+                                   "pip install -e '.[openvino]'") from None
+            from hoitg.core.mixed import MixedEngine
+
+            return MixedEngine(bundle, threads)
         return _OpenVinoEngine(bundle, threads, "f32" if name == "openvino" else "bf16")
     raise ValueError(f"unknown runtime {name!r}: choose one of {'|'.join(RUNTIMES)}")
 
 
-def probe_feeds(bundle: Bundle) -> list[dict]:
-    """Two real network inputs made without torch: blurred-noise photos with a person's and an
-    object's masks through the service's own preprocessing (the deviation of a runtime is measured
-    on these)."""
+def probe_feeds(bundle: Bundle) -> list:
+    """Real network inputs made without torch: the bundle's probe set (crops of synthetic scenes,
+    ``probe/``) where it has one, else two blurred-noise photos with a person's and an object's
+    masks through the service's own preprocessing (a weak test of precision: see
+    hoitg.model.export.probe_set). -> [(crop [1,5,S,S], object ids [1])]; the deviation of a
+    runtime is measured on these."""
     from hoitg.core.preprocess import prepare_inputs
-    from hoitg.core.probe import masked_photo
+    from hoitg.core.probe import bundle_probe_crops, masked_photo
 
+    stored = bundle_probe_crops(bundle)
+    if stored:
+        return stored
     out = []
     for seed, oid in ((0, 7), (1, 15 % len(bundle.catalog))):
         jpg, hm, om = masked_photo(960, 720, seed)
@@ -103,6 +119,12 @@ def probe_feeds(bundle: Bundle) -> list[dict]:
                                        pre=bundle.preprocessing)
         out.append((prep.crop[None], np.array([oid])))
     return out
+
+
+def probe_source(bundle: Bundle) -> str:
+    if bundle.manifest.get("probe"):
+        return f"the bundle's probe set ({len(bundle.manifest['probe']['crops'])} crops of synthetic scenes)"
+    return "two noise photos (the bundle has no probe set: 'hoitg export-probe' adds one)"
 
 
 def measure(engine, feeds_list, reference=None, runs: int = 5) -> dict:
@@ -126,7 +148,7 @@ def measure(engine, feeds_list, reference=None, runs: int = 5) -> dict:
 
 
 def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolerance_mm: float | None = None,
-                  allow_deviation: bool = False, runs: int = 5):
+                  allow_deviation: bool = False, runs: int = 9):
     """-> (engine, report). ``auto``: every runtime available here on the bundle's probe inputs;
     the fastest whose mean vertex deviation from onnxruntime fp32 is under the tolerance (the
     bundle spec's ``runtime.tolerance_mm``, 1 mm by default). An explicit runtime that deviates is refused
@@ -146,7 +168,7 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
     ref_stats, ref = measure(ort_engine, feeds, None, runs)
     ref_stats.update(mean_vertex_dev_mm=0.0, mean_object_keypoint_dev_mm=0.0, status="reference")
     table = [ref_stats]
-    names = ["openvino"] + (["openvino-bf16"] if bf16_cpu() else []) if wanted == "auto" else [wanted]
+    names = ["openvino"] + (["openvino-mixed", "openvino-bf16"] if bf16_cpu() else []) if wanted == "auto" else [wanted]
     engines = {"ort": ort_engine}
     for name in names:
         try:
@@ -174,7 +196,8 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
         log.info("runtime %-14s %8s ms  dev %s mm  %s", t["runtime"], t.get("median_ms", "-"),
                  t.get("mean_vertex_dev_mm", "-"), t.get("status", ""))
     log.info("runtime chosen: %s (%s)", best["runtime"], why)
-    return engines[best["runtime"]], {"chosen": best["runtime"], "why": why, "tolerance_mm": tol, "table": table}
+    return engines[best["runtime"]], {"chosen": best["runtime"], "why": why, "tolerance_mm": tol, "table": table,
+                                      "probe": probe_source(bundle)}
 
 
 def network_feeds(bundle: Bundle, crops, ids) -> dict:

@@ -160,8 +160,12 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+# the runtimes the service can run a bundle on (hoitg.core.runtime), onnxruntime first: the reference
+BUNDLE_RUNTIMES = ("ort", "openvino", "openvino-mixed", "openvino-bf16")
+
+
 def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, scenes: int = 6,
-                 runtimes=("ort", "openvino", "openvino-bf16")) -> dict:
+                 runtimes=BUNDLE_RUNTIMES) -> dict:
     """A bundle's own ONNX on every runtime here: median ms per batch size, and on crops of
     ``scenes`` synthetic scenes made on the fly (their ground-truth masks, the service's
     preprocessing) the mean vertex / object-keypoint deviation from onnxruntime fp32 of the same
@@ -248,12 +252,12 @@ def bench_arguments(p) -> None:
     model_args(p)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--checkpoint", help="a training checkpoint's weights (without it and --export: random weights)")
-    g.add_argument("--export", help="a bundle: its own model.onnx on ort, openvino, openvino-bf16 (deviation from "
+    g.add_argument("--export", help=f"a bundle: its own model.onnx on {', '.join(BUNDLE_RUNTIMES)} (deviation from "
                                     "onnxruntime fp32 and Chamfer distances on synthetic scenes made on the fly)")
     p.add_argument("--batch", default="1", help="comma-separated batch sizes, e.g. 1,4")
     p.add_argument("--runs", type=int, default=5, help="timed runs per runtime (median reported)")
     p.add_argument("--runtimes", help="comma-separated subset: torch-fp32,torch-bf16,ort-fp32,ort-fp16w,ort-fp16,ort-int8,"
-                                      "ort-openvino,openvino (with --export: ort,openvino,openvino-bf16)")
+                                      f"ort-openvino,openvino (with --export: {','.join(BUNDLE_RUNTIMES)})")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
     p.add_argument("--json", action="store_true")
 
@@ -264,7 +268,7 @@ def bench_cli(args) -> int:
 
     batches = [int(b) for b in str(args.batch).split(",") if b]
     if args.export:  # the bundle's own weights, on the runtimes the service can run
-        rts = tuple(args.runtimes.split(",")) if args.runtimes else ("ort", "openvino", "openvino-bf16")
+        rts = tuple(args.runtimes.split(",")) if args.runtimes else BUNDLE_RUNTIMES
         report = bench_bundle(Path(args.export), batches, args.runs, args.threads, runtimes=rts)
         print(json.dumps(report, indent=2) if args.json else format_bundle_table(report))
         return 0

@@ -278,5 +278,18 @@ def export_cli(args) -> int:
 
         res["segmenter"] = {k: v for k, v in export_segmenter(Path(args.segmenter), Path(args.out)).items()
                             if k in ("input_size", "parity_max_abs_logit")}
+    res["probe"] = add_probe_set(Path(args.out))
     print(json.dumps(res, indent=2))
     return 0
+
+
+def add_probe_set(out: Path) -> str:
+    """The bundle's probe set (hoitg.model.export.probe_set), written after the export; a failure
+    leaves the bundle without one (the runtime choice then falls back to noise photos) and says so."""
+    from hoitg.model.export.probe_set import write_probe_set
+
+    try:
+        return f"{len(write_probe_set(out)['crops'])} crops in probe/"
+    except Exception as e:  # the bundle itself is complete: say what is missing and how to add it
+        log.warning("no probe set written (%s): add one with 'hoitg export-probe --export %s'", e, out)
+        return f"not written: {e}"

@@ -194,6 +194,9 @@ def import_cli(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     res = import_official(Path(args.checkpoint), Path(args.smplh_dir), Path(args.base_data), Path(args.out),
                           args.precision, not args.no_parity)
+    from hoitg.model.export.export import add_probe_set
+
     rep = {k: v for k, v in res["report"].items() if k != "dropped_keys"}
-    print(json.dumps({"bundle": res["bundle"], "import": rep, "export": res["export"]}, indent=2))
+    probe = add_probe_set(Path(args.out))
+    print(json.dumps({"bundle": res["bundle"], "import": rep, "export": res["export"], "probe": probe}, indent=2))
     return 0

@@ -78,7 +78,8 @@ def aggregate(rows: list[dict]) -> dict:
               "object_translation_error_cm", "silhouette_iou_human", "silhouette_iou_object",
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
               "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
-              "object_translation_error_abs_cm"):
+              "object_translation_error_abs_cm", "object_translation_error_depth_cm",
+              "object_translation_error_lateral_cm"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_")):
             continue
@@ -312,7 +313,9 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
         moved = np.asarray(ans["camera"].get("moved_from_virtual_m", [0.0, 0.0, 0.0]), np.float64)  # real intrinsics
         rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
-        t_err = float(np.linalg.norm(rel - (gt["object_translation"] - gt["pelvis_cam"])) * 100)
+        # its parts: along the camera's z axis (depth: what an outline tells least) and across it
+        t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
+        t_err = float(np.linalg.norm(t_vec) * 100)
         with torch.no_grad():
             gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
                       torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
@@ -325,6 +328,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                               res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
                               contact_on=contact_on))
         rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
+                        object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
+                        object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
                         silhouette_iou_human=ans["agreement"]["human_mask_iou"],
                         silhouette_iou_object=ans["agreement"]["object_mask_iou"],
                         silhouette_iou_human_network=ans["agreement_network"]["human_mask_iou"],

@@ -1,0 +1,216 @@
+"""OpenVINO with bf16 where the answer allows it: the bundle's graph run as four segments.
+
+Measured on the default bundle (docs/BENCHMARKS.md, "Mixed precision"): bf16 everywhere moves the
+human vertices ~4.9 mm from fp32; the deviation comes from the layers that turn features into
+metre-scale numbers (the init stage's rotation, shape and camera heads, whose 6D rotations drive
+the body model; the encoder's first linear, which reads the tokens' coordinates, and its last one,
+which writes the corrections), not from the convolutions or the encoder's attention. So:
+
+1. ``features`` (bf16): both ResNet backbones and what lies between them (the body's heatmaps,
+   the hand boxes, the hand crops): everything up to the hand features;
+2. ``heads`` (f32): the hand, body and object heads, the body model, the token sampling and the
+   encoder's first linear;
+3. ``encoder`` (bf16): the TG encoder's transformer layers and graph blocks;
+4. ``tail`` (f32): the encoder's last linear, the residual sums, the up-sampling, Procrustes.
+
+Each segment is a sub-graph of the bundle's own ONNX file cut at tensors found by the network's
+module names (``init_stage.hand_position_net``, ``tgformer.trans_linear*``: the reference's names,
+kept by the export and the official import alike), compiled by OpenVINO's CPU plugin with its own
+precision hint; the tensors between them pass as numpy arrays. A graph without those names
+cannot be split and the engine says so (``auto`` then skips it with the reason). Needs ``onnx``
+and ``openvino`` (the ``openvino`` extra).
+"""
+from __future__ import annotations
+
+import re
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BACKBONE = "/net/init_stage/backbone/"
+BODY_HEAD = "/net/init_stage/body_position_net/"
+HAND_HEAD = "/net/init_stage/hand_position_net/"
+ENCODER = "/net/tgformer/"
+PLAN = (("body_backbone", "bf16"), ("hand_boxes", "f32"), ("hand_backbone", "bf16"), ("heads", "f32"),
+        ("encoder", "bf16"), ("tail", "f32"))
+
+
+@dataclass
+class Segment:
+    name: str
+    precision: str
+    proto: object  # onnx.ModelProto
+    inputs: list = field(default_factory=list)
+    outputs: list = field(default_factory=list)
+
+
+def _static_nodes(graph) -> set:
+    """Indices of the nodes computed from weights alone (Constant, the fp16 weights' Casts)."""
+    known = {t.name for t in graph.initializer}
+    out = set()
+    for i, n in enumerate(graph.node):
+        if all(not t or t in known for t in n.input):
+            out.add(i)
+            known.update(n.output)
+    return out
+
+
+def _region(graph, static, prefix: str) -> tuple[set, set]:
+    """(inputs, outputs) of the non-static nodes whose names start with ``prefix``: tensors they
+    read that others make (weights excluded), tensors they make that others (or the graph) read."""
+    inside = {i for i, n in enumerate(graph.node) if n.name.startswith(prefix) and i not in static}
+    if not inside:
+        return set(), set()
+    made = {o for i in inside for o in graph.node[i].output}
+    weights = {t.name for t in graph.initializer} | {o for i in static for o in graph.node[i].output}
+    ins = {t for i in inside for t in graph.node[i].input if t and t not in made and t not in weights}
+    read_outside = {t for i, n in enumerate(graph.node) if i not in inside for t in n.input}
+    outs = made & (read_outside | {o.name for o in graph.output})
+    return ins, outs
+
+
+def _ancestors(graph, static, tensors) -> set:
+    """Indices of the non-static nodes that ``tensors`` are computed from (theirs included)."""
+    producer = {o: i for i, n in enumerate(graph.node) for o in n.output}
+    out, stack = set(), [producer[t] for t in tensors if t in producer]
+    while stack:
+        i = stack.pop()
+        if i in out or i in static:
+            continue
+        out.add(i)
+        stack.extend(producer[t] for t in graph.node[i].input if t in producer)
+    return out
+
+
+def cut_points(model) -> list[list[str]]:
+    """The tensors at which each of :data:`PLAN`'s segments but the last ends (the module's
+    docstring); ValueError where the graph lacks the network's module names."""
+    g = model.graph
+    static = _static_nodes(g)
+    graph_inputs = {i.name for i in g.input}
+    body_in, _ = _region(g, static, BODY_HEAD)
+    hand_in, _ = _region(g, static, HAND_HEAD)
+    linears = sorted({int(m.group(1)) for n in g.node
+                      for m in [re.match(re.escape(ENCODER) + r"trans_linear(\d+)/", n.name)] if m})
+    if not body_in or not hand_in or len(linears) < 2:
+        raise ValueError("the graph has no init_stage.body_position_net, init_stage.hand_position_net or "
+                         "tgformer.trans_linear* nodes: it is not a HOI-TG export this engine can split "
+                         "(use openvino or openvino-bf16)")
+    body_features, hand_features = sorted(body_in - graph_inputs), sorted(hand_in - graph_inputs)
+    # the hand backbone: what the hand features come from and the body features do not, down to
+    # the convolutions (the hand crops it reads are made in f32, from the f32 hand boxes)
+    # the hand backbone: the backbone-scoped nodes the hand features come from and the body
+    # features do not (the export scopes both ResNets under init_stage.backbone); the hand crops it
+    # reads are made in f32, from the f32 hand boxes
+    hand_net = {i for i in _ancestors(g, static, hand_features) - _ancestors(g, static, body_features)
+                if g.node[i].name.startswith(BACKBONE)}
+    made = {o for i in hand_net for o in g.node[i].output}
+    weights = {t.name for t in g.initializer} | {o for i in static for o in g.node[i].output}
+    crops = sorted({t for i in hand_net for t in g.node[i].input
+                    if t and t not in made and t not in weights and t not in graph_inputs})
+    _, first_out = _region(g, static, f"{ENCODER}trans_linear{linears[0]}/")
+    last_in, _ = _region(g, static, f"{ENCODER}trans_linear{linears[-1]}/")
+    cuts = [body_features, crops, hand_features, sorted(first_out), sorted(last_in - graph_inputs)]
+    if not all(cuts):
+        raise ValueError("the hand backbone or the encoder's first or last linear has nothing to cut at")
+    return cuts
+
+
+def partition(model, cuts: list[list[str]], plan=PLAN) -> list[Segment]:
+    """Segments of ``model`` (shape-inferred ONNX): segment k holds the nodes the tensors ``cuts[k]``
+    need that no earlier segment holds; the last one holds the rest. Weight-only nodes are copied
+    into every segment that reads them."""
+    from onnx import helper
+
+    g = model.graph
+    producer = {o: i for i, n in enumerate(g.node) for o in n.output}
+    static = _static_nodes(g)
+    owner: dict[int, int] = {}
+    for k, outs in enumerate(cuts):
+        stack = [producer[t] for t in outs if t in producer]
+        while stack:
+            i = stack.pop()
+            if i in owner or i in static:
+                continue
+            owner[i] = k
+            stack.extend(producer[t] for t in g.node[i].input if t in producer)
+    for i in range(len(g.node)):
+        if i not in static:
+            owner.setdefault(i, len(cuts))
+    info = {v.name: v for v in list(g.value_info) + list(g.input) + list(g.output)}
+    inits = {t.name: t for t in g.initializer}
+    graph_outputs = {o.name for o in g.output}
+    readers: dict[str, set] = {}
+    for i, n in enumerate(g.node):
+        for t in n.input:
+            readers.setdefault(t, set()).add(i)
+    segments = []
+    for k, (name, precision) in enumerate(plan[: len(cuts) + 1]):
+        nodes = [i for i, s in owner.items() if s == k]
+        made = {o for i in nodes for o in g.node[i].output}
+        read = {t for i in nodes for t in g.node[i].input if t}
+        copied, work = set(), [t for t in read if producer.get(t) in static]
+        while work:  # the weight-only nodes this segment reads, and theirs
+            i = producer[work.pop()]
+            if i not in copied:
+                copied.add(i)
+                for t in g.node[i].input:
+                    if t:
+                        read.add(t)
+                        if producer.get(t) in static:
+                            work.append(t)
+        weights = {o for i in copied for o in g.node[i].output}
+        ins = sorted(t for t in read if t not in made and t not in inits and t not in weights)
+        outs = sorted(t for t in made if t in graph_outputs or any(owner.get(r) != k for r in readers.get(t, ())))
+        missing = [t for t in ins + outs if t not in info]
+        if missing:
+            raise ValueError(f"segment {name}: no type for tensors {missing[:3]} (run shape inference first)")
+        sub = helper.make_graph([g.node[i] for i in sorted(copied | set(nodes))], name,
+                                [info[t] for t in ins], [info[t] for t in outs],
+                                [inits[t] for t in read if t in inits])
+        proto = helper.make_model(sub, opset_imports=model.opset_import)
+        proto.ir_version = model.ir_version
+        segments.append(Segment(name, precision, proto, ins, outs))
+    return segments
+
+
+class MixedEngine:
+    """The bundle's network as :data:`PLAN`'s segments on OpenVINO's CPU plugin (``openvino-mixed``)."""
+
+    name = "openvino-mixed"
+
+    def __init__(self, bundle, threads: int = 0, plan=PLAN):
+        import onnx
+        import openvino as ov
+
+        model = onnx.shape_inference.infer_shapes(onnx.load(str(bundle.onnx_path)))
+        self.output_names = [o.name for o in model.graph.output]
+        self.segments = partition(model, cut_points(model), plan)
+        core = ov.Core()
+        self._compiled = []
+        for s in self.segments:
+            # no pinning, as the single-model engine (hoitg.core.runtime): other pools share the cores
+            cfg = {"INFERENCE_PRECISION_HINT": s.precision, "PERFORMANCE_HINT": "LATENCY",
+                   "ENABLE_CPU_PINNING": False}
+            if threads:
+                cfg["INFERENCE_NUM_THREADS"] = int(threads)
+            c = core.compile_model(core.read_model(s.proto.SerializeToString()), "CPU", cfg)
+            names = [next((n for n in sorted(o.get_names()) if n in s.outputs), o.get_any_name()) for o in c.outputs]
+            self._compiled.append((s, c, names, list(c.outputs)))
+        self._local = threading.local()
+
+    def describe(self) -> list[dict]:
+        return [{"segment": s.name, "precision": s.precision, "inputs": len(s.inputs), "outputs": len(s.outputs),
+                 "nodes": len(s.proto.graph.node)} for s in self.segments]
+
+    def run(self, feeds: dict) -> list:
+        reqs = getattr(self._local, "reqs", None)
+        if reqs is None:
+            reqs = self._local.reqs = [c.create_infer_request() for _, c, _, _ in self._compiled]
+        env = dict(feeds)
+        for (s, _, names, outs), req in zip(self._compiled, reqs):
+            res = req.infer({t: env[t] for t in s.inputs})
+            for n, o in zip(names, outs):
+                env[n] = np.array(res[o])
+        return [env[n] for n in self.output_names]
