@@ -209,8 +209,10 @@ class MixedEngine:
         if reqs is None:
             reqs = self._local.reqs = [c.create_infer_request() for _, c, _, _ in self._compiled]
         env = dict(feeds)
+        # no copies between segments: each request's outputs stay valid until its next call, which
+        # is the next run; the answer's arrays are copied out
         for (s, _, names, outs), req in zip(self._compiled, reqs):
-            res = req.infer({t: env[t] for t in s.inputs})
+            res = req.infer({t: env[t] for t in s.inputs}, share_inputs=True, share_outputs=True)
             for n, o in zip(names, outs):
-                env[n] = np.array(res[o])
-        return [env[n] for n in self.output_names]
+                env[n] = res[o]
+        return [np.array(env[n]) for n in self.output_names]
