@@ -134,6 +134,12 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     assert rt.report["chosen"] == "openvino" and rt.session is None
     # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
     assert rt.output_names == Runtime(b, 1).output_names
+    from hoitg.core.runtime import cuda_available
+
+    if not cuda_available():  # the CUDA provider is offered only where onnxruntime has it
+        assert "cuda" not in table
+        with pytest.raises(RuntimeError, match="runtime cuda cannot run this bundle.*onnxruntime-gpu"):
+            choose_engine(b, threads=1, wanted="cuda", runs=1)
 
 
 def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tmp_path):

@@ -19,7 +19,11 @@ log = logging.getLogger("hoitg.runtime")
 
 # openvino-mixed: bf16 for the backbones and the encoder's layers, f32 where the numbers are metres
 # (hoitg.core.mixed); bf16 candidates are tried only on CPUs with bf16 units
-RUNTIMES = ("auto", "ort", "openvino", "openvino-mixed", "openvino-bf16")
+# cuda: onnxruntime's CUDA provider, offered where the installed onnxruntime has it (onnxruntime-gpu
+# in place of onnxruntime, and a CUDA GPU): configured as the provider's documentation says, not
+# tested here (no GPU on the machines this was built on)
+RUNTIMES = ("auto", "ort", "openvino", "openvino-mixed", "openvino-bf16", "cuda")
+CUDA_PROVIDERS = [("CUDAExecutionProvider", {"device_id": 0}), "CPUExecutionProvider"]
 
 
 class RuntimeDeviates(RuntimeError):
@@ -79,9 +83,24 @@ def bf16_cpu() -> bool:
     return bool(isa & {"avx512_bf16", "amx_bf16"})
 
 
+def cuda_available() -> bool:
+    import onnxruntime as ort
+
+    return "CUDAExecutionProvider" in ort.get_available_providers()
+
+
 def make_engine(name: str, bundle: Bundle, threads: int = 0, providers=None):
     if name == "ort":
         return _OrtEngine(bundle, threads, providers)
+    if name == "cuda":
+        if not cuda_available():
+            raise RuntimeError("this onnxruntime has no CUDAExecutionProvider: replace onnxruntime with "
+                               "onnxruntime-gpu of the same version on a machine with a CUDA GPU")
+        eng = _OrtEngine(bundle, threads, CUDA_PROVIDERS)
+        eng.name = "cuda"
+        if eng.session.get_providers()[0] != "CUDAExecutionProvider":
+            raise RuntimeError(f"onnxruntime fell back to {eng.session.get_providers()} (no usable CUDA device)")
+        return eng
     if name in ("openvino", "openvino-bf16", "openvino-mixed"):
         try:
             import openvino  # noqa: F401
@@ -161,14 +180,15 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
         return ort_engine, {"chosen": "ort", "why": "asked for (--runtime ort)", "tolerance_mm": tol, "table": []}
     import importlib.util
 
-    if wanted == "auto" and importlib.util.find_spec("openvino") is None:
+    if wanted == "auto" and importlib.util.find_spec("openvino") is None and not cuda_available():
         return ort_engine, {"chosen": "ort", "why": "the only runtime installed here (pip install -e '.[openvino]' "
                                                     "adds OpenVINO)", "tolerance_mm": tol, "table": []}
     feeds = [network_feeds(bundle, c, i) for c, i in probe_feeds(bundle)]
     ref_stats, ref = measure(ort_engine, feeds, None, runs)
     ref_stats.update(mean_vertex_dev_mm=0.0, mean_object_keypoint_dev_mm=0.0, status="reference")
     table = [ref_stats]
-    names = ["openvino"] + (["openvino-mixed", "openvino-bf16"] if bf16_cpu() else []) if wanted == "auto" else [wanted]
+    names = (["openvino"] + (["openvino-mixed", "openvino-bf16"] if bf16_cpu() else [])
+             + (["cuda"] if cuda_available() else [])) if wanted == "auto" else [wanted]
     engines = {"ort": ort_engine}
     for name in names:
         try:
