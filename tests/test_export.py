@@ -142,6 +142,24 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
             choose_engine(b, threads=1, wanted="cuda", runs=1)
 
 
+def test_bench_export_scores_the_bundles_own_weights_on_each_runtime(lite_bundle):
+    """``hoitg bench --export``: the reference's deviation is 0, OpenVINO f32 agrees with it within
+    float noise and scores the same Chamfer distances; a runtime that cannot run here is listed as
+    skipped with its reason."""
+    pytest.importorskip("openvino")
+    from hoitg.core.runtime import cuda_available
+    from hoitg.model.export.bench import bench_bundle, format_bundle_table
+
+    rep = bench_bundle(lite_bundle[0], runs=1, threads=1, scenes=2, runtimes=("ort", "openvino", "cuda"))
+    rows = {r["runtime"]: r for r in rep["results"]}
+    assert rows["ort"]["mean_vertex_dev_mm"] == 0 and rows["openvino"]["mean_vertex_dev_mm"] < 0.05
+    assert rows["ort"]["cd_human_cm"] > 0
+    assert rows["ort"]["cd_human_cm"] == pytest.approx(rows["openvino"]["cd_human_cm"], abs=0.01)
+    if not cuda_available():
+        assert "onnxruntime-gpu" in rep["skipped"]["cuda"] and "cuda" not in rows
+    assert "| openvino | 1 |" in format_bundle_table(rep) and rep["scenes"] == 2
+
+
 def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tmp_path):
     """``export-probe``: crops of synthetic scenes, made as the service makes them, stored in the
     bundle and sealed in its manifest; the runtime choice measures on them instead of noise."""

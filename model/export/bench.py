@@ -161,7 +161,7 @@ def format_table(report: dict) -> str:
 
 
 # the runtimes the service can run a bundle on (hoitg.core.runtime), onnxruntime first: the reference
-BUNDLE_RUNTIMES = ("ort", "openvino", "openvino-mixed", "openvino-bf16")
+BUNDLE_RUNTIMES = ("ort", "openvino", "openvino-mixed", "openvino-bf16", "cuda")
 
 
 def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, scenes: int = 6,
