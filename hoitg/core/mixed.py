@@ -40,9 +40,10 @@ PLAN = (("body_backbone", "bf16"), ("hand_boxes", "f32"), ("hand_backbone", "bf1
 class Segment:
     name: str
     precision: str
-    proto: object  # onnx.ModelProto
+    proto: object  # onnx.ModelProto (None once compiled)
     inputs: list = field(default_factory=list)
     outputs: list = field(default_factory=list)
+    nodes: int = 0
 
 
 def _static_nodes(graph) -> set:
@@ -198,11 +199,12 @@ class MixedEngine:
             c = core.compile_model(core.read_model(s.proto.SerializeToString()), "CPU", cfg)
             names = [next((n for n in sorted(o.get_names()) if n in s.outputs), o.get_any_name()) for o in c.outputs]
             self._compiled.append((s, c, names, list(c.outputs)))
+            s.nodes, s.proto = len(s.proto.graph.node), None  # the compiled model holds what runs: free the copy
         self._local = threading.local()
 
     def describe(self) -> list[dict]:
         return [{"segment": s.name, "precision": s.precision, "inputs": len(s.inputs), "outputs": len(s.outputs),
-                 "nodes": len(s.proto.graph.node)} for s in self.segments]
+                 "nodes": s.nodes} for s in self.segments]
 
     def run(self, feeds: dict) -> list:
         reqs = getattr(self._local, "reqs", None)
