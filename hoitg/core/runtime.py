@@ -157,6 +157,8 @@ def measure(engine, feeds_list, reference=None, runs: int = 5) -> dict:
         engine.run(feeds_list[0])
         times.append(time.perf_counter() - t)
     res = {"runtime": engine.name, "median_ms": round(1000 * float(np.median(times)), 1)}
+    if hasattr(engine, "describe"):  # openvino-mixed: which segment runs in which precision
+        res["segments"] = [f"{d['segment']}:{d['precision']}" for d in engine.describe()]
     if reference is not None:
         dv = [np.linalg.norm(o["human_vertices"] - r["human_vertices"], axis=-1).mean() for o, r in zip(outs, reference)]
         dk = [np.linalg.norm(o["object_keypoints_refined"] - r["object_keypoints_refined"], axis=-1).mean()
