@@ -226,7 +226,7 @@ def test_mixed_engine_cuts_the_graph_into_segments_that_compute_the_same(lite_bu
     # all in f32: the chain reproduces the whole graph
     f32 = MixedEngine(b, threads=1, plan=tuple((s.name, "f32") for s in segs))
     ort = make_engine("ort", b, 1)
-    assert f32.output_names == ort.output_names
+    assert f32.output_names == ort.output_names and f32.rewrites == 2  # both hands' RoIAlign sums
     for c, i in probe_feeds(b):
         feeds = network_feeds(b, c, i)
         for name, x, y in zip(ort.output_names, f32.run(feeds), ort.run(feeds)):
@@ -237,6 +237,36 @@ def test_mixed_engine_cuts_the_graph_into_segments_that_compute_the_same(lite_bu
         [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])]))
     with pytest.raises(ValueError, match="hand_position_net"):
         cut_points(seg_model)
+
+
+def test_roialign_sums_rewritten_as_row_sums_give_the_same_numbers():
+    """The RoIAlign pattern (reshape to [b, c, O, R, O, R], sum over axes 3 and 5) becomes two sums
+    over contiguous axes: onnxruntime gives the block sums numpy computes, before and after."""
+    onnx = pytest.importorskip("onnx")
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from hoitg.core.mixed import sum_blocks_by_rows
+
+    o, r = 5, 3
+    const = lambda name, v: helper.make_node("Constant", [], [name], value=numpy_helper.from_array(np.array(v, np.int64)))  # noqa: E731
+    nodes = [helper.make_node("Shape", ["x"], ["shape"]),
+             const("i0", [0]), const("i1", [1]), const("o", [o]), const("r", [r]), const("axes", [3, 5]),
+             helper.make_node("Gather", ["shape", "i0"], ["b"], axis=0),
+             helper.make_node("Gather", ["shape", "i1"], ["c"], axis=0),
+             helper.make_node("Concat", ["b", "c", "o", "r", "o", "r"], ["six"], axis=0),
+             helper.make_node("Reshape", ["x", "six"], ["blocks"]),
+             helper.make_node("ReduceSum", ["blocks", "axes"], ["y"], keepdims=0)]
+    g = helper.make_graph(nodes, "roi", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["B", 3, o * r, o * r])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    x = np.random.default_rng(0).random((2, 3, o * r, o * r)).astype(np.float32)
+    want = x.reshape(2, 3, o, r, o, r).sum((3, 5))
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]  # noqa: E731
+    assert np.allclose(run(model), want, atol=1e-5)
+    assert sum_blocks_by_rows(model) == 1
+    assert [n.op_type for n in model.graph.node].count("ReduceSum") == 2 and "Concat" not in [n.op_type for n in model.graph.node]
+    assert np.allclose(run(model), want, atol=1e-5)
 
 
 def test_mixed_precision_is_within_the_tolerance_where_bf16_is_not():

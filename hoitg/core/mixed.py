@@ -46,12 +46,23 @@ class Segment:
     nodes: int = 0
 
 
+def reads(node) -> list[str]:
+    """The tensors a node reads: its inputs and, for If/Loop/Scan, the outer names its subgraphs use."""
+    out = list(node.input)
+    for a in node.attribute:
+        for sub in ([a.g] if a.HasField("g") else []) + list(a.graphs):
+            made = {o for n in sub.node for o in n.output} | {i.name for i in sub.input} | \
+                   {t.name for t in sub.initializer}
+            out.extend(t for n in sub.node for t in reads(n) if t and t not in made)
+    return out
+
+
 def _static_nodes(graph) -> set:
     """Indices of the nodes computed from weights alone (Constant, the fp16 weights' Casts)."""
     known = {t.name for t in graph.initializer}
     out = set()
     for i, n in enumerate(graph.node):
-        if all(not t or t in known for t in n.input):
+        if all(not t or t in known for t in reads(n)):
             out.add(i)
             known.update(n.output)
     return out
@@ -65,8 +76,8 @@ def _region(graph, static, prefix: str) -> tuple[set, set]:
         return set(), set()
     made = {o for i in inside for o in graph.node[i].output}
     weights = {t.name for t in graph.initializer} | {o for i in static for o in graph.node[i].output}
-    ins = {t for i in inside for t in graph.node[i].input if t and t not in made and t not in weights}
-    read_outside = {t for i, n in enumerate(graph.node) if i not in inside for t in n.input}
+    ins = {t for i in inside for t in reads(graph.node[i]) if t and t not in made and t not in weights}
+    read_outside = {t for i, n in enumerate(graph.node) if i not in inside for t in reads(n)}
     outs = made & (read_outside | {o.name for o in graph.output})
     return ins, outs
 
@@ -80,7 +91,7 @@ def _ancestors(graph, static, tensors) -> set:
         if i in out or i in static:
             continue
         out.add(i)
-        stack.extend(producer[t] for t in graph.node[i].input if t in producer)
+        stack.extend(producer[t] for t in reads(graph.node[i]) if t in producer)
     return out
 
 
@@ -108,7 +119,7 @@ def cut_points(model) -> list[list[str]]:
                 if g.node[i].name.startswith(BACKBONE)}
     made = {o for i in hand_net for o in g.node[i].output}
     weights = {t.name for t in g.initializer} | {o for i in static for o in g.node[i].output}
-    crops = sorted({t for i in hand_net for t in g.node[i].input
+    crops = sorted({t for i in hand_net for t in reads(g.node[i])
                     if t and t not in made and t not in weights and t not in graph_inputs})
     _, first_out = _region(g, static, f"{ENCODER}trans_linear{linears[0]}/")
     last_in, _ = _region(g, static, f"{ENCODER}trans_linear{linears[-1]}/")
@@ -135,7 +146,7 @@ def partition(model, cuts: list[list[str]], plan=PLAN) -> list[Segment]:
             if i in owner or i in static:
                 continue
             owner[i] = k
-            stack.extend(producer[t] for t in g.node[i].input if t in producer)
+            stack.extend(producer[t] for t in reads(g.node[i]) if t in producer)
     for i in range(len(g.node)):
         if i not in static:
             owner.setdefault(i, len(cuts))
@@ -144,19 +155,19 @@ def partition(model, cuts: list[list[str]], plan=PLAN) -> list[Segment]:
     graph_outputs = {o.name for o in g.output}
     readers: dict[str, set] = {}
     for i, n in enumerate(g.node):
-        for t in n.input:
+        for t in reads(n):
             readers.setdefault(t, set()).add(i)
     segments = []
     for k, (name, precision) in enumerate(plan[: len(cuts) + 1]):
         nodes = [i for i, s in owner.items() if s == k]
         made = {o for i in nodes for o in g.node[i].output}
-        read = {t for i in nodes for t in g.node[i].input if t}
+        read = {t for i in nodes for t in reads(g.node[i]) if t}
         copied, work = set(), [t for t in read if producer.get(t) in static]
         while work:  # the weight-only nodes this segment reads, and theirs
             i = producer[work.pop()]
             if i not in copied:
                 copied.add(i)
-                for t in g.node[i].input:
+                for t in reads(g.node[i]):
                     if t:
                         read.add(t)
                         if producer.get(t) in static:
@@ -176,6 +187,66 @@ def partition(model, cuts: list[list[str]], plan=PLAN) -> list[Segment]:
     return segments
 
 
+def sum_blocks_by_rows(model) -> int:
+    """Rewrite ``ReduceSum(Reshape(x, [b, c, O, R, O, R]), axes=[3, 5])`` (the network's RoIAlign:
+    the sum over each bin's R x R samples) as two sums over contiguous axes (each row's R columns,
+    then each bin's R rows): the same numbers to float rounding; OpenVINO's reduction over the two
+    strided axes took 4 ms a hand. In place; -> how many."""
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    producer = {o: n for n in g.node for o in n.output}
+
+    def const(name):
+        n = producer.get(name)
+        if n is not None and n.op_type == "Constant" and n.attribute and n.attribute[0].HasField("t"):
+            return numpy_helper.to_array(n.attribute[0].t)
+        init = next((t for t in g.initializer if t.name == name), None)
+        return None if init is None else numpy_helper.to_array(init)
+
+    done = 0
+    for n in list(g.node):
+        if n.op_type != "ReduceSum" or len(n.input) < 2:
+            continue
+        keep = next((a.i for a in n.attribute if a.name == "keepdims"), 1)
+        axes, reshape = const(n.input[1]), producer.get(n.input[0])
+        if keep != 0 or axes is None or sorted(axes.tolist()) != [3, 5] or reshape is None or reshape.op_type != "Reshape":
+            continue
+        shape = producer.get(reshape.input[1])
+        if shape is None or shape.op_type != "Concat" or len(shape.input) != 6:
+            continue
+        parts = [const(t) for t in shape.input[2:]]
+        if any(v is None or v.size != 1 for v in parts):
+            continue
+        o1, r1, o2, r2 = (int(v.ravel()[0]) for v in parts)
+        if r1 != r2 or o1 != o2:
+            continue
+        r = r1
+        # two sums over contiguous axes instead of one over two strided ones (Reshape's 0 keeps a dim)
+        t1, t2, s1, s2 = (n.output[0] + k for k in ("__cols", "__cols_sum", "__shape1", "__shape2"))
+        ax1, ax2 = n.output[0] + "__axis4", n.output[0] + "__axis3"
+        for name, arr in ((s1, [0, 0, o1 * r, o1, r]), (s2, [0, 0, o1, r, o1]), (ax1, [4]), (ax2, [3])):
+            g.initializer.append(numpy_helper.from_array(np.array(arr, np.int64), name))
+        at = list(g.node).index(n)
+        new = [helper.make_node("Reshape", [reshape.input[0], s1], [t1], name=n.name + "/cols"),
+               helper.make_node("ReduceSum", [t1, ax1], [t2], name=n.name + "/cols_sum", keepdims=0),
+               helper.make_node("Reshape", [t2, s2], [t2 + "__rows"], name=n.name + "/rows"),
+               helper.make_node("ReduceSum", [t2 + "__rows", ax2], [n.output[0]], name=n.name + "/rows_sum", keepdims=0)]
+        for k, m in enumerate(new):
+            g.node.insert(at + k, m)
+        g.node.remove(n)
+        done += 1
+    if done:  # the reshapes (and their shape arithmetic) that fed the sums are dead now
+        while True:
+            read = {t for m in g.node for t in reads(m)} | {o.name for o in g.output}
+            dead = [m for m in g.node if not any(o in read for o in m.output)]
+            if not dead:
+                break
+            for m in dead:
+                g.node.remove(m)
+    return done
+
+
 class MixedEngine:
     """The bundle's network as :data:`PLAN`'s segments on OpenVINO's CPU plugin (``openvino-mixed``)."""
 
@@ -185,7 +256,9 @@ class MixedEngine:
         import onnx
         import openvino as ov
 
-        model = onnx.shape_inference.infer_shapes(onnx.load(str(bundle.onnx_path)))
+        model = onnx.load(str(bundle.onnx_path))
+        self.rewrites = sum_blocks_by_rows(model)
+        model = onnx.shape_inference.infer_shapes(model)
         self.output_names = [o.name for o in model.graph.output]
         self.segments = partition(model, cut_points(model), plan)
         core = ov.Core()

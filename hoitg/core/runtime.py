@@ -57,7 +57,18 @@ class _OpenVinoEngine:
         cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": False}
         if threads:
             cfg["INFERENCE_NUM_THREADS"] = int(threads)
-        self.compiled = ov.Core().compile_model(str(bundle.onnx_path), "CPU", cfg)
+        core = ov.Core()
+        try:  # the RoIAlign's bin sums rewritten as two contiguous sums (hoitg.core.mixed): ~6 ms less
+            import onnx
+
+            from hoitg.core.mixed import sum_blocks_by_rows
+
+            proto = onnx.load(str(bundle.onnx_path))
+            model = core.read_model(proto.SerializeToString()) if sum_blocks_by_rows(proto) else \
+                core.read_model(str(bundle.onnx_path))
+        except ImportError:
+            model = core.read_model(str(bundle.onnx_path))
+        self.compiled = core.compile_model(model, "CPU", cfg)
         # an output tensor can carry several names (OpenVINO may pick an internal one as "any"
         # name): the bundle's own output names, as onnxruntime reports them
         wanted = set(bundle.manifest.get("outputs", {}))
