@@ -84,7 +84,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
             if settings.warmup:
                 state.phase = "warming up"
                 for _ in range(max(1, settings.warmup_runs)):
-                    dt = await loop.run_in_executor(None, state.runtime.warmup)
+                    dt = await state.batcher.warmup()
                 log.info("warm-up inference: %.0f ms", dt * 1000)
             state.ready = True
             state.phase = "ready"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,9 +50,17 @@ class MicroBatcher:
         # while more are on their way than it holds (a lone request is never kept waiting)
         self.in_progress = in_progress
         self._task = None
+        # one thread for every inference (and the warm-up): an engine's per-thread state (OpenVINO's
+        # infer requests) is made once, not once per thread of the loop's default pool (measured
+        # with openvino-mixed: the first ~7 requests 54-60 ms instead of 43, one per new pool thread)
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="hoitg-inference")
 
     def start(self):
         self._task = asyncio.get_running_loop().create_task(self._worker())
+
+    async def warmup(self) -> float:
+        """One inference on the batcher's own thread (see ``executor``): seconds."""
+        return await asyncio.get_running_loop().run_in_executor(self.executor, self.runtime.warmup)
 
     async def stop(self):
         if self._task:
@@ -60,6 +69,7 @@ class MicroBatcher:
                 await self._task
             except asyncio.CancelledError:
                 pass
+        self.executor.shutdown(wait=False, cancel_futures=True)
 
     @property
     def depth(self) -> int:
@@ -95,7 +105,7 @@ class MicroBatcher:
             ids = np.array([i.object_id for i in items], np.int64)
             t = time.perf_counter()
             try:
-                out = await loop.run_in_executor(None, self.runtime.run, crops, ids)
+                out = await loop.run_in_executor(self.executor, self.runtime.run, crops, ids)
             except Exception as e:  # the request fails, the server stays up
                 log.exception("inference failed")
                 for i in items:
