@@ -160,6 +160,21 @@ def test_bench_export_scores_the_bundles_own_weights_on_each_runtime(lite_bundle
     assert "| openvino | 1 |" in format_bundle_table(rep) and rep["scenes"] == 2
 
 
+def test_procedural_backdrops_draw_no_photo(monkeypatch):
+    """Inside ``procedural_backdrops`` (how the shipped probe set is made) no scene reads a photo."""
+    from hoitg.model.data import appearance as app
+
+    calls = []
+    monkeypatch.setattr(app, "backdrops", lambda: calls.append(1) or (np.full((64, 64, 3), 7, np.uint8),))
+    rng = np.random.default_rng(0)
+    with app.procedural_backdrops():
+        inside = [app.backdrop(rng, 32, 32) for _ in range(20)]
+    assert not calls and all(b.shape == (32, 32, 3) for b in inside) and app.PHOTO_BACKDROPS
+    for _ in range(20):
+        app.backdrop(rng, 32, 32)
+    assert calls  # outside it the photos are drawn from as before
+
+
 def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tmp_path):
     """``export-probe``: crops of synthetic scenes, made as the service makes them, stored in the
     bundle and sealed in its manifest; the runtime choice measures on them instead of noise."""
@@ -176,7 +191,10 @@ def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tm
     entry = write_probe_set(out, scenes=2, seed=5)
     b = Bundle.load(out)  # sealed: every probe file's hash is in the manifest
     assert {c["image"] for c in entry["crops"]} <= set(b.manifest["files"]) and len(entry["crops"]) == 2
-    synthesize(2, tmp_path / "scenes", seed=5, workers=1)
+    from hoitg.model.data.appearance import procedural_backdrops
+
+    with procedural_backdrops():  # as the probe set is made
+        synthesize(2, tmp_path / "scenes", seed=5, workers=1)
     ds = SynthDataset(tmp_path / "scenes")
     crops = bundle_probe_crops(b)
     for k, (crop, oid) in enumerate(crops):

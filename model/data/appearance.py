@@ -10,6 +10,7 @@ geometry (poses, objects, camera, masks) with or without it.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from functools import lru_cache
 
 import cv2
@@ -22,6 +23,21 @@ BACKDROP_FILES = ("brick.png", "cell.png", "chelsea.png", "clock_motion.png", "c
                   "grass.png", "gravel.png", "horse.png", "hubble_deep_field.jpg", "ihc.png", "logo.png",
                   "microaneurysms.png", "moon.png", "motorcycle_left.png", "page.png", "retina.jpg", "rocket.jpg",
                   "text.png", "chessboard_RGB.png")
+
+
+PHOTO_BACKDROPS = True  # False: procedural backdrops only (see ``procedural_backdrops``)
+
+
+@contextmanager
+def procedural_backdrops():
+    """Scenes made inside draw no photo backdrops: for images that are shipped (the bundle's probe
+    set), which must hold nothing of third-party photos, whatever their licences."""
+    global PHOTO_BACKDROPS
+    old, PHOTO_BACKDROPS = PHOTO_BACKDROPS, False
+    try:
+        yield
+    finally:
+        PHOTO_BACKDROPS = old
 
 
 @lru_cache(maxsize=1)
@@ -82,7 +98,7 @@ def pattern(rng, h: int, w: int) -> np.ndarray:
 
 def backdrop(rng, h: int, w: int) -> np.ndarray:
     """A background: a real photo (random crop, flip, tint) or a procedural pattern, with a floor."""
-    photos = backdrops()
+    photos = backdrops() if PHOTO_BACKDROPS else ()
     if photos and rng.random() < 0.45:
         im = photos[rng.integers(len(photos))]
         s = max(h / im.shape[0], w / im.shape[1]) * rng.uniform(1.0, 2.0)

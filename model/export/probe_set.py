@@ -4,10 +4,11 @@ The service measures every candidate runtime at start-up against onnxruntime fp3
 fastest within the tolerance (``hoitg.core.runtime``). Blurred-noise photos, the fallback, are
 no test of precision: on them the first mixed-precision split deviated 0.74 mm, on crops of
 synthetic scenes 2.9 mm. So a bundle carries crops of ``hoitg synth`` scenes made through the
-service's own preprocessing (the bundle's crop size and box expansion): each crop's RGB as a
+service's own preprocessing (the bundle's crop size and box expansion), with procedural backdrops
+only (no third-party photo ends up in a shipped file): each crop's RGB as a
 JPEG, its two masks as one PNG (red: the person, green: the object), its object's name in the
 manifest's ``probe`` entry. ``hoitg export`` and ``hoitg import-official`` write one;
-``hoitg export-probe`` adds one to an existing bundle. About 60 KB a crop.
+``hoitg export-probe`` adds one to an existing bundle. About 80 KB a crop.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ def write_probe_set(export: Path, scenes: int = PROBE_SCENES, seed: int = PROBE_
 
     from hoitg.core.bundle import Bundle, write_manifest
     from hoitg.core.preprocess import prepare
+    from hoitg.model.data.appearance import procedural_backdrops
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.data.synth import synthesize
 
@@ -39,8 +41,8 @@ def write_probe_set(export: Path, scenes: int = PROBE_SCENES, seed: int = PROBE_
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
     crops = []
-    with tempfile.TemporaryDirectory(prefix="hoitg-probe-") as tmp:
-        synthesize(scenes, Path(tmp), seed=seed, workers=1)
+    with tempfile.TemporaryDirectory(prefix="hoitg-probe-") as tmp, procedural_backdrops():
+        synthesize(scenes, Path(tmp), seed=seed, workers=1)  # in this process: no photo in a shipped file
         ds = SynthDataset(Path(tmp))
         for i in range(len(ds)):
             img, hm, om, gt = ds.load_raw(i)
