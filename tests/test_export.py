@@ -114,7 +114,7 @@ def test_export_cli(tmp_path):
     assert info["preprocessing"]["box_expansion"] == 1.3 and info["trained"] is False
 
 
-def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bundle):
+def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bundle, monkeypatch):
     """auto: every runtime here on the bundle's probe inputs; the chosen one is the fastest of
     those within the tolerance; an explicit runtime over the tolerance is refused."""
     from hoitg.core.bundle import Bundle
@@ -132,6 +132,17 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
         choose_engine(b, threads=1, wanted="openvino", tolerance_mm=-1.0, runs=1)
     rt = Runtime(b, 1, runtime="openvino", tolerance_mm=-1.0, allow_deviation=True)
     assert rt.report["chosen"] == "openvino" and rt.session is None
+    # asked for, it runs even where onnxruntime measured faster (the reference made artificially fast)
+    import hoitg.core.runtime as runtime_mod
+
+    real = runtime_mod.measure
+
+    def fast_ort(engine, *a, **k):
+        stats, outs = real(engine, *a, **k)
+        return (dict(stats, median_ms=0.001) if engine.name == "ort" else stats), outs
+
+    monkeypatch.setattr(runtime_mod, "measure", fast_ort)
+    assert choose_engine(b, threads=1, wanted="openvino", runs=1)[0].name == "openvino"
     # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
     assert rt.output_names == Runtime(b, 1).output_names
     from hoitg.core.runtime import cuda_available

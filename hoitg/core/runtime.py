@@ -222,7 +222,9 @@ def choose_engine(bundle: Bundle, threads: int = 0, wanted: str = "auto", tolera
                                   f"mm (mean vertex) on this bundle, over the {tol:g} mm tolerance; use --runtime auto, "
                                   "or --allow-deviation to run it anyway")
     usable = [t for t in table if t["runtime"] in engines]
-    best = min(usable, key=lambda t: t["median_ms"])
+    # an explicit runtime is what runs, whatever onnxruntime's time (the reference is only measured)
+    best = min(usable, key=lambda t: t["median_ms"]) if wanted == "auto" else \
+        next(t for t in table if t["runtime"] == wanted)
     why = ("asked for" if wanted != "auto" else
            f"the fastest of {', '.join(t['runtime'] for t in usable)} within {tol:g} mm of onnxruntime fp32")
     for t in table:
