@@ -1,24 +1,26 @@
-"""OpenVINO with bf16 where the answer allows it: the bundle's graph run as four segments.
+"""OpenVINO with bf16 where the answer allows it: the bundle's graph run as six segments.
 
-Measured on the default bundle (docs/BENCHMARKS.md, "Mixed precision"): bf16 everywhere moves the
-human vertices ~4.9 mm from fp32; the deviation comes from the layers that turn features into
-metre-scale numbers (the init stage's rotation, shape and camera heads, whose 6D rotations drive
-the body model; the encoder's first linear, which reads the tokens' coordinates, and its last one,
-which writes the corrections), not from the convolutions or the encoder's attention. So:
+Measured on the default bundle (docs/BENCHMARKS.md, "Session 7"): bf16 everywhere moves the
+human vertices ~4-6 mm from fp32; the deviation comes from the layers that turn features into
+metre-scale numbers or crop placements (the hand boxes found from the body's heatmaps, the init
+stage's rotation, shape and camera heads, whose 6D rotations drive the body model; the encoder's
+first linear, which reads the tokens' coordinates, and its last one, which writes the
+corrections), not from the convolutions or the encoder's attention. So (:data:`PLAN`):
 
-1. ``features`` (bf16): both ResNet backbones and what lies between them (the body's heatmaps,
-   the hand boxes, the hand crops): everything up to the hand features;
-2. ``heads`` (f32): the hand, body and object heads, the body model, the token sampling and the
+1. ``body_backbone`` (bf16): the body's ResNet;
+2. ``hand_boxes`` (f32): the body's heatmaps, the box net, the hand crops' grid sampling;
+3. ``hand_backbone`` (bf16): the hands' ResNet;
+4. ``heads`` (f32): the hand, body and object heads, the body model, the token sampling and the
    encoder's first linear;
-3. ``encoder`` (bf16): the TG encoder's transformer layers and graph blocks;
-4. ``tail`` (f32): the encoder's last linear, the residual sums, the up-sampling, Procrustes.
+5. ``encoder`` (bf16): the TG encoder's transformer layers and graph blocks;
+6. ``tail`` (f32): the encoder's last linear, the residual sums, the up-sampling, Procrustes.
 
 Each segment is a sub-graph of the bundle's own ONNX file cut at tensors found by the network's
-module names (``init_stage.hand_position_net``, ``tgformer.trans_linear*``: the reference's names,
-kept by the export and the official import alike), compiled by OpenVINO's CPU plugin with its own
-precision hint; the tensors between them pass as numpy arrays. A graph without those names
-cannot be split and the engine says so (``auto`` then skips it with the reason). Needs ``onnx``
-and ``openvino`` (the ``openvino`` extra).
+module names (``init_stage.body_position_net``, ``init_stage.hand_position_net``,
+``tgformer.trans_linear*``: the reference's names, kept by the export and the official import
+alike), compiled by OpenVINO's CPU plugin with its own precision hint; the tensors between them
+pass in OpenVINO's shared memory. A graph without those names cannot be split and the engine says
+so (``auto`` then skips it with the reason). Needs ``onnx`` and ``openvino`` (the ``openvino`` extra).
 """
 from __future__ import annotations
 
@@ -68,6 +70,16 @@ def _static_nodes(graph) -> set:
     return out
 
 
+def _producers(graph) -> dict:
+    """Tensor name -> the index of the node that makes it."""
+    return {o: i for i, n in enumerate(graph.node) for o in n.output}
+
+
+def _weights(graph, static) -> set:
+    """The tensors that hold weights: initializers and what weight-only nodes make of them."""
+    return {t.name for t in graph.initializer} | {o for i in static for o in graph.node[i].output}
+
+
 def _region(graph, static, prefix: str) -> tuple[set, set]:
     """(inputs, outputs) of the non-static nodes whose names start with ``prefix``: tensors they
     read that others make (weights excluded), tensors they make that others (or the graph) read."""
@@ -75,7 +87,7 @@ def _region(graph, static, prefix: str) -> tuple[set, set]:
     if not inside:
         return set(), set()
     made = {o for i in inside for o in graph.node[i].output}
-    weights = {t.name for t in graph.initializer} | {o for i in static for o in graph.node[i].output}
+    weights = _weights(graph, static)
     ins = {t for i in inside for t in reads(graph.node[i]) if t and t not in made and t not in weights}
     read_outside = {t for i, n in enumerate(graph.node) if i not in inside for t in reads(n)}
     outs = made & (read_outside | {o.name for o in graph.output})
@@ -84,7 +96,7 @@ def _region(graph, static, prefix: str) -> tuple[set, set]:
 
 def _ancestors(graph, static, tensors) -> set:
     """Indices of the non-static nodes that ``tensors`` are computed from (theirs included)."""
-    producer = {o: i for i, n in enumerate(graph.node) for o in n.output}
+    producer = _producers(graph)
     out, stack = set(), [producer[t] for t in tensors if t in producer]
     while stack:
         i = stack.pop()
@@ -110,15 +122,13 @@ def cut_points(model) -> list[list[str]]:
                          "tgformer.trans_linear* nodes: it is not a HOI-TG export this engine can split "
                          "(use openvino or openvino-bf16)")
     body_features, hand_features = sorted(body_in - graph_inputs), sorted(hand_in - graph_inputs)
-    # the hand backbone: what the hand features come from and the body features do not, down to
-    # the convolutions (the hand crops it reads are made in f32, from the f32 hand boxes)
     # the hand backbone: the backbone-scoped nodes the hand features come from and the body
     # features do not (the export scopes both ResNets under init_stage.backbone); the hand crops it
     # reads are made in f32, from the f32 hand boxes
     hand_net = {i for i in _ancestors(g, static, hand_features) - _ancestors(g, static, body_features)
                 if g.node[i].name.startswith(BACKBONE)}
     made = {o for i in hand_net for o in g.node[i].output}
-    weights = {t.name for t in g.initializer} | {o for i in static for o in g.node[i].output}
+    weights = _weights(g, static)
     crops = sorted({t for i in hand_net for t in reads(g.node[i])
                     if t and t not in made and t not in weights and t not in graph_inputs})
     _, first_out = _region(g, static, f"{ENCODER}trans_linear{linears[0]}/")
@@ -136,7 +146,7 @@ def partition(model, cuts: list[list[str]], plan=PLAN) -> list[Segment]:
     from onnx import helper
 
     g = model.graph
-    producer = {o: i for i, n in enumerate(g.node) for o in n.output}
+    producer = _producers(g)
     static = _static_nodes(g)
     owner: dict[int, int] = {}
     for k, outs in enumerate(cuts):
@@ -247,6 +257,14 @@ def sum_blocks_by_rows(model) -> int:
     return done
 
 
+def load_rewritten(path) -> tuple:
+    """The ONNX file at ``path`` with :func:`sum_blocks_by_rows` applied: (ModelProto, rewrites)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    return model, sum_blocks_by_rows(model)
+
+
 class MixedEngine:
     """The bundle's network as :data:`PLAN`'s segments on OpenVINO's CPU plugin (``openvino-mixed``)."""
 
@@ -256,22 +274,18 @@ class MixedEngine:
         import onnx
         import openvino as ov
 
-        model = onnx.load(str(bundle.onnx_path))
-        self.rewrites = sum_blocks_by_rows(model)
+        from hoitg.core.runtime import openvino_config, openvino_output_names
+
+        model, self.rewrites = load_rewritten(bundle.onnx_path)
         model = onnx.shape_inference.infer_shapes(model)
         self.output_names = [o.name for o in model.graph.output]
         self.segments = partition(model, cut_points(model), plan)
         core = ov.Core()
         self._compiled = []
         for s in self.segments:
-            # no pinning, as the single-model engine (hoitg.core.runtime): other pools share the cores
-            cfg = {"INFERENCE_PRECISION_HINT": s.precision, "PERFORMANCE_HINT": "LATENCY",
-                   "ENABLE_CPU_PINNING": False}
-            if threads:
-                cfg["INFERENCE_NUM_THREADS"] = int(threads)
-            c = core.compile_model(core.read_model(s.proto.SerializeToString()), "CPU", cfg)
-            names = [next((n for n in sorted(o.get_names()) if n in s.outputs), o.get_any_name()) for o in c.outputs]
-            self._compiled.append((s, c, names, list(c.outputs)))
+            c = core.compile_model(core.read_model(s.proto.SerializeToString()), "CPU",
+                                   openvino_config(s.precision, threads))
+            self._compiled.append((s, c, openvino_output_names(c, set(s.outputs)), list(c.outputs)))
             s.nodes, s.proto = len(s.proto.graph.node), None  # the compiled model holds what runs: free the copy
         self._local = threading.local()
 

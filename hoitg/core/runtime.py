@@ -43,6 +43,23 @@ class _OrtEngine:
         return self.session.run(self.output_names, feeds)
 
 
+def openvino_config(precision: str, threads: int = 0) -> dict:
+    """The CPU plugin's settings for every OpenVINO engine (one model, or openvino-mixed's segments).
+    No pinning: the service's other thread pools (the person model, decoding) share these cores, and
+    pinned OpenVINO threads wait for them (f32, medians of 12 interleaved runs in one process: 1.02x
+    onnxruntime pinned, 1.17-1.20x unpinned; docs/BENCHMARKS.md)."""
+    cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": False}
+    if threads:
+        cfg["INFERENCE_NUM_THREADS"] = int(threads)
+    return cfg
+
+
+def openvino_output_names(compiled, wanted) -> list[str]:
+    """A compiled model's outputs by the names in ``wanted`` (an output tensor can carry several
+    names and OpenVINO may pick an internal one as its "any" name)."""
+    return [next((n for n in sorted(o.get_names()) if n in wanted), o.get_any_name()) for o in compiled.outputs]
+
+
 class _OpenVinoEngine:
     """OpenVINO's CPU plugin on the same ONNX file; ``precision`` f32 or bf16 (its inference
     precision hint: bf16 runs the AMX / AVX-512-BF16 units)."""
@@ -51,29 +68,16 @@ class _OpenVinoEngine:
         import openvino as ov
 
         self.name = "openvino" if precision == "f32" else f"openvino-{precision}"
-        # no pinning: the service's other thread pools (the person model, decoding) share these cores,
-        # and pinned OpenVINO threads wait for them (f32, medians of 12 interleaved runs in one
-        # process: 1.02x onnxruntime pinned, 1.17-1.20x unpinned; docs/BENCHMARKS.md)
-        cfg = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": False}
-        if threads:
-            cfg["INFERENCE_NUM_THREADS"] = int(threads)
         core = ov.Core()
         try:  # the RoIAlign's bin sums rewritten as two contiguous sums (hoitg.core.mixed): ~6 ms less
-            import onnx
+            from hoitg.core.mixed import load_rewritten
 
-            from hoitg.core.mixed import sum_blocks_by_rows
-
-            proto = onnx.load(str(bundle.onnx_path))
-            model = core.read_model(proto.SerializeToString()) if sum_blocks_by_rows(proto) else \
-                core.read_model(str(bundle.onnx_path))
-        except ImportError:
+            model = core.read_model(load_rewritten(bundle.onnx_path)[0].SerializeToString())
+        except ImportError:  # no onnx package: the file as it is
             model = core.read_model(str(bundle.onnx_path))
-        self.compiled = core.compile_model(model, "CPU", cfg)
-        # an output tensor can carry several names (OpenVINO may pick an internal one as "any"
-        # name): the bundle's own output names, as onnxruntime reports them
-        wanted = set(bundle.manifest.get("outputs", {}))
-        self.output_names = [next((n for n in sorted(o.get_names()) if n in wanted), o.get_any_name())
-                             for o in self.compiled.outputs]
+        self.compiled = core.compile_model(model, "CPU", openvino_config(precision, threads))
+        # the bundle's own output names, as onnxruntime reports them
+        self.output_names = openvino_output_names(self.compiled, set(bundle.manifest.get("outputs", {})))
         self._outputs = list(self.compiled.outputs)
         import threading
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from hoitg.core.bundle import INPUTS
+from hoitg.core.runtime import RUNTIMES
 
 ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16w", "ort-fp16", "ort-int8", "ort-openvino", "openvino"]
 
@@ -160,8 +161,8 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-# the runtimes the service can run a bundle on (hoitg.core.runtime), onnxruntime first: the reference
-BUNDLE_RUNTIMES = ("ort", "openvino", "openvino-mixed", "openvino-bf16", "cuda")
+# the runtimes the service can run a bundle on, onnxruntime first: the reference
+BUNDLE_RUNTIMES = tuple(r for r in RUNTIMES if r != "auto")
 
 
 def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, scenes: int = 6,
