@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from hoitg.core.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, letterbox, paste_box_mask,
-                                   unletterbox)
+from hoitg.core.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, _main_parts, letterbox,
+                                   paste_box_mask, unletterbox)
 from test_service import png, post, start_server
 
 W, H = 640, 480
@@ -141,13 +141,28 @@ def test_segmenter_trains_and_exports_with_parity(tiny_data, lite_bundle, tmp_pa
     x, inner = letterbox(img, 192)
     with torch.no_grad():
         ref = load_segmenter(tmp_path / "run" / "segmenter.pt")(torch.from_numpy(x[None]), torch.tensor([oid]))[0].numpy()
-    got = BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"])(img, oid)
+    seg = BundledSegmenter(bundle.path("segmenter"), bundle.manifest["segmenter"])
+    # the logits themselves agree to float noise ...
+    feed = {"image": x[None], "object_id": np.array([oid], np.int64)}
+    if seg.person_input:  # the torch call above sent no person mask: zeros, as the service does
+        feed["human_mask"] = np.zeros((1, 1, seg.size, seg.size), np.float32)
+    onnx_logits = seg.session.run(None, feed)[0][0]
+    diff = float(np.abs(onnx_logits - ref).max())
+    assert diff < 1e-3 * max(1.0, float(np.abs(ref).max()))
+    # ... and the served masks equal the torch network's everywhere except pixels whose (upsampled,
+    # linearly interpolated, so no further from it than the logits are) logit lies within that noise of
+    # the threshold: those may fall either way on any CPU kind (AVX2 and AVX-512 kernels sum differently)
+    got = seg(img, oid)
+    band = 2 * diff + 1e-5
     for k in range(2):
-        exp = unletterbox(ref[k], inner, img.shape)
+        logit = cv2.resize(np.ascontiguousarray(ref[k][:inner[0], :inner[1]], np.float32), (img.shape[1], img.shape[0]),
+                           interpolation=cv2.INTER_LINEAR)
+        exp = _main_parts(logit > 0)
+        sure = np.abs(logit) > band
         if got[k] is None:
-            assert not exp.any()
+            assert not exp[sure].any()
         else:
-            assert (got[k] != exp).mean() < 1e-3
+            assert (got[k] != exp)[sure].mean() < 1e-4
     # a changed segmenter.onnx is refused by name
     with open(bundle_dir / "segmenter.onnx", "ab") as f:
         f.write(b"\0")

@@ -500,7 +500,7 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
     return [(j, rows[i][0], rows[i][1], rows[i][2]) for i, j in landmark_joint_pairs(names)]
 
 
-def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None):
+def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None, contact=None):
     """Refine a ``hoitg.core.results.Result`` in place: meshes, R, T, joints; the answer gains
     ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
     (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""

@@ -415,7 +415,11 @@ def evaluate_arguments(p) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--export", help="a bundle, run with onnxruntime")
     g.add_argument("--checkpoint", help="a training checkpoint, run with torch (with --config/--body)")
-    p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
+    p.add_argument("--data", help="a 'hoitg synth' folder")
+    p.add_argument("--photos", help="instead of --data: a folder of real-photo cases (photo.jpg, human_mask.png, "
+                   "object_mask.png, case.json; the layout of docs/SERVICE.md, 'Evaluate on photos'), scored from "
+                   "the answer alone: mesh-vs-mask IoU, touching parts' distance, penetration, box-only mask IoU")
+    p.add_argument("--pictures", help="with --photos: write each case's picture (outlines over the photo, side view) here")
     p.add_argument("--config", default="lite")
     p.add_argument("--body", default="anny", choices=["anny", "smplh"])
     p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
@@ -444,6 +448,18 @@ def evaluate_arguments(p) -> None:
 
 def evaluate_cli(args) -> int:
     from hoitg.core.segment import seg_options
+
+    if args.photos:
+        from hoitg.model.training.photos import evaluate_photos, print_table
+
+        if not args.export:
+            raise SystemExit("error: --photos needs --export (a bundle)")
+        res = evaluate_photos(Path(args.photos), Path(args.export), refine=args.refine, threads=args.threads,
+                              pictures=Path(args.pictures) if args.pictures else None)
+        print(json.dumps(res, indent=2)) if args.json else print_table(res)
+        return 0
+    if not args.data:
+        raise SystemExit("error: evaluate needs --data (synthetic scenes) or --photos (real-photo cases)")
 
     res = evaluate(Path(args.data), Path(args.export) if args.export else None,
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,

@@ -1,0 +1,90 @@
+"""One request's path, in process: bytes -> masks and crop -> network -> answer -> refinement.
+
+``Reconstructor.prepare(request)`` does everything before the network (decoding, the mask chain, the
+crop), ``finish(prepared, outputs)`` everything after it (the answer in the photo's camera, the
+refinement); a caller that batches (the batch CLI, the service's micro-batcher) runs the network between
+the two, and ``__call__`` runs all three for one request. Torch-free.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hoitg.core.refine import MODES, landmarks_for_fit, refine_result
+from hoitg.core.results import Result, build_result
+
+
+@dataclass
+class Request:
+    """What a user sends: the photo's bytes, the object (name or id) and the optional fields."""
+
+    image: bytes
+    object: str
+    human_mask: bytes | None = None
+    object_mask: bytes | None = None
+    instances: str | None = None
+    bbox: object = None
+    object_box: object = None
+    keypoints: object = None
+    refine: str | None = None
+    camera: dict = field(default_factory=dict)
+    contact: object = None
+
+
+@dataclass
+class Prepared:
+    request: Request
+    object_id: int
+    mode: str
+    prep: object  # hoitg.core.preprocess.Prepared
+    masks: list
+    info: dict
+    started: float
+
+
+class Reconstructor:
+    """A bundle, its runtime and its mask chain, and the default refinement mode."""
+
+    def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 20.0):
+        if refine not in MODES:
+            raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {refine!r}")
+        self.bundle, self.runtime, self.chain = bundle, runtime, chain
+        self.refine, self.max_megapixels = refine, max_megapixels
+
+    @classmethod
+    def open(cls, bundle, threads: int = 0, runtime: str = "ort", refine: str = "all", seg: dict | None = None):
+        from hoitg.core.runtime import Runtime
+        from hoitg.core.segment import build_chain
+
+        return cls(bundle, Runtime(bundle, threads, runtime=runtime), build_chain(bundle, threads=threads, **(seg or {})),
+                   refine)
+
+    def prepare(self, req: Request) -> Prepared:
+        from hoitg.core.preprocess import prepare_inputs
+
+        t0 = time.perf_counter()
+        oid = self.bundle.catalog.index(req.object)
+        mode = (req.refine or self.refine).strip().lower()
+        if mode not in MODES:
+            raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
+        prep, masks, info, _ = prepare_inputs(
+            req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
+            self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, mode in ("pose", "all", "thorough"),
+            camera=req.camera, pre=self.bundle.preprocessing)
+        return Prepared(req, oid, mode, prep, masks, info, t0)
+
+    def finish(self, p: Prepared, outputs: dict) -> Result:
+        res = build_result(self.bundle, p.prep, outputs, p.object_id, p.info)
+        t = time.perf_counter()
+        refine_result(res, p.prep, p.masks, p.mode, landmarks_for_fit(p.info.get("keypoints"), p.info.get("person")),
+                      p.info.get("person"), contact=p.request.contact)
+        res.answer.setdefault("timings_ms", {})["refine"] = round((time.perf_counter() - t) * 1000, 2)
+        return res
+
+    def __call__(self, req: Request, return_masks: bool = False):
+        p = self.prepare(req)
+        out = self.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+        res = self.finish(p, {k: v[0] for k, v in out.items()})
+        return (res, p.masks) if return_masks else res
