@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from hoitg import __version__
 from hoitg.core.bundle import Bundle
 from hoitg.core.preprocess import InputError
+from hoitg.core.refine import MODES as REFINE_MODES
 from hoitg.core.runtime import RUNTIMES, Runtime
 from hoitg.core.segment import SegmenterError, build_chain
 from hoitg.service.batcher import MicroBatcher
@@ -192,7 +193,7 @@ def serve_arguments(p) -> None:
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-wait-ms", type=float)
     p.add_argument("--queue-size", type=int)
-    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+    p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
     p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "
                    "(HOITG_LOG_FORMAT; default text)")

@@ -237,7 +237,7 @@ class LocalRunner:
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
         ``stop`` (a threading.Event) is set, no new batch is started."""
         from hoitg.core.preprocess import InputError, prepare_inputs
-        from hoitg.core.refine import landmarks_for_fit, refine_result
+        from hoitg.core.refine import landmarks_for_fit, needs_landmarks, refine_result
         from hoitg.core.results import build_result
 
         for k in range(0, len(rows), self.batch_size):
@@ -253,7 +253,7 @@ class LocalRunner:
                     prep, masks, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox,
                                                                self.catalog_names[oid], object_id=oid,
                                                                segmenter=self.segmenter, object_box=r.object_box,
-                                                               want_landmarks=self.refine in ("pose", "all"),
+                                                               want_landmarks=needs_landmarks(self.refine),
                                                                pre=self.bundle.preprocessing)
                     ready.append((r, oid, prep, mask_info, masks))
                 except (InputError, OSError, KeyError) as e:
@@ -504,6 +504,7 @@ def _default_export():
 
 def batch_arguments(p) -> None:
     """``hoitg batch``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.refine import MODES as REFINE_MODES
     from hoitg.core.cli_args import seg_args
     from hoitg.core.runtime import RUNTIMES
 
@@ -523,7 +524,7 @@ def batch_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=0, help="ORT threads in-process")
     p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
     p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
-    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+    p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--runtime", default="ort", choices=list(RUNTIMES),
@@ -553,6 +554,7 @@ def batch_cli(args) -> int:
 
 def predict_arguments(p) -> None:
     """``hoitg predict``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.refine import MODES as REFINE_MODES
     from hoitg.core.cli_args import seg_args
 
     p.add_argument("--image", required=True)
@@ -563,7 +565,7 @@ def predict_arguments(p) -> None:
     p.add_argument("--bbox", help="[x, y, w, h]")
     p.add_argument("--object-box", help="[x, y, w, h] around the object: its mask is cut out by GrabCut "
                    "when no object mask is given")
-    p.add_argument("--refine", choices=["none", "object", "human", "pose", "all"],
+    p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="fit the answer to the masks after the network (default all; with --server: the server's)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--server")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hoitg.core.refine import MODES, landmarks_for_fit, refine_result
+from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
 from hoitg.core.results import Result, build_result
 
 
@@ -71,7 +71,7 @@ class Reconstructor:
             raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
         prep, masks, info, _ = prepare_inputs(
             req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
-            self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, mode in ("pose", "all", "thorough"),
+            self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, needs_landmarks(mode),
             camera=req.camera, pre=self.bundle.preprocessing)
         return Prepared(req, oid, mode, prep, masks, info, t0)
 

@@ -31,7 +31,15 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 WORK_PX = 192
-MODES = ("none", "object", "human", "pose", "all")
+MODES = ("none", "object", "human", "pose", "all", "thorough")
+# what each mode fits: ``thorough`` is ``all`` with the object search's larger budget (batch work)
+FITS = {"none": (), "object": ("object",), "human": ("human",), "pose": ("pose",),
+        "all": ("human", "pose", "object"), "thorough": ("human", "pose", "object")}
+
+
+def needs_landmarks(mode: str) -> bool:
+    """Whether the mode's fits use the person's 2D landmarks (the person model runs for them)."""
+    return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
 
 
@@ -375,15 +383,17 @@ class Refined:
     human_vertices: np.ndarray | None = None  # the posed mesh (camera frame) when the pose stage's fit was kept
     human_joints: np.ndarray | None = None
     pose: dict | None = None  # the pose stage's report
+    object_fit: dict | None = None  # the object search's report
 
 
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
-           image_hw, landmarks_px=None, pose_ctx: dict | None = None) -> Refined:
+           image_hw, landmarks_px=None, pose_ctx: dict | None = None, contact=None, object_name: str = "") -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
     [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
     (their interaction as the network predicted it); the object's own fit starts from there.
     ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.pose``);
-    without it ``pose`` does nothing."""
+    without it ``pose`` does nothing. ``contact``: the body parts that touch the object (a request's
+    ``contact``), else found from the photo (``hoitg.core.object_search``)."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
     view = View.from_answer(crop_box, focal, principal)
@@ -399,14 +409,14 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     used = {"human": False, "object": False, "pose": False}
     h_sil, o_sil = h_sil0, o_sil0
     new_v, new_j, pose_report = None, None, None
-    if mode in ("human", "all"):
+    if "human" in FITS[mode]:
         lm = [(j, (x - view.x0) * view.k, (y - view.y0) * view.k, w) for j, x, y, w in (landmarks_px or [])]
         d, h_sil = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm, s0=h_sil0)
         if np.any(d != 0):
             used["human"] = True
             t = obj_t + d
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
-    if mode in ("pose", "all"):
+    if "pose" in FITS[mode]:
         pose_report, fit, fit_sil = _pose_stage(pose_ctx, human_v + d, joints + d, landmarks_px, focal, principal,
                                                 human_f, hw, ow, valid, view, h_sil)
         if fit is not None:
@@ -415,21 +425,24 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             h_sil = fit_sil if fit_sil is not None else silhouette(new_v, human_f, view)
             r, t = fit.move_rigidly(r, t)
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
-    if mode in ("object", "all") and ow is not None and ow.any():
+    object_report = None
+    if "object" in FITS[mode] and ow is not None and ow.any():
+        from hoitg.core.object_search import search_object
+
         hv = human_v + d if new_v is None else new_v
-        # the contact the network predicted: human vertices within 5 cm of its object
-        d0, idx = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
-        contact = np.nonzero(np.isfinite(d0))[0]
-        if len(contact) > 60:
-            contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
-        occluder = hw if hw is not None else h_sil
-        r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
-                            contact, d0[contact])
-        o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
-        if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
-            r, t, used["object"] = r1, t1, True
-            o_sil = o_new
-    return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report)
+        jv = joints + d if new_j is None else new_j
+        fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
+                            contact=contact, mode=mode, landmarks_px=landmarks_px)
+        if fit is not None:
+            r, t, used["object"] = fit.rotation, fit.translation, fit.source == "search" or not np.allclose(
+                fit.rotation, r) or not np.allclose(fit.translation, t)
+            o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
+            object_report = {"start": fit.source, "score": round(fit.score, 4), "contact_parts": fit.contact_parts,
+                             "contact_source": fit.contact_source,
+                             "contact_cm": None if fit.contact_m is None else round(fit.contact_m * 100, 2),
+                             "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses}
+    return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
+                   object_report)
 
 
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
@@ -511,18 +524,20 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     joints = np.asarray(a["human"]["joints"], np.float64)
     w, h = prep.image_size
     ctx = None
-    if mode in ("pose", "all"):
+    if "pose" in FITS[mode]:
         from hoitg.core.pose import world_bones
 
         ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
     ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
                  masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
-                 landmarks if mode in ("human", "pose", "all") else None, ctx)
+                 landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"])
     a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
     articulated = ref.used["pose"] and (ref.pose or {}).get("kind") == "articulated"
     a["human"]["pose_source"] = "landmarks" if articulated else "network"
     if ref.pose is not None:
         a["refine"]["pose_stage"] = ref.pose
+    if ref.object_fit is not None:
+        a["refine"]["object_fit"] = ref.object_fit
         err = ref.pose.get("landmark_error_px")
         if err:
             a["human"]["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]

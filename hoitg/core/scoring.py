@@ -78,7 +78,9 @@ def contact_cm(joints, obj_v, obj_f, parts) -> dict:
 
 
 def penetration_cm(human_v, human_f, obj_v, obj_f, n: int = 3000) -> float:
-    """The deepest object surface point inside the body, cm (0 when none is)."""
+    """The deepest object surface point inside the body, cm (0 when none is). Inside: by ray parity
+    where the body's mesh is watertight (the shipped bodies are), else behind the surface at the nearest
+    point by that face's normal."""
     import trimesh
 
     from hoitg.core.refine import surface_samples
@@ -86,13 +88,15 @@ def penetration_cm(human_v, human_f, obj_v, obj_f, n: int = 3000) -> float:
     hv = np.asarray(human_v, np.float64)
     pts = surface_samples(np.asarray(obj_v, np.float64), np.asarray(obj_f), n, seed=0)
     lo, hi = hv.min(0) - 0.02, hv.max(0) + 0.02
-    near = np.all((pts >= lo) & (pts <= hi), axis=1)
-    if not near.any():
+    p = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+    if not len(p):
         return 0.0
     body = trimesh.Trimesh(hv, np.asarray(human_f), process=False)
-    p = pts[near]
     closest, dist, tri = trimesh.proximity.closest_point(body, p)
-    inside = ((p - closest) * body.face_normals[tri]).sum(1) < 0
+    if body.is_watertight:
+        inside = body.contains(p)
+    else:
+        inside = ((p - closest) * body.face_normals[tri]).sum(1) < 0
     return float(dist[inside].max() * 100) if inside.any() else 0.0
 
 

@@ -242,7 +242,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.training.segmenter import iou
     from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary, prepare
-    from hoitg.core.refine import landmarks_for_fit, refine_result
+    from hoitg.core.refine import landmarks_for_fit, needs_landmarks, refine_result
     from hoitg.core.results import build_result
     from hoitg.core.segment import MaskChain, MaskState, build_chain
 
@@ -252,7 +252,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
     person_model = None
     # auto: the person model's landmarks wherever the refinement uses them, as the service does
-    if landmarks == "auto" and refine in ("human", "pose", "all") and masks != "predicted":
+    if landmarks == "auto" and needs_landmarks(refine) and masks != "predicted":
         landmarks = "person" if bundle.manifest.get("person_model") else "none"
     if landmarks == "person" and masks != "predicted":
         found = [s for s in build_chain(bundle, threads=threads, use_bundled=False).segmenters
@@ -410,6 +410,7 @@ def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:
 
 def evaluate_arguments(p) -> None:
     """``hoitg evaluate``'s flags (hoitg/cli.py lists the command)."""
+    from hoitg.core.refine import MODES as REFINE_MODES
     from hoitg.core.cli_args import seg_args
 
     g = p.add_mutually_exclusive_group(required=True)
@@ -426,7 +427,7 @@ def evaluate_arguments(p) -> None:
     p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
                    help="contact to the predicted object's vertices (the reference's protocol) or to 6000 "
                         "samples of its surface (for coarse object meshes)")
-    p.add_argument("--refine", default="none", choices=["none", "object", "human", "pose", "all"],
+    p.add_argument("--refine", default="none", choices=list(REFINE_MODES),
                    help="with --export: fit each answer to the masks used, as the service does (default none: "
                         "the network's answer); silhouette_iou_* report the agreement either way")
     p.add_argument("--camera", default="virtual", choices=["virtual", "scene"],

@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse, Response
 
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.core.preprocess import InputError, prepare_inputs
-from hoitg.core.refine import MODES, landmarks_for_fit, refine_result
+from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
 from hoitg.core.results import b64, build_result, mask_png
 from hoitg.service.batcher import QueueFull
 from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
@@ -112,7 +112,7 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
     # decoding and warping take tens of ms on a photo: off the event loop
     prep, masks, mask_info, t_decode = await s.off_loop(
         left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-        st.max_megapixels, object_id, s.segmenter, object_box, keypoints, mode in ("pose", "all"),
+        st.max_megapixels, object_id, s.segmenter, object_box, keypoints, needs_landmarks(mode),
         st.reduced_decode, camera, s.bundle.preprocessing)
     t_pre = time.perf_counter()
     try:

@@ -1,0 +1,539 @@
+"""The object's pose found where the photo shows it: a global, interaction-aware search. Torch-free.
+
+On a real photo the network's object pose can be far off (it learnt from renders), so the refinement
+does not only polish the network's answer: it searches.
+
+1. **Contact** (``infer_contact``): which body parts touch the object. The request's ``contact`` field
+   when sent; else from the photo: a hand whose projected wrist or finger joints lie on or next to the
+   object's mask; the pelvis when the person's hips are over the object's mask (sitting on it); the back
+   when the object lies against the torso with no hand on it; the feet when the object lies under them.
+2. **Hypotheses**: rotations covering SO(3) (a seeded uniform set: 240, ``thorough`` 1,000), the object
+   upright about the person's and the camera's vertical (24 turns each), and the network's own. Each is
+   put on the object mask's ray at the depth of the touching part (else of the person's surface next to
+   the object), so its size in the photo follows from the template's metric size; its place in the image
+   is the best 2D shift of its silhouette against the mask (one FFT correlation over an object-centred
+   64 px grid, occlusion-aware: the person's pixels neither reward nor penalise).
+3. The best ones by that silhouette IoU get their **depth** along the viewing ray from the contact (the
+   touching parts within 2 cm of the surface) and the depth order (an object point that projects onto
+   the person's pixels must lie behind the person's surface there); then the best few are **refined**
+   in 6 DoF (Levenberg-Marquardt with soft-L1) on a 128 px grid: silhouette (points inside the mask or
+   where the person hides it, the mask's outline on the projected outline), contact, no point inside
+   the body, depth order, a weak pull toward the network's rotation.
+4. **Selection, not gates**: each refined hypothesis (the network's answer, refined the same way, is one
+   of them) gets one score, ``score = IoU - 0.4 * contact excess / 10 cm - 0.4 * penetration / 5 cm +
+   0.15 * agreement_network * closeness to the network's rotation`` (each term capped at 1), and the
+   best is the answer. Every random draw is seeded: the same request gives the same answer.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from hoitg.core.joints import JOINT_NAMES
+from hoitg.core.scoring import HAND_JOINTS, contact_points
+
+CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
+# objects whose outline is the same from every side: one rotation is enough
+SPHERES = ("basketball", "yogaball")
+COARSE_PX, FINE_PX = 64, 128
+CONTACT_TOL_M = 0.02
+_J = {n: i for i, n in enumerate(JOINT_NAMES)}
+_DEBUG = bool(__import__("os").environ.get("HOITG_DEBUG_SEARCH"))
+
+
+@dataclass
+class Budget:
+    rotations: int = 240
+    yaw_steps: int = 24
+    depth_candidates: int = 24
+    refine_top: int = 2
+    max_nfev: int = 10
+
+    @classmethod
+    def for_mode(cls, mode: str) -> "Budget":
+        return cls(1000, 36, 48, 8, 40) if mode == "thorough" else cls()
+
+
+@dataclass
+class ObjectFit:
+    rotation: np.ndarray
+    translation: np.ndarray
+    score: float
+    iou: float
+    contact_m: float | None
+    penetration_m: float
+    source: str  # "network" or "search"
+    contact_parts: list = field(default_factory=list)
+    contact_source: str = "none"
+    hypotheses: int = 0
+
+
+class GridView:
+    """A square grid of ``size`` px over the photo box (x0, y0, side), with the answer's camera."""
+
+    def __init__(self, x0, y0, side, size, focal, principal):
+        self.x0, self.y0, self.size = float(x0), float(y0), int(size)
+        self.k = size / float(side)
+        self.f = np.asarray(focal, np.float64) * self.k
+        self.c = (np.asarray(principal, np.float64) - [x0, y0]) * self.k
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        z = np.maximum(p[..., 2:3], 1e-3)
+        return p[..., :2] / z * self.f + self.c
+
+    def ray(self, u: np.ndarray) -> np.ndarray:
+        """The viewing ray (z = 1) through grid point u."""
+        return np.array([(u[0] - self.c[0]) / self.f[0], (u[1] - self.c[1]) / self.f[1], 1.0])
+
+    def grid(self, mask: np.ndarray | None) -> np.ndarray | None:
+        """A photo-sized bool mask on this grid (area-averaged, > 0.5)."""
+        if mask is None:
+            return None
+        h, w = mask.shape
+        side = self.size / self.k
+        xa, ya = max(0, int(self.x0)), max(0, int(self.y0))
+        xb, yb = min(w, int(math.ceil(self.x0 + side)) + 1), min(h, int(math.ceil(self.y0 + side)) + 1)
+        out = np.zeros((self.size, self.size), np.float32)
+        if xb <= xa or yb <= ya:
+            return out > 0.5
+        src = mask[ya:yb, xa:xb].astype(np.float32)
+        a = np.array([[self.k, 0, (xa - self.x0) * self.k], [0, self.k, (ya - self.y0) * self.k]], np.float32)
+        if self.k < 0.5:
+            s = (max(1, round(src.shape[1] * self.k * 2)), max(1, round(src.shape[0] * self.k * 2)))
+            small = cv2.resize(src, s, interpolation=cv2.INTER_AREA)
+            a[0, 0] *= src.shape[1] / small.shape[1]
+            a[1, 1] *= src.shape[0] / small.shape[0]
+            src = small
+        return cv2.warpAffine(src, a, (self.size, self.size), flags=cv2.INTER_LINEAR) > 0.5
+
+    def inside_photo(self, hw) -> np.ndarray:
+        ys, xs = np.mgrid[0:self.size, 0:self.size]
+        u, v = xs / self.k + self.x0, ys / self.k + self.y0
+        return (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
+
+
+def object_views(om: np.ndarray, focal, principal):
+    """The coarse and fine grids over the object mask's box (1.8x its larger side, at least 24 px)."""
+    ys, xs = np.nonzero(om)
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    side = max(24.0, 1.8 * max(x1 - x0, y1 - y0))
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return [GridView(cx - side / 2, cy - side / 2, side, s, focal, principal) for s in (COARSE_PX, FINE_PX)]
+
+
+# ------------------------------------------------------------------ contact
+def parse_contact(value) -> list[str] | None:
+    """A request's ``contact``: a comma-separated string or a list of parts -> the parts (ValueError
+    naming the bad one); ``none`` -> [] (no part touches)."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    items = [x.strip().lower() for x in value.split(",")] if isinstance(value, str) else list(value)
+    if items == ["none"]:
+        return []
+    bad = [x for x in items if x not in CONTACT_PARTS]
+    if bad:
+        raise ValueError(f"contact takes {', '.join(CONTACT_PARTS)} (comma-separated) or none, not {bad[0]!r}")
+    return sorted(set("hands" if x == "hands" else x for x in items))
+
+
+def _mask_distance(mask: np.ndarray):
+    """A function: photo points [N, 2] -> their distance (px) to the mask (0 inside)."""
+    m = mask.astype(np.uint8)
+    edge = np.argwhere(m - cv2.erode(m, np.ones((3, 3), np.uint8)))[:, ::-1].astype(np.float64)
+    if len(edge) > 4000:
+        edge = edge[:: len(edge) // 4000 + 1]
+    tree = cKDTree(edge)
+    h, w = mask.shape
+
+    def dist(p):
+        p = np.asarray(p, np.float64)
+        d = tree.query(p)[0]
+        ij = np.round(p).astype(int)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        inside = np.zeros(len(p), bool)
+        inside[ok] = mask[ij[ok, 1], ij[ok, 0]]
+        return np.where(inside, 0.0, d)
+    return dist
+
+
+def infer_contact(joints, om, hm, focal, principal, landmarks_px=()) -> list[str]:
+    """The body parts that touch the object, from the photo (see the module's docstring). A hand is
+    its projected wrist and finger joints and, where the person model saw it, its wrist landmark."""
+    j = np.asarray(joints, np.float64)
+    uv = j[:, :2] / np.maximum(j[:, 2:3], 1e-3) * np.asarray(focal) + np.asarray(principal)
+    seen = {jj: np.array([x, y]) for jj, x, y, w in landmarks_px or () if w >= 0.5}
+    if hm is not None and hm.any():
+        ys = np.nonzero(hm.any(1))[0]
+        height = float(ys.max() - ys.min() + 1)
+    else:
+        height = float(np.ptp(uv[:22, 1])) * 1.15
+    height = max(height, 20.0)
+    dist = _mask_distance(om)
+    parts = []
+    for side in ("left", "right"):
+        pts = uv[HAND_JOINTS[side]]
+        if _J[f"{side}_wrist"] in seen:
+            pts = np.concatenate([pts, seen[_J[f"{side}_wrist"]][None]])
+        if dist(pts).min() <= 0.08 * height:
+            parts.append(f"{side}_hand")
+    # sitting: the hips on or next to the object, with the object's pixels under them
+    pel = uv[_J["pelvis"]]
+    ys, xs = np.nonzero(om)
+    below = (np.abs(xs - pel[0]) < 0.15 * height) & (ys > pel[1]) & (ys < pel[1] + 0.45 * height)
+    if dist(pel[None])[0] <= 0.15 * height and below.sum() > 0.05 * len(xs):
+        parts.append("pelvis")
+    if not parts:
+        ankles = uv[[_J["left_ankle"], _J["right_ankle"]]]
+        feet = uv[[_J[n] for n in ("left_ankle", "right_ankle", "left_big_toe", "right_big_toe", "left_heel",
+                                   "right_heel")]]
+        torso = np.linspace(uv[_J["pelvis"]], uv[_J["neck"]], 8)
+        if dist(torso).min() <= 0.08 * height:
+            parts.append("back")
+        elif dist(feet).min() <= 0.03 * height and ys.mean() > ankles[:, 1].mean():
+            parts.append("feet")
+    if parts == ["left_hand", "right_hand"]:
+        parts = ["hands"]
+    return parts
+
+
+def _contact_sets(joints, parts) -> list[np.ndarray]:
+    sets = []
+    for p in parts:
+        sets.extend(contact_points(joints, "both_hands" if p == "hands" else p))
+    return sets
+
+
+# ------------------------------------------------------------------ hypotheses
+def rotation_hypotheses(name: str, r_net, up_dirs, budget: Budget, seed: int = 0) -> np.ndarray:
+    """[N, 3, 3]: the network's rotation first, then the upright turns about each of ``up_dirs`` and a
+    seeded uniform cover of SO(3)."""
+    from scipy.spatial.transform import Rotation
+
+    rots = [np.asarray(r_net, np.float64)]
+    if name in SPHERES:
+        return np.stack(rots)
+    for up in up_dirs:  # the object's up (-y in its frame) along ``up``
+        up = up / np.linalg.norm(up)
+        # a rotation taking -y to up, then turns about up
+        base = _align(np.array([0.0, -1.0, 0.0]), up)
+        for k in range(budget.yaw_steps):
+            a = 2 * math.pi * k / budget.yaw_steps
+            rots.append(_axis_angle(up, a) @ base)
+    rots.extend(Rotation.random(budget.rotations, random_state=seed).as_matrix())
+    return np.stack(rots)
+
+
+def _axis_angle(axis, a) -> np.ndarray:
+    k = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def _align(a, b) -> np.ndarray:
+    """The smallest rotation taking unit vector a to b."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-9:
+        return np.eye(3) if c > 0 else _axis_angle(np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else
+                                                   np.array([0, 0, 1.0]), math.pi)
+    return _axis_angle(v, math.atan2(np.linalg.norm(v), c))
+
+
+def _splat(uv: np.ndarray, size: int) -> np.ndarray:
+    """[H, P, 2] grid points -> [H, size, size] float occupancy (each hypothesis' points, closed 3x3)."""
+    from scipy.ndimage import binary_closing, binary_dilation
+
+    h = uv.shape[0]
+    out = np.zeros((h, size, size), bool)
+    ij = np.round(uv).astype(np.int64)
+    ok = (ij[..., 0] >= 0) & (ij[..., 0] < size) & (ij[..., 1] >= 0) & (ij[..., 1] < size)
+    hh = np.broadcast_to(np.arange(h)[:, None], ij.shape[:2])
+    out[hh[ok], ij[..., 1][ok], ij[..., 0][ok]] = True
+    st = np.zeros((1, 3, 3), bool)
+    st[0] = True
+    return binary_closing(binary_dilation(out, st), st)
+
+
+def _best_shifts(sil: np.ndarray, om: np.ndarray, region: np.ndarray, max_shift: int):
+    """For each silhouette [H, s, s]: the integer shift (dx, dy) maximising |sil & om| - |sil & bg| (bg:
+    the region outside the mask; one FFT correlation), and the IoU there (the region only)."""
+    from scipy import fft
+
+    h, s = sil.shape[0], sil.shape[1]
+    n = fft.next_fast_len(s + max_shift + 1)
+    w = om.astype(np.float32) - (region & ~om).astype(np.float32)
+    fs = fft.rfft2(sil.astype(np.float32), s=(n, n), workers=-1)
+    c_w = fft.irfft2(fs.conj() * fft.rfft2(w, s=(n, n))[None], s=(n, n), workers=-1)
+    sh = np.arange(-max_shift, max_shift + 1)  # shift (dx, dy) lands at index (dy mod n, dx mod n)
+    sub = c_w[:, sh[:, None] % n, sh[None, :] % n]
+    flat = sub.reshape(h, -1).argmax(1)
+    dy, dx = sh[flat // len(sh)], sh[flat % len(sh)]
+    # the IoU at that shift: the silhouette moved by (dx, dy) (pixels moved off the grid are lost)
+    pad = np.zeros((h, s + 2 * max_shift, s + 2 * max_shift), bool)
+    pad[:, max_shift:max_shift + s, max_shift:max_shift + s] = sil
+    omr, reg = om & region, region
+    ious = np.empty(h)
+    for k in range(h):
+        y0, x0 = max_shift - dy[k], max_shift - dx[k]
+        moved = pad[k, y0:y0 + s, x0:x0 + s]
+        inter = (moved & omr).sum()
+        union = (moved & reg).sum() + omr.sum() - inter
+        ious[k] = inter / union if union else 0.0
+    return np.stack([dx, dy], 1).astype(np.float64), ious
+
+
+# ------------------------------------------------------------------ the scene the object must fit
+class Scene:
+    """What every hypothesis is scored against: the object's grids and masks, the person's surface
+    (depth map and nearby vertices), the touching parts' points."""
+
+    def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
+                 seed: int = 0):
+        from hoitg.core.refine import surface_samples, vertex_normals
+
+        self.coarse, self.fine = object_views(om, focal, principal)
+        self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
+        self.pts_coarse = self.pts[:300]
+        self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
+        self.parts = list(parts)
+        self.contact_sets = _contact_sets(joints, parts)
+        self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
+        self.grids = {}
+        for name, g in (("coarse", self.coarse), ("fine", self.fine)):
+            o, h = g.grid(om), g.grid(hm) if hm is not None else np.zeros((g.size, g.size), bool)
+            valid = g.inside_photo(image_hw)
+            self.grids[name] = dict(om=o & valid, hm=h & valid, region=valid & ~(h & ~o), valid=valid,
+                                    zbuf=self._zbuf(g, h))
+        fg = self.grids["fine"]
+        fg["dt_allowed"] = _dt(fg["om"] | fg["hm"] | ~fg["valid"])
+        edge = _hull_edge(fg["om"], fg["hm"], fg["valid"])
+        self.edge = edge
+        # the person's surface near the object: for penetration
+        centre = self.fine.ray(np.array([self.fine.size / 2] * 2))
+        self.near = None
+        self.depth_ref = self._depth_ref(joints)
+        c3 = centre * self.depth_ref
+        near = np.nonzero(np.linalg.norm(self.hv - c3, axis=1) < self.radius + 0.3)[0]
+        if len(near):
+            self.near, self.tree_h = near, cKDTree(self.hv[near])
+
+    def _zbuf(self, g: GridView, hm_grid) -> np.ndarray:
+        """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
+        uv = g.project(self.hv)
+        ij = np.round(uv).astype(np.int64)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < g.size) & (ij[:, 1] >= 0) & (ij[:, 1] < g.size)
+        z = np.full((g.size, g.size), np.inf)
+        np.minimum.at(z, (ij[ok, 1], ij[ok, 0]), self.hv[ok, 2])
+        z = -cv2.dilate((-np.where(np.isfinite(z), z, -1e6)).astype(np.float32), np.ones((3, 3), np.uint8))
+        z = np.where(z > 1e5, np.inf, z)
+        return np.where(hm_grid, z, np.inf)  # only where the photo shows the person
+
+    def _depth_ref(self, joints) -> float:
+        """The depth the object starts at: the touching parts', else the person's surface next to the
+        object's mask, else the person's median depth."""
+        if self.contact_sets:
+            return float(np.median(np.concatenate(self.contact_sets)[:, 2]))
+        g = self.grids["coarse"]
+        uv = self.coarse.project(self.hv)
+        big = cv2.dilate(g["om"].astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        ij = np.round(uv).astype(int)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < self.coarse.size) & (ij[:, 1] >= 0) & (ij[:, 1] < self.coarse.size)
+        ok[ok] = big[ij[ok, 1], ij[ok, 0]]
+        return float(np.median(self.hv[ok, 2])) if ok.sum() > 10 else float(np.median(self.hv[:, 2]))
+
+    # -- terms, for one pose
+    def contact_m(self, p3: np.ndarray) -> float | None:
+        """The touching parts' mean distance to the nearest of the object's points."""
+        if not self.contact_sets:
+            return None
+        return float(np.mean([np.sqrt(((s[:, None, :] - p3[None]) ** 2).sum(-1)).min() for s in self.contact_sets]))
+
+    def penetration(self, p3: np.ndarray) -> np.ndarray:
+        """Per point: how deep it lies inside the body (m, 0 outside)."""
+        out = np.zeros(len(p3))
+        if self.near is None:
+            return out
+        d, q = self.tree_h.query(p3, distance_upper_bound=0.08)
+        hit = np.isfinite(d)
+        qi = self.near[q[hit]]
+        out[hit] = np.maximum(0.0, -((p3[hit] - self.hv[qi]) * self.hn[qi]).sum(1))
+        return out
+
+    def order(self, p3: np.ndarray, grid: str = "fine") -> np.ndarray:
+        """Per point: how far (m) it lies in front of the person's surface where it projects onto the
+        person's pixels (0 elsewhere)."""
+        g = self.coarse if grid == "coarse" else self.fine
+        zb = self.grids[grid]["zbuf"]
+        uv = g.project(p3)
+        ij = np.clip(np.round(uv).astype(int), 0, g.size - 1)
+        z = zb[ij[:, 1], ij[:, 0]]
+        return np.where(np.isfinite(z), np.maximum(0.0, z - 0.02 - p3[:, 2]), 0.0)
+
+
+def _dt(mask: np.ndarray) -> np.ndarray:
+    if not mask.any():
+        return np.full(mask.shape, float(mask.shape[0]), np.float32)
+    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def _hull_edge(om, hm, valid) -> np.ndarray:
+    """The object mask's outline points on its convex hull, away from the person and the photo's border."""
+    from hoitg.core.refine import _dist_to_polygon
+
+    cs, _ = cv2.findContours(om.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return np.zeros((0, 2))
+    p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
+    if len(p) >= 3:
+        hull = cv2.convexHull(p.astype(np.float32))[:, 0, :].astype(np.float64)
+        p = p[_dist_to_polygon(p, hull) < 1.5]
+    near = cv2.dilate((hm | ~valid).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    p = p[~near[p[:, 1].astype(int), p[:, 0].astype(int)]]
+    return p[:: max(1, len(p) // 80)] + 0.5
+
+
+# ------------------------------------------------------------------ search
+def _fine_iou(scene: Scene, r, t) -> float:
+    g = scene.grids["fine"]
+    sil = _splat(scene.fine.project(scene.pts @ r.T + t)[None], scene.fine.size)[0]
+    reg = g["region"]
+    union = ((sil | g["om"]) & reg).sum()
+    return float((sil & g["om"] & reg).sum() / union) if union else 0.0
+
+
+def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
+    """T moved along its viewing ray to the depth that best meets the contact (else the reference depth)
+    and the depth order; all the depths at once (the projection taken as that of the start)."""
+    p0 = scene.pts_coarse @ r.T + t
+    ray = t / t[2]
+    cost = np.zeros(len(steps))
+    if scene.contact_sets:
+        rr = float(ray @ ray)
+        for cs in scene.contact_sets:  # [k, 3] -> the nearest object point at every depth step
+            a = (cs[:, None, :] - p0[None]).reshape(-1, 3)  # |a - dz ray|^2 = |a|^2 - 2 dz a.ray + dz^2 |ray|^2
+            aa, ar = (a * a).sum(1), a @ ray
+            d2 = aa[None] - 2 * steps[:, None] * ar[None] + (steps ** 2)[:, None] * rr
+            d = np.sqrt(np.maximum(d2.min(1), 0.0))
+            cost += np.maximum(0.0, d - CONTACT_TOL_M) * 10 / len(scene.contact_sets)
+    else:
+        cost += np.abs(t[2] + steps * ray[2] - scene.depth_ref) * 0.5
+    g = scene.coarse
+    ij = np.clip(np.round(g.project(p0)).astype(int), 0, g.size - 1)
+    zb = scene.grids["coarse"]["zbuf"][ij[:, 1], ij[:, 0]]
+    seen = np.isfinite(zb)
+    if seen.any():
+        z = p0[seen, 2][None] + steps[:, None] * ray[2]
+        cost += 5 * np.maximum(0.0, zb[seen][None] - 0.02 - z).sum(1) / len(p0)
+    return t + steps[int(np.argmin(cost))] * ray
+
+
+def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int):
+    """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
+    from hoitg.core.refine import _dist_to_polygon, _rot, _rotvec, _sample
+
+    g = scene.grids["fine"]
+    px_per_m = float(scene.fine.f[0] / max(t0[2], 0.2))
+    pts = scene.pts[::2]
+    edge = scene.edge
+
+    def pose(x):
+        return _rot(x[:3]) @ r0, t0 + x[3:]
+
+    def fun(x):
+        r, t = pose(x)
+        p3 = pts @ r.T + t
+        uv = scene.fine.project(p3)
+        res = [_sample(g["dt_allowed"], uv) / math.sqrt(len(uv))]
+        if len(edge):
+            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
+            res.append(_dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
+        c = scene.contact_m(p3)
+        if c is not None:
+            res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
+        few = p3[::3]
+        res.append(scene.penetration(few) * px_per_m / math.sqrt(len(few)) * 2)
+        res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
+        res.append(w_net * _rotvec(r @ r_net.T))
+        return np.concatenate(res)
+
+    lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
+    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=max_nfev,
+                        bounds=(-lim, lim))
+    return pose(sol.x)
+
+
+def _angle(r1, r2) -> float:
+    return float(math.acos(np.clip((np.trace(r1 @ r2.T) - 1) / 2, -1, 1)))
+
+
+def score_pose(scene: Scene, r, t, r_net, net_iou: float):
+    """-> (score, iou, contact m or None, penetration m): the selection's one score (module docstring)."""
+    p3 = scene.pts @ r.T + t
+    iou = _fine_iou(scene, r, t)
+    c = scene.contact_m(p3)
+    pen = float(scene.penetration(p3).max())
+    s = iou
+    if c is not None:
+        s -= 0.4 * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
+    s -= 0.4 * min(1.0, pen / 0.10)
+    s += 0.15 * max(0.0, net_iou) * math.exp(-(_angle(r, r_net) / 0.5) ** 2)
+    return s, iou, c, pen
+
+
+def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
+                  joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=()) -> ObjectFit | None:
+    """The object's R, T from a global search (module docstring); None without an object mask."""
+    if om is None or om.sum() < 12:
+        return None
+    budget = Budget.for_mode(mode)
+    j = np.asarray(joints, np.float64)
+    if contact is None:
+        parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px), "photo"
+    else:
+        parts, source = list(contact), "request"
+    scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed)
+    r_net = np.asarray(r_net, np.float64)
+    t_net = np.asarray(t_net, np.float64)
+    up_person = j[_J["neck"]] - j[_J["pelvis"]]
+    up_dirs = [np.array([0.0, -1.0, 0.0]), -up_person * np.sign(up_person[1]) if abs(up_person[1]) > 1e-6 else
+               np.array([0.0, -1.0, 0.0])]
+    rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed)
+    g = scene.grids["coarse"]
+    # every hypothesis on the mask's ray at the reference depth
+    ys, xs = np.nonzero(g["om"])
+    u0 = np.array([xs.mean(), ys.mean()]) if len(xs) else np.array([scene.coarse.size / 2] * 2)
+    t0 = scene.coarse.ray(u0) * scene.depth_ref
+    p3 = np.einsum("hab,pb->hpa", rots, scene.pts_coarse) + t0
+    uv = scene.coarse.project(p3)
+    sil = _splat(uv, scene.coarse.size)
+    shifts, ious = _best_shifts(sil, g["om"], g["region"], scene.coarse.size // 3)
+    order = np.argsort(-ious, kind="stable")[: budget.depth_candidates]
+    cands = []
+    steps = np.linspace(-0.8, 0.8, 41)
+    for h in order:
+        uvc = u0 + shifts[h]
+        t = scene.coarse.ray(uvc) * scene.depth_ref
+        t = _place_depth(scene, rots[h], t, steps)
+        cands.append((rots[h], t))
+    # the network's own answer (where it projects) is always a candidate
+    cands_scored = sorted(((score_pose(scene, r, t, r_net, 0.0)[0], k) for k, (r, t) in enumerate(cands)),
+                          reverse=True)[: budget.refine_top]
+    net_iou = _fine_iou(scene, r_net, t_net)
+    w_net = 1.0 + 3.0 * net_iou
+    best = None
+    starts = [("network", r_net, t_net)] + [("search", *cands[k]) for _, k in cands_scored]
+    for src, r, t in starts:
+        r1, t1 = _refine_local(scene, r, t, r_net, w_net if src == "network" else 0.3 * net_iou, budget.max_nfev)
+        # the start and its refinement are both candidates: the local fit trades silhouette for contact
+        for rr, tt in ((r, t), (r1, t1)):
+            s, iou, c, pen = score_pose(scene, rr, tt, r_net, net_iou)
+            if _DEBUG:
+                print(f"  {src:8s} iou {iou:.3f} contact {c} pen {pen:.3f} score {s:.3f}")
+            if best is None or s > best.score + 1e-9:
+                best = ObjectFit(rr, tt, s, iou, c, pen, src, parts, source, len(rots))
+    return best
