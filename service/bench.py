@@ -128,6 +128,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
             one(c)
             e2e = [one(c) for _ in range(runs)]  # refine=none: the service's own overhead
             refined = [one(c, files, "all") for _ in range(runs)]
+            thorough = [one(c, files, "thorough") for _ in range(max(3, runs // 4))]
             # only the photo: the masks come from the person model and the segmenter (a photo with a
             # person in it; the noise photo without scikit-image, where a bundle without a person model)
             photo = person_jpg if person_jpg is not None else jpg
@@ -146,7 +147,9 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         stages = {k: statistics.median(x[1][k] for x in e2e) for k in STAGES}
         refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
                      "p95": round(_pct([x[1]["refine"] / 1000 for x in refined], 95), 1),
-                     "end_to_end_p50": round(_pct([x[0] for x in refined], 50), 1)}
+                     "end_to_end_p50": round(_pct([x[0] for x in refined], 50), 1),
+                     "thorough_p50": round(_pct([x[1]["refine"] / 1000 for x in thorough], 50), 1),
+                     "thorough_p95": round(_pct([x[1]["refine"] / 1000 for x in thorough], 95), 1)}
         tput = []
         for n in clients:
             total = max(n * 3, 12)
@@ -226,6 +229,10 @@ def print_table(res: dict) -> None:
     for name, r in rows:
         print(f"{name:<26}{r['e2e_p50_ms']:>9.1f}{r['bare_p50_ms']:>10.1f}{r['overhead_ratio']:>7.2f}  "
               + "".join(f"{r['stage_median_ms'].get(s, float('nan')):>12.1f}" for s in stages))
+    rf = res.get("refine_all_ms") or {}
+    if rf:
+        print(f"refine stage (1080p, masks given): all p50 {rf['p50']:.0f} ms / p95 {rf['p95']:.0f} ms; "
+              f"thorough p50 {rf.get('thorough_p50', float('nan')):.0f} ms / p95 {rf.get('thorough_p95', float('nan')):.0f} ms")
     for tp in res.get("throughput", []):
         print(f"{tp['clients']:>3} clients: {tp['images_per_s']:.2f} images/s, p50 {tp['p50_ms']:.0f} ms, "
               f"mean batch {tp['mean_ort_batch']}")

@@ -16,7 +16,7 @@ does not only polish the network's answer: it searches.
 3. The best ones by that silhouette IoU get their **depth** along the viewing ray from the contact (the
    touching parts within 2 cm of the surface) and the depth order (an object point that projects onto
    the person's pixels must lie behind the person's surface there); then the best few are **refined**
-   in 6 DoF (Levenberg-Marquardt with soft-L1) on a 128 px grid: silhouette (points inside the mask or
+   in 6 DoF (Levenberg-Marquardt with soft-L1) on a finer grid (FINE_PX): silhouette (points inside the mask or
    where the person hides it, the mask's outline on the projected outline), contact, no point inside
    the body, depth order, a weak pull toward the network's rotation.
 4. **Selection, not gates**: each refined hypothesis (the network's answer, refined the same way, is one
@@ -41,22 +41,30 @@ CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
 SPHERES = ("basketball", "yogaball")
 COARSE_PX, FINE_PX = 64, 128
+# the selection's score: IoU - W_CONTACT * contact excess / 10 cm - W_PENETRATION * penetration / 10 cm
+# + W_NETWORK * trust * closeness to the network's pose (each term capped at 1)
+W_CONTACT, W_PENETRATION, W_NETWORK = 0.4, 0.4, 0.25
+PENETRATION_TOL_M = 0.01
+ORDER_TOL_M = 0.02
+TRUST_FROM, TRUST_FULL = 0.5, 0.8
 CONTACT_TOL_M = 0.02
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _DEBUG = bool(__import__("os").environ.get("HOITG_DEBUG_SEARCH"))
+_DEBUG_ROWS: list = []
 
 
 @dataclass
 class Budget:
     rotations: int = 240
     yaw_steps: int = 24
-    depth_candidates: int = 24
+    depth_candidates: int = 16
+    fine_candidates: int = 8
     refine_top: int = 2
     max_nfev: int = 10
 
     @classmethod
     def for_mode(cls, mode: str) -> "Budget":
-        return cls(1000, 36, 48, 8, 40) if mode == "thorough" else cls()
+        return cls(1000, 36, 48, 24, 8, 40) if mode == "thorough" else cls()
 
 
 @dataclass
@@ -71,6 +79,7 @@ class ObjectFit:
     contact_parts: list = field(default_factory=list)
     contact_source: str = "none"
     hypotheses: int = 0
+    trust: float = 0.0
 
 
 class GridView:
@@ -117,9 +126,16 @@ class GridView:
         return (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
 
 
+def mask_pixels(mask: np.ndarray):
+    """(xs, ys) of a photo-sized mask's pixels, read inside its bounding box only."""
+    bx, by, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
+    ys, xs = np.nonzero(mask[by:by + bh, bx:bx + bw])
+    return xs + bx, ys + by
+
+
 def object_views(om: np.ndarray, focal, principal):
     """The coarse and fine grids over the object mask's box (1.8x its larger side, at least 24 px)."""
-    ys, xs = np.nonzero(om)
+    xs, ys = mask_pixels(om)
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     side = max(24.0, 1.8 * max(x1 - x0, y1 - y0))
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -143,8 +159,9 @@ def parse_contact(value) -> list[str] | None:
 
 def _mask_distance(mask: np.ndarray):
     """A function: photo points [N, 2] -> their distance (px) to the mask (0 inside)."""
-    m = mask.astype(np.uint8)
-    edge = np.argwhere(m - cv2.erode(m, np.ones((3, 3), np.uint8)))[:, ::-1].astype(np.float64)
+    bx, by, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
+    m = np.pad(mask[by:by + bh, bx:bx + bw].astype(np.uint8), 1)
+    edge = np.argwhere(m - cv2.erode(m, np.ones((3, 3), np.uint8)))[:, ::-1].astype(np.float64) + [bx - 1, by - 1]
     if len(edge) > 4000:
         edge = edge[:: len(edge) // 4000 + 1]
     tree = cKDTree(edge)
@@ -183,9 +200,13 @@ def infer_contact(joints, om, hm, focal, principal, landmarks_px=()) -> list[str
             parts.append(f"{side}_hand")
     # sitting: the hips on or next to the object, with the object's pixels under them
     pel = uv[_J["pelvis"]]
-    ys, xs = np.nonzero(om)
-    below = (np.abs(xs - pel[0]) < 0.15 * height) & (ys > pel[1]) & (ys < pel[1] + 0.45 * height)
-    if dist(pel[None])[0] <= 0.15 * height and below.sum() > 0.05 * len(xs):
+    xs, ys = mask_pixels(om)
+    column = np.abs(xs - pel[0]) < 0.1 * height
+    below = column & (ys > pel[1]) & (ys < pel[1] + 0.45 * height)
+    # the object's top under the hips lies at the hips (a seat), not well above them (a box held at the waist)
+    top = ys[column].min() if column.any() else np.inf
+    if (dist(pel[None])[0] <= 0.15 * height and below.sum() > 0.05 * len(xs)
+            and pel[1] - 0.06 * height <= top <= pel[1] + 0.2 * height):
         parts.append("pelvis")
     if not parts:
         ankles = uv[[_J["left_ankle"], _J["right_ankle"]]]
@@ -245,18 +266,24 @@ def _align(a, b) -> np.ndarray:
 
 
 def _splat(uv: np.ndarray, size: int) -> np.ndarray:
-    """[H, P, 2] grid points -> [H, size, size] float occupancy (each hypothesis' points, closed 3x3)."""
-    from scipy.ndimage import binary_closing, binary_dilation
-
+    """[H, P, 2] grid points -> [H, size, size] bool occupancy (each hypothesis' points, dilated 3x3 then
+    closed: the silhouette of a dense point set)."""
     h = uv.shape[0]
-    out = np.zeros((h, size, size), bool)
+    out = np.zeros((h, size + 2, size + 2), bool)
     ij = np.round(uv).astype(np.int64)
     ok = (ij[..., 0] >= 0) & (ij[..., 0] < size) & (ij[..., 1] >= 0) & (ij[..., 1] < size)
     hh = np.broadcast_to(np.arange(h)[:, None], ij.shape[:2])
-    out[hh[ok], ij[..., 1][ok], ij[..., 0][ok]] = True
-    st = np.zeros((1, 3, 3), bool)
-    st[0] = True
-    return binary_closing(binary_dilation(out, st), st)
+    out[hh[ok], ij[..., 1][ok] + 1, ij[..., 0][ok] + 1] = True
+
+    def grow(a, op):  # 3x3 dilation (np.logical_or) or erosion (np.logical_and), the border kept
+        b = a.copy()
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    op(b[:, 1:-1, 1:-1], a[:, 1 + dy:size + 1 + dy, 1 + dx:size + 1 + dx], out=b[:, 1:-1, 1:-1])
+        return b
+    out = grow(grow(grow(out, np.logical_or), np.logical_or), np.logical_and)
+    return out[:, 1:-1, 1:-1]
 
 
 def _best_shifts(sil: np.ndarray, om: np.ndarray, region: np.ndarray, max_shift: int):
@@ -297,8 +324,9 @@ class Scene:
         from hoitg.core.refine import surface_samples, vertex_normals
 
         self.coarse, self.fine = object_views(om, focal, principal)
+        self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
-        self.pts_coarse = self.pts[:300]
+        self.pts_coarse = self.pts[:400]
         self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
         self.parts = list(parts)
         self.contact_sets = _contact_sets(joints, parts)
@@ -307,8 +335,12 @@ class Scene:
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
             o, h = g.grid(om), g.grid(hm) if hm is not None else np.zeros((g.size, g.size), bool)
             valid = g.inside_photo(image_hw)
+            zb = self._zbuf(g)
+            # depth order: where the photo shows the person (away from its outline, which the meshes never
+            # match exactly) the object lies behind the person's surface
+            inner = cv2.erode(h.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=1 if name == "coarse" else 2)
             self.grids[name] = dict(om=o & valid, hm=h & valid, region=valid & ~(h & ~o), valid=valid,
-                                    zbuf=self._zbuf(g, h))
+                                    z_behind=np.where(inner.astype(bool), zb, np.inf))
         fg = self.grids["fine"]
         fg["dt_allowed"] = _dt(fg["om"] | fg["hm"] | ~fg["valid"])
         edge = _hull_edge(fg["om"], fg["hm"], fg["valid"])
@@ -322,7 +354,7 @@ class Scene:
         if len(near):
             self.near, self.tree_h = near, cKDTree(self.hv[near])
 
-    def _zbuf(self, g: GridView, hm_grid) -> np.ndarray:
+    def _zbuf(self, g: GridView) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
         uv = g.project(self.hv)
         ij = np.round(uv).astype(np.int64)
@@ -330,8 +362,7 @@ class Scene:
         z = np.full((g.size, g.size), np.inf)
         np.minimum.at(z, (ij[ok, 1], ij[ok, 0]), self.hv[ok, 2])
         z = -cv2.dilate((-np.where(np.isfinite(z), z, -1e6)).astype(np.float32), np.ones((3, 3), np.uint8))
-        z = np.where(z > 1e5, np.inf, z)
-        return np.where(hm_grid, z, np.inf)  # only where the photo shows the person
+        return np.where(z > 1e5, np.inf, z)
 
     def _depth_ref(self, joints) -> float:
         """The depth the object starts at: the touching parts', else the person's surface next to the
@@ -358,21 +389,21 @@ class Scene:
         out = np.zeros(len(p3))
         if self.near is None:
             return out
-        d, q = self.tree_h.query(p3, distance_upper_bound=0.08)
+        d, q = self.tree_h.query(p3, distance_upper_bound=0.15)
         hit = np.isfinite(d)
         qi = self.near[q[hit]]
         out[hit] = np.maximum(0.0, -((p3[hit] - self.hv[qi]) * self.hn[qi]).sum(1))
         return out
 
     def order(self, p3: np.ndarray, grid: str = "fine") -> np.ndarray:
-        """Per point: how far (m) it lies in front of the person's surface where it projects onto the
-        person's pixels (0 elsewhere)."""
+        """Per point: how far (m, beyond 2 cm) it lies in front of the person's surface where it projects
+        onto the person's pixels (away from the person's outline), 0 elsewhere. (The converse, the object's
+        nearest point behind the person where the photo shows the object, was tried: with a person mesh
+        that is itself off in depth it fought the contact and moved objects 20-50 cm away.)"""
         g = self.coarse if grid == "coarse" else self.fine
-        zb = self.grids[grid]["zbuf"]
-        uv = g.project(p3)
-        ij = np.clip(np.round(uv).astype(int), 0, g.size - 1)
-        z = zb[ij[:, 1], ij[:, 0]]
-        return np.where(np.isfinite(z), np.maximum(0.0, z - 0.02 - p3[:, 2]), 0.0)
+        ij = np.clip(np.round(g.project(p3)).astype(int), 0, g.size - 1)
+        zb = self.grids[grid]["z_behind"][ij[:, 1], ij[:, 0]]
+        return np.where(np.isfinite(zb), np.maximum(0.0, zb - ORDER_TOL_M - p3[:, 2]), 0.0)
 
 
 def _dt(mask: np.ndarray) -> np.ndarray:
@@ -399,8 +430,11 @@ def _hull_edge(om, hm, valid) -> np.ndarray:
 
 # ------------------------------------------------------------------ search
 def _fine_iou(scene: Scene, r, t) -> float:
+    """The occlusion-aware IoU of the template's filled silhouette on the fine grid."""
+    from hoitg.core.refine import silhouette
+
     g = scene.grids["fine"]
-    sil = _splat(scene.fine.project(scene.pts @ r.T + t)[None], scene.fine.size)[0]
+    sil = silhouette(scene.tmpl_v @ r.T + t, scene.tmpl_f, scene.fine)
     reg = g["region"]
     union = ((sil | g["om"]) & reg).sum()
     return float((sil & g["om"] & reg).sum() / union) if union else 0.0
@@ -422,23 +456,24 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
             cost += np.maximum(0.0, d - CONTACT_TOL_M) * 10 / len(scene.contact_sets)
     else:
         cost += np.abs(t[2] + steps * ray[2] - scene.depth_ref) * 0.5
+    # the depth order at every step (the projection taken as the start's, the depth moved)
     g = scene.coarse
     ij = np.clip(np.round(g.project(p0)).astype(int), 0, g.size - 1)
-    zb = scene.grids["coarse"]["zbuf"][ij[:, 1], ij[:, 0]]
+    zb = scene.grids["coarse"]["z_behind"][ij[:, 1], ij[:, 0]]
     seen = np.isfinite(zb)
     if seen.any():
         z = p0[seen, 2][None] + steps[:, None] * ray[2]
-        cost += 5 * np.maximum(0.0, zb[seen][None] - 0.02 - z).sum(1) / len(p0)
+        cost += 5 * np.maximum(0.0, zb[seen][None] - ORDER_TOL_M - z).sum(1) / len(p0)
     return t + steps[int(np.argmin(cost))] * ray
 
 
-def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int):
+def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int, t_prior=None, contact: bool = True):
     """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
     from hoitg.core.refine import _dist_to_polygon, _rot, _rotvec, _sample
 
     g = scene.grids["fine"]
     px_per_m = float(scene.fine.f[0] / max(t0[2], 0.2))
-    pts = scene.pts[::2]
+    pts = scene.pts[::3]
     edge = scene.edge
 
     def pose(x):
@@ -452,13 +487,15 @@ def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int):
         if len(edge):
             hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
             res.append(_dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
-        c = scene.contact_m(p3)
+        c = scene.contact_m(p3) if contact else None
         if c is not None:
             res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
         few = p3[::3]
         res.append(scene.penetration(few) * px_per_m / math.sqrt(len(few)) * 2)
         res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
         res.append(w_net * _rotvec(r @ r_net.T))
+        if t_prior is not None:  # metres -> px of residual at the object's depth, a tenth of that
+            res.append(0.1 * px_per_m * (t - t_prior))
         return np.concatenate(res)
 
     lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
@@ -467,26 +504,38 @@ def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int):
     return pose(sol.x)
 
 
+def _rounded(r, t, step: float = 1e-3):
+    from hoitg.core.refine import _rot, _rotvec
+
+    return _rot(np.round(_rotvec(r) / step) * step), np.round(np.asarray(t, np.float64) / step) * step
+
+
 def _angle(r1, r2) -> float:
     return float(math.acos(np.clip((np.trace(r1 @ r2.T) - 1) / 2, -1, 1)))
 
 
-def score_pose(scene: Scene, r, t, r_net, net_iou: float):
-    """-> (score, iou, contact m or None, penetration m): the selection's one score (module docstring)."""
+def trust_in_network(iou_network: float) -> float:
+    """How far the network's answer is trusted (0..1), from how well it agrees with the object's mask once
+    refined locally: in its own distribution (synthetic renders) it agrees at 0.6-0.8 and its pose is the
+    best guess; where it is lost (real photos it never saw) it agrees at 0.1-0.4 and the photo decides."""
+    return float(np.clip((iou_network - TRUST_FROM) / (TRUST_FULL - TRUST_FROM), 0.0, 1.0))
+
+
+def score_pose(scene: Scene, r, t):
+    """-> (score, iou, contact m or None, penetration m) of a search candidate (module docstring)."""
     p3 = scene.pts @ r.T + t
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
     pen = float(scene.penetration(p3).max())
     s = iou
     if c is not None:
-        s -= 0.4 * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
-    s -= 0.4 * min(1.0, pen / 0.10)
-    s += 0.15 * max(0.0, net_iou) * math.exp(-(_angle(r, r_net) / 0.5) ** 2)
+        s -= W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
+    s -= W_PENETRATION * min(1.0, max(0.0, pen - PENETRATION_TOL_M) / 0.10)
     return s, iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
-                  joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=()) -> ObjectFit | None:
+                  joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None) -> ObjectFit | None:
     """The object's R, T from a global search (module docstring); None without an object mask."""
     if om is None or om.sum() < 12:
         return None
@@ -521,19 +570,67 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         t = _place_depth(scene, rots[h], t, steps)
         cands.append((rots[h], t))
     # the network's own answer (where it projects) is always a candidate
-    cands_scored = sorted(((score_pose(scene, r, t, r_net, 0.0)[0], k) for k, (r, t) in enumerate(cands)),
-                          reverse=True)[: budget.refine_top]
-    net_iou = _fine_iou(scene, r_net, t_net)
-    w_net = 1.0 + 3.0 * net_iou
-    best = None
-    starts = [("network", r_net, t_net)] + [("search", *cands[k]) for _, k in cands_scored]
-    for src, r, t in starts:
-        r1, t1 = _refine_local(scene, r, t, r_net, w_net if src == "network" else 0.3 * net_iou, budget.max_nfev)
-        # the start and its refinement are both candidates: the local fit trades silhouette for contact
-        for rr, tt in ((r, t), (r1, t1)):
-            s, iou, c, pen = score_pose(scene, rr, tt, r_net, net_iou)
+    # ranked by the coarse IoU less the contact's excess (the fine score is for the few refined ones)
+    pre = []
+    for k, ((r, t), h) in enumerate(zip(cands, order)):
+        c = scene.contact_m(scene.pts_coarse @ r.T + t)
+        pre.append(ious[h] - (0.0 if c is None else W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)))
+    first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
+    cands_scored = sorted(((score_pose(scene, *cands[k])[0], k) for k in first), reverse=True)[: budget.refine_top]
+    # the network's candidate: its answer fitted locally (``local``, see hoitg.core.refine.fit_object), else as
+    # it is. How well it agrees with the mask sets the trust in it.
+    r_nl, t_nl = local if local is not None else (r_net, t_net)
+    iou_nl = _fine_iou(scene, r_nl, t_nl)
+    trust = trust_in_network(iou_nl)
+    p3 = scene.pts @ r_nl.T + t_nl
+    best = ObjectFit(r_nl, t_nl, iou_nl + W_NETWORK * trust, iou_nl, scene.contact_m(p3),
+                     float(scene.penetration(p3).max()), "network", parts, source, len(rots), trust)
+    if _DEBUG:
+        print(f"  network  iou {iou_nl:.3f} score {best.score:.3f} trust {trust:.2f}")
+        _DEBUG_ROWS.append(("network", iou_nl, best.score, trust))
+    # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
+    # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
+    # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
+    for _, k in cands_scored:
+        r, t = cands[k]
+        for rr, tt in ((r, t), _refine_local(scene, *_rounded(r, t), r_net, 0.0, budget.max_nfev)):
+            s, iou, c, pen = score_pose(scene, rr, tt)
             if _DEBUG:
-                print(f"  {src:8s} iou {iou:.3f} contact {c} pen {pen:.3f} score {s:.3f}")
-            if best is None or s > best.score + 1e-9:
-                best = ObjectFit(rr, tt, s, iou, c, pen, src, parts, source, len(rots))
-    return best
+                print(f"  search   iou {iou:.3f} contact {c} pen {pen:.3f} score {s:.3f}")
+                _DEBUG_ROWS.append(("search", iou, s, trust))
+            if s > best.score + 1e-9:
+                best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
+    return _push_out(scene, best)
+
+
+def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.08) -> ObjectFit:
+    """The chosen pose moved (rigidly, at most ``limit_m``) out of the body where it sinks in beyond the
+    tolerance: each step by the mean of the sunk points' depths along the body's normals there. Kept where
+    it lowers the penetration and the selection's score does not fall."""
+    if fit.penetration_m <= PENETRATION_TOL_M or scene.near is None:
+        return fit
+    pts = scene.pts
+    t0 = np.asarray(fit.translation, np.float64)
+    t = t0.copy()
+    for _ in range(steps):
+        p3 = pts @ fit.rotation.T + t
+        depth = scene.penetration(p3)
+        sunk = depth > 0.002
+        if not sunk.any():
+            break
+        _, q = scene.tree_h.query(p3[sunk])
+        push = (scene.hn[scene.near[q]] * depth[sunk, None]).mean(0) * 2
+        t = t + push * min(1.0, 0.03 / max(float(np.linalg.norm(push)), 1e-9))
+        if np.linalg.norm(t - t0) > limit_m:
+            t = t0 + (t - t0) * limit_m / np.linalg.norm(t - t0)
+            break
+    s, iou, c, pen = score_pose(scene, fit.rotation, t)
+    if fit.source == "network":
+        s = iou + W_NETWORK * fit.trust
+    if pen >= fit.penetration_m or s < fit.score:
+        return fit
+    if _DEBUG:
+        print(f"  push-out {np.linalg.norm(t - t0) * 100:.1f} cm: pen {fit.penetration_m:.3f} -> {pen:.3f}, "
+              f"iou {fit.iou:.3f} -> {iou:.3f}, contact {fit.contact_m} -> {c}")
+    return ObjectFit(fit.rotation, t, s, iou, c, pen, fit.source, fit.contact_parts, fit.contact_source,
+                     fit.hypotheses, fit.trust)

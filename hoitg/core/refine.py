@@ -41,6 +41,7 @@ def needs_landmarks(mode: str) -> bool:
     """Whether the mode's fits use the person's 2D landmarks (the person model runs for them)."""
     return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
+LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
 
 @dataclass
@@ -288,7 +289,7 @@ def _rot(w: np.ndarray) -> np.ndarray:
 
 
 def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, human_verts=None,
-               human_normals=None, contact_idx=None, contact_d0=None, rng=None):
+               human_normals=None, contact_idx=None, contact_d0=None, rng=None, max_nfev: int = 20):
     """R, T of the object that best match its mask (``occluder``: pixels where the person may hide it)."""
     rng = rng or np.random.default_rng(0)
     # the template's convex-hull corners (so the projected outline is exact) and surface samples
@@ -366,7 +367,7 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # and made the held-out rotation error worse (docs/SERVICE.md, "Refinement"): the outline of a
     # symmetric object cannot tell its look-alike poses apart, so the network's choice is kept.
     lim = np.array([0.17, 0.17, 0.17, 0.25, 0.25, 0.01 * z])
-    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=20,
+    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=max_nfev,
                         bounds=(-lim, lim))
     return pose(sol.x)
 
@@ -431,18 +432,36 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         hv = human_v + d if new_v is None else new_v
         jv = joints + d if new_j is None else new_j
+        r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv,
+                                     human_f)
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
-                            contact=contact, mode=mode, landmarks_px=landmarks_px)
+                            contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc))
         if fit is not None:
-            r, t, used["object"] = fit.rotation, fit.translation, fit.source == "search" or not np.allclose(
-                fit.rotation, r) or not np.allclose(fit.translation, t)
+            used["object"] = not (np.array_equal(fit.rotation, r) and np.array_equal(fit.translation, t))
+            r, t = fit.rotation, fit.translation
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
-            object_report = {"start": fit.source, "score": round(fit.score, 4), "contact_parts": fit.contact_parts,
-                             "contact_source": fit.contact_source,
+            object_report = {"chosen": fit.source, "score": round(fit.score, 4), "trust_in_network": round(fit.trust, 3),
+                             "contact_parts": fit.contact_parts, "contact_source": fit.contact_source,
                              "contact_cm": None if fit.contact_m is None else round(fit.contact_m * 100, 2),
                              "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses}
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
                    object_report)
+
+
+def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, human_f):
+    """The network's object pose fitted locally (``fit_object``: bounded changes, the network's contact
+    kept), kept where it raises the mask IoU: the network's candidate in the object search."""
+    d0, _ = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
+    contact = np.nonzero(np.isfinite(d0))[0]
+    if len(contact) > 60:
+        contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
+    occluder = hw if hw is not None else h_sil
+    r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
+                        contact, d0[contact], max_nfev=12)
+    o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
+    if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
+        return r1, t1
+    return r, t
 
 
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
@@ -545,6 +564,12 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     a["human"]["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
     a["agreement"], a["agreement_network"] = rnd(ref.agreement), rnd(ref.agreement_network)
+    obj_iou = ref.agreement.get("object_mask_iou")
+    if mode != "none" and obj_iou is not None and obj_iou < LOW_OBJECT_AGREEMENT:
+        a.setdefault("warnings", []).append(
+            f"the object's pose is uncertain: its mesh overlaps the object's mask with IoU {obj_iou:.2f} only (the "
+            "template may differ from the real object, or the mask be wrong); check the object's name and mask, "
+            "send 'contact', or try refine=thorough")
     if ref.used["pose"]:
         result.human_vertices = ref.human_vertices
         a["human"]["joints"] = ref.human_joints.tolist()

@@ -79,7 +79,7 @@ def aggregate(rows: list[dict]) -> dict:
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
               "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
               "object_translation_error_abs_cm", "object_translation_error_depth_cm",
-              "object_translation_error_lateral_cm"):
+              "object_translation_error_lateral_cm", "object_adds_cm"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_")):
             continue
@@ -102,7 +102,7 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
              body_name: str = "anny", baseline: str | None = None, masks: str = "gt", limit: int | None = None,
              batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
              contact_on: str = "vertices", refine: str = "none", landmarks: str = "auto",
-             camera: str = "virtual") -> dict:
+             camera: str = "virtual", start: str = "network") -> dict:
     from hoitg.core.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data.dataset import SynthDataset, list_samples
@@ -146,11 +146,13 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         raise ValueError("--refine runs the service's refinement: evaluate a bundle (--export)")
     if runtime is not None:
         rows, extra = _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options, contact_on, refine,
-                                      landmarks, camera)
+                                      landmarks, camera, start)
     else:
         rows, extra = _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on), {}
     res = aggregate(rows)
-    res.update(extra)
+    if rows and "object_adds_correct" in rows[0]:
+        res["object_adds_recall"] = float(np.mean([r["object_adds_correct"] for r in rows]))
+    res.update(extra, start=start)
     res["object_errors"] = "rotation: geodesic angle; translation: of the object relative to the pelvis"
     res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
                 "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, "
@@ -230,7 +232,7 @@ def simulated_person(gt: dict, seed: int) -> dict:
 
 
 def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None, contact_on="vertices",
-                    refine: str = "none", landmarks: str = "auto", camera: str = "virtual"):
+                    refine: str = "none", landmarks: str = "auto", camera: str = "virtual", start: str = "network"):
     """A bundle through the service's own path, one image at a time (batch 1): masks (ground truth,
     the segmenter's, or none) -> crop -> ONNX -> camera-frame answer; adds the object's rotation
     and translation errors, the segmenter's mask IoU and the time of each stage."""
@@ -298,6 +300,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             k = np.asarray(gt["K"], np.float64)
             info["camera"] = parse_camera({"intrinsics": [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]}, img.shape, None)
         res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, info)
+        if start == "random":
+            wrong_start(res, i)
         t = time.perf_counter()
         cam = res.answer["camera"]
         joints_network = np.asarray(res.answer["human"]["joints"], np.float64)
@@ -327,7 +331,13 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
                               res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
                               contact_on=contact_on))
-        rows[-1].update(object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
+        tv = tmpl.vertices
+        pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
+        adds = adds_m(tv @ pr.T + rel, tv @ np.asarray(gt["object_rotation"], np.float64).T
+                      + np.asarray(gt["object_translation"], np.float64) - pelvis_gt)
+        diameter = object_diameter(tv)
+        rows[-1].update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
+                        object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
                         object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
                         object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
                         silhouette_iou_human=ans["agreement"]["human_mask_iou"],
@@ -350,6 +360,38 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                       "mask_iou_human": float(np.mean(ious["human"])) if ious["human"] else None,
                       "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
     return rows, extra
+
+
+def wrong_start(res, seed: int, shift_m: float = 0.30) -> None:
+    """The network's object pose in ``res`` replaced by a wrong one (``--start random``): a uniformly random
+    rotation and the translation moved ``shift_m`` in a random direction (both seeded by ``seed``)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng([seed, 29])
+    r = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+    d = rng.normal(size=3)
+    t = np.asarray(res.answer["object"]["translation"], np.float64) + shift_m * d / np.linalg.norm(d)
+    res.answer["object"]["rotation"], res.answer["object"]["translation"] = r.tolist(), t.tolist()
+    res.object_vertices = res.object_template_vertices @ r.T + t
+
+
+def adds_m(pred: np.ndarray, gt: np.ndarray) -> float:
+    """ADD-S (BOP): the mean distance of each predicted object point to the nearest ground-truth one (blind to
+    the object's symmetries), in metres."""
+    from scipy.spatial import cKDTree
+
+    return float(cKDTree(gt).query(pred)[0].mean())
+
+
+def object_diameter(v: np.ndarray) -> float:
+    """The largest distance between two of the template's points (its hull's vertices)."""
+    from scipy.spatial import ConvexHull
+
+    try:
+        h = v[ConvexHull(v).vertices]
+    except Exception:
+        h = v
+    return float(np.linalg.norm(h[:, None] - h[None], axis=-1).max())
 
 
 def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None, body=None) -> dict:
@@ -437,6 +479,11 @@ def evaluate_arguments(p) -> None:
                    help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
                         "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "
                         "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s)")
+    p.add_argument("--start", default="network", choices=["network", "random"],
+                   help="with --refine: start the refinement from the network's object pose, or from a wrong one "
+                        "(a random rotation, the translation moved 30 cm: how well the object fit recovers; "
+                        "object_adds_recall says in how many scenes the object ends correct by ADD-S < 10%% of "
+                        "its diameter)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
@@ -466,7 +513,7 @@ def evaluate_cli(args) -> int:
                    Path(args.checkpoint) if args.checkpoint else None, args.config, args.body, args.baseline,
                    args.masks, args.limit, threads=args.threads, seg_options=seg_options(args),
                    smplh_dir=Path(args.smplh_dir) if args.smplh_dir else None, contact_on=args.contact_on,
-                   refine=args.refine, landmarks=args.landmarks, camera=args.camera)
+                   refine=args.refine, landmarks=args.landmarks, camera=args.camera, start=args.start)
     print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 

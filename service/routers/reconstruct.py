@@ -14,6 +14,7 @@ from fastapi import APIRouter, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 
 from hoitg.core.catalog import UnknownObjectError
+from hoitg.core.object_search import parse_contact
 from hoitg.core.preprocess import InputError, prepare_inputs
 from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
 from hoitg.core.results import b64, build_result, mask_png
@@ -43,7 +44,10 @@ async def reconstruct(
                                                           "out of the box by GrabCut when no object mask is sent")] = None,
     keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
                                                          "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
-    refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all")] = None,
+    refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all|thorough")] = None,
+    contact: Annotated[Optional[str], Form(description="the body parts that touch the object, comma-separated: "
+                                                       "hands, left_hand, right_hand, pelvis, back, feet (or none); "
+                                                       "without it they are found from the photo")] = None,
     focal_px: Annotated[Optional[str], Form(description="the photo camera's focal length, px: f or [fx, fy] "
                                                         "(the answer is then in that camera)")] = None,
     intrinsics: Annotated[Optional[str], Form(description="[fx, fy, cx, cy] of the photo's camera, px")] = None,
@@ -80,7 +84,7 @@ async def reconstruct(
         cam = {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm}
         return await _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
                                   keypoints, refine or refine_form, answer_type == GLB, includes, return_masks,
-                                  ticket, cam)
+                                  ticket, cam, contact)
     except asyncio.TimeoutError:
         return error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
                       {"Retry-After": "5"})
@@ -92,7 +96,7 @@ async def reconstruct(
             s.trim_memory()
 
 async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                       keypoints, refine, want_glb, includes, return_masks, ticket, camera=None):
+                       keypoints, refine, want_glb, includes, return_masks, ticket, camera=None, contact=None):
     t0 = time.perf_counter()
     st = s.settings
     deadline = t0 + st.request_timeout_s
@@ -109,6 +113,10 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
     mode = (refine or st.refine).strip().lower()
     if mode not in MODES:
         return error(422, f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
+    try:
+        parts = parse_contact(contact)
+    except ValueError as e:
+        return error(422, str(e)[:300])
     # decoding and warping take tens of ms on a photo: off the event loop
     prep, masks, mask_info, t_decode = await s.off_loop(
         left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
@@ -125,7 +133,7 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
     result = build_result(s.bundle, prep, out, object_id, mask_info)
     await s.off_loop(left(), refine_result, result, prep, masks, mode,
                      landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
-                     mask_info.get("person"))
+                     mask_info.get("person"), parts)
     t_ref = time.perf_counter()
     answer = result.answer
     glb = None

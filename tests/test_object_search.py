@@ -1,0 +1,141 @@
+"""The global object search (hoitg.core.object_search): scenes rendered from known poses, searched from a
+wrong start, must come back to the rendered pose; the search is deterministic and stable."""
+import numpy as np
+import pytest
+
+from hoitg.core.object_search import infer_contact, parse_contact, search_object
+from hoitg.core.refine import _rot
+from hoitg.core.scoring import contact_cm, project_silhouette
+
+W, H = 640, 480
+FOCAL = np.array([600.0, 600.0])
+PRINCIPAL = np.array([W / 2, H / 2])
+# the body's frame (y up, facing +z) -> the camera's (y down), facing the camera
+TO_CAMERA = np.diag([1.0, -1.0, -1.0])
+
+
+def adds(v_pred, v_true):
+    from scipy.spatial import cKDTree
+
+    return float(cKDTree(v_true).query(v_pred)[0].mean())
+
+
+def add(v_pred, v_true):
+    """ADD: the mean distance of corresponding points (for an object without symmetries)."""
+    return float(np.linalg.norm(v_pred - v_true, axis=1).mean())
+
+
+def diameter(v):
+    return float(np.linalg.norm(v[:, None] - v[None], axis=-1).max())
+
+
+def make_person():
+    """The shipped body at rest (arms out), 2.6 m in front of the camera, facing it."""
+    from hoitg.core.body import body_for_bundle
+    from hoitg.core.bundle import Bundle
+
+    bundle = Bundle.load("exports/default")
+    body, why = body_for_bundle(bundle)
+    assert body is not None, why
+    v, j = body.forward(np.zeros(10), np.tile(np.eye(3), (52, 1, 1)))
+    at = np.array([-0.15, 0.05, 2.6])
+    return v @ TO_CAMERA.T + at, j @ TO_CAMERA.T + at, bundle.faces, bundle.catalog
+
+
+@pytest.fixture(scope="module")
+def person():
+    return make_person()
+
+
+def render(verts, faces):
+    return project_silhouette(verts, faces, FOCAL, PRINCIPAL, (H, W))
+
+
+def search(catalog, name, r_true, t_true, r_start, t_start, human_v, human_f, joints, **kw):
+    tmpl = catalog[name]
+    obj_v = tmpl.vertices @ r_true.T + t_true
+    hm, om = render(human_v, human_f), render(obj_v, tmpl.faces)
+    # what the photo shows: the person in front of the object where they overlap
+    om &= ~hm
+    fit = search_object(name, tmpl.vertices, tmpl.faces, r_start, t_start, om, hm, (H, W), FOCAL, PRINCIPAL,
+                        human_v, human_f, joints, **kw)
+    return fit, tmpl, obj_v, om, hm
+
+
+def test_a_chair_turned_90_degrees_from_the_network_is_found(person):
+    human_v, joints, faces, catalog = person
+    # the chair beside the person, turned 35 degrees about the vertical (its sides and back show)
+    r_true = _rot(np.array([0.0, np.radians(35), 0.0]))
+    t_true = np.array([0.75, 0.35, 2.7])
+    r_net = _rot(np.array([0.0, np.radians(90), 0.0])) @ r_true
+    fit, tmpl, obj_v, om, hm = search(catalog, "chairblack", r_true, t_true, r_net, t_true + [0.1, 0.0, 0.2],
+                                      human_v, faces, joints, contact=[])
+    got = tmpl.vertices @ fit.rotation.T + fit.translation
+    err = add(got, obj_v)
+    assert add(tmpl.vertices @ r_net.T + t_true, obj_v) > 0.15 * diameter(tmpl.vertices)  # the start is wrong
+    assert err < 0.1 * diameter(tmpl.vertices), err
+    assert fit.source == "search" and fit.iou > 0.7
+
+
+def test_a_ball_held_out_in_the_hand_ends_in_the_hand(person):
+    human_v, joints, faces, catalog = person
+    from hoitg.core.joints import JOINT_NAMES
+
+    tip = joints[JOINT_NAMES.index("right_middle_tip")]
+    ball = catalog["basketball"]
+    radius = float(np.linalg.norm(ball.vertices, axis=1).max())
+    t_true = tip + np.array([-0.02, -radius * 0.9, 0.0])  # resting on the hand, out at the side
+    # the network put it at the waist, 60 cm away
+    t_net = joints[0] + np.array([0.0, 0.0, -0.25])
+    fit, tmpl, obj_v, om, hm = search(catalog, "basketball", np.eye(3), t_true, np.eye(3), t_net, human_v, faces,
+                                      joints)
+    assert "right_hand" in fit.contact_parts and fit.contact_source == "photo"
+    got = tmpl.vertices @ fit.rotation.T + fit.translation
+    hand = contact_cm(joints, got, tmpl.faces, ["right_hand"])["contact_cm"]
+    assert hand < 5.0, hand
+    # where on the ball the hand is, the photo cannot tell exactly: within 20% of its diameter
+    assert adds(got, obj_v) < 0.2 * diameter(tmpl.vertices)
+    assert fit.iou > 0.8
+
+
+def test_the_same_request_gives_the_same_answer_and_tiny_changes_do_not_flip_it(person):
+    human_v, joints, faces, catalog = person
+    r_true = _rot(np.array([0.2, 0.9, 0.1]))
+    t_true = np.array([0.6, 0.1, 2.6])
+    r_net = _rot(np.array([1.2, 0.0, 0.4])) @ r_true
+    t_net = t_true + [0.2, -0.1, 0.3]
+    a = search(catalog, "suitcase", r_true, t_true, r_net, t_net, human_v, faces, joints, contact=[])[0]
+    b = search(catalog, "suitcase", r_true, t_true, r_net, t_net, human_v, faces, joints, contact=[])[0]
+    np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-9)
+    np.testing.assert_allclose(a.translation, b.translation, atol=1e-9)
+    # the network's outputs moved by 1e-5: the same answer (no other hypothesis wins)
+    c = search(catalog, "suitcase", r_true, t_true, _rot(np.full(3, 1e-5)) @ r_net, t_net + 1e-5, human_v, faces,
+               joints, contact=[])[0]
+    tmpl = catalog["suitcase"]
+    assert adds(tmpl.vertices @ c.rotation.T + c.translation, tmpl.vertices @ a.rotation.T + a.translation) < 0.005
+    # and the search found the rendered pose from a start 70 degrees off (up to the box's look-alike flips:
+    # ADD-S, as BOP scores symmetric objects)
+    assert adds(tmpl.vertices @ a.rotation.T + a.translation, tmpl.vertices @ r_true.T + t_true) < 0.1 * diameter(
+        tmpl.vertices)
+
+
+def test_contact_parts_from_the_photo_and_the_request(person):
+    human_v, joints, faces, catalog = person
+    hm = render(human_v, faces)
+    # an object mask under the right hand's fingers -> the right hand; far from the body -> nothing
+    uv = joints[:, :2] / joints[:, 2:3] * FOCAL + PRINCIPAL
+    from hoitg.core.joints import JOINT_NAMES
+
+    x, y = uv[JOINT_NAMES.index("right_middle_tip")].astype(int)
+    om = np.zeros((H, W), bool)
+    om[y:y + 30, x - 15:x + 15] = True
+    om &= ~hm
+    assert infer_contact(joints, om, hm, FOCAL, PRINCIPAL) == ["right_hand"]
+    far = np.zeros((H, W), bool)
+    far[10:40, 600:630] = True
+    assert infer_contact(joints, far, hm, FOCAL, PRINCIPAL) == []
+    assert parse_contact("pelvis, left_hand") == ["left_hand", "pelvis"]
+    assert parse_contact("none") == []
+    assert parse_contact(None) is None
+    with pytest.raises(ValueError, match="contact takes .* not 'elbow'"):
+        parse_contact("hands,elbow")
