@@ -50,6 +50,7 @@ class Row:
     instances: str | None = None  # a JSON string (the contents of the instances file)
     problems: list = field(default_factory=list)
     object_box: list | None = None  # [x, y, w, h] around the object: GrabCut cuts its mask out
+    contact: list | None = None  # the body parts touching the object (hoitg.core.object_search.parse_contact)
 
 
 # ------------------------------------------------------------------ inputs
@@ -115,6 +116,13 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
             row.problems.append("no image path")
         row.bbox = _box_column(r, "bbox", row.problems)
         row.object_box = _box_column(r, "object_box", row.problems)
+        if r.get("contact") not in (None, ""):
+            from hoitg.core.object_search import parse_contact
+
+            try:
+                row.contact = parse_contact(r["contact"] if isinstance(r["contact"], (str, list)) else str(r["contact"]))
+            except (ValueError, TypeError) as e:
+                row.problems.append(f"contact: {e}")
         inst = r.get("instances")
         if inst:
             ip = Path(rel(inst)) if isinstance(inst, str) and not inst.strip().startswith(("[", "{")) else None
@@ -223,23 +231,23 @@ class LocalRunner:
     def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None,
                  refine: str = "all", runtime: str = "ort"):
         from hoitg.core.bundle import Bundle
-        from hoitg.core.runtime import Runtime
-        from hoitg.core.segment import build_chain
+        from hoitg.core.reconstructor import Reconstructor
 
         self.bundle = Bundle.load(export)
-        self.runtime = Runtime(self.bundle, threads, runtime=runtime)
-        self.segmenter = build_chain(self.bundle, threads=threads, **(seg or {}))
+        self.reconstructor = Reconstructor.open(self.bundle, threads, runtime=runtime, refine=refine, seg=seg)
+        self.runtime = self.reconstructor.runtime
         self.batch_size = batch_size
         self.refine = refine
         self.catalog_names = self.bundle.catalog.names
 
     def run(self, rows: list[Row], stop=None):
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
-        ``stop`` (a threading.Event) is set, no new batch is started."""
-        from hoitg.core.preprocess import InputError, prepare_inputs
-        from hoitg.core.refine import landmarks_for_fit, needs_landmarks, refine_result
-        from hoitg.core.results import build_result
+        ``stop`` (a threading.Event) is set, no new batch is started. The network runs once per chunk of
+        ``batch_size`` rows, between the Reconstructor's two halves."""
+        from hoitg.core.preprocess import InputError
+        from hoitg.core.reconstructor import Request
 
+        rec = self.reconstructor
         for k in range(0, len(rows), self.batch_size):
             if stop is not None and stop.is_set():
                 return
@@ -249,25 +257,17 @@ class LocalRunner:
             for r in chunk:
                 try:
                     img, hm, om = _read_row(r)
-                    oid = self.bundle.catalog.index(r.object)
-                    prep, masks, mask_info, _ = prepare_inputs(img, hm, om, r.instances, r.bbox,
-                                                               self.catalog_names[oid], object_id=oid,
-                                                               segmenter=self.segmenter, object_box=r.object_box,
-                                                               want_landmarks=needs_landmarks(self.refine),
-                                                               pre=self.bundle.preprocessing)
-                    ready.append((r, oid, prep, mask_info, masks))
+                    ready.append((r, rec.prepare(Request(img, r.object, hm, om, r.instances, r.bbox, r.object_box,
+                                                         contact=r.contact))))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
             if not ready:
                 continue
-            out = self.runtime.run(np.stack([x[2].crop for x in ready]), np.array([x[1] for x in ready]))
+            out = self.runtime.run(np.stack([p.prep.crop for _, p in ready]), np.array([p.object_id for _, p in ready]))
             dt = (time.perf_counter() - t0) / len(ready)
-            for b, (r, oid, prep, mask_info, masks) in enumerate(ready):
+            for b, (r, p) in enumerate(ready):
                 t1 = time.perf_counter()
-                res = build_result(self.bundle, prep, {k2: v[b] for k2, v in out.items()}, oid, mask_info)
-                refine_result(res, prep, masks, self.refine,
-                              landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
-                              mask_info.get("person"))
+                res = rec.finish(p, {k2: v[b] for k2, v in out.items()})
                 yield r, res.answer, res.glb(), None, dt + time.perf_counter() - t1
 
 
@@ -304,6 +304,8 @@ class ServerRunner:
             data["object_box"] = json.dumps(row.object_box)
         if self.refine:
             data["refine"] = self.refine
+        if row.contact is not None:
+            data["contact"] = ",".join(row.contact) or "none"
         if row.instances:
             data["instances"] = row.instances
         delay = 0.5

@@ -161,3 +161,52 @@ def test_bad_keypoints_and_refine_get_422(lite_bundle):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.mark.parametrize("focal", ["32", "100", "647"])
+def test_full_frame_masks_with_short_focal_lengths_never_fail(lite_bundle, focal):
+    """Masks that fill the frame with a real camera of a short focal length (the hardening issue's 500s):
+    the answer comes back, refined or, where a fit cannot run, the network's with a warning."""
+    import cv2
+
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor, Request
+
+    rng = np.random.default_rng(3)
+    photo = cv2.imencode(".jpg", rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))[1].tobytes()
+    hm = np.zeros((480, 640), np.uint8)
+    hm[:, :400] = 255
+    om = np.zeros((480, 640), np.uint8)
+    om[:, 400:] = 255
+    rec = Reconstructor.open(Bundle.load(lite_bundle[0]), threads=1)
+    res = rec(Request(image=photo, object="chairblack", human_mask=cv2.imencode(".png", hm)[1].tobytes(),
+                      object_mask=cv2.imencode(".png", om)[1].tobytes(), camera={"focal_px": focal}))
+    a = res.answer
+    assert a["camera"]["focal_px"] == [float(focal)] * 2
+    assert np.isfinite(np.asarray(a["object"]["translation"])).all()
+    if "error" in a["refine"]:
+        assert any("refinement failed" in w for w in a["warnings"])
+
+
+def test_a_failing_fit_answers_with_the_networks_pose_and_a_warning(lite_bundle, tiny_data, monkeypatch):
+    from hoitg.core import object_search
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor, Request
+
+    def broken(*a, **k):
+        raise FloatingPointError("made to fail")
+
+    monkeypatch.setattr(object_search, "search_object", broken)
+    path = tiny_data / "samples" / "000000"
+    req = Request(image=(path.parent / "000000.jpg").read_bytes(), object="backpack",
+                  human_mask=(path.parent / "000000_human.png").read_bytes(),
+                  object_mask=(path.parent / "000000_object.png").read_bytes(), refine="object")
+    rec = Reconstructor.open(Bundle.load(lite_bundle[0]), threads=1)
+    res = rec(req)
+    a = res.answer
+    assert a["refine"]["error"] == "FloatingPointError: made to fail"
+    assert a["object"]["rotation"] == a["object"]["network"]["rotation"]
+    assert any("refinement failed" in w for w in a["warnings"])
+    # and with the fit working again, the same request is refined
+    monkeypatch.undo()
+    assert "error" not in rec(req).answer["refine"]

@@ -320,7 +320,7 @@ class Scene:
     (depth map and nearby vertices), the touching parts' points."""
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
-                 seed: int = 0):
+                 seed: int = 0, contact_all: bool = True):
         from hoitg.core.refine import surface_samples, vertex_normals
 
         self.coarse, self.fine = object_views(om, focal, principal)
@@ -330,6 +330,9 @@ class Scene:
         self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
         self.parts = list(parts)
         self.contact_sets = _contact_sets(joints, parts)
+        # which of the point sets is a hand (both_hands/hands give one set per hand)
+        self.hand_set = [h for p in parts for h in ([True, True] if p == "hands" else [p.endswith("_hand")])]
+        self.contact_all = contact_all
         self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
         self.grids = {}
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
@@ -379,10 +382,23 @@ class Scene:
 
     # -- terms, for one pose
     def contact_m(self, p3: np.ndarray) -> float | None:
-        """The touching parts' mean distance to the nearest of the object's points."""
+        """The touching parts' distance to the nearest of the object's points: their mean where the request
+        named them (each must touch), the nearest one's where the photo suggested them (a hand next to the
+        object's mask may only be near it)."""
         if not self.contact_sets:
             return None
-        return float(np.mean([np.sqrt(((s[:, None, :] - p3[None]) ** 2).sum(-1)).min() for s in self.contact_sets]))
+        d = [np.sqrt(((s[:, None, :] - p3[None]) ** 2).sum(-1)).min() for s in self.contact_sets]
+        return float(self._combine(np.array(d)))
+
+    def _combine(self, d: np.ndarray):
+        """Per-part distances [P, ...] -> one: the mean where the request named the parts; where the photo
+        suggested them, the pelvis, back and feet each count and the hands as the nearer one."""
+        if self.contact_all:
+            return d.mean(0)
+        hands = [k for k, h in enumerate(self.hand_set) if h]
+        body = [k for k, h in enumerate(self.hand_set) if not h]
+        parts = [d[k] for k in body] + ([d[hands].min(0)] if hands else [])
+        return np.mean(parts, 0)
 
     def penetration(self, p3: np.ndarray) -> np.ndarray:
         """Per point: how deep it lies inside the body (m, 0 outside)."""
@@ -448,12 +464,13 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
     cost = np.zeros(len(steps))
     if scene.contact_sets:
         rr = float(ray @ ray)
+        per_set = []
         for cs in scene.contact_sets:  # [k, 3] -> the nearest object point at every depth step
             a = (cs[:, None, :] - p0[None]).reshape(-1, 3)  # |a - dz ray|^2 = |a|^2 - 2 dz a.ray + dz^2 |ray|^2
             aa, ar = (a * a).sum(1), a @ ray
             d2 = aa[None] - 2 * steps[:, None] * ar[None] + (steps ** 2)[:, None] * rr
-            d = np.sqrt(np.maximum(d2.min(1), 0.0))
-            cost += np.maximum(0.0, d - CONTACT_TOL_M) * 10 / len(scene.contact_sets)
+            per_set.append(np.sqrt(np.maximum(d2.min(1), 0.0)))
+        cost += np.maximum(0.0, scene._combine(np.array(per_set)) - CONTACT_TOL_M) * 10
     else:
         cost += np.abs(t[2] + steps * ray[2] - scene.depth_ref) * 0.5
     # the depth order at every step (the projection taken as the start's, the depth moved)
@@ -545,7 +562,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px), "photo"
     else:
         parts, source = list(contact), "request"
-    scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed)
+    scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
+                  contact_all=source == "request")
     r_net = np.asarray(r_net, np.float64)
     t_net = np.asarray(t_net, np.float64)
     up_person = j[_J["neck"]] - j[_J["pelvis"]]
@@ -624,11 +642,26 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
         if np.linalg.norm(t - t0) > limit_m:
             t = t0 + (t - t0) * limit_m / np.linalg.norm(t - t0)
             break
-    s, iou, c, pen = score_pose(scene, fit.rotation, t)
-    if fit.source == "network":
-        s = iou + W_NETWORK * fit.trust
-    if pen >= fit.penetration_m or s < fit.score:
+    # or moved along its viewing ray only (its outline stays): the nearest depth where it no longer sinks in
+    ray = t0 / t0[2]
+    for dz in sorted(np.arange(-0.15, 0.151, 0.01), key=abs)[1:]:
+        if float(scene.penetration(pts @ fit.rotation.T + t0 + dz * ray).max()) <= PENETRATION_TOL_M:
+            t_ray = t0 + dz * ray
+            break
+    else:
+        t_ray = None
+    best = None
+    for cand in (t, t_ray):
+        if cand is None:
+            continue
+        s, iou, c, pen = score_pose(scene, fit.rotation, cand)
+        if fit.source == "network":
+            s = iou + W_NETWORK * fit.trust
+        if pen < fit.penetration_m and s >= fit.score - 0.02 and (best is None or s > best[0]):
+            best = (s, iou, c, pen, cand)
+    if best is None:
         return fit
+    s, iou, c, pen, t = best
     if _DEBUG:
         print(f"  push-out {np.linalg.norm(t - t0) * 100:.1f} cm: pen {fit.penetration_m:.3f} -> {pen:.3f}, "
               f"iou {fit.iou:.3f} -> {iou:.3f}, contact {fit.contact_m} -> {c}")

@@ -22,6 +22,7 @@ mesh with its mask, leaving out the pixels of the other mask, where either may h
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -41,6 +42,7 @@ def needs_landmarks(mode: str) -> bool:
     """Whether the mode's fits use the person's 2D landmarks (the person model runs for them)."""
     return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
+log = logging.getLogger("hoitg.refine")
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
 
@@ -179,7 +181,7 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
     improves, and the mesh's silhouette there. ``s0``: its silhouette as it is, when known."""
     rng = rng or np.random.default_rng(0)
     s0 = silhouette(verts, faces, view) if s0 is None else s0
-    z = float(np.median(verts[:, 2]))
+    z = max(float(np.median(verts[:, 2])), 0.05)  # bounds need z > 0 (a scene behind the camera is refused earlier)
     c = np.array([view.cx, view.cy])
     f = np.array([view.fx, view.fy])
     have_mask = hm is not None and hm.any() and s0.any()
@@ -547,19 +549,30 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
         from hoitg.core.pose import world_bones
 
         ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
-    ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
-                 masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
-                 landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"])
+    try:
+        ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
+                     masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
+                     landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"])
+    except Exception as e:  # noqa: BLE001 - a fit must never fail a request that passed validation
+        log.warning("refinement failed (%s: %s); answering with the network's pose", type(e).__name__, e,
+                    exc_info=True)
+        a["refine"] = {"mode": mode, "human": False, "object": False, "pose": False,
+                       "error": f"{type(e).__name__}: {str(e)[:200]}"}
+        a.setdefault("warnings", []).append(
+            f"the refinement failed on this input ({type(e).__name__}); the answer is the network's own pose. "
+            "Please report it with the photo and masks if you can")
+        a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
+        return None
     a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
     articulated = ref.used["pose"] and (ref.pose or {}).get("kind") == "articulated"
     a["human"]["pose_source"] = "landmarks" if articulated else "network"
     if ref.pose is not None:
         a["refine"]["pose_stage"] = ref.pose
-    if ref.object_fit is not None:
-        a["refine"]["object_fit"] = ref.object_fit
         err = ref.pose.get("landmark_error_px")
         if err:
             a["human"]["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]
+    if ref.object_fit is not None:
+        a["refine"]["object_fit"] = ref.object_fit
     a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
     a["human"]["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
