@@ -16,6 +16,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from pydantic import ValidationError
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -219,7 +220,15 @@ def serve_cli(args) -> int:
         overrides["bundled_segmenter"] = False
     if getattr(args, "no_person_model", False):
         overrides["person_model"] = False
-    settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+    try:
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as e:  # a bad setting stops the start, with what is wrong (never a 422 per request)
+        import sys
+
+        for err in e.errors():
+            name = ".".join(str(x) for x in err["loc"])
+            print(f"hoitg serve: bad setting {name} (HOITG_{name.upper()}): {err['msg']}", file=sys.stderr)
+        return 2
     configure_logging(settings.log_format)
     if settings.malloc_arenas:
         limit_malloc_arenas(settings.malloc_arenas)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pydantic import field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -52,5 +53,22 @@ class Settings(BaseSettings):
     bundled_segmenter: bool = True
     # the bundle's person model (MediaPipe BlazePose on ONNX): the person's mask and landmarks
     person_model: bool = True
-    # refinement after the network (docs/SERVICE.md, "Refinement"): none|object|human|pose|all
+    # refinement after the network (docs/SERVICE.md, "Refinement"): none|object|human|pose|all|thorough
     refine: str = "all"
+
+    @field_validator("refine")
+    @classmethod
+    def _refine_mode(cls, v: str) -> str:
+        from hoitg.core.refine import MODES
+
+        v = v.strip().lower()
+        if v not in MODES:
+            raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {v[:40]!r}")
+        return v
+
+    @field_validator("log_format")
+    @classmethod
+    def _log_format(cls, v: str) -> str:
+        if v not in ("text", "json"):
+            raise ValueError(f"log_format must be text or json, not {v[:40]!r}")
+        return v

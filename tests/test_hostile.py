@@ -307,3 +307,40 @@ def test_an_unexpected_error_is_a_json_500_with_the_request_id(lite_bundle):
             time.sleep(0.1)
         m = c.get("/metrics").text
         assert 'hoitg_errors_total{code="500"} 1.0' in m
+
+
+@pytest.mark.parametrize("kind", ["jpeg", "png"])
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_every_exif_orientation_of_jpeg_and_png_gives_the_upright_answer(scene, kind, orientation):
+    """A photo stored turned, with the EXIF orientation that turns it upright (JPEG's APP1 or PNG's eXIf
+    chunk), crops exactly as the upright photo does, with upright masks and, where the stored size differs
+    (orientations 5-8), with masks of the stored size too."""
+    from PIL import Image
+
+    from hoitg.core.preprocess import orient_like_photo, prepare_inputs
+
+    jpg, hm, om = scene
+    upright = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    undo = {1: lambda a: a, 2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+            5: lambda a: a.swapaxes(0, 1), 6: lambda a: np.rot90(a, 1), 7: lambda a: np.rot90(a, 2).swapaxes(0, 1),
+            8: lambda a: np.rot90(a, -1)}[orientation]
+    stored = np.ascontiguousarray(undo(upright))
+    assert np.array_equal(orient_like_photo(stored, orientation), upright)  # the test's own inverse is right
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    buf = io.BytesIO()
+    Image.fromarray(stored[..., ::-1]).save(buf, "JPEG" if kind == "jpeg" else "PNG", exif=exif.tobytes(),
+                                            **({"quality": 95} if kind == "jpeg" else {}))
+    ref_photo = png(upright)
+    masks = [(png(hm), png(om))]
+    if orientation >= 5:
+        masks.append((png(np.ascontiguousarray(undo(hm))), png(np.ascontiguousarray(undo(om)))))
+    ref, ref_masks, _, _ = prepare_inputs(ref_photo, png(hm), png(om), None, None, "stool")
+    for h_png, o_png in masks:
+        prep, used, _, _ = prepare_inputs(buf.getvalue(), h_png, o_png, None, None, "stool")
+        assert prep.image_size == ref.image_size == (W, H)
+        assert np.allclose(prep.crop_box, ref.crop_box, atol=1e-6)
+        assert np.array_equal(used[0], ref_masks[0]) and np.array_equal(used[1], ref_masks[1])
+        # the pixels too (JPEG within its compression error)
+        err = np.abs(prep.crop.astype(np.float32) - ref.crop.astype(np.float32))[:3].mean()
+        assert err < (0.03 if kind == "jpeg" else 1e-6), err

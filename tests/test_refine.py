@@ -210,3 +210,15 @@ def test_a_failing_fit_answers_with_the_networks_pose_and_a_warning(lite_bundle,
     # and with the fit working again, the same request is refined
     monkeypatch.undo()
     assert "error" not in rec(req).answer["refine"]
+
+
+def test_a_bad_refine_setting_stops_the_server_at_start():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, HOITG_REFINE="bogus")
+    r = subprocess.run([sys.executable, "-m", "hoitg.cli", "serve"], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2
+    assert "refine must be one of none|object|human|pose|all|thorough, not 'bogus'" in r.stderr

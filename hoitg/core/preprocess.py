@@ -58,7 +58,7 @@ def image_header(data: bytes, what: str = "image"):
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(data)) as im:
                 size = im.size
-                orient, f35 = _exif_orientation_and_focal(im) if kind == "jpeg" else (1, None)
+                orient, f35 = _exif_orientation_and_focal(im)  # JPEG APP1 or PNG eXIf: OpenCV turns both
     except Image.DecompressionBombError:
         # PIL refuses to open past 2x its pixel limit; the header still says the size
         size, orient, f35 = _header_size(data, kind), 1, None
