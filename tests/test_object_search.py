@@ -139,3 +139,28 @@ def test_contact_parts_from_the_photo_and_the_request(person):
     assert parse_contact(None) is None
     with pytest.raises(ValueError, match="contact takes .* not 'elbow'"):
         parse_contact("hands,elbow")
+
+
+def test_grabcut_from_a_box_is_the_same_every_time():
+    """The same photo and box give the same mask, call after call and on the service's worker threads
+    (GrabCut's k-means draws from OpenCV's thread-local generator, which the cut seeds)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    from hoitg.core.segment import grabcut_object
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (0, 0), 3)
+    cv2.circle(img, (170, 120), 45, (200, 60, 40), -1)
+    disc = np.zeros((240, 320), np.uint8)
+    cv2.circle(disc, (170, 120), 45, 1, -1)
+    first = grabcut_object(img, [110, 60, 120, 120], None)
+    assert first is not None and (first & disc.astype(bool)).sum() / (first | disc.astype(bool)).sum() > 0.9
+
+    def again(_):
+        cv2.randu(np.zeros((50, 50), np.float32), 0, 1)  # something else drew from the generator
+        return grabcut_object(img, [110, 60, 120, 120], None)
+    with ThreadPoolExecutor(4) as ex:
+        for got in ex.map(again, range(8)):
+            assert np.array_equal(got, first)

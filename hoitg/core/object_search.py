@@ -1,28 +1,40 @@
 """The object's pose found where the photo shows it: a global, interaction-aware search. Torch-free.
 
 On a real photo the network's object pose can be far off (it learnt from renders), so the refinement
-does not only polish the network's answer: it searches.
+does not only polish the network's answer: it searches, and keeps the network's answer only where the
+photo agrees with it.
 
 1. **Contact** (``infer_contact``): which body parts touch the object. The request's ``contact`` field
-   when sent; else from the photo: a hand whose projected wrist or finger joints lie on or next to the
-   object's mask; the pelvis when the person's hips are over the object's mask (sitting on it); the back
-   when the object lies against the torso with no hand on it; the feet when the object lies under them.
-2. **Hypotheses**: rotations covering SO(3) (a seeded uniform set: 240, ``thorough`` 1,000), the object
-   upright about the person's and the camera's vertical (24 turns each), and the network's own. Each is
-   put on the object mask's ray at the depth of the touching part (else of the person's surface next to
-   the object), so its size in the photo follows from the template's metric size; its place in the image
-   is the best 2D shift of its silhouette against the mask (one FFT correlation over an object-centred
-   64 px grid, occlusion-aware: the person's pixels neither reward nor penalise).
-3. The best ones by that silhouette IoU get their **depth** along the viewing ray from the contact (the
-   touching parts within 2 cm of the surface) and the depth order (an object point that projects onto
-   the person's pixels must lie behind the person's surface there); then the best few are **refined**
-   in 6 DoF (Levenberg-Marquardt with soft-L1) on a finer grid (FINE_PX): silhouette (points inside the mask or
-   where the person hides it, the mask's outline on the projected outline), contact, no point inside
-   the body, depth order, a weak pull toward the network's rotation.
-4. **Selection, not gates**: each refined hypothesis (the network's answer, refined the same way, is one
-   of them) gets one score, ``score = IoU - 0.4 * contact excess / 10 cm - 0.4 * penetration / 5 cm +
-   0.15 * agreement_network * closeness to the network's rotation`` (each term capped at 1), and the
-   best is the answer. Every random draw is seeded: the same request gives the same answer.
+   when sent; else from the photo: a hand whose projected wrist or finger joints (or the person model's
+   wrist landmark) lie on or within 8% of the person's height of the object's mask; the pelvis when the
+   hips are next to the mask, the object's pixels lie under them and its top under the hips is at hip
+   height (a seat, not a box held at the waist); the back when the object lies against the torso and no
+   hand is on it; the feet when it lies at and below them. Parts the request names must each touch (their
+   mean distance counts); parts the photo suggests count as the pelvis, back and feet each and the hands
+   as the nearer one (a hand next to a mask may only be near it).
+2. **Hypotheses**: rotations covering SO(3) (a seeded uniform set: 240; ``thorough`` 1,000), the object
+   upright (its -y axis) along the camera's and the person's vertical with 24 turns each (36), and the
+   network's own. Each is put on the object mask's ray at the depth of the touching parts (else of the
+   person's surface next to the object), so its size in the photo follows from the template's metric
+   size; its place in the image is the best 2D shift of its silhouette (splatted surface points) against
+   the mask (one FFT correlation over an object-centred grid of COARSE_PX, occlusion-aware: the person's
+   pixels neither reward nor penalise).
+3. The best by that IoU get their **depth** along the viewing ray from the contact (the parts within 2 cm
+   of the surface) and the depth order (where the photo shows the person, the object lies behind the
+   person's surface); the best of those by their filled silhouette's IoU on a finer grid (FINE_PX) are
+   **refined** in 6 DoF (least squares with soft-L1): silhouette (points inside the mask or where the
+   person hides it, the mask's outline on the projected outline), contact, no point inside the body,
+   depth order.
+4. **Selection, not gates**: the network's candidate is its answer fitted locally (bounded changes, the
+   contact it predicted kept: ``hoitg.core.refine.fit_object``); it scores its IoU plus
+   ``W_NETWORK * trust``, where the trust (0..1) grows with that IoU from TRUST_FROM to TRUST_FULL (in its
+   own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
+   agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
+   min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)``. The
+   best score is the answer; where it sinks into the body it is pushed out (along the body's normals, or
+   along its viewing ray, which keeps its outline) if that does not lower its score. Every random draw is
+   seeded and the local fits start from poses rounded to 1 mm / 1 mrad: the same request gives the same
+   answer, and float noise of the network's outputs does not flip it.
 """
 from __future__ import annotations
 

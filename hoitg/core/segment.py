@@ -302,6 +302,9 @@ def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterat
         return None
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
+        # GrabCut's colour models start from k-means on OpenCV's (thread-local) random generator: seeded, the
+        # same request gives the same mask (unseeded, one request in twelve came back with another one)
+        cv2.setRNGSeed(0)
         cv2.grabCut(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     except cv2.error:
         return None  # a box GrabCut cannot model (e.g. one colour only): the caller falls back
