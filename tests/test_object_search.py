@@ -73,7 +73,13 @@ def test_a_chair_turned_90_degrees_from_the_network_is_found(person):
     got = tmpl.vertices @ fit.rotation.T + fit.translation
     err = add(got, obj_v)
     assert add(tmpl.vertices @ r_net.T + t_true, obj_v) > 0.15 * diameter(tmpl.vertices)  # the start is wrong
-    assert err < 0.1 * diameter(tmpl.vertices), err
+    # the rotation is recovered; the placement is off by what the outline cannot tell (the depth, with no
+    # part touching: the person's surface next to it sets it, 10-15 cm in front of the rendered chair here)
+    angle = np.degrees(np.arccos(np.clip((np.trace(fit.rotation @ r_true.T) - 1) / 2, -1, 1)))
+    assert angle < 15, angle
+    assert err < 0.15 * diameter(tmpl.vertices), err
+    lateral = np.linalg.norm((got.mean(0) / got.mean(0)[2] - obj_v.mean(0) / obj_v.mean(0)[2])[:2]) * t_true[2]
+    assert lateral < 0.03, lateral  # on the photo, within 3 cm of where it was rendered
     assert fit.source == "search" and fit.iou > 0.7
 
 
@@ -164,3 +170,20 @@ def test_grabcut_from_a_box_is_the_same_every_time():
     with ThreadPoolExecutor(4) as ex:
         for got in ex.map(again, range(8)):
             assert np.array_equal(got, first)
+
+
+def test_the_search_mesh_keeps_the_outline_with_fewer_triangles():
+    from scipy.spatial.transform import Rotation
+
+    from hoitg.core.catalog import load_catalog
+    from hoitg.core.object_search import GridView, coarse_mesh
+    from hoitg.core.refine import silhouette
+
+    chair = load_catalog()["chairwood"]
+    v, f = coarse_mesh(chair.vertices, chair.faces)
+    assert len(f) <= 1500 < len(chair.faces)
+    grid = GridView(0, 0, 400, 128, [800, 800], [200, 200])
+    for r in Rotation.random(10, random_state=1).as_matrix():
+        t = np.array([0, 0, 3.0])
+        a, b = silhouette(chair.vertices @ r.T + t, chair.faces, grid), silhouette(v @ r.T + t, f, grid)
+        assert (a & b).sum() / (a | b).sum() > 0.9

@@ -337,6 +337,7 @@ class Scene:
 
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
+        self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]
         self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
@@ -457,12 +458,52 @@ def _hull_edge(om, hm, valid) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ search
+_COARSE_CACHE: dict = {}
+
+
+def coarse_mesh(verts: np.ndarray, faces: np.ndarray, max_faces: int = 1500):
+    """``_coarse_mesh`` of a template, remembered per template (a catalog has a few dozen)."""
+    import hashlib
+
+    key = hashlib.blake2b(np.ascontiguousarray(verts).tobytes() + np.ascontiguousarray(faces).tobytes(),
+                          digest_size=16).digest()
+    if key not in _COARSE_CACHE:
+        if len(_COARSE_CACHE) > 64:
+            _COARSE_CACHE.clear()
+        _COARSE_CACHE[key] = _coarse_mesh(verts, faces, max_faces)
+    return _COARSE_CACHE[key]
+
+
+def _coarse_mesh(verts: np.ndarray, faces: np.ndarray, max_faces: int = 1500):
+    """The template's vertices clustered on a grid (cells a 1/60 of its size, finer until the faces are
+    under ``max_faces`` or the grid gets finer than 1/200): the same outline to a fraction of a grid pixel,
+    at a fraction of the triangles to fill. Meshes already that small come back as they are."""
+    if len(faces) <= max_faces:
+        return verts, faces
+    size = float(np.ptp(verts, axis=0).max())
+    out = (verts, faces)
+    for cells in (60, 100, 140, 200)[::-1]:
+        q = np.floor((verts - verts.min(0)) / (size / cells)).astype(np.int64)
+        _, inverse = np.unique(q, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        f = inverse[faces]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]  # winding kept
+        keep = f[np.sort(np.unique(np.sort(f, 1), axis=0, return_index=True)[1])]
+        v = np.zeros((inverse.max() + 1, 3))
+        np.add.at(v, inverse, verts)
+        v /= np.bincount(inverse)[:, None]
+        out = (v, keep)
+        if len(keep) <= max_faces:
+            break
+    return out
+
+
 def _fine_iou(scene: Scene, r, t) -> float:
-    """The occlusion-aware IoU of the template's filled silhouette on the fine grid."""
+    """The occlusion-aware IoU of the template's filled silhouette on the fine grid (its clustered mesh)."""
     from hoitg.core.refine import silhouette
 
     g = scene.grids["fine"]
-    sil = silhouette(scene.tmpl_v @ r.T + t, scene.tmpl_f, scene.fine)
+    sil = silhouette(scene.sil_v @ r.T + t, scene.sil_f, scene.fine)
     reg = g["region"]
     union = ((sil | g["om"]) & reg).sum()
     return float((sil & g["om"] & reg).sum() / union) if union else 0.0
