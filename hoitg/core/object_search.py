@@ -315,14 +315,14 @@ def _best_shifts(sil: np.ndarray, om: np.ndarray, region: np.ndarray, max_shift:
     # the IoU at that shift: the silhouette moved by (dx, dy) (pixels moved off the grid are lost)
     pad = np.zeros((h, s + 2 * max_shift, s + 2 * max_shift), bool)
     pad[:, max_shift:max_shift + s, max_shift:max_shift + s] = sil
-    omr, reg = om & region, region
-    ious = np.empty(h)
-    for k in range(h):
-        y0, x0 = max_shift - dy[k], max_shift - dx[k]
-        moved = pad[k, y0:y0 + s, x0:x0 + s]
-        inter = (moved & omr).sum()
-        union = (moved & reg).sum() + omr.sum() - inter
-        ious[k] = inter / union if union else 0.0
+    omr = om & region
+    ar = np.arange(s)
+    rows = (max_shift - dy)[:, None, None] + ar[None, :, None]
+    cols = (max_shift - dx)[:, None, None] + ar[None, None, :]
+    moved = pad[np.arange(h)[:, None, None], rows, cols]
+    inter = (moved & omr).sum((1, 2))
+    union = (moved & region).sum((1, 2)) + omr.sum() - inter
+    ious = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
     return np.stack([dx, dy], 1).astype(np.float64), ious
 
 
@@ -596,7 +596,7 @@ def score_pose(scene: Scene, r, t):
     p3 = scene.pts @ r.T + t
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
-    pen = float(scene.penetration(p3).max())
+    pen = float(scene.penetration(p3[::2]).max())
     s = iou
     if c is not None:
         s -= W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)

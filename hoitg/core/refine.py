@@ -459,7 +459,7 @@ def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, v
         contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
     occluder = hw if hw is not None else h_sil
     r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
-                        contact, d0[contact], max_nfev=12)
+                        contact, d0[contact], max_nfev=8)
     o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
     if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
         return r1, t1
