@@ -316,13 +316,14 @@ def _best_shifts(sil: np.ndarray, om: np.ndarray, region: np.ndarray, max_shift:
     pad = np.zeros((h, s + 2 * max_shift, s + 2 * max_shift), bool)
     pad[:, max_shift:max_shift + s, max_shift:max_shift + s] = sil
     omr = om & region
-    ar = np.arange(s)
-    rows = (max_shift - dy)[:, None, None] + ar[None, :, None]
-    cols = (max_shift - dx)[:, None, None] + ar[None, None, :]
-    moved = pad[np.arange(h)[:, None, None], rows, cols]
-    inter = (moved & omr).sum((1, 2))
-    union = (moved & region).sum((1, 2)) + omr.sum() - inter
-    ious = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    n_om = int(omr.sum())
+    ious = np.empty(h)
+    for k in range(h):
+        y0, x0 = max_shift - dy[k], max_shift - dx[k]
+        moved = pad[k, y0:y0 + s, x0:x0 + s]
+        inter = np.count_nonzero(moved & omr)
+        union = np.count_nonzero(moved & region) + n_om - inter
+        ious[k] = inter / union if union else 0.0
     return np.stack([dx, dy], 1).astype(np.float64), ious
 
 
