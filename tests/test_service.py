@@ -302,3 +302,18 @@ def test_the_batcher_hands_each_request_its_slice_and_the_batch():
         assert np.array_equal(out["twice"], np.full(2, 2.0 * k)) and int(out["ids"]) == 10 + k
         assert isinstance(info, BatchInfo) and info.size == 3 and info.inference_s >= 0.01
     assert lone[1].size == 1 and Doubling.calls == [3, 1]
+
+
+def test_contact_field_is_used_and_checked(server, photo):
+    """The request's contact parts replace the ones found from the photo; a part that is not one is a 422
+    naming it."""
+    jpg, hm, om = photo
+    files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png(hm), "image/png"),
+             "object_mask": ("o.png", png(om), "image/png")}
+    r = post(server, files, {"object": "chairblack", "contact": "pelvis,left_hand", "refine": "object"})
+    assert r.status_code == 200, r.text
+    fit = r.json()["refine"]["object_fit"]
+    assert fit["contact_parts"] == ["left_hand", "pelvis"] and fit["contact_source"] == "request"
+    assert fit["chosen"] in ("network", "search") and fit["hypotheses"] > 200
+    r = post(server, files, {"object": "chairblack", "contact": "pelvis,elbow"})
+    assert r.status_code == 422 and "not 'elbow'" in r.json()["detail"]
