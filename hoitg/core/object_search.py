@@ -57,6 +57,7 @@ COARSE_PX, FINE_PX = 64, 128
 # + W_NETWORK * trust * closeness to the network's pose (each term capped at 1)
 W_CONTACT, W_PENETRATION, W_NETWORK = 0.4, 0.4, 0.25
 PENETRATION_TOL_M = 0.01
+NETWORK_PENETRATION_TOL_M = 0.02  # the network's own contacts sink in by a cm or two where it is right
 ORDER_TOL_M = 0.02
 TRUST_FROM, TRUST_FULL = 0.5, 0.8
 CONTACT_TOL_M = 0.02
@@ -592,6 +593,16 @@ def trust_in_network(iou_network: float) -> float:
     return float(np.clip((iou_network - TRUST_FROM) / (TRUST_FULL - TRUST_FROM), 0.0, 1.0))
 
 
+def penetration_penalty(pen: float, tol: float = PENETRATION_TOL_M) -> float:
+    return W_PENETRATION * min(1.0, max(0.0, pen - tol) / 0.10)
+
+
+def network_score(iou: float, trust: float, pen: float) -> float:
+    """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in;
+    the contact the photo suggests is not held against it (it carries the interaction it predicted)."""
+    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M)
+
+
 def score_pose(scene: Scene, r, t):
     """-> (score, iou, contact m or None, penetration m) of a search candidate (module docstring)."""
     p3 = scene.pts @ r.T + t
@@ -601,7 +612,7 @@ def score_pose(scene: Scene, r, t):
     s = iou
     if c is not None:
         s -= W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
-    s -= W_PENETRATION * min(1.0, max(0.0, pen - PENETRATION_TOL_M) / 0.10)
+    s -= penetration_penalty(pen)
     return s, iou, c, pen
 
 
@@ -655,10 +666,11 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     iou_nl = _fine_iou(scene, r_nl, t_nl)
     trust = trust_in_network(iou_nl)
     p3 = scene.pts @ r_nl.T + t_nl
-    best = ObjectFit(r_nl, t_nl, iou_nl + W_NETWORK * trust, iou_nl, scene.contact_m(p3),
-                     float(scene.penetration(p3).max()), "network", parts, source, len(rots), trust)
+    pen_nl = float(scene.penetration(p3[::2]).max())
+    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl), iou_nl, scene.contact_m(p3), pen_nl,
+                     "network", parts, source, len(rots), trust)
     if _DEBUG:
-        print(f"  network  iou {iou_nl:.3f} score {best.score:.3f} trust {trust:.2f}")
+        print(f"  network  iou {iou_nl:.3f} pen {pen_nl:.3f} score {best.score:.3f} trust {trust:.2f}")
         _DEBUG_ROWS.append(("network", iou_nl, best.score, trust))
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
@@ -710,7 +722,7 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
             continue
         s, iou, c, pen = score_pose(scene, fit.rotation, cand)
         if fit.source == "network":
-            s = iou + W_NETWORK * fit.trust
+            s = network_score(iou, fit.trust, pen)
         if pen < fit.penetration_m and s >= fit.score - 0.02 and (best is None or s > best[0]):
             best = (s, iou, c, pen, cand)
     if best is None:
