@@ -176,13 +176,13 @@ def test_the_search_mesh_keeps_the_outline_with_fewer_triangles():
     from scipy.spatial.transform import Rotation
 
     from hoitg.core.catalog import load_catalog
-    from hoitg.core.object_search import GridView, coarse_mesh
-    from hoitg.core.refine import silhouette
+    from hoitg.core.object_search import coarse_mesh
+    from hoitg.core.refine import View, silhouette
 
     chair = load_catalog()["chairwood"]
     v, f = coarse_mesh(chair.vertices, chair.faces)
     assert len(f) <= 1500 < len(chair.faces)
-    grid = GridView(0, 0, 400, 128, [800, 800], [200, 200])
+    grid = View.from_answer((0, 0, 400), [800, 800], [200, 200], 128)
     for r in Rotation.random(10, random_state=1).as_matrix():
         t = np.array([0, 0, 3.0])
         a, b = silhouette(chair.vertices @ r.T + t, chair.faces, grid), silhouette(v @ r.T + t, f, grid)

@@ -47,14 +47,15 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
 from hoitg.core.joints import JOINT_NAMES
+from hoitg.core.refine import View, _dt_to
 from hoitg.core.scoring import HAND_JOINTS, contact_points
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
 SPHERES = ("basketball", "yogaball")
 COARSE_PX, FINE_PX = 64, 128
-# the selection's score: IoU - W_CONTACT * contact excess / 10 cm - W_PENETRATION * penetration / 10 cm
-# + W_NETWORK * trust * closeness to the network's pose (each term capped at 1)
+# the selection's score (the module's docstring, point 4): a search candidate's IoU - W_CONTACT * contact
+# excess / 10 cm - W_PENETRATION * penetration / 10 cm (each capped at 1); the network's IoU + W_NETWORK * trust
 W_CONTACT, W_PENETRATION, W_NETWORK = 0.4, 0.4, 0.25
 PENETRATION_TOL_M = 0.01
 NETWORK_PENETRATION_TOL_M = 0.02  # the network's own contacts sink in by a cm or two where it is right
@@ -62,8 +63,6 @@ ORDER_TOL_M = 0.02
 TRUST_FROM, TRUST_FULL = 0.5, 0.8
 CONTACT_TOL_M = 0.02
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
-_DEBUG = bool(__import__("os").environ.get("HOITG_DEBUG_SEARCH"))
-_DEBUG_ROWS: list = []
 
 
 @dataclass
@@ -95,50 +94,6 @@ class ObjectFit:
     trust: float = 0.0
 
 
-class GridView:
-    """A square grid of ``size`` px over the photo box (x0, y0, side), with the answer's camera."""
-
-    def __init__(self, x0, y0, side, size, focal, principal):
-        self.x0, self.y0, self.size = float(x0), float(y0), int(size)
-        self.k = size / float(side)
-        self.f = np.asarray(focal, np.float64) * self.k
-        self.c = (np.asarray(principal, np.float64) - [x0, y0]) * self.k
-
-    def project(self, p: np.ndarray) -> np.ndarray:
-        z = np.maximum(p[..., 2:3], 1e-3)
-        return p[..., :2] / z * self.f + self.c
-
-    def ray(self, u: np.ndarray) -> np.ndarray:
-        """The viewing ray (z = 1) through grid point u."""
-        return np.array([(u[0] - self.c[0]) / self.f[0], (u[1] - self.c[1]) / self.f[1], 1.0])
-
-    def grid(self, mask: np.ndarray | None) -> np.ndarray | None:
-        """A photo-sized bool mask on this grid (area-averaged, > 0.5)."""
-        if mask is None:
-            return None
-        h, w = mask.shape
-        side = self.size / self.k
-        xa, ya = max(0, int(self.x0)), max(0, int(self.y0))
-        xb, yb = min(w, int(math.ceil(self.x0 + side)) + 1), min(h, int(math.ceil(self.y0 + side)) + 1)
-        out = np.zeros((self.size, self.size), np.float32)
-        if xb <= xa or yb <= ya:
-            return out > 0.5
-        src = mask[ya:yb, xa:xb].astype(np.float32)
-        a = np.array([[self.k, 0, (xa - self.x0) * self.k], [0, self.k, (ya - self.y0) * self.k]], np.float32)
-        if self.k < 0.5:
-            s = (max(1, round(src.shape[1] * self.k * 2)), max(1, round(src.shape[0] * self.k * 2)))
-            small = cv2.resize(src, s, interpolation=cv2.INTER_AREA)
-            a[0, 0] *= src.shape[1] / small.shape[1]
-            a[1, 1] *= src.shape[0] / small.shape[0]
-            src = small
-        return cv2.warpAffine(src, a, (self.size, self.size), flags=cv2.INTER_LINEAR) > 0.5
-
-    def inside_photo(self, hw) -> np.ndarray:
-        ys, xs = np.mgrid[0:self.size, 0:self.size]
-        u, v = xs / self.k + self.x0, ys / self.k + self.y0
-        return (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
-
-
 def mask_pixels(mask: np.ndarray):
     """(xs, ys) of a photo-sized mask's pixels, read inside its bounding box only."""
     bx, by, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
@@ -152,7 +107,7 @@ def object_views(om: np.ndarray, focal, principal):
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     side = max(24.0, 1.8 * max(x1 - x0, y1 - y0))
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    return [GridView(cx - side / 2, cy - side / 2, side, s, focal, principal) for s in (COARSE_PX, FINE_PX)]
+    return [View.from_answer((cx - side / 2, cy - side / 2, side), focal, principal, s) for s in (COARSE_PX, FINE_PX)]
 
 
 # ------------------------------------------------------------------ contact
@@ -167,7 +122,7 @@ def parse_contact(value) -> list[str] | None:
     bad = [x for x in items if x not in CONTACT_PARTS]
     if bad:
         raise ValueError(f"contact takes {', '.join(CONTACT_PARTS)} (comma-separated) or none, not {bad[0]!r}")
-    return sorted(set("hands" if x == "hands" else x for x in items))
+    return sorted(set(items))
 
 
 def _mask_distance(mask: np.ndarray):
@@ -343,7 +298,6 @@ class Scene:
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]
         self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
-        self.parts = list(parts)
         self.contact_sets = _contact_sets(joints, parts)
         # which of the point sets is a hand (both_hands/hands give one set per hand)
         self.hand_set = [h for p in parts for h in ([True, True] if p == "hands" else [p.endswith("_hand")])]
@@ -351,8 +305,8 @@ class Scene:
         self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
         self.grids = {}
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
-            o, h = g.grid(om), g.grid(hm) if hm is not None else np.zeros((g.size, g.size), bool)
-            valid = g.inside_photo(image_hw)
+            o, h = g.to_work(om), g.to_work(hm) if hm is not None else np.zeros((g.size, g.size), bool)
+            valid = g.valid(image_hw)
             zb = self._zbuf(g)
             # depth order: where the photo shows the person (away from its outline, which the meshes never
             # match exactly) the object lies behind the person's surface
@@ -360,19 +314,19 @@ class Scene:
             self.grids[name] = dict(om=o & valid, hm=h & valid, region=valid & ~(h & ~o), valid=valid,
                                     z_behind=np.where(inner.astype(bool), zb, np.inf))
         fg = self.grids["fine"]
-        fg["dt_allowed"] = _dt(fg["om"] | fg["hm"] | ~fg["valid"])
+        fg["dt_allowed"] = _dt_to(fg["om"] | fg["hm"] | ~fg["valid"])
         edge = _hull_edge(fg["om"], fg["hm"], fg["valid"])
         self.edge = edge
         # the person's surface near the object: for penetration
         centre = self.fine.ray(np.array([self.fine.size / 2] * 2))
         self.near = None
-        self.depth_ref = self._depth_ref(joints)
+        self.depth_ref = self._depth_ref()
         c3 = centre * self.depth_ref
         near = np.nonzero(np.linalg.norm(self.hv - c3, axis=1) < self.radius + 0.3)[0]
         if len(near):
             self.near, self.tree_h = near, cKDTree(self.hv[near])
 
-    def _zbuf(self, g: GridView) -> np.ndarray:
+    def _zbuf(self, g: View) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
         uv = g.project(self.hv)
         ij = np.round(uv).astype(np.int64)
@@ -382,7 +336,7 @@ class Scene:
         z = -cv2.dilate((-np.where(np.isfinite(z), z, -1e6)).astype(np.float32), np.ones((3, 3), np.uint8))
         return np.where(z > 1e5, np.inf, z)
 
-    def _depth_ref(self, joints) -> float:
+    def _depth_ref(self) -> float:
         """The depth the object starts at: the touching parts', else the person's surface next to the
         object's mask, else the person's median depth."""
         if self.contact_sets:
@@ -435,12 +389,6 @@ class Scene:
         ij = np.clip(np.round(g.project(p3)).astype(int), 0, g.size - 1)
         zb = self.grids[grid]["z_behind"][ij[:, 1], ij[:, 0]]
         return np.where(np.isfinite(zb), np.maximum(0.0, zb - ORDER_TOL_M - p3[:, 2]), 0.0)
-
-
-def _dt(mask: np.ndarray) -> np.ndarray:
-    if not mask.any():
-        return np.full(mask.shape, float(mask.shape[0]), np.float32)
-    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
 
 
 def _hull_edge(om, hm, valid) -> np.ndarray:
@@ -539,12 +487,12 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
     return t + steps[int(np.argmin(cost))] * ray
 
 
-def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int, t_prior=None, contact: bool = True):
+def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
-    from hoitg.core.refine import _dist_to_polygon, _rot, _rotvec, _sample
+    from hoitg.core.refine import _dist_to_polygon, _rot, _sample
 
     g = scene.grids["fine"]
-    px_per_m = float(scene.fine.f[0] / max(t0[2], 0.2))
+    px_per_m = float(scene.fine.fx / max(t0[2], 0.2))
     pts = scene.pts[::3]
     edge = scene.edge
 
@@ -559,15 +507,12 @@ def _refine_local(scene: Scene, r0, t0, r_net, w_net: float, max_nfev: int, t_pr
         if len(edge):
             hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
             res.append(_dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
-        c = scene.contact_m(p3) if contact else None
+        c = scene.contact_m(p3)
         if c is not None:
             res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
         few = p3[::3]
         res.append(scene.penetration(few) * px_per_m / math.sqrt(len(few)) * 2)
         res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
-        res.append(w_net * _rotvec(r @ r_net.T))
-        if t_prior is not None:  # metres -> px of residual at the object's depth, a tenth of that
-            res.append(0.1 * px_per_m * (t - t_prior))
         return np.concatenate(res)
 
     lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
@@ -593,6 +538,11 @@ def trust_in_network(iou_network: float) -> float:
     return float(np.clip((iou_network - TRUST_FROM) / (TRUST_FULL - TRUST_FROM), 0.0, 1.0))
 
 
+def contact_penalty(c: float | None) -> float:
+    """The score's cost of touching parts further than the tolerance from the object (0 without parts)."""
+    return 0.0 if c is None else W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
+
+
 def penetration_penalty(pen: float, tol: float = PENETRATION_TOL_M) -> float:
     return W_PENETRATION * min(1.0, max(0.0, pen - tol) / 0.10)
 
@@ -609,11 +559,7 @@ def score_pose(scene: Scene, r, t):
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
     pen = float(scene.penetration(p3[::2]).max())
-    s = iou
-    if c is not None:
-        s -= W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
-    s -= penetration_penalty(pen)
-    return s, iou, c, pen
+    return iou - contact_penalty(c) - penetration_penalty(pen), iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
@@ -652,12 +598,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         t = scene.coarse.ray(uvc) * scene.depth_ref
         t = _place_depth(scene, rots[h], t, steps)
         cands.append((rots[h], t))
-    # the network's own answer (where it projects) is always a candidate
     # ranked by the coarse IoU less the contact's excess (the fine score is for the few refined ones)
-    pre = []
-    for k, ((r, t), h) in enumerate(zip(cands, order)):
-        c = scene.contact_m(scene.pts_coarse @ r.T + t)
-        pre.append(ious[h] - (0.0 if c is None else W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)))
+    pre = [ious[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t)) for (r, t), h in zip(cands, order)]
     first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
     cands_scored = sorted(((score_pose(scene, *cands[k])[0], k) for k in first), reverse=True)[: budget.refine_top]
     # the network's candidate: its answer fitted locally (``local``, see hoitg.core.refine.fit_object), else as
@@ -669,19 +611,13 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     pen_nl = float(scene.penetration(p3[::2]).max())
     best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl), iou_nl, scene.contact_m(p3), pen_nl,
                      "network", parts, source, len(rots), trust)
-    if _DEBUG:
-        print(f"  network  iou {iou_nl:.3f} pen {pen_nl:.3f} score {best.score:.3f} trust {trust:.2f}")
-        _DEBUG_ROWS.append(("network", iou_nl, best.score, trust))
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
     for _, k in cands_scored:
         r, t = cands[k]
-        for rr, tt in ((r, t), _refine_local(scene, *_rounded(r, t), r_net, 0.0, budget.max_nfev)):
+        for rr, tt in ((r, t), _refine_local(scene, *_rounded(r, t), budget.max_nfev)):
             s, iou, c, pen = score_pose(scene, rr, tt)
-            if _DEBUG:
-                print(f"  search   iou {iou:.3f} contact {c} pen {pen:.3f} score {s:.3f}")
-                _DEBUG_ROWS.append(("search", iou, s, trust))
             if s > best.score + 1e-9:
                 best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
     return _push_out(scene, best)
@@ -689,8 +625,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
 
 def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.08) -> ObjectFit:
     """The chosen pose moved (rigidly, at most ``limit_m``) out of the body where it sinks in beyond the
-    tolerance: each step by the mean of the sunk points' depths along the body's normals there. Kept where
-    it lowers the penetration and the selection's score does not fall."""
+    tolerance: each step by the mean of the sunk points' depths along the body's normals there; or along its
+    viewing ray. Kept where it lowers the penetration and the selection's score falls by 0.02 at most."""
     if fit.penetration_m <= PENETRATION_TOL_M or scene.near is None:
         return fit
     pts = scene.pts
@@ -728,8 +664,5 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
     if best is None:
         return fit
     s, iou, c, pen, t = best
-    if _DEBUG:
-        print(f"  push-out {np.linalg.norm(t - t0) * 100:.1f} cm: pen {fit.penetration_m:.3f} -> {pen:.3f}, "
-              f"iou {fit.iou:.3f} -> {iou:.3f}, contact {fit.contact_m} -> {c}")
     return ObjectFit(fit.rotation, t, s, iou, c, pen, fit.source, fit.contact_parts, fit.contact_source,
                      fit.hypotheses, fit.trust)

@@ -7,17 +7,16 @@ person model or the request) are the evidence:
    so scales its silhouette) that brings the projected silhouette's contour onto the person mask's
    (chamfer on distance transforms, both ways) and, with landmarks, the projected joints onto them;
    the pose stays the network's;
-2. object, 6 DoF: R and T (the template keeps its metric size) such that every projected surface
-   point lands in the object mask or where the person hides it (occlusion-aware: the person's pixels
-   neither reward nor penalise) and the mask's outline lies on the projected object's outline (both
-   convex hulls); a prior toward the network's rotation and bounded changes (10 degrees, 25 cm
-   sideways, the depth kept: see ``fit_object``); the object first moves with the human; the
-   human-object contact the network predicted is kept (vertices within 5 cm of the object may not
-   drift away) and the object may not sink into the moved human;
-3. each fit is kept only where it raises the agreement (mask IoU) of its mesh; else the network's.
+2. object, 6 DoF: a global search (``hoitg.core.object_search``) over every rotation, placed against
+   the body parts that touch the object, with the network's pose fitted locally (``fit_object``:
+   every projected surface point in the object mask or where the person hides it, the mask's outline
+   on the projected outline, a prior toward the network's rotation, bounded changes, the network's
+   contact kept, no sinking into the moved human) as one candidate; one score picks the answer;
+3. the human fits are each kept only where they raise their mesh's agreement (mask IoU); else the
+   network's.
 
-Everything runs on a 192x192 grid over the crop box (the interaction region), so the cost does not
-depend on the photo's size. Agreement (``agreement`` in the answer) is the IoU of each projected
+The human fits run on a 192x192 grid over the crop box (the interaction region), the object search on
+grids over the object mask's box, so the cost does not depend on the photo's size. Agreement (``agreement`` in the answer) is the IoU of each projected
 mesh with its mask, leaving out the pixels of the other mask, where either may hide the other.
 """
 from __future__ import annotations
@@ -66,8 +65,13 @@ class View:
         return cls(x0, y0, k, focal[0] * k, focal[1] * k, (principal[0] - x0) * k, (principal[1] - y0) * k, size)
 
     def project(self, p: np.ndarray) -> np.ndarray:
-        z = np.maximum(p[:, 2], 1e-3)
-        return np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], 1)
+        """Camera-frame points [..., 3] -> work px [..., 2]."""
+        z = np.maximum(p[..., 2:3], 1e-3)
+        return p[..., :2] / z * np.array([self.fx, self.fy]) + np.array([self.cx, self.cy])
+
+    def ray(self, u: np.ndarray) -> np.ndarray:
+        """The viewing ray (z = 1) through work pixel u."""
+        return np.array([(u[0] - self.cx) / self.fx, (u[1] - self.cy) / self.fy, 1.0])
 
     def to_work(self, mask: np.ndarray | None) -> np.ndarray | None:
         """A photo-sized bool mask -> the work grid (area-averaged, > 0.5); only the crop box's part
