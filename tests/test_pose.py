@@ -180,3 +180,35 @@ def test_the_shape_deformation_is_exact_where_a_vertex_follows_one_bone(body):
     assert rigid.sum() > 100
     assert np.abs(v2[rigid] - (v_ref + j[0])[rigid]).max() < 1e-6
     assert np.abs(j2[:22] - (j_ref + j[0])[:22]).max() < 1e-6  # the skeleton too
+
+
+def test_landmarks_with_left_and_right_exchanged_are_put_back_on_their_sides(body):
+    """A person model that takes a back view for a front view labels the left wrist 'right_wrist': the
+    landmarks keep their places and take their sides from the network's joints; correct labels stay."""
+    from hoitg.core.pose import MIRROR, resolve_left_right
+
+    rng = np.random.default_rng(3)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
+    same, swapped = resolve_left_right(lms, j, F, C)
+    assert not swapped and same == lms
+    flipped = [(int(MIRROR[jj]), x, y, w) for jj, x, y, w in lms]
+    assert sum(MIRROR[jj] != jj for jj, *_ in lms) >= 8  # the test means something: most landmarks have a side
+    back, swapped = resolve_left_right(flipped, j, F, C)
+    assert swapped and back == lms
+    # and the fit to the put-back landmarks leaves the right pose alone (no twist through the body)
+    fit = fit_pose(body, betas, to6d(rot_net), v, j, back, F, C, bones)
+    assert not fit.accepted
+
+
+def test_a_landmark_off_the_persons_mask_loses_its_weight():
+    from hoitg.core.refine import View, landmarks_on_person
+
+    view = View.from_answer((0.0, 0.0, 400.0), (500.0, 500.0), (200.0, 200.0), size=200)
+    hm = np.zeros((400, 400), bool)
+    hm[100:300, 150:250] = True  # the person: 200 px tall: the margin 8 px, no weight from 16 px off
+    valid = view.valid((400, 400))
+    lms = [(0, 200.0, 200.0, 0.9), (1, 258.0, 200.0, 0.9), (2, 262.0, 200.0, 0.9), (3, 350.0, 200.0, 0.9)]
+    got = [w for *_, w in landmarks_on_person(lms, view.to_work(hm), None, valid, view)]
+    assert got[0] == pytest.approx(0.9) and got[3] == 0.0  # inside; 100 px off
+    assert 0.0 < got[2] < 0.6 < got[1] <= 0.9  # 12 px off: partly; 8 px off: at the margin
+    assert landmarks_on_person(lms, None, None, valid, view) == lms  # no mask: kept as they are

@@ -96,6 +96,37 @@ def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
     return out
 
 
+def _mirror_name(n: str) -> str:
+    return n.replace("left", "<l>").replace("right", "left").replace("<l>", "right")
+
+
+MIRROR = np.array([JOINT_NAMES.index(_mirror_name(n)) if _mirror_name(n) in JOINT_NAMES else k
+                   for k, n in enumerate(JOINT_NAMES)])
+SWAP_RATIO = 0.6  # the swapped labels must explain the network's joints this much better
+
+
+def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, bool]:
+    """The landmarks with their left and right exchanged where that explains the network's projected joints
+    far better (error under SWAP_RATIO of the labels as given) -> (landmarks, swapped).
+
+    A 2D person model confuses a person seen from the back with one seen from the front now and then (on
+    renders and in back views): its left wrist sits on the right wrist's pixels, and a fit to it twists every
+    limb through the body. Which way the person faces is what the network sees as a whole; the landmarks'
+    places are kept, only their sides are taken from the network."""
+    lm = [(j, x, y, w) for j, x, y, w in landmarks if w >= 0.5]
+    sided = [k for k, (j, _, _, _) in enumerate(lm) if MIRROR[j] != j]
+    if len(sided) < 4:
+        return landmarks, False
+    idx = np.array([j for j, _, _, _ in lm])
+    obs = np.array([[x, y] for _, x, y, _ in lm])
+    uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
+    e = np.linalg.norm(uv[idx] - obs, axis=1).mean()
+    e_swapped = np.linalg.norm(uv[MIRROR[idx]] - obs, axis=1).mean()
+    if e_swapped >= SWAP_RATIO * e:
+        return landmarks, False
+    return [(int(MIRROR[j]), x, y, w) for j, x, y, w in landmarks], True
+
+
 @dataclass
 class PoseFit:
     accepted: bool

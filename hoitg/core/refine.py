@@ -42,6 +42,7 @@ def needs_landmarks(mode: str) -> bool:
     return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
 log = logging.getLogger("hoitg.refine")
+LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
 
@@ -409,6 +410,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     ih, iw = image_hw
     landmarks_px = [(j, x, y, w) for j, x, y, w in (landmarks_px or []) if 0 <= x < iw and 0 <= y < ih]
     hw, ow = view.to_work(hm), view.to_work(om)
+    landmarks_px = landmarks_on_person(landmarks_px, hw, ow, valid, view)
     obj_v0 = tmpl_v @ obj_r.T + obj_t
     h_sil0, o_sil0 = silhouette(human_v, human_f, view), silhouette(obj_v0, tmpl_f, view)
     before = agreement(h_sil0, o_sil0, hw, ow, valid)
@@ -470,28 +472,50 @@ def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, v
     return r, t
 
 
+def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float = LANDMARK_MARGIN):
+    """Landmarks weighted by how well the person's mask supports them: a joint lies inside the person
+    (or behind the object, or outside the photo), so a landmark further than ``margin`` (of the mask's
+    height) outside those pixels loses weight, linearly to none at twice that (the person model, run on a
+    photo or a render it does not know, puts a hand or a foot on the background now and then). Without a
+    person mask the landmarks are kept as they are."""
+    if not landmarks_px or hw is None or not hw.any():
+        return landmarks_px
+    ys = np.nonzero(hw.any(1))[0]
+    m = max(2.0, margin * float(ys[-1] - ys[0] + 1))
+    dt = _dt_to(hw | (ow if ow is not None else False) | ~valid)
+    out = []
+    for j, x, y, w in landmarks_px:
+        u = np.array([[(x - view.x0) * view.k, (y - view.y0) * view.k]])
+        inside = 0 <= u[0, 0] < view.size and 0 <= u[0, 1] < view.size
+        d = float(_sample(dt, u)[0]) if inside else 0.0
+        out.append((j, x, y, w * float(np.clip(2.0 - d / m, 0.0, 1.0))))
+    return out
+
+
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.pose import fit_pose
+    from hoitg.core.pose import fit_pose, resolve_left_right
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
         return {"ran": False, "reason": why}, None, None
     if not landmarks_px:
         return {"ran": False, "reason": "no landmarks (the person model found none; or send keypoints)"}, None, None
+    landmarks_px, swapped = resolve_left_right(landmarks_px, joints, focal, principal)
+    bones = () if swapped else ctx.get("bones", ())  # the world landmarks' depths belong to the other facing
     iou, sils = None, {}
     if hw is not None and hw.any():
         def iou(v):  # the gate's person-mask agreement; the current mesh's silhouette is known
             sil = sil_now if v is verts else silhouette(v, faces, view)
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
-    fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal,
-                   ctx.get("bones", ()), iou)
+    fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
+                   iou)
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
     report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
               "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None,
-              "largest_shape_change": rnd(fit.shape_change)}
+              "largest_shape_change": rnd(fit.shape_change), "left_right_swapped": swapped}
     return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
 
