@@ -12,6 +12,7 @@ import asyncio
 import functools
 import json
 import logging
+import re
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -55,6 +56,72 @@ def mount_docs(app: FastAPI) -> None:
                                    swagger_js_url="/docs-assets/swagger-ui-bundle.js",
                                    swagger_css_url="/docs-assets/swagger-ui.css",
                                    swagger_favicon_url="/docs-assets/favicon-32x32.png")
+
+
+def header_timeout_protocol(timeout_s: float):
+    """uvicorn's h11 protocol with a deadline on the request's headers: a connection that opens (or, between
+    requests, starts sending) and has not completed its headers ``timeout_s`` later is closed (uvicorn's own
+    keep-alive timeout only covers a connection that sends nothing). The body's deadline is the Guard's."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeaderTimeoutH11(H11Protocol):
+        _header_timer = None
+
+        def _arm(self):
+            if self._header_timer is None and (self.cycle is None or self.cycle.response_complete):
+                self._header_timer = self.loop.call_later(timeout_s, self._headers_too_slow)
+
+        def _disarm(self):
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+                self._header_timer = None
+
+        def _headers_too_slow(self):
+            self._header_timer = None
+            if (self.cycle is None or self.cycle.response_complete) and not self.transport.is_closing():
+                logging.getLogger("hoitg.access").info("closed a connection whose request headers took over %g s",
+                                                       timeout_s)
+                self.transport.close()
+
+        def connection_made(self, transport):
+            super().connection_made(transport)
+            self._arm()
+
+        def data_received(self, data):
+            self._arm()  # bytes of a next request's headers (after a keep-alive wait) start the clock
+            super().data_received(data)
+            if self.cycle is not None and not self.cycle.response_complete:
+                self._disarm()  # the headers are in: a request runs
+
+        def connection_lost(self, exc):
+            self._disarm()
+            super().connection_lost(exc)
+
+    return HeaderTimeoutH11
+
+
+def declare_api_key(app: FastAPI) -> None:
+    """The OpenAPI document declares the key (header ``X-API-Key`` or a bearer token) on every API path, so
+    that /docs shows 'Authorize' and generated clients send it; the open paths (``hoitg.service.guard``)
+    need none."""
+    from fastapi.openapi.utils import get_openapi
+
+    from hoitg.service.guard import is_open
+
+    def openapi():
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            doc.setdefault("components", {})["securitySchemes"] = {
+                "ApiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key"},
+                "Bearer": {"type": "http", "scheme": "bearer"}}
+            for path, ops in doc.get("paths", {}).items():
+                for op in ops.values():
+                    if isinstance(op, dict):
+                        op["security"] = [] if is_open(path) else [{"ApiKey": []}, {"Bearer": []}]
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 def create_app(settings: Settings | None = None, bundle: Bundle | None = None, segmenter=None,
@@ -115,21 +182,28 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         app.include_router(r)
 
     def on_answer(path, code, seconds):
+        if code == 499:  # the client left mid-upload: hoitg_client_disconnects_total, not an error answer
+            return
         endpoint = path if path in ENDPOINTS else "other"
         state.metrics.requests.labels(endpoint, str(code)).inc()
         state.metrics.latency.labels(endpoint).observe(seconds)
         if code >= 400:
             state.metrics.errors.labels(str(code)).inc()
 
-    if settings.cors_origins.strip():
+    app.add_middleware(Guard, max_body_bytes=int(settings.max_upload_mb * 2**20) + 64 * 1024,
+                       drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer,
+                       body_timeout_s=settings.body_timeout_s,
+                       on_disconnect=lambda path: state.metrics.disconnects.labels(
+                           path if path in ENDPOINTS else "other").inc())
+    if settings.cors_origins.strip():  # added last: the outermost layer, so preflights and 401s get CORS
         from starlette.middleware.cors import CORSMiddleware
 
         origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
-        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
+        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST", "HEAD"],
                            allow_headers=["*"], expose_headers=["X-Request-ID", "X-HOITG-Rotation",
                                                                 "X-HOITG-Translation"])
-    app.add_middleware(Guard, max_body_bytes=int(settings.max_upload_mb * 2**20) + 64 * 1024,
-                       drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer)
+    if settings.api_key:
+        declare_api_key(app)
 
     @app.exception_handler(Exception)
     async def unexpected(request, exc: Exception):
@@ -173,11 +247,32 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out)
 
 
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f\x85\u2028\u2029]")
+
+
+def escape_controls(text: str) -> str:
+    """Control characters (a CR or LF inside a percent-decoded path, an escape sequence) written as ``\\xNN``
+    / ``\\uNNNN``: a request cannot forge or hide a log line. A traceback's own line breaks are kept."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256 else f"\\u{ord(m.group()):04x}",
+                        text)
+
+
+class TextFormatter(logging.Formatter):
+    """One line a record (``time level logger [request id]: message``), its message escaped
+    (``escape_controls``); a traceback follows on its own lines."""
+
+    def __init__(self):
+        super().__init__("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s")
+
+    def formatMessage(self, record):
+        record.message = escape_controls(record.message).replace("\n", "\\n")
+        return super().formatMessage(record)
+
+
 def configure_logging(fmt: str = "text") -> None:
     handler = logging.StreamHandler()
     handler.addFilter(RequestIdFilter())
-    handler.setFormatter(JsonFormatter() if fmt == "json" else
-                         logging.Formatter("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"))
+    handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
@@ -251,5 +346,5 @@ def serve_cli(args) -> int:
             raise SystemExit(f"hoitg serve: {e}")
     uvicorn.run(create_app(settings, bundle, chain, runtime), host=settings.host, port=settings.port, log_level="info",
                 access_log=False, server_header=False, timeout_graceful_shutdown=settings.shutdown_grace_s,
-                log_config=None)
+                log_config=None, http=header_timeout_protocol(settings.header_timeout_s))
     return 0

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -28,15 +30,54 @@ IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
 def _box_column(record: dict, key: str, problems: list):
-    """A manifest's [x, y, w, h] column (a list, or JSON text in a CSV) -> list or None."""
+    """A manifest's [x, y, w, h] column (a list, or JSON text in a CSV) -> list or None (a problem noted
+    where it is anything else)."""
     box = record.get(key)
-    if isinstance(box, str) and box.strip():
+    if box is None or (isinstance(box, str) and not box.strip()):
+        return None
+    if isinstance(box, str):
         try:
             box = json.loads(box)
         except json.JSONDecodeError:
-            problems.append(f"{key} {box!r} is not JSON [x, y, w, h]")
-            box = None
-    return box or None
+            problems.append(f"{key} {box[:60]!r} is not JSON [x, y, w, h]")
+            return None
+    if not (isinstance(box, list) and len(box) == 4 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in box)):
+        problems.append(f"{key} must be [x, y, w, h] (four numbers), got {json.dumps(box)[:60]}")
+        return None
+    return box
+
+
+_NAME_OK = re.compile(r"[^A-Za-z0-9._-]")
+RESERVED_NAMES = ("summary",)  # OUT/summary.json is the job's own
+
+
+def safe_names(names: list[str]) -> list[str]:
+    """Output names that stay inside OUT: every character but letters, digits, ``._-`` becomes ``_`` (no
+    separators, no absolute paths, no ``..``), no leading dot (hidden files, ``.done``), at most 120
+    characters; ``summary`` (the job's own file) and repeats get a suffix ``-2``, ``-3`` in row order."""
+    out, seen = [], set()
+    for k, n in enumerate(names):
+        base = _NAME_OK.sub("_", str(n)).lstrip(".")[:120] or f"row{k}"
+        if base.lower() in RESERVED_NAMES:
+            base += "-1"
+        name, i = base, 1
+        while name.lower() in seen:
+            i += 1
+            name = f"{base}-{i}"
+        seen.add(name.lower())
+        out.append(name)
+    return out
+
+
+def _text_field(record: dict, key: str, problems: list) -> str | None:
+    v = record.get(key)
+    if v is None or v == "":
+        return None
+    if not isinstance(v, str):
+        problems.append(f"{key} must be a path (a string), got {json.dumps(v)[:60]}")
+        return None
+    return v
 
 
 @dataclass
@@ -105,14 +146,29 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
                     records.append({"_problem": f"{path}:{k}: not JSON ({e.msg})"})
     rows = []
     for k, r in enumerate(records):
+        if not isinstance(r, dict):
+            rows.append(Row(f"row{k}", "", None, problems=[
+                f"{path.name} row {k + 1} is a JSON {type(r).__name__}, not an object {{\"image\": ..., \"object\": ...}}"]))
+            continue
         rel = lambda v: str((base / v) if v and not Path(v).is_absolute() else v) if v else None  # noqa: E731
-        image = rel(r.get("image"))
-        name = r.get("name") or (Path(image).stem if image else f"row{k}")
-        row = Row(name, image or "", r.get("object") or default_object, rel(r.get("human_mask")),
-                  rel(r.get("object_mask")))
+        problems = []
+        image = rel(_text_field(r, "image", problems))
+        name = r.get("name")
+        if name is not None and not isinstance(name, (str, int)) or isinstance(name, bool):
+            problems.append(f"name must be a string, got {json.dumps(name)[:60]}")
+            name = None
+        name = str(name) if name not in (None, "") else (Path(image).stem if image else f"row{k}")
+        obj = r.get("object")
+        if isinstance(obj, int) and not isinstance(obj, bool):
+            obj = str(obj)  # a catalog id
+        elif obj is not None and not isinstance(obj, str):
+            problems.append(f"object must be a catalog name or id, got {json.dumps(obj)[:60]}")
+            obj = None
+        row = Row(name, image or "", obj or default_object, rel(_text_field(r, "human_mask", problems)),
+                  rel(_text_field(r, "object_mask", problems)), problems=problems)
         if "_problem" in r:
             row.problems.append(r["_problem"])
-        if not image:
+        if not image and not any(p.startswith("image ") for p in problems):
             row.problems.append("no image path")
         row.bbox = _box_column(r, "bbox", row.problems)
         row.object_box = _box_column(r, "object_box", row.problems)
@@ -137,23 +193,34 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
     return rows
 
 
-def load_rows(inp: Path, default_object: str | None = None) -> list[Row]:
+def load_rows(inp: Path, default_object: str | None = None, follow_symlinks: bool = False) -> list[Row]:
+    """The job's rows; output names made safe (``safe_names``); a file reached through a symbolic link that
+    leaves the input folder (the demo folder, or the manifest's) is a problem unless ``follow_symlinks``."""
     inp = Path(inp)
     if inp.is_dir():
         if not (inp / "img").is_dir():
             raise FileNotFoundError(f"{inp} has no img/ folder: use the demo layout (img/, mask_h/, mask_o/, "
                                     "bbox/, obj_name/) or pass a .jsonl/.csv manifest")
         rows = rows_from_demo_layout(inp, default_object)
+        home = inp
     elif inp.is_file():
         rows = rows_from_manifest(inp, default_object)
+        home = inp.parent
     else:
         raise FileNotFoundError(f"input {inp} not found")
-    names = {}
-    for r in rows:
-        names[r.name] = names.get(r.name, 0) + 1
-    for r in rows:
-        if names[r.name] > 1:
-            r.problems.append(f"the output name {r.name!r} is used by {names[r.name]} rows")
+    for r, name in zip(rows, safe_names([r.name for r in rows])):
+        r.name = name
+    if not follow_symlinks:
+        home = home.resolve()
+        for r in rows:
+            for what in ("image", "human_mask", "object_mask"):
+                p = getattr(r, what)
+                if not p:
+                    continue
+                real = Path(p).resolve()
+                if real != Path(os.path.abspath(p)) and not real.is_relative_to(home):
+                    r.problems.append(f"{what} {p} is a symbolic link out of the input folder (to {real}); pass "
+                                      "--follow-symlinks to allow it")
     return rows
 
 
@@ -167,16 +234,29 @@ def validate_rows(rows: list[Row], catalog_names: list[str]) -> None:
                 r.problems.append(f"{what} {p} not found")
         if not r.object:
             r.problems.append("no object name (obj_name/<name>.json, an 'object' column, or --object)")
-        elif r.object not in catalog_names and not (r.object.isdigit() and int(r.object) < len(catalog_names)):
+        elif r.object not in catalog_names and not (r.object.isascii() and r.object.isdecimal()
+                                                    and int(r.object) < len(catalog_names)):
             r.problems.append(f"unknown object {r.object!r} (valid: {', '.join(catalog_names)})")
 
 
 # ------------------------------------------------------------------ outputs
+def _file_mode() -> int:
+    """0666 less the process's umask (0644 under the usual 022), as open() would create files."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+class OutputError(OSError):
+    """OUT cannot be written (full, read-only, gone): the job stops (exit 3)."""
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600: outputs are for whoever reads OUT
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -184,6 +264,7 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+_FILE_MODE = _file_mode()
 DONE_DIR = ".done"  # OUT/.done/<name>.json: written last, it marks an image finished
 
 
@@ -224,6 +305,13 @@ def _read_row(row: Row):
     return read(row.image), read(row.human_mask), read(row.object_mask)
 
 
+def _unexpected(e: Exception) -> str:
+    import logging
+
+    logging.getLogger("hoitg.batch").warning("unexpected error on a row", exc_info=True)
+    return f"unexpected error ({type(e).__name__}: {str(e)[:200]}); please report it with this row"
+
+
 # ------------------------------------------------------------------ runners
 class LocalRunner:
     """In-process: the bundle's ORT session, images batched through the service's preprocessing."""
@@ -261,30 +349,47 @@ class LocalRunner:
                                                          contact=r.contact))))
                 except (InputError, OSError, KeyError) as e:
                     yield r, None, None, getattr(e, "message", str(e)), time.perf_counter() - t0
+                except Exception as e:  # noqa: BLE001 - one row never ends the job
+                    yield r, None, None, _unexpected(e), time.perf_counter() - t0
             if not ready:
                 continue
             out = self.runtime.run(np.stack([p.prep.crop for _, p in ready]), np.array([p.object_id for _, p in ready]))
             dt = (time.perf_counter() - t0) / len(ready)
             for b, (r, p) in enumerate(ready):
                 t1 = time.perf_counter()
-                res = rec.finish(p, {k2: v[b] for k2, v in out.items()})
-                yield r, res.answer, res.glb(), None, dt + time.perf_counter() - t1
+                try:
+                    res = rec.finish(p, {k2: v[b] for k2, v in out.items()})
+                    glb = res.glb()
+                except Exception as e:  # noqa: BLE001
+                    yield r, None, None, _unexpected(e), dt + time.perf_counter() - t1
+                    continue
+                yield r, res.answer, glb, None, dt + time.perf_counter() - t1
 
 
 class ServerRunner:
     """Against ``hoitg serve``: concurrent requests, retries with backoff on 503 and connection errors."""
 
     def __init__(self, url: str, concurrency: int = 4, retries: int = 5, timeout: float = 120.0,
-                 refine: str | None = None):
+                 refine: str | None = None, api_key: str | None = None):
         import httpx
 
         self.url = url.rstrip("/")
         self.concurrency, self.retries, self.timeout, self.refine = concurrency, retries, timeout, refine
+        self.headers = {"X-API-Key": api_key} if api_key else {}
         try:
-            objs = httpx.get(self.url + "/v1/objects", timeout=10).json()
-        except (httpx.HTTPError, ValueError) as e:
+            r = httpx.get(self.url + "/v1/objects", timeout=10, headers=self.headers)
+        except httpx.HTTPError as e:
             raise ConnectionError(f"cannot reach the server at {self.url} ({e}); start it with 'hoitg serve'") from e
-        self.catalog_names = [o["name"] for o in objs]
+        if r.status_code == 401:
+            raise ConnectionError(f"the server at {self.url} needs an API key: pass --api-key KEY or set HOITG_API_KEY"
+                                  if not api_key else f"the server at {self.url} refused the API key given (401): "
+                                  "check --api-key / HOITG_API_KEY")
+        try:
+            objs = r.json() if r.status_code == 200 else None
+            self.catalog_names = [o["name"] for o in objs]
+        except (ValueError, TypeError, KeyError) as e:
+            raise ConnectionError(f"the server at {self.url} answered /v1/objects with HTTP {r.status_code}, not the "
+                                  "catalog: is it 'hoitg serve'?") from e
 
     def _one(self, client, row: Row):
         import base64
@@ -292,11 +397,14 @@ class ServerRunner:
         import httpx
 
         t0 = time.perf_counter()
-        files = {"image": (Path(row.image).name, Path(row.image).read_bytes())}
-        for what in ("human_mask", "object_mask"):
-            p = getattr(row, what)
-            if p:
-                files[what] = (Path(p).name, Path(p).read_bytes())
+        try:
+            files = {"image": (Path(row.image).name, Path(row.image).read_bytes())}
+            for what in ("human_mask", "object_mask"):
+                p = getattr(row, what)
+                if p:
+                    files[what] = (Path(p).name, Path(p).read_bytes())
+        except OSError as e:
+            return row, None, None, f"cannot read the row's files: {e}", time.perf_counter() - t0
         data = {"object": row.object}
         if row.bbox:
             data["bbox"] = json.dumps(row.bbox)
@@ -312,7 +420,7 @@ class ServerRunner:
         for attempt in range(self.retries + 1):
             try:
                 r = client.post(self.url + "/v1/reconstruct", params={"include": "glb"}, files=files, data=data,
-                                timeout=self.timeout)
+                                timeout=self.timeout, headers=self.headers)
             except httpx.TransportError as e:
                 err = f"connection error: {e}"
             else:
@@ -321,7 +429,8 @@ class ServerRunner:
                     glb = base64.b64decode(a.pop("glb_base64"))
                     return row, a, glb, None, time.perf_counter() - t0
                 try:
-                    detail = r.json().get("detail", r.text)
+                    body = r.json()
+                    detail = body.get("detail", r.text) if isinstance(body, dict) else r.text
                 except ValueError:
                     detail = r.text
                 err = f"HTTP {r.status_code}: {detail}"
@@ -426,7 +535,10 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
 
     from tqdm import tqdm
 
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(e.errno, f"cannot create the output folder {out}: {e.strerror}") from e
     validate_rows(rows, runner.catalog_names)
     bad = [r for r in rows if r.problems]
     failures = [{"name": r.name, "reason": "; ".join(r.problems)} for r in bad]
@@ -452,7 +564,12 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
              "interrupted": state == "interrupted",
              "latency_ms": {"p50": pct(50), "p95": pct(95), "p99": pct(99)},
              "images_per_s": round(done / wall, 3) if wall > 0 and done else 0.0, "wall_s": round(wall, 2)}
-        atomic_write(out / "summary.json", json.dumps(s, indent=2).encode())
+        try:
+            atomic_write(out / "summary.json", json.dumps(s, indent=2).encode())
+        except OSError as e:
+            if state != "failed":
+                raise
+            s["summary_unwritten"] = str(e)  # OUT itself is what failed: the caller prints the summary
         return s
 
     previous = None
@@ -465,9 +582,10 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
 
         previous = signal.signal(signal.SIGINT, on_sigint)
     bar = tqdm(total=len(todo), desc="batch", unit="img", disable=not progress)
-    summary("running")
+    write_error = None
     last = time.monotonic()
     try:
+        summary("running")
         for row, answer, glb, err, dt in runner.run(todo, stop):
             if err:
                 failures.append({"name": row.name, "reason": err})
@@ -481,16 +599,23 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
                 last = time.monotonic()
     except KeyboardInterrupt:
         interrupted = True
+    except OSError as e:  # OUT is full, read-only or gone: nothing more can be written
+        write_error = f"cannot write to {out}: {e.strerror or e}"
+        stop.set()
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
     bar.close()
+    if write_error is not None:
+        s = summary("failed")
+        s["error"] = write_error
+        return s
     return summary("interrupted" if interrupted or stop.is_set() else "finished")
 
 
 def make_runner(args):
     if args.server:
-        return ServerRunner(args.server, args.concurrency, args.retries, refine=args.refine)
+        return ServerRunner(args.server, args.concurrency, args.retries, refine=args.refine, api_key=args.api_key)
     if args.ray is not None:
         return RayRunner(Path(args.export or _default_export()), args.ray or None, args.actors, args.batch_size,
                          seg=seg_options(args), refine=args.refine or "all", runtime=getattr(args, "runtime", "ort"))
@@ -519,12 +644,16 @@ def batch_arguments(p) -> None:
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="run on Ray Data (local Ray without ADDRESS) with --export's bundle")
     p.add_argument("--object", help="object for rows that do not name one")
+    p.add_argument("--api-key", default=os.environ.get("HOITG_API_KEY") or None,
+                   help="with --server: the server's API key (default: $HOITG_API_KEY), sent as X-API-Key")
     p.add_argument("--concurrency", type=int, default=4, help="parallel requests to the server")
     p.add_argument("--retries", type=int, default=5, help="retries on 503 / connection errors (not on 4xx)")
     p.add_argument("--batch-size", type=int, default=4, help="images per ORT call (in-process and Ray)")
     p.add_argument("--actors", type=int, default=2, help="Ray actors (one ORT session each)")
     p.add_argument("--threads", type=int, default=0, help="ORT threads in-process")
     p.add_argument("--overwrite", action="store_true", help="redo images whose outputs exist")
+    p.add_argument("--follow-symlinks", action="store_true",
+                   help="read files through symbolic links that leave the input folder (refused by default)")
     p.add_argument("--strict", action="store_true", help="refuse the whole batch if any row is invalid")
     p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
@@ -536,9 +665,23 @@ def batch_arguments(p) -> None:
 
 
 def batch_cli(args) -> int:
-    rows = load_rows(Path(args.input), args.object)
+    """Exit codes: 0 all done, 1 some rows failed, 2 refused (bad input, --strict), 3 OUT could not be
+    written (full disk, read-only), 130 interrupted."""
+    rows = load_rows(Path(args.input), args.object, follow_symlinks=args.follow_symlinks)
     runner = make_runner(args)
-    summary = run_batch(rows, runner, Path(args.out), args.overwrite, args.strict, progress=not args.quiet)
+    try:
+        summary = run_batch(rows, runner, Path(args.out), args.overwrite, args.strict, progress=not args.quiet)
+    except OutputError as e:
+        print(f"hoitg batch: error: {e.strerror}", file=sys.stderr)
+        return 3
+    if summary.get("error"):
+        print(f"hoitg batch: error: {summary['error']}; stopped after {summary['done']} written "
+              f"({summary['failed']} failed, {summary['not_started']} not started). Free space or fix OUT's "
+              "permissions and run it again: finished images are kept", file=sys.stderr)
+        if summary.get("summary_unwritten"):
+            print(json.dumps({k: summary[k] for k in ("state", "total", "done", "failed", "not_started")}),
+                  file=sys.stderr)
+        return 3
     if summary.get("refused"):
         print(f"refused: {len(summary['failures'])} of {summary['total']} rows are invalid (--strict):", file=sys.stderr)
         for f in summary["failures"]:
@@ -570,8 +713,10 @@ def predict_arguments(p) -> None:
     p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="fit the answer to the masks after the network (default all; with --server: the server's)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--server")
-    g.add_argument("--export")
+    g.add_argument("--server", help="URL of a running 'hoitg serve'")
+    g.add_argument("--export", help="run this bundle in-process (default: the bundled one)")
+    p.add_argument("--api-key", default=os.environ.get("HOITG_API_KEY") or None,
+                   help="with --server: the server's API key (default: $HOITG_API_KEY), sent as X-API-Key")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", required=True, help="folder for <name>.json, <name>.glb and <name>_overlay.png")
     p.add_argument("--json", action="store_true", help="print the whole JSON answer instead of a one-line summary")
@@ -587,7 +732,7 @@ def predict_cli(args) -> int:
               json.loads(args.bbox) if args.bbox else None,
               Path(args.instances).read_text() if args.instances else None,
               object_box=json.loads(args.object_box) if getattr(args, "object_box", None) else None)
-    runner = (ServerRunner(args.server, 1, refine=args.refine) if args.server else
+    runner = (ServerRunner(args.server, 1, refine=args.refine, api_key=args.api_key) if args.server else
               LocalRunner(Path(args.export or _default_export()), args.threads, 1, seg_options(args),
                           refine=args.refine or "all"))
     out = Path(args.out)

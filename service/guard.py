@@ -4,8 +4,11 @@ security headers, and one count per answer.
 - ``X-Request-ID``: taken from the request when it is a short token (letters, digits,
   ``-_.:``; at most 128 characters), else generated; on every answer and, through
   :data:`request_id`, on every log line the request causes.
-- ``HOITG_API_KEY``: when set, every path but the health probes needs ``X-API-Key: <key>``
-  or ``Authorization: Bearer <key>`` (401 otherwise).
+- ``HOITG_API_KEY``: when set, every API path needs ``X-API-Key: <key>`` or ``Authorization: Bearer
+  <key>`` (401 otherwise, with a message saying how to send it). Open without it: the health probes, the
+  web page and its assets, the docs and the OpenAPI document (they hold no data; the page and the docs ask
+  for the key for the API calls they make). CORS (``HOITG_CORS_ORIGINS``) sits outside this layer, so a
+  browser's preflight is answered before any key is asked for and a 401 carries the CORS headers.
 - The body limit holds for chunked bodies too: bytes are counted as they arrive. Past the
   limit the rest of the body is read and thrown away (up to ``drain_bytes``) before the 413
   is sent, so ordinary clients (urllib, requests), which send the whole body before reading,
@@ -16,6 +19,7 @@ security headers, and one count per answer.
 """
 from __future__ import annotations
 
+import asyncio
 import contextvars
 import hmac
 import json
@@ -26,8 +30,15 @@ import uuid
 
 request_id: contextvars.ContextVar[str] = contextvars.ContextVar("hoitg_request_id", default="-")
 _ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
-OPEN_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
+OPEN_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", "/", "/docs", "/openapi.json",
+              "/favicon.ico")
+OPEN_PREFIXES = ("/docs-assets/", "/static/")
 log = logging.getLogger("hoitg.access")
+
+
+def is_open(path: str) -> bool:
+    """Whether ``path`` is served without the API key (the probes, the page, the docs)."""
+    return path in OPEN_PATHS or path.startswith(OPEN_PREFIXES)
 
 
 class RequestIdFilter(logging.Filter):
@@ -42,6 +53,29 @@ class _TooLarge(Exception):
     pass
 
 
+class _Refused(Exception):
+    """The body cannot be served (it stalled, or its multipart framing is cut short): answered here."""
+
+    def __init__(self, status: int, detail: str):
+        super().__init__(detail)
+        self.status, self.detail = status, detail
+
+
+class ClientGone(Exception):
+    """The client disconnected before its body was complete: nobody is left to answer."""
+
+
+def multipart_boundary(content_type: str) -> bytes | None:
+    """``multipart/form-data; boundary=X`` -> b"X" (None for other types)."""
+    if not content_type.lower().startswith("multipart/form-data"):
+        return None
+    for part in content_type.split(";")[1:]:
+        k, _, v = part.strip().partition("=")
+        if k.strip().lower() == "boundary" and v:
+            return v.strip().strip('"').encode("latin-1")
+    return None
+
+
 def _json_response(status: int, detail: str, headers: dict | None = None):
     body = json.dumps({"detail": detail}).encode()
     hs = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
@@ -52,8 +86,11 @@ def _json_response(status: int, detail: str, headers: dict | None = None):
 
 class Guard:
     def __init__(self, app, max_body_bytes: int, drain_bytes: int, api_key: str | None = None,
-                 on_answer=None, limited_paths=("/v1/reconstruct", "/v2/")):
+                 on_answer=None, limited_paths=("/v1/reconstruct", "/v2/"), body_timeout_s: float = 30.0,
+                 on_disconnect=None):
         self.app = app
+        self.body_timeout = body_timeout_s
+        self.on_disconnect = on_disconnect  # callback(path): a client gone mid-upload
         self.max_body = max_body_bytes
         self.drain = drain_bytes
         self.api_key = api_key or None
@@ -73,7 +110,7 @@ class Guard:
         status = {"code": 500, "started": False}
         extra = [(b"x-request-id", rid.encode()), (b"x-content-type-options", b"nosniff")]
 
-        received = {"n": 0, "done": False, "over": False}
+        received = {"n": 0, "done": False, "over": False, "why": None}
 
         async def send_out(message):
             if received["over"]:  # the app's answer to a body cut short (400, 500): the 413 replaces it
@@ -91,43 +128,84 @@ class Guard:
             await send(body)
 
         async def drain():
+            """Read and drop the rest of the body (so that a client that sends it all before reading sees the
+            answer), up to ``drain_bytes``, and only while it keeps coming (a second without data ends it)."""
             while not received["done"] and received["n"] <= self.max_body + self.drain:
-                m = await receive()
+                try:
+                    m = await asyncio.wait_for(receive(), 1.0)
+                except asyncio.TimeoutError:
+                    break
                 if m["type"] != "http.request":
                     break
                 received["n"] += len(m.get("body", b""))
                 received["done"] = not m.get("more_body", False)
 
         limited = any(path.startswith(p) for p in self.limited)
+        boundary = multipart_boundary(headers.get("content-type", "")) if limited else None
+        tail = {"b": b""}
+
+        def refuse(status_code: int, detail: str):
+            received["over"], received["why"] = True, (status_code, detail)
+            return _Refused(status_code, detail)
 
         async def counted_receive():
-            m = await receive()
+            if received["done"]:  # the body is in: what follows is the wait for a disconnect, with no limit
+                return await receive()
+            try:
+                m = await asyncio.wait_for(receive(), self.body_timeout)
+            except asyncio.TimeoutError:
+                raise refuse(408, f"the upload stalled: no data for {self.body_timeout:g} s; send it again "
+                                  "(HOITG_BODY_TIMEOUT_S sets the limit)") from None
+            if m["type"] == "http.disconnect" and not received["done"]:
+                received["over"], received["why"] = True, "gone"
+                raise ClientGone
             if m["type"] == "http.request":
-                received["n"] += len(m.get("body", b""))
+                chunk = m.get("body", b"")
+                received["n"] += len(chunk)
                 received["done"] = not m.get("more_body", False)
                 if limited and received["n"] > self.max_body and not status["started"]:
                     received["over"] = True
                     raise _TooLarge
+                if boundary is not None:
+                    tail["b"] = (tail["b"] + chunk)[-(len(boundary) + 4096):]
+                    # a multipart body ends with its closing delimiter (an epilogue may follow): without it the
+                    # upload was cut short, and a part read from it would be a truncated file
+                    if received["done"] and b"--" + boundary + b"--" not in tail["b"]:
+                        raise refuse(400, "the multipart body ends before its closing boundary (--"
+                                     + boundary.decode("latin-1")[:70] + "--): the upload was cut short; send it "
+                                     "again")
             return m
 
         too_large = (f"the upload is larger than the limit of {self.max_body / 2**20:.1f} MB: send a smaller "
                      "image or masks (HOITG_MAX_UPLOAD_MB sets the limit)")
         try:
-            if self.api_key and path not in OPEN_PATHS and not self._authorised(headers):
+            if self.api_key and not is_open(path) and not self._authorised(headers):
                 await answer(401, "this server needs an API key: send it as 'X-API-Key: <key>' or "
                                   "'Authorization: Bearer <key>'", {"WWW-Authenticate": "Bearer"})
                 return
             cl = headers.get("content-length", "")
             if limited and cl.isascii() and cl.isdigit() and int(cl) > self.max_body:
-                await drain()
-                await answer(413, too_large)
+                # declared too large: answered without reading it. A client that waits for "100 Continue" gets
+                # none (the body is never asked for); others have what they sent read for at most a second
+                # without data, so they see the answer instead of a broken pipe
+                if headers.get("expect", "").lower() != "100-continue":
+                    await drain()
+                await answer(413, too_large, {"Connection": "close"})
                 return
             try:
                 await self.app(scope, counted_receive, send_out)
-            except Exception:
+            except Exception:  # the app's own handling may also have turned ours into a 400 (suppressed)
                 if not received["over"]:
                     raise
-            if received["over"]:
+            why = received["why"]
+            if why == "gone":
+                status["code"] = 499  # nginx's code for it: counted apart, not as the client's error
+                if self.on_disconnect is not None:
+                    self.on_disconnect(path)
+            elif why is not None:
+                received["over"] = False
+                await answer(why[0], why[1], {"Connection": "close"})
+            elif received["over"]:
                 received["over"] = False
                 await drain()
                 await answer(413, too_large)

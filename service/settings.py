@@ -37,6 +37,8 @@ class Settings(BaseSettings):
     max_megapixels: float = 20.0  # checked from the image's header, before decoding: 413
     reduced_decode: bool = False  # JPEGs decoded at 1/2-1/8 where the crop allows (faster; answers move a few mm)
     request_timeout_s: float = 60.0  # every stage of a request together; beyond it: 503
+    header_timeout_s: float = 30.0  # a connection whose request headers are not complete by then is closed
+    body_timeout_s: float = 30.0  # an upload with no data for this long: 408, the connection closed
     warmup: bool = True
     malloc_arenas: int = 2  # glibc malloc arenas (0: glibc's default, 8 per core); fewer hold less freed memory
     warmup_runs: int = 1  # inferences before /readyz says ready

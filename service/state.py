@@ -58,6 +58,8 @@ class Metrics:
                                registry=r)
         self.queue = Gauge("hoitg_queue_depth", "requests waiting for inference", registry=r)
         self.errors = Counter("hoitg_errors", "error answers", ["code"], registry=r)
+        self.disconnects = Counter("hoitg_client_disconnects", "clients that disconnected before their upload "
+                                   "was complete (no answer; not counted in hoitg_errors)", ["endpoint"], registry=r)
         # the process (memory, CPU, open files) and the interpreter (version, garbage collection)
         from prometheus_client import GCCollector, PlatformCollector, ProcessCollector
 

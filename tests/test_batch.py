@@ -1,5 +1,6 @@
 """Batch inference: demo layout and manifests, in-process and against a server, resumable."""
 import json
+import os
 import subprocess
 import sys
 
@@ -178,3 +179,107 @@ def test_sigint_finishes_what_is_in_flight(demo, lite_bundle, tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_bad_rows_are_failures_with_reasons_and_nothing_is_written_outside_out(demo, lite_bundle, tmp_path):
+    """Every kind of bad row is one failure naming what is wrong (never a traceback for the job); names
+    are made safe inside OUT; a symbolic link out of the input folder is refused."""
+    from hoitg.cli import main
+
+    home = tmp_path / "in"
+    home.mkdir()
+    img = str(demo / "img" / "im0.jpg")
+    hm = str(demo / "mask_h" / "im0.jpg")
+    (home / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    cv2.imwrite(str(home / "small_mask.png"), np.full((50, 50), 255, np.uint8))
+    cv2.imwrite(str(home / "empty_mask.png"), np.zeros((H, W), np.uint8))
+    outside = tmp_path / "secret.jpg"
+    outside.write_bytes((demo / "img" / "im0.jpg").read_bytes())
+    (home / "link.jpg").symlink_to(outside)
+    good = [{"image": img, "object": "stool", "name": "plain"},
+            {"image": img, "object": 12, "name": "../../escape"},  # a catalog id as a number
+            {"image": img, "object": "stool", "name": "/tmp/absolute"},
+            {"image": img, "object": "stool", "name": "sub/dir"},
+            {"image": img, "object": "stool", "name": "summary"}]
+    bad = [[img, "stool"], "just a string", 5,
+           {"image": 5, "object": "stool"}, {"image": img, "object": "stool", "human_mask": True},
+           {"image": img, "object": "stool", "bbox": 5}, {"image": img, "object": "stool", "bbox": [1, 2, 3]},
+           {"image": img, "object": "stool", "bbox": [0, 0, "a", 5]}, {"image": img, "object": "stool", "bbox": "[0,"},
+           {"image": img, "object": "stool", "object_box": {"x": 1}}, {"image": img, "object": "\u00b2"},
+           {"image": img, "object": ["stool"]}, {"image": img, "object": "sofa"}, {"image": img},
+           {"image": "", "object": "stool"}, {"image": str(home / "nope.jpg"), "object": "stool"},
+           {"image": img, "object": "stool", "contact": "elbow"}, {"image": img, "object": "stool", "name": {"a": 1}},
+           {"image": str(home / "link.jpg"), "object": "stool"},
+           {"image": str(home / "corrupt.jpg"), "object": "stool"},
+           {"image": img, "object": "stool", "human_mask": str(home / "small_mask.png")},
+           {"image": img, "object": "stool", "human_mask": hm, "object_mask": str(home / "empty_mask.png")},
+           {"image": img, "object": "stool", "instances": "[{\"label\": 3"}]
+    man = home / "rows.jsonl"
+    man.write_text("\n".join([json.dumps(r) for r in good] + [json.dumps(r) for r in bad] + ["{not json"]))
+    out = tmp_path / "out"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--refine",
+                 "none", "--quiet"])
+    assert code == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["done"] == 5 and s["failed"] == len(bad) + 1 and s["state"] == "finished", s
+    reasons = [f["reason"] for f in s["failures"]]
+    assert all(reasons) and not any("Traceback" in r for r in reasons)
+    for needle in ("not an object", "image must be a path", "human_mask must be a path", "bbox must be [x, y, w, h]",
+                   "object_box must be", "unknown object '\u00b2'", "object must be a catalog name", "unknown object 'sofa'",
+                   "no object name", "no image path", "nope.jpg not found", "contact:", "name must be a string",
+                   "symbolic link out of the input folder", "corrupt", "not JSON"):
+        assert any(needle in r for r in reasons), (needle, reasons)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["out"])  # nothing beside OUT
+    names = sorted(p.stem for p in out.glob("*.json") if p.name != "summary.json")
+    assert names == sorted(["plain", "_.._escape", "_tmp_absolute", "sub_dir", "summary-1"]), names
+    umask = os.umask(0)
+    os.umask(umask)
+    modes = {p.stat().st_mode & 0o777 for p in out.rglob("*") if p.is_file()}
+    assert modes == {0o666 & ~umask}, modes  # as open() makes them: 0644 under the usual umask 022
+    # with --follow-symlinks the link is read
+    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--refine",
+                 "none", "--quiet", "--follow-symlinks"])
+    s = json.loads((out / "summary.json").read_text())
+    assert not any("symbolic link" in f["reason"] for f in s["failures"]) and s["done"] == 1  # link.jpg, as 'link'
+
+
+def _mount_tmpfs(path, size_kb: int) -> bool:
+    path.mkdir()
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+def test_a_full_or_read_only_out_stops_with_exit_3_and_a_failed_summary(demo, lite_bundle, tmp_path, monkeypatch, capsys):
+    import errno
+
+    from hoitg.cli import main
+    from hoitg.service import batch
+
+    cmd = ["batch", "--input", str(demo), "--export", str(lite_bundle[0]), "--refine", "none", "--quiet",
+           "--batch-size", "1"]
+    small = tmp_path / "small"
+    if _mount_tmpfs(small, 400):  # room for the summary and about one answer (a GLB is ~600 KB... or less)
+        try:
+            assert main(cmd + ["--out", str(small / "out")]) == 3
+            err = capsys.readouterr().err
+            assert "No space left on device" in err and "run it again" in err, err
+            s = json.loads((small / "out" / "summary.json").read_text())
+            assert s["state"] == "failed" and s["done"] < 4
+            subprocess.run(["mount", "-o", "remount,ro", str(small)], check=True)
+            assert main(cmd + ["--out", str(small / "out"), "--overwrite"]) == 3
+            assert "Read-only file system" in capsys.readouterr().err
+        finally:
+            subprocess.run(["umount", str(small)])
+    else:  # no mount here: the same through a write that fails as a full disk does
+        real = batch.atomic_write
+
+        def full(path, data):
+            if path.name != "summary.json" and path.suffix == ".glb":
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real(path, data)
+
+        monkeypatch.setattr(batch, "atomic_write", full)
+        assert main(cmd + ["--out", str(tmp_path / "out")]) == 3
+        s = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert s["state"] == "failed" and s["done"] == 0

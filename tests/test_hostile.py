@@ -254,7 +254,7 @@ def test_listens_at_once_ready_after_warm_up_and_drains_on_sigterm(lite_bundle, 
             proc.kill()
 
 
-def test_api_key_cors_and_headers(lite_bundle, scene):
+def test_api_key_cors_and_headers(lite_bundle, scene, tmp_path_factory, capsys):
     jpg, hm, om = scene
     proc, url = start_server(lite_bundle[0], api_key="s3cret", cors_origins="https://viewer.example")
     try:
@@ -272,6 +272,38 @@ def test_api_key_cors_and_headers(lite_bundle, scene):
         assert len(r.headers["x-request-id"]) == 32  # not echoed: a fresh one
         r = post(url, {"image": ("p.jpg", jpg, "image/jpeg")}, {"object": "stool"})
         assert r.status_code == 401
+        # a browser: the preflight is answered before the key is asked for, and a 401 carries CORS
+        r = httpx.options(url + "/v1/reconstruct", headers={"Origin": "https://viewer.example",
+                                                             "Access-Control-Request-Method": "POST",
+                                                             "Access-Control-Request-Headers": "x-api-key"})
+        assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "https://viewer.example"
+        r = httpx.get(url + "/v1/objects", headers={"Origin": "https://viewer.example"})
+        assert r.status_code == 401 and r.headers["access-control-allow-origin"] == "https://viewer.example"
+        # the page, the docs and the OpenAPI document load without the key; the document declares it
+        for path in ("/", "/docs", "/docs-assets/swagger-ui.css"):
+            assert httpx.get(url + path).status_code == 200, path
+        doc = httpx.get(url + "/openapi.json").json()
+        assert doc["components"]["securitySchemes"]["ApiKey"] == {"type": "apiKey", "in": "header", "name": "X-API-Key"}
+        assert doc["paths"]["/v1/reconstruct"]["post"]["security"] == [{"ApiKey": []}, {"Bearer": []}]
+        assert doc["paths"]["/healthz"]["get"]["security"] == []
+        # the first-party clients: a clear message without the key, an answer with it
+        from hoitg.cli import main
+        from hoitg.service.batch import ServerRunner
+
+        with pytest.raises(ConnectionError, match="needs an API key: pass --api-key"):
+            ServerRunner(url)
+        with pytest.raises(ConnectionError, match="refused the API key"):
+            ServerRunner(url, api_key="wrong")
+        assert "stool" in ServerRunner(url, api_key="s3cret").catalog_names
+        d = tmp_path_factory.mktemp("predict-key")
+        (d / "p.jpg").write_bytes(jpg)
+        (d / "h.png").write_bytes(png(hm))
+        (d / "o.png").write_bytes(png(om))
+        args = ["predict", "--server", url, "--image", str(d / "p.jpg"), "--object", "stool", "--human-mask",
+                str(d / "h.png"), "--object-mask", str(d / "o.png"), "--out", str(d / "out"), "--refine", "none"]
+        assert main(args) == 2 and "needs an API key" in capsys.readouterr().err
+        assert main(args + ["--api-key", "s3cret"]) == 0
+        assert json.loads((d / "out" / "p.json").read_text())["object"]["name"] == "stool"
     finally:
         proc.terminate()
         proc.wait(10)
@@ -344,3 +376,116 @@ def test_every_exif_orientation_of_jpeg_and_png_gives_the_upright_answer(scene, 
         # the pixels too (JPEG within its compression error)
         err = np.abs(prep.crop.astype(np.float32) - ref.crop.astype(np.float32))[:3].mean()
         assert err < (0.03 if kind == "jpeg" else 1e-6), err
+
+
+def _raw(url, data: bytes, wait_s: float = 5.0, close_after_send: bool = False) -> bytes:
+    """Send raw bytes on a fresh connection; -> what the server answered until it closed (or ``wait_s``)."""
+    import socket
+
+    host, port = url.split("//")[1].split(":")
+    s = socket.create_connection((host, int(port)), timeout=wait_s)
+    try:
+        s.sendall(data)
+        if close_after_send:
+            return b""
+        out = b""
+        t_end = time.time() + wait_s
+        while time.time() < t_end:
+            try:
+                got = s.recv(65536)
+            except socket.timeout:
+                break
+            if not got:
+                break
+            out += got
+        return out
+    finally:
+        s.close()
+
+
+def _multipart(jpg, hm, om, boundary="hoitgb0undary"):
+    parts = [("object", None, b"stool"), ("refine", None, b"none"), ("image", "p.jpg", jpg),
+             ("human_mask", "h.png", png(hm)), ("object_mask", "o.png", png(om))]
+    body = b""
+    for name, fname, data in parts:
+        disp = f'form-data; name="{name}"' + (f'; filename="{fname}"' if fname else "")
+        body += f"--{boundary}\r\nContent-Disposition: {disp}\r\n\r\n".encode() + data + b"\r\n"
+    return body + f"--{boundary}--\r\n".encode(), boundary
+
+
+def _request(body: bytes, boundary: str, length: int | None = None, extra: str = "") -> bytes:
+    return (f"POST /v1/reconstruct HTTP/1.1\r\nHost: t\r\nContent-Type: multipart/form-data; boundary={boundary}\r\n"
+            f"Content-Length: {len(body) if length is None else length}\r\n{extra}\r\n").encode() + body
+
+
+def test_slow_cut_and_oversized_uploads_are_answered_at_once_and_counted_apart(lite_bundle, scene):
+    jpg, hm, om = scene
+    proc, url = start_server(lite_bundle[0], header_timeout_s=1, body_timeout_s=1, max_upload_mb=2)
+    try:
+        body, b = _multipart(jpg, hm, om)
+        ok = _raw(url, _request(body, b) + b"", wait_s=20)
+        assert ok.startswith(b"HTTP/1.1 200"), ok[:200]
+        # headers that never end: the connection is closed after about a second
+        t = time.perf_counter()
+        assert _raw(url, b"POST /v1/reconstruct HTTP/1.1\r\nHost: t\r\n", wait_s=10) == b""
+        assert time.perf_counter() - t < 5
+        # a body that stops coming: 408 after about a second
+        t = time.perf_counter()
+        got = _raw(url, _request(body[:1000], b, length=len(body)), wait_s=10)
+        assert got.startswith(b"HTTP/1.1 408") and b"stalled" in got and time.perf_counter() - t < 5, got[:300]
+        # a body cut inside object_mask, and one missing its closing boundary: 400 naming it
+        cut = body[:len(body) - 200]
+        for bad in (cut, body[:body.rindex(b"--" + b.encode() + b"--")]):
+            got = _raw(url, _request(bad, b), wait_s=10)
+            assert got.startswith(b"HTTP/1.1 400") and b"closing boundary" in got, got[:300]
+        # declared far over the limit, with no body: 413 at once; with Expect: 100-continue, no 100 Continue
+        t = time.perf_counter()
+        got = _raw(url, _request(b"", b, length=999999999999), wait_s=10)
+        assert got.startswith(b"HTTP/1.1 413") and time.perf_counter() - t < 5, got[:200]
+        got = _raw(url, _request(b"", b, length=200 * 2**20, extra="Expect: 100-continue\r\n"), wait_s=10)
+        assert got.startswith(b"HTTP/1.1 413") and b"100 Continue" not in got, got[:200]
+        # a client gone mid-upload: counted as a disconnect, not as an error answer
+        _raw(url, _request(body[:2000], b, length=len(body)), close_after_send=True)
+        time.sleep(0.5)
+        metrics = httpx.get(url + "/metrics").text
+        assert 'hoitg_client_disconnects_total{endpoint="/v1/reconstruct"} 1.0' in metrics, metrics[-2000:]
+        assert 'hoitg_errors_total{code="400"} 2.0' in metrics  # the two cut bodies above, not the disconnect
+        # health probes answer HEAD; the server is fine after all of it
+        for p in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"):
+            r = httpx.head(url + p)
+            assert r.status_code == 200 and r.content == b"", p
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_file_fields_sent_as_plain_form_parts_are_read(hostile, scene):
+    _, url = hostile
+    jpg, hm, om = scene
+    as_files = post(url, {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png(hm), "image/png"),
+                          "object_mask": ("o.png", png(om), "image/png")}, {"object": "stool", "refine": "none"})
+    plain = post(url, {"image": (None, jpg), "human_mask": (None, png(hm)), "object_mask": (None, png(om))},
+                 {"object": "stool", "refine": "none"})
+    assert plain.status_code == 200, plain.text[:300]
+    assert plain.json()["masks"]["source"] == as_files.json()["masks"]["source"] == "given"
+    assert np.allclose(plain.json()["object"]["translation"], as_files.json()["object"]["translation"], atol=1e-9)
+
+
+@pytest.mark.parametrize("fmt", ["text", "json"])
+def test_a_request_cannot_forge_a_log_line(lite_bundle, fmt):
+    proc, url = start_server(lite_bundle[0], log_format=fmt)
+    try:
+        forged = "/v1/x%0d%0a2026-01-01 00:00:00,000 INFO hoitg.access [-]: POST /v1/reconstruct -> 200 in 1.0 ms"
+        assert httpx.get(url + forged).status_code == 404
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    lines = open(proc.log_path).read().splitlines()
+    hit = [ln for ln in lines if "/v1/x" in ln]
+    assert len(hit) == 1, hit  # the request's one line, whole
+    assert not any(ln.startswith("2026-01-01") or "POST /v1/reconstruct -> 200" in ln and "/v1/x" not in ln
+                   for ln in lines)
+    if fmt == "json":
+        assert json.loads(hit[0])["message"].startswith("GET /v1/x\r\n")
+    else:
+        assert "/v1/x\\x0d\\n2026-01-01" in hit[0]

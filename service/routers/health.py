@@ -12,13 +12,14 @@ from hoitg.service.state import StateDep
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", summary="liveness: the process answers", response_model=S.Health,
+@router.api_route("/healthz", methods=["GET", "HEAD"], summary="liveness: the process answers", response_model=S.Health,
             responses=error_responses(500))
 async def healthz():
     return {"status": "alive"}
 
 
-@router.get("/readyz", summary="readiness: bundle loaded and warm-up inference done", response_model=S.Ready,
+@router.api_route("/readyz", methods=["GET", "HEAD"], summary="readiness: bundle loaded and warm-up inference done",
+                  response_model=S.Ready,
             responses=error_responses(500, 503))
 async def readyz(s: StateDep):
     if not s.ready:

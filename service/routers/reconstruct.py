@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from typing import Annotated, Optional
+from typing import Annotated, Optional, Union
 
 import numpy as np
 from fastapi import APIRouter, File, Form, Query, Request, UploadFile
@@ -34,10 +34,11 @@ router = APIRouter(tags=["reconstruct"])
 async def reconstruct(
     request: Request,
     s: StateDep,
-    image: Annotated[UploadFile, File(description="JPEG or PNG photo")],
+    image: Annotated[Union[UploadFile, str], File(description="JPEG or PNG photo (a file part; a plain form part "
+                                                              "holding the bytes is read too)")],
     object: Annotated[str, Form(min_length=1, description="catalog name (e.g. chairblack) or id")],
-    human_mask: Annotated[Optional[UploadFile], File(description="mask of the person, image-sized")] = None,
-    object_mask: Annotated[Optional[UploadFile], File(description="mask of the object, image-sized")] = None,
+    human_mask: Annotated[Optional[Union[UploadFile, str]], File(description="mask of the person, image-sized")] = None,
+    object_mask: Annotated[Optional[Union[UploadFile, str]], File(description="mask of the object, image-sized")] = None,
     instances: Annotated[Optional[str], Form(description="Detectron2/COCO-style instances JSON")] = None,
     bbox: Annotated[Optional[str], Form(description="[x, y, w, h] of the interaction region")] = None,
     object_box: Annotated[Optional[str], Form(description="[x, y, w, h] around the object: its mask is cut "
@@ -165,8 +166,17 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
     return JSONResponse(Answer.model_validate(answer).model_dump(mode="json", exclude_unset=True))
 
 
-async def _read(f: UploadFile, what: str, limit: int) -> bytes:
-    data = await f.read(limit + 1)
+async def _read(f, what: str, limit: int) -> bytes:
+    """A file field's bytes: an uploaded file part, or a plain form part (no filename), as some clients send
+    them, whose bytes the form parser decoded as text (Latin-1 for anything that is not UTF-8: every JPEG and
+    PNG; so encoding it back gives the bytes sent)."""
+    if isinstance(f, str):
+        try:
+            data = f.encode("latin-1")
+        except UnicodeEncodeError:
+            data = f.encode("utf-8")
+    else:
+        data = await f.read(limit + 1)
     if len(data) > limit:
         raise InputError(413, f"{what} is larger than {limit / 2**20:g} MB: send a smaller file")
     return data

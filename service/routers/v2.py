@@ -37,12 +37,12 @@ def oip_model(state) -> dict:
     return meta
 
 
-@router.get("/v2/health/live", summary="OIP liveness", response_model=S.Live, responses=error_responses(500))
+@router.api_route("/v2/health/live", methods=["GET", "HEAD"], summary="OIP liveness", response_model=S.Live, responses=error_responses(500))
 async def v2_live():
     return {"live": True}
 
 
-@router.get("/v2/health/ready", summary="OIP readiness", response_model=S.ReadyFlag,
+@router.api_route("/v2/health/ready", methods=["GET", "HEAD"], summary="OIP readiness", response_model=S.ReadyFlag,
             responses=error_responses(500, 503))
 async def v2_ready(s: StateDep):
     if not s.ready:
