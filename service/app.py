@@ -194,7 +194,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                        drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer,
                        body_timeout_s=settings.body_timeout_s,
                        on_disconnect=lambda path: state.metrics.disconnects.labels(
-                           path if path in ENDPOINTS else "other").inc())
+                           path if path in ENDPOINTS else "other").inc(), busy=state.busy)
     if settings.cors_origins.strip():  # added last: the outermost layer, so preflights and 401s get CORS
         from starlette.middleware.cors import CORSMiddleware
 

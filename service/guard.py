@@ -87,8 +87,9 @@ def _json_response(status: int, detail: str, headers: dict | None = None):
 class Guard:
     def __init__(self, app, max_body_bytes: int, drain_bytes: int, api_key: str | None = None,
                  on_answer=None, limited_paths=("/v1/reconstruct", "/v2/"), body_timeout_s: float = 30.0,
-                 on_disconnect=None):
+                 on_disconnect=None, busy=None):
         self.app = app
+        self.busy = busy  # () -> str | None: why the server cannot take another upload now (503 before reading it)
         self.body_timeout = body_timeout_s
         self.on_disconnect = on_disconnect  # callback(path): a client gone mid-upload
         self.max_body = max_body_bytes
@@ -191,6 +192,12 @@ class Guard:
                 if headers.get("expect", "").lower() != "100-continue":
                     await drain()
                 await answer(413, too_large, {"Connection": "close"})
+                return
+            why_busy = self.busy() if (self.busy is not None and limited and scope.get("method") == "POST") else None
+            if why_busy:  # before the body is parsed: a busy server spends nothing on the upload
+                if headers.get("expect", "").lower() != "100-continue":
+                    await drain()
+                await answer(503, why_busy, {"Retry-After": "1", "Connection": "close"})
                 return
             try:
                 await self.app(scope, counted_receive, send_out)

@@ -86,6 +86,13 @@ class State:
         self._trimmed = 0.0
         self.pool = ThreadPoolExecutor(max(2, settings.max_batch + 2), thread_name_prefix="hoitg-request")
 
+    def busy(self) -> str | None:
+        """Why another /v1/reconstruct cannot be taken now (the admission limit, checked by the Guard before the
+        upload is read and again by the handler), else None."""
+        if self.batcher is None or self.admitted < self.settings.queue_size + self.batcher.max_batch:
+            return None
+        return f"the server is busy ({self.admitted} requests in progress); retry shortly"
+
     def trim_memory(self, every_s: float = 1.0):
         """When the last request in progress ends (at most once a second), hand freed heap back
         to the system (glibc's malloc_trim): decoded photos and masks are large and short-lived."""
