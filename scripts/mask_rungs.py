@@ -81,9 +81,9 @@ def main(argv=None) -> int:
         x, y, w, h = mask_box(om)
         box = [x - 0.1 * w, y - 0.1 * h, 1.2 * w, 1.2 * h]
         t0 = time.perf_counter()
-        add("grabcut_true_person", grabcut_object(img, box, hm), om)
+        add("grabcut_true_person", (grabcut_object(img, box, hm) or [None])[0], om)
         t["grabcut"].append(time.perf_counter() - t0)
-        add("grabcut_model_person", grabcut_object(img, box, pmask), om)
+        add("grabcut_model_person", (grabcut_object(img, box, pmask) or [None])[0], om)
     res = {"data": args.data, "scenes": len(rows["person_model"]), "segmenter": str(seg_path), "cpu": cpu_info(),
            "mean_iou": {k: round(float(np.mean(v)), 3) for k, v in rows.items() if v},
            "found_share": {k: round(found[k] / max(1, len(v)), 3) for k, v in rows.items() if v},

@@ -161,12 +161,12 @@ def test_grabcut_from_a_box_is_the_same_every_time():
     cv2.circle(img, (170, 120), 45, (200, 60, 40), -1)
     disc = np.zeros((240, 320), np.uint8)
     cv2.circle(disc, (170, 120), 45, 1, -1)
-    first = grabcut_object(img, [110, 60, 120, 120], None)
-    assert first is not None and (first & disc.astype(bool)).sum() / (first | disc.astype(bool)).sum() > 0.9
+    first, how = grabcut_object(img, [110, 60, 120, 120], None)
+    assert how == "grabcut" and (first & disc.astype(bool)).sum() / (first | disc.astype(bool)).sum() > 0.9
 
     def again(_):
         cv2.randu(np.zeros((50, 50), np.float32), 0, 1)  # something else drew from the generator
-        return grabcut_object(img, [110, 60, 120, 120], None)
+        return grabcut_object(img, [110, 60, 120, 120], None)[0]
     with ThreadPoolExecutor(4) as ex:
         for got in ex.map(again, range(8)):
             assert np.array_equal(got, first)

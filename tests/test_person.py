@@ -225,9 +225,32 @@ def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
             continue
         x, y, w, h = mask_box(om)
         box = [x - 0.1 * w, y - 0.1 * h, 1.2 * w, 1.2 * h]
-        got = grabcut_object(img, box, hm)
-        ious.append(iou(got if got is not None else np.zeros_like(om), om))
+        got, how = grabcut_object(img, box, hm)
+        assert how in ("grabcut", "box")
+        ious.append(iou(got, om))
     assert len(ious) >= 3 and np.mean(ious) >= 0.8, ious
+
+
+def test_a_box_grabcut_cannot_cut_is_the_box_less_the_person_and_says_so():
+    """Where GrabCut finds no object (an object of the background's colours), the box less the person's
+    pixels is the mask (all of the box where the person covers it): never nothing, never another rung."""
+    from hoitg.core.preprocess import prepare_inputs
+    from hoitg.core.segment import BOX_CONFIDENCE, MaskChain, grabcut_object
+
+    img = np.full((200, 300, 3), 128, np.uint8)  # one colour: nothing to cut
+    hm = np.zeros((200, 300), bool)
+    hm[20:180, 40:120] = True
+    mask, how = grabcut_object(img, [100, 50, 100, 100], hm)
+    box = np.zeros_like(hm)
+    box[50:150, 100:200] = True
+    assert how == "box" and np.array_equal(mask, box & ~hm)
+    mask, how = grabcut_object(img, [50, 50, 40, 40], hm)  # the person covers the box: the box itself
+    assert how == "box" and mask.sum() == 1600
+    ok, png = cv2.imencode(".png", img)
+    _, masks, info, _ = prepare_inputs(png.tobytes(), cv2.imencode(".png", hm.astype(np.uint8) * 255)[1].tobytes(),
+                                       None, None, None, "stool", 20.0, 12, MaskChain(), [100, 50, 100, 100])
+    assert info["object"] == "object_box" and info["confidence"]["object"] == BOX_CONFIDENCE
+    assert any("GrabCut found no object in object_box" in w for w in info["warnings"])
 
 
 def test_object_box_in_a_request(default_server, tiny_data):
@@ -250,7 +273,9 @@ def test_object_box_in_a_request(default_server, tiny_data):
     name = load_catalog().names[int(meta["object_id"])]
     a = httpx.post(default_server + "/v1/reconstruct", files=files, params={"return_masks": "1"}, timeout=120,
                    data={"object": name, "object_box": json.dumps(box)}).json()
-    assert a["masks"]["object"] == "object_box" and a["masks"]["confidence"]["object"] == 1.0
+    from hoitg.core.segment import GRABCUT_CONFIDENCE
+
+    assert a["masks"]["object"] == "object_box" and a["masks"]["confidence"]["object"] == GRABCUT_CONFIDENCE
     got = cv2.imdecode(np.frombuffer(base64.b64decode(a["masks"]["object_png"]), np.uint8), 0) > 127
     assert iou(got, om) >= 0.7
     bad = httpx.post(default_server + "/v1/reconstruct", files=files, timeout=60,

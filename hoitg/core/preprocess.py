@@ -354,7 +354,7 @@ def parse_box(value, what: str, image_shape):
 # warnings about the masks an answer was made from (docs/SERVICE.md, "Masks")
 TINY_MASK_FRACTION = 0.002  # of the photo's pixels
 APART_FRACTION = 0.03  # of the photo's diagonal: masks farther apart "barely touch"
-LOW_PERSON_SCORE = 0.6
+LOW_PERSON_CONFIDENCE = 0.7  # the person model's calibrated confidence (its score 0.6)
 
 
 def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
@@ -375,8 +375,8 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
         if frac < TINY_MASK_FRACTION:
             out.append(f"the {names[k]} mask is tiny ({int(m.sum())} px, {100 * frac:.2f}% of the photo): "
                        "the crop and the answer may be unreliable")
-    if sources[0] == "person_model" and confidence[0] is not None and confidence[0] < LOW_PERSON_SCORE:
-        out.append(f"the person model is unsure of the person (score {confidence[0]:.2f})")
+    if sources[0] == "person_model" and confidence[0] is not None and confidence[0] < LOW_PERSON_CONFIDENCE:
+        out.append(f"the person model is unsure of the person (confidence {confidence[0]:.2f})")
     if masks[0] is not None and masks[1] is not None:
         d = int(max(3, APART_FRACTION * np.hypot(h, w)))
         if not _within(masks[0], masks[1], d):
@@ -509,6 +509,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
             "segment_ms": round(seg_s * 1000, 2),
             "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape), "keypoints": kps,
             "decoded_at": f"1/{reduce}", "camera": real_camera}
+    info["warnings"].extend(st.notes)
     if landmark_warning:
         info["warnings"].append(landmark_warning)
     if st.person_fallback:

@@ -269,23 +269,48 @@ class MaskState:
     person: object = None  # hoitg.core.person.PersonResult
     person_model_ran: bool = False
     person_fallback: bool = False  # the person model saw no one; the U-Net's person mask was used
+    notes: list = field(default_factory=list)  # warnings for the answer about how a mask was made
 
     def set(self, k: int, mask, source: str, confidence):
         self.masks[k], self.sources[k] = mask, source
         self.confidence[k] = None if confidence is None else round(float(confidence), 4)
 
 
+GRABCUT_MIN_FILL = 0.05  # of the box: a GrabCut cut smaller than this found no object in it
+# the masks' confidence: the mean IoU each way of cutting measured against the real photos' own masks
+# (docs/SERVICE.md, "Masks": hoitg evaluate --photos, box-only requests)
+GRABCUT_CONFIDENCE, BOX_CONFIDENCE = 0.46, 0.49
+# the person model's mask: IoU ~ 0.55 + 0.25 x its score on the real photos (score 0.77-0.98, IoU 0.67-0.86);
+# the U-Net's object mask, trained on renders only: IoU ~ 0.12 x its score on them (scores 0.78-0.93, IoU 0-0.5)
+PERSON_CONFIDENCE = (0.55, 0.25)
+UNET_OBJECT_CONFIDENCE_SCALE = 0.12
+
+
+def person_confidence(score: float) -> float:
+    """The person model's mask confidence (an expected IoU) from its score."""
+    a, b = PERSON_CONFIDENCE
+    return a + b * float(score)
+
+
 def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterations: int = 4,
-                   max_side: int = 320, margin: float = 0.4) -> np.ndarray | None:
-    """The object inside ``box`` ([x, y, w, h], photo px) by OpenCV's GrabCut: outside the box is
-    sure background, and so is the person. It runs on the box grown by ``margin`` on each side
-    (where GrabCut learns the background's colours), at most ``max_side`` px on the longer side;
-    the mask is mapped back to the photo."""
+                   max_side: int = 320, margin: float = 0.4):
+    """The object inside ``box`` ([x, y, w, h], photo px) -> (bool mask, how) or None (a box outside the
+    photo). OpenCV's GrabCut on the box grown by ``margin`` on each side (where it learns the background's
+    colours), at most ``max_side`` px on the longer side: outside the box is sure background, inside it
+    probable foreground, the person's pixels inside it too (the object may lie in front of the person: held,
+    sat on; colour decides), OpenCV's random generator seeded (the same request, the same mask). ``how`` is
+    "grabcut"; or "box" where GrabCut found nothing or less than GRABCUT_MIN_FILL of the box (an object
+    of the person's colours, a thin frame): the box less the person's pixels (all of it if the person
+    covers it) is the mask then, and the answer says so."""
     h, w = image.shape[:2]
     x, y, bw, bh = (float(v) for v in box)
     rx0, ry0 = int(max(0, np.floor(x - margin * bw))), int(max(0, np.floor(y - margin * bh)))
     rx1, ry1 = int(min(w, np.ceil(x + bw + margin * bw))), int(min(h, np.ceil(y + bh + margin * bh)))
     if rx1 - rx0 < 2 or ry1 - ry0 < 2:
+        return None
+    inside = np.zeros((h, w), bool)
+    inside[int(max(0, np.floor(y))):int(min(h, np.ceil(y + bh))), int(max(0, np.floor(x))):int(min(w, np.ceil(x + bw)))] = True
+    if not inside.any():
         return None
     roi = image[ry0:ry1, rx0:rx1]
     s = min(1.0, max_side / max(roi.shape[:2]))
@@ -297,25 +322,27 @@ def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterat
     mask[by0:by1, bx0:bx1] = cv2.GC_PR_FGD
     if human_mask is not None:
         hm = cv2.resize(human_mask[ry0:ry1, rx0:rx1].astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
-        mask[hm.astype(bool)] = cv2.GC_BGD  # the person is never the object
-    if not (mask == cv2.GC_PR_FGD).any() or (mask == cv2.GC_BGD).sum() < 10:
-        return None
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    try:
-        # GrabCut's colour models start from k-means on OpenCV's (thread-local) random generator: seeded, the
-        # same request gives the same mask (unseeded, one request in twelve came back with another one)
-        cv2.setRNGSeed(0)
-        cv2.grabCut(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
-    except cv2.error:
-        return None  # a box GrabCut cannot model (e.g. one colour only): the caller falls back
-    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
-    if s < 1:
-        fg = cv2.resize(fg, (rx1 - rx0, ry1 - ry0), interpolation=cv2.INTER_NEAREST)
-    out = np.zeros((h, w), bool)
-    out[ry0:ry1, rx0:rx1] = fg.astype(bool)
-    if human_mask is not None:
-        out &= ~human_mask
-    return out if out.any() else None
+        mask[hm.astype(bool) & (mask == cv2.GC_PR_FGD)] = cv2.GC_PR_BGD
+    cut = None
+    if (mask == cv2.GC_BGD).sum() >= 10:
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        try:
+            # GrabCut's colour models start from k-means on OpenCV's (thread-local) random generator: seeded,
+            # the same request gives the same mask (unseeded, one request in twelve came back with another)
+            cv2.setRNGSeed(0)
+            cv2.grabCut(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+            fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+            if s < 1:
+                fg = cv2.resize(fg, (rx1 - rx0, ry1 - ry0), interpolation=cv2.INTER_NEAREST)
+            cut = np.zeros((h, w), bool)
+            cut[ry0:ry1, rx0:rx1] = fg.astype(bool)
+            cut &= inside
+        except cv2.error:
+            cut = None  # a box GrabCut cannot model (e.g. one colour only)
+    if cut is not None and cut.sum() >= GRABCUT_MIN_FILL * inside.sum():
+        return cut, "grabcut"
+    rest = inside & ~human_mask if human_mask is not None else inside
+    return (rest if rest.sum() >= GRABCUT_MIN_FILL * inside.sum() else inside), "box"
 
 
 UNET_PERSON_FALLBACK = 0.85  # mean probability inside the U-Net's person mask needed without the person model
@@ -362,11 +389,16 @@ class MaskChain:
             state.person_model_ran = True
             if res is not None and res.mask.any():
                 state.person = res
-                state.set(0, res.mask, person.source, res.score)
+                state.set(0, res.mask, person.source, person_confidence(res.score))
         if state.masks[1] is None and object_box is not None:
-            m = grabcut_object(image, object_box, state.masks[0])
-            if m is not None:
-                state.set(1, m, "object_box", 1.0)
+            cut = grabcut_object(image, object_box, state.masks[0])
+            if cut is not None:
+                m, how = cut
+                state.set(1, m, "object_box", GRABCUT_CONFIDENCE if how == "grabcut" else BOX_CONFIDENCE)
+                if how == "box":
+                    state.notes.append("GrabCut found no object in object_box (its colours may match the person's or "
+                                       "the background's): the object's mask is the box less the person; send "
+                                       "object_mask for a better answer")
         unet = self._get(BundledSegmenter)
         if unet is not None and any(m is None for m in state.masks):
             masks, conf = unet.run(image, object_id, state.masks[0])
@@ -378,7 +410,7 @@ class MaskChain:
                     if person is not None:
                         state.person_fallback = True
             if state.masks[1] is None and masks[1] is not None:
-                state.set(1, masks[1], unet.source, conf[1])
+                state.set(1, masks[1], unet.source, None if conf[1] is None else UNET_OBJECT_CONFIDENCE_SCALE * conf[1])
         return time.perf_counter() - t
 
 

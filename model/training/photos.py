@@ -11,7 +11,10 @@ compute it (``hoitg.core.scoring``): the meshes projected with the answer's came
 resolution, each mesh's IoU with its mask leaving out the other mask's pixels; each touching part's
 distance to the object's surface from the answer's joints; the penetration (the deepest object surface
 point inside the body). A second request per case sends the ``object_box`` instead of the object's
-mask: the IoU of the mask the service cut from it. With ``--pictures DIR`` each case gets a picture:
+mask: the IoU of the mask the service cut from it; two more send the photo alone and the photo with the
+box only, so that every mask the service can make is compared with the case's own: ``mask_confidence_gap``
+is the mean |masks.confidence - IoU| over all of them. ``torso_lean_deg``: the answer's torso against the
+person model's world landmarks, seen from the side. With ``--pictures DIR`` each case gets a picture:
 the meshes' outlines over the photo and a side view of both meshes (depth visible).
 
 Nothing here needs torch: the bundle runs on onnxruntime through the service's own path
@@ -48,6 +51,41 @@ def _mask(path: Path) -> np.ndarray:
     return m > 127
 
 
+def torso_lean_deg(joints, person: dict | None) -> float | None:
+    """The angle (degrees) between the answer's torso (pelvis to neck) and the torso of the person model's
+    metric world landmarks (mid-hips to mid-shoulders), both seen from the side (their y-z components in the
+    camera's axes, which the world landmarks share): how far the body leans in depth where the photo's
+    person model says otherwise. None without world landmarks."""
+    if not person or "world_landmarks_m" not in person:
+        return None
+    from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES
+
+    w = np.asarray(person["world_landmarks_m"], np.float64)
+    i = {n: BLAZEPOSE_NAMES.index(n) for n in ("left_hip", "right_hip", "left_shoulder", "right_shoulder")}
+    ref = (w[i["left_shoulder"]] + w[i["right_shoulder"]]) / 2 - (w[i["left_hip"]] + w[i["right_hip"]]) / 2
+    j = np.asarray(joints, np.float64)
+    got = j[JOINT_NAMES.index("neck")] - j[JOINT_NAMES.index("pelvis")]
+    a, b = ref[1:], got[1:]
+    if np.linalg.norm(a) < 1e-6 or np.linalg.norm(b) < 1e-6:
+        return None
+    return round(float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))), 2)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def _confidence_gaps(answer: dict, used, truth) -> list:
+    """[(source, confidence, IoU with the case's mask)] for each mask the service made (not given)."""
+    out = []
+    for k, who in enumerate(("human", "object")):
+        src, conf = answer["masks"].get(who), answer["masks"]["confidence"].get(who)
+        if src in (None, "given", "none") or conf is None or used[k] is None:
+            continue
+        out.append((src, round(float(conf), 4), round(_iou(used[k], truth[k]), 4)))
+    return out
+
+
 def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: int = 0, runtime: str = "ort",
                     pictures: Path | None = None, box_only: bool = True, progress: bool = True) -> dict:
     """-> {"cases": [per case], "mean": {...}, "median": {...}} (see the module's docstring)."""
@@ -68,19 +106,38 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         req = Request(image=photo, object=spec["object"], human_mask=(case / "human_mask.png").read_bytes(),
                       object_mask=(case / "object_mask.png").read_bytes())
         t = time.perf_counter()
-        res = rec(req)
+        prepared = rec.prepare(req)
+        out = rec.runtime.run(prepared.prep.crop[None], np.array([prepared.object_id]))
+        res = rec.finish(prepared, {k: v[0] for k, v in out.items()})
         dt = time.perf_counter() - t
         img = cv2.cvtColor(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
                "seconds": round(dt, 3), "refine_ms": res.answer.get("timings_ms", {}).get("refine")}
         row.update(score_answer(res, hm, om, spec.get("contact", [])))
+        lean = torso_lean_deg(res.answer["human"]["joints"], prepared.info.get("person"))
+        if lean is not None:
+            row["torso_lean_deg"] = lean
+        gaps = []
         if box_only and spec.get("object_box"):
             req_box = Request(image=photo, object=spec["object"], human_mask=req.human_mask,
                               object_box=spec["object_box"])
             res_box, used = rec(req_box, return_masks=True)
             got = used[1] if used[1] is not None else np.zeros_like(om)
-            row["box_object_mask_iou"] = float((got & om).sum() / max(1, (got | om).sum()))
+            row["box_object_mask_iou"] = _iou(got, om)
             row["box_object_mesh_iou"] = score_answer(res_box, hm, om, [])["object_mesh_iou"]
+            gaps += _confidence_gaps(res_box.answer, used, (hm, om))
+            # the photo alone, and the photo with the box only: every mask the service makes
+            for alone in (Request(image=photo, object=spec["object"]),
+                          Request(image=photo, object=spec["object"], object_box=spec["object_box"])):
+                try:
+                    res_alone, used = rec(alone, return_masks=True)
+                except Exception as e:  # noqa: BLE001 - e.g. no person found: recorded, not fatal
+                    row.setdefault("photo_only_errors", []).append(str(e)[:200])
+                    continue
+                gaps += _confidence_gaps(res_alone.answer, used, (hm, om))
+        row["mask_confidence"] = gaps  # [(made by, confidence, IoU)] for every mask the service made
+        if gaps:
+            row["mask_confidence_gap"] = float(np.mean([abs(c - i) for _, c, i in gaps]))
         rows.append(row)
         if pictures is not None:
             from hoitg.core.scoring import case_picture
@@ -97,15 +154,24 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             out[k] = round(float(fn(vals)), 4) if vals else None
         return out
 
+    made = [g for r in rows for g in r.get("mask_confidence", [])]
+    by_source = {}
+    for src, c, i in made:
+        by_source.setdefault(src, []).append(abs(c - i))
     return {"photos": str(photos), "export": str(export), "refine": refine, "cases": rows,
             "mean": stat(np.mean), "median": stat(np.median),
-            "min_object_mesh_iou": min(r["object_mesh_iou"] for r in rows)}
+            "min_object_mesh_iou": min(r["object_mesh_iou"] for r in rows),
+            # over every mask the service made: |its confidence - its IoU| (masks.confidence calibration)
+            "mask_confidence_gap": round(float(np.mean([abs(c - i) for _, c, i in made])), 4) if made else None,
+            "mask_confidence_gap_by_source": {k: round(float(np.mean(v)), 4) for k, v in by_source.items()},
+            "masks_made": len(made)}
 
 
 def print_table(res: dict) -> None:
     cols = [("case", "case", "{}"), ("object", "object", "{}"), ("object_mesh_iou", "obj IoU", "{:.3f}"),
             ("human_mesh_iou", "hum IoU", "{:.3f}"), ("contact_cm", "contact cm", "{:.1f}"),
             ("penetration_cm", "penetr cm", "{:.1f}"), ("box_object_mask_iou", "box mask IoU", "{:.3f}"),
+            ("torso_lean_deg", "lean deg", "{:.0f}"),
             ("seconds", "s", "{:.2f}")]
     fmt = lambda v, f: "-" if v is None else f.format(v)  # noqa: E731
     print(" | ".join(h for _, h, _ in cols))
@@ -113,3 +179,6 @@ def print_table(res: dict) -> None:
         print(" | ".join(fmt(r.get(k), f) for k, _, f in cols))
     for what in ("mean", "median"):
         print(" | ".join([what, ""] + [fmt(res[what].get(k), f) for k, _, f in cols[2:]]))
+    if res.get("mask_confidence_gap") is not None:
+        print(f"masks the service made: {res['masks_made']}; mean |confidence - IoU| {res['mask_confidence_gap']:.3f} "
+              f"({', '.join(f'{k} {v:.3f}' for k, v in res['mask_confidence_gap_by_source'].items())})")
