@@ -212,3 +212,44 @@ def test_a_landmark_off_the_persons_mask_loses_its_weight():
     assert got[0] == pytest.approx(0.9) and got[3] == 0.0  # inside; 100 px off
     assert 0.0 < got[2] < 0.6 < got[1] <= 0.9  # 12 px off: partly; 8 px off: at the margin
     assert landmarks_on_person(lms, None, None, valid, view) == lms  # no mask: kept as they are
+
+
+def test_the_persons_mask_brings_back_a_limb_no_landmark_sees(body):
+    """An arm turned away in the network's pose, its elbow and wrist landmarks missing: the landmarks alone
+    leave it where it is; with the person's mask (rendered from the true pose) in the objective it comes
+    back, and the answer reports both terms before and after."""
+    from hoitg.core.pose import SilhouetteTarget
+    from hoitg.core.refine import View, silhouette
+
+    rng = np.random.default_rng(11)
+    betas = rng.normal(size=10) * 0.3
+    w = rng.normal(size=(52, 3)) * 0.1
+    w[0] = [np.pi, 0, 0]
+    w[16] = [0, 0, -1.1]  # the left arm down along the body
+    w[17] = [0, 0, 1.1]
+    rot_gt = axis_angle_to_matrix(w)
+    pelvis = np.array([0.0, 0.0, 3.0])
+    v_gt, j_gt = body.forward(betas, rot_gt)
+    v_gt, j_gt = v_gt + pelvis, j_gt + pelvis
+    rot_net = rot_gt.copy()
+    k = JOINT_NAMES.index("left_shoulder")
+    rot_net[k] = axis_angle_to_matrix(np.array([0.0, 0.0, 0.9])) @ rot_net[k]  # raised sideways, in the image plane
+    v, j = body.forward(betas, rot_net)
+    v, j = v + pelvis, j + pelvis
+    uv = j_gt[:, :2] / j_gt[:, 2:3] * F + C
+    hidden = {JOINT_NAMES.index(n) for n in ("left_elbow", "left_wrist")}
+    lms = [(jj, *uv[jj], 0.9) for _, jj in landmark_joint_pairs(BLAZEPOSE_NAMES) if jj not in hidden]
+    view = View.from_answer((0.0, 0.0, 640.0), F, C, size=192)
+    hw = silhouette(v_gt, body.faces, view)
+    target = SilhouetteTarget.from_masks(hw, None, view.valid((480, 640)), view.x0, view.y0, view.k)
+    arm = [JOINT_NAMES.index(n) for n in ("left_elbow", "left_wrist")]
+    err = lambda jj: float(np.linalg.norm(jj[arm] - j_gt[arm], axis=1).mean())  # noqa: E731
+    plain = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C)
+    with_mask = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, silhouette=target)
+    assert with_mask.accepted, with_mask.reason
+    before = err(j) if not plain.accepted else err(plain.joints)
+    assert err(with_mask.joints) < 0.5 * before, (err(j), before, err(with_mask.joints))
+    t = with_mask.terms
+    assert t["silhouette_px"][1] < 0.6 * t["silhouette_px"][0] and t["landmarks_px"][1] <= t["landmarks_px"][0] + 1
+    iou = lambda vv: float((silhouette(vv, body.faces, view) & hw).sum() / (silhouette(vv, body.faces, view) | hw).sum())  # noqa: E731
+    assert iou(with_mask.vertices) > iou(v) + 0.03

@@ -9,7 +9,20 @@ shoulders, elbows) and a translation of the whole body. Terms (Levenberg-Marquar
 - with the person model's metric "world" landmarks, the directions of 12 bones (upper and lower
   arms and legs, shoulders, hips, both sides of the torso) in the camera's axes: they carry the
   depth that one view lacks;
-- a prior toward the network's pose (stronger for the pelvis and spine than for the limbs).
+- with the person's mask (``SilhouetteTarget``, from the refinement's work grid), two silhouette terms
+  over 180 body vertices (each carried by the joint that skins it most) and 100 points of the mask's
+  outline: vertices that project off the person's pixels (the object's pixels count as the person's:
+  it may hide the person), and outline points (away from the object and the photo's border) farther from
+  the body than the vertices' spacing (nearest vertex fixed per iteration, as in ICP); together they weigh
+  like 15 landmarks each;
+- a prior toward the network's pose (stronger for the pelvis and spine than for the limbs), and toward
+  the network's depth of each of the 12 bones (the depth component of its direction): one view says
+  little about depth, and 2D evidence alone bent limbs through depth (on renders, where the network's pose
+  is good, PA-MPJPE rose by 15%); the world landmarks' bone directions, where present, pull the other way.
+
+BlazePose now and then exchanges left and right (a back view taken for a front view):
+``resolve_left_right`` gives the landmarks the sides the network's joints explain far better, and the
+world landmarks are then left out.
 
 Landmarks move with the joint they are attached to (a joint with its parent's bone; the face and
 foot keypoints with the head and feet), so one evaluation is forward kinematics over 22 joints,
@@ -23,12 +36,15 @@ ears) are not the network's.
 The fitted change is applied to the **network's own mesh** as a deformation: every joint's rigid
 change between the network's pose and the fitted pose, blended by the skinning weights, moves the
 network's vertices (and a fitted shape's change of the rest mesh, turned with them); where the evidence agrees with the network
-its mesh is kept exactly. A gate keeps the fit only when it lowers the landmarks' reprojection
-error by at least 20% and 1.5% of the person's height (the landmarks' noise is about 1%), and does not lower the person mask's
-agreement by more than 0.02; the answer says which pose it returns (``human.pose_source``).
+its mesh is kept exactly. The fit is kept when it lowers the error (the landmarks' mean reprojection
+error, plus the silhouette's mean error with the mask) by at least 20% and 1.5% of the person's height
+(the landmarks' noise is about 1%) without raising the landmarks' own error beyond that noise; without a
+mask, a fit that lowers the person mask's agreement by more than 0.02 is refused. The answer says which
+pose it returns (``human.pose_source``) and each term's error before and after (``terms``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +60,7 @@ FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
 PRIOR_PX_PER_RAD = {"pelvis": 20.0, "spine1": 15.0, "spine2": 15.0, "spine3": 15.0, "neck": 8.0, "head": 5.0}
 LIMB_PRIOR_PX_PER_RAD = 8.0
 WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
+DEPTH_PRIOR_PX = 30.0  # weight of a change of a bone's depth component (unit direction) from the network's, px
 BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
 F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
 GATE_RATIO = 0.8
@@ -143,10 +160,61 @@ class PoseFit:
     shift: np.ndarray | None = None
     kind: str = ""  # "articulated" (joints bent) or "rigid" (the body turned and moved as a whole)
     shape_change: float = 0.0  # the largest change of a shape coefficient (0: the network's shape kept)
+    terms: dict | None = None  # each term's error (px) [before, after]: landmarks_px, silhouette_px
 
     def move_rigidly(self, r: np.ndarray, t: np.ndarray):
         """An object's R, T carried along with the body's rigid change."""
         return self.root_rotation @ r, self.root_rotation @ (t - self.pivot) + self.pivot + self.shift
+
+
+SIL_VERTICES = 180  # body vertices tracked for the silhouette terms
+SIL_OUTLINE = 100  # points of the person mask's outline
+SIL_AS_LANDMARKS = 15.0  # the silhouette's two terms weigh like this many landmarks each
+
+
+@dataclass
+class SilhouetteTarget:
+    """The person's mask for the pose fit, occlusion-aware. ``outside``: per work pixel the distance (work
+    px) to the pixels a body point may project onto (the person's, the object's: it may hide the
+    person; outside the photo); ``outline``: photo px points of the person mask's outline away from the
+    object's mask and the photo's border (where the body must reach); work px = (photo px - (x0, y0)) k."""
+
+    outside: np.ndarray
+    outline: np.ndarray
+    x0: float
+    y0: float
+    k: float
+
+    @classmethod
+    def from_masks(cls, hw, ow, valid, x0: float, y0: float, k: float) -> "SilhouetteTarget | None":
+        import cv2
+
+        if hw is None or hw.sum() < 50:
+            return None
+        allowed = hw | (ow if ow is not None else False) | ~valid
+        outside = cv2.distanceTransform((~allowed).astype(np.uint8), cv2.DIST_L2, 3)
+        m = hw.astype(np.uint8)
+        edge = (m - cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
+        block = (ow if ow is not None else np.zeros_like(hw)) | ~valid
+        near = cv2.dilate(block.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        ys, xs = np.nonzero(edge & ~near)
+        if len(xs) < 10:
+            return None
+        pick = np.linspace(0, len(xs) - 1, min(SIL_OUTLINE, len(xs))).astype(int)
+        outline = np.stack([xs[pick] / k + x0, ys[pick] / k + y0], 1).astype(np.float64)
+        return cls(outside.astype(np.float64), outline, float(x0), float(y0), float(k))
+
+    def sample_outside(self, uv: np.ndarray) -> np.ndarray:
+        """Photo px [..., 2] -> how far outside the allowed pixels (photo px), bilinear."""
+        s = self.outside.shape[0]
+        w = (uv - np.array([self.x0, self.y0])) * self.k
+        q = np.clip(w, 0, s - 1.001)
+        x0, y0 = np.floor(q[..., 0]).astype(int), np.floor(q[..., 1]).astype(int)
+        fx, fy = q[..., 0] - x0, q[..., 1] - y0
+        d = self.outside
+        v = (d[y0, x0] * (1 - fx) * (1 - fy) + d[y0, x0 + 1] * fx * (1 - fy) + d[y0 + 1, x0] * (1 - fx) * fy
+             + d[y0 + 1, x0 + 1] * fx * fy)
+        return (v + np.linalg.norm(w - q, axis=-1)) / self.k
 
 
 def mean_landmark_error(uv, obs, w, min_w: float = 0.5) -> float | None:
@@ -168,9 +236,10 @@ def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
-             silhouette_iou=None, max_nfev: int = 40) -> PoseFit:
+             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None) -> PoseFit:
     """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring.
-    ``silhouette_iou(verts) -> IoU or None``: the person mask's agreement, for the gate."""
+    ``silhouette``: the person's mask, fitted with the landmarks (``SilhouetteTarget``); without it,
+    ``silhouette_iou(verts) -> IoU or None`` (the person mask's agreement) gates the fit instead."""
     lm = [(j, x, y, w) for j, x, y, w in landmarks if w > 0.3]
     if len(lm) < 6:
         return PoseFit(False, f"too few landmarks ({len(lm)} with score > 0.3; 6 needed)", None, None)
@@ -189,16 +258,31 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     obs = np.array([[x, y] for _, x, y, _ in lm])
     wts = np.array([w for _, _, _, w in lm])
     bi = list({j for a, b, _, _ in bones for j in (a, b)})
+    depth_bones = [(JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b])) for a, b in BONES]
+    bi += [j for ab in depth_bones for j in ab]
     pts = np.unique(np.concatenate([li, np.array(bi, int)])).astype(int)
     slot = {int(j): k for k, j in enumerate(pts)}
     p_rel = np.asarray(joints_cam, np.float64)[pts] - pelvis
     b_of = att_fit[pts]
+    n_joint_pts = len(pts)
+    if silhouette is not None:  # body vertices, each carried rigidly by the joint that skins it most
+        verts_cam = np.asarray(verts_cam, np.float64)
+        vidx = np.linspace(0, len(verts_cam) - 1, SIL_VERTICES).astype(int)
+        v_att = np.argmax(body.lbs_weights[vidx], 1)
+        for k_, j_ in enumerate(v_att):
+            while j_ >= BODY_JOINTS:
+                j_ = body.parents[j_]
+            v_att[k_] = j_
+        p_rel = np.concatenate([p_rel, verts_cam[vidx] - pelvis])
+        b_of = np.concatenate([b_of, v_att])
     # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
     q = np.einsum("kba,kb->ka", g_rot_net[b_of], p_rel + j0 - a_net[b_of])
     # how each tracked point and joint moves in the rest pose with the shape coefficients: skeleton
     # joints by the joint regressor, vertex keypoints by the keypoint regressor over the vertices
     nb = body.j_shapedirs.shape[-1]
     pt_dirs = body.joint_shapedirs[pts]  # [K, 3, nb]
+    if silhouette is not None:
+        pt_dirs = np.concatenate([pt_dirs, body.shapedirs[vidx]])
     pt_dirs_t = pt_dirs.reshape(-1, nb).T  # [nb, K*3]: a shape change's move of every point at once
     j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
     height = float(np.ptp(obs[:, 1])) or 1.0
@@ -211,6 +295,10 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     bone_d = np.array([d for _, _, d, _ in bones]).reshape(-1, 3)
     bone_w = np.sqrt(np.array([w for _, _, _, w in bones]))[:, None] if len(bones) else np.zeros((0, 1))
     z0 = float(np.median(np.asarray(verts_cam)[:, 2]))
+    dep_a = np.array([slot[a] for a, _ in depth_bones], int)
+    dep_b = np.array([slot[b] for _, b in depth_bones], int)
+    jn = np.asarray(joints_cam, np.float64)
+    dep_net = np.array([(jn[b] - jn[a])[2] / max(np.linalg.norm(jn[b] - jn[a]), 1e-9) for a, b in depth_bones])
 
     def points(X):
         """X [P, 3*nf+3+nb] -> the tracked points, camera frame [P, K, 3]."""
@@ -238,10 +326,44 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
             d = p[:, bone_b] - p[:, bone_a]
             d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
             r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
+        if DEPTH_PRIOR_PX:  # the bones' depth components stay the network's unless the evidence moves them
+            d = p[:, dep_b] - p[:, dep_a]
+            d = d[..., 2] / np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+            r.append((d - dep_net) * DEPTH_PRIOR_PX)
         r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * prior[:, None]).reshape(len(X), -1))
         r.append(X[:, 3 * nf:3 * nf + 3] * (0.05 * f[0] / z0))  # a weak pull on the placement
         r.append(X[:, 3 * nf + 3:] * SHAPE_PX_PER_UNIT)
+        if silhouette is not None:
+            r += sil_terms(uv[:, n_joint_pts:])
         return np.concatenate(r, 1)
+
+    def sil_terms(uv_v):
+        """[P, N, 2] projected body vertices -> the silhouette's residuals (photo px): vertices outside the
+        person's (or the object's) pixels; outline points farther than the vertices' spacing from the body."""
+        out = silhouette.sample_outside(uv_v) * sil_w_in
+        # each outline point's nearest vertex, found for the first row (the Jacobian's rows are small steps
+        # from it: the same pairs, as in ICP), then its distance on every row
+        o = silhouette.outline
+        near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
+        d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
+        cover = np.maximum(0.0, d - spacing) * sil_w_cov
+        return [out, cover]
+
+    if silhouette is not None:
+        uv0 = project_points(verts_cam[vidx], f, c)
+        from scipy.spatial import cKDTree
+
+        spacing = float(np.median(cKDTree(uv0).query(uv0, k=2)[0][:, 1]))  # the tracked vertices' spacing, px
+        sil_w_in = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(wts)) / SIL_VERTICES)
+        sil_w_cov = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(wts)) / len(silhouette.outline))
+
+    def sil_error(X) -> float | None:
+        """The silhouette's mean error (px): vertices outside, and outline points away from the body."""
+        if silhouette is None:
+            return None
+        uv_v = project_points(points(X[None])[0][n_joint_pts:], f, c)
+        a, b = sil_terms(uv_v[None])
+        return float(a.mean() / sil_w_in + b.mean() / sil_w_cov) / 2
 
     n = 3 * nf + 3 + nb
     eps = 1e-4
@@ -301,35 +423,43 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
         return PoseFit(False, "no landmark with score >= 0.5", e_net, e_fit)
+    s_net, s_rigid, s_fit = sil_error(x0), sil_error(x_rigid), sil_error(x)
+    # with the mask: the landmarks' and the silhouette's errors together (px), the landmarks not worse
+    # than their noise; without it: the landmarks' alone
+    total = lambda e, s_: e if s_ is None else e + s_  # noqa: E731
     better = lambda a, b: a <= GATE_RATIO * b and b - a >= GATE_HEIGHT_FRACTION * height  # noqa: E731
     kind = "articulated"
-    if not better(e_fit, e_rigid):
+    if not better(total(e_fit, s_fit), total(e_rigid, s_rigid)):
         # bending the joints adds too little over turning and moving the body as a whole: the
         # network's articulation stays (on renders, where the network is good, the person model's
         # landmarks would otherwise bend it toward their own noise)
-        x, e_fit, kind = x_rigid, e_rigid, "rigid"
+        x, e_fit, s_fit, kind = x_rigid, e_rigid, s_rigid, "rigid"
     change = float(np.degrees(np.linalg.norm(x[:3 * nf].reshape(nf, 3), axis=1).max()))
-    if not better(e_fit, e_net):
-        return PoseFit(False, "the network's pose agrees with the landmarks as well", e_net, e_fit,
-                       pose_change_deg=change)
+    terms = {"landmarks_px": [round(e_net, 2), None], "silhouette_px": [None if s_net is None else round(s_net, 2), None]}
+    if not better(total(e_fit, s_fit), total(e_net, s_net)) or e_fit > e_net + GATE_HEIGHT_FRACTION * height:
+        what = "landmarks" if silhouette is None else "landmarks and the person's mask"
+        return PoseFit(False, f"the network's pose agrees with the {what} as well", e_net, e_fit,
+                       pose_change_deg=change, terms=terms)
     shape_change = 0.0
     if kind == "articulated" and e_fit > GATE_HEIGHT_FRACTION * height:
         # then the shape with the pose (proportions: limb lengths, shoulder width, the face), where
         # the error is still above the landmarks' noise, kept only where it lowers it by a further 10%
         x_shape = solve(np.arange(n), x, 10)  # with the joints and the placement
-        e_shape = err(x_shape)
-        if e_shape is not None and e_shape <= SHAPE_GATE_RATIO * e_fit:
-            x, e_fit = x_shape, e_shape
+        e_shape, s_shape = err(x_shape), sil_error(x_shape)
+        if e_shape is not None and total(e_shape, s_shape) <= SHAPE_GATE_RATIO * total(e_fit, s_fit):
+            x, e_fit, s_fit = x_shape, e_shape, s_shape
             shape_change = float(np.abs(x[3 * nf + 3:]).max())
+    terms["landmarks_px"][1] = round(e_fit, 2)
+    terms["silhouette_px"][1] = None if s_fit is None else round(s_fit, 2)
     verts, joints = deform(body, betas, rot_net, x, verts_cam, joints_cam, att)
-    if silhouette_iou is not None:
+    if silhouette_iou is not None and silhouette is None:
         before, after = silhouette_iou(verts_cam), silhouette_iou(verts)  # the fitted one last
         if before is not None and after is not None and after < before - GATE_IOU_DROP:
             return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
-                           e_net, e_fit, pose_change_deg=change)
+                           e_net, e_fit, pose_change_deg=change, terms=terms)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
     return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis,
-                   x[3 * nf:3 * nf + 3].copy(), kind, shape_change)
+                   x[3 * nf:3 * nf + 3].copy(), kind, shape_change, terms)
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):

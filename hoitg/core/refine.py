@@ -42,6 +42,7 @@ def needs_landmarks(mode: str) -> bool:
     return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
 log = logging.getLogger("hoitg.refine")
+USE_SILHOUETTE = True
 LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
@@ -494,7 +495,7 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
 
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.pose import fit_pose, resolve_left_right
+    from hoitg.core.pose import SilhouetteTarget, fit_pose, resolve_left_right
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -509,13 +510,15 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             sil = sil_now if v is verts else silhouette(v, faces, view)
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
+    target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k) if USE_SILHOUETTE else None
     fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
-                   iou)
+                   iou, silhouette=target)
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
     report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
               "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None,
-              "largest_shape_change": rnd(fit.shape_change), "left_right_swapped": swapped}
+              "largest_shape_change": rnd(fit.shape_change), "left_right_swapped": swapped,
+              "terms": fit.terms}
     return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
 
