@@ -187,3 +187,31 @@ def test_the_search_mesh_keeps_the_outline_with_fewer_triangles():
         t = np.array([0, 0, 3.0])
         a, b = silhouette(chair.vertices @ r.T + t, chair.faces, grid), silhouette(v @ r.T + t, f, grid)
         assert (a & b).sum() / (a | b).sum() > 0.9
+
+
+def test_the_person_moves_out_of_an_object_that_sinks_into_it(person):
+    """The joint step: a box pressed 3 cm into the belly; where moving the person costs no mask agreement it
+    moves out (penetration under the tolerance, by at most 5 cm, against the body's normal there), where it
+    would cost agreement it stays."""
+    from hoitg.core.object_search import ObjectFit, PENETRATION_TOL_M, Scene, separate
+    from hoitg.core.joints import JOINT_NAMES
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["boxmedium"]
+    belly = joints[JOINT_NAMES.index("spine1")]
+    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())  # nearest skin
+    half = float(np.ptp(tmpl.vertices[:, 2])) / 2
+    t = np.array([belly[0], belly[1], front - half + 0.03])  # its back face 3 cm under the skin
+    r = np.eye(3)
+    obj_v = tmpl.vertices @ r.T + t
+    hm, om = render(human_v, faces), render(obj_v, tmpl.faces) & ~render(human_v, faces)
+    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+    pen = float(scene.penetration(scene.pts @ r.T + t).max())
+    assert pen > 0.02
+    fit = ObjectFit(r, t, 0.5, 0.5, None, pen, "search", ["hands"], "request")
+    moved = separate(scene, fit, lambda d: 0.0)
+    assert moved.human_shift is not None and moved.penetration_m <= PENETRATION_TOL_M
+    assert 0.01 <= np.linalg.norm(moved.human_shift) <= 0.05 and moved.human_shift[2] > 0  # away from the box
+    assert np.array_equal(moved.rotation, r) and np.array_equal(moved.translation, t)  # the object stays
+    kept = separate(scene, fit, lambda d: 0.05)  # every move would cost the person's agreement
+    assert kept is fit

@@ -92,6 +92,7 @@ class ObjectFit:
     contact_source: str = "none"
     hypotheses: int = 0
     trust: float = 0.0
+    human_shift: np.ndarray | None = None  # [3] m: the person moved out of the object (``separate``)
 
 
 def mask_pixels(mask: np.ndarray):
@@ -563,8 +564,11 @@ def score_pose(scene: Scene, r, t):
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
-                  joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None) -> ObjectFit | None:
-    """The object's R, T from a global search (module docstring); None without an object mask."""
+                  joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
+                  human_shift_cost=None) -> ObjectFit | None:
+    """The object's R, T from a global search (module docstring); None without an object mask.
+    ``human_shift_cost(d) -> how much the person's mask agreement falls with the person moved by d``: where
+    the chosen pose still sinks into the body, the person may move a little out of it (``separate``)."""
     if om is None or om.sum() < 12:
         return None
     budget = Budget.for_mode(mode)
@@ -620,7 +624,50 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
             s, iou, c, pen = score_pose(scene, rr, tt)
             if s > best.score + 1e-9:
                 best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
-    return _push_out(scene, best)
+    best = _push_out(scene, best)
+    if human_shift_cost is not None:
+        best = separate(scene, best, human_shift_cost)
+    return best
+
+
+HUMAN_SHIFT_STEPS_M = (0.01, 0.02, 0.03, 0.04, 0.05)
+HUMAN_SHIFT_IOU_DROP = 0.01
+
+
+def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
+    """The last, joint step: where the chosen pose still sinks into the body beyond the tolerance, the
+    person moves out of the object (opposite to the body's normals at the sunk points, at most 5 cm) by the
+    least step that ends it (else the one that lowers it most), as long as the person's mask agreement falls
+    by HUMAN_SHIFT_IOU_DROP at most: the person's fit to the photo is a few pixels loose, the object's
+    place in it is what the search chose. ``fit.human_shift`` says how far the person moved."""
+    if fit.penetration_m <= PENETRATION_TOL_M or scene.near is None:
+        return fit
+    p3 = scene.pts @ fit.rotation.T + fit.translation
+    depth = scene.penetration(p3)
+    sunk = depth > 0.002
+    if not sunk.any():
+        return fit
+    _, q = scene.tree_h.query(p3[sunk])
+    n = (scene.hn[scene.near[q]] * depth[sunk, None]).sum(0)  # the body's outward normal there, weighted
+    if np.linalg.norm(n) < 1e-9:
+        return fit
+    n = n / np.linalg.norm(n)
+    best = None
+    for step in HUMAN_SHIFT_STEPS_M:
+        d = -n * step  # the person's move; relative to it the object moves by -d
+        if human_shift_cost(d) > HUMAN_SHIFT_IOU_DROP:
+            break
+        pen = float(scene.penetration(p3[::2] - d).max())
+        if best is None or pen < best[1] - 1e-4:
+            best = (d, pen)
+        if pen <= PENETRATION_TOL_M:
+            break
+    if best is None or best[1] >= fit.penetration_m:
+        return fit
+    d, pen = best
+    c = scene.contact_m(scene.pts @ fit.rotation.T + fit.translation - d)
+    return ObjectFit(fit.rotation, fit.translation, fit.score, fit.iou, c, pen, fit.source, fit.contact_parts,
+                     fit.contact_source, fit.hypotheses, fit.trust, human_shift=d)
 
 
 def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.08) -> ObjectFit:

@@ -443,8 +443,26 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
         jv = joints + d if new_j is None else new_j
         r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv,
                                      human_f)
+        h_now = h_sil
+        iou_now = masked_iou(h_now, hw, ow, valid) if hw is not None else None
+        z_h = float(np.median(hv[:, 2]))
+
+        def human_shift_cost(dv):  # the person's mask agreement lost by moving it by dv (its outline shifted)
+            if iou_now is None:
+                return 0.0
+            a = np.float32([[1, 0, view.fx * dv[0] / z_h], [0, 1, view.fy * dv[1] / z_h]])
+            moved = cv2.warpAffine(h_now.astype(np.uint8), a, (view.size, view.size), flags=cv2.INTER_NEAREST) > 0
+            return iou_now - (masked_iou(moved, hw, ow, valid) or 0.0)
+
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
-                            contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc))
+                            contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
+                            human_shift_cost=human_shift_cost)
+        if fit is not None and fit.human_shift is not None:  # the joint step moved the person out of the object
+            d = d + fit.human_shift
+            used["human"] = True
+            if new_v is not None:
+                new_v, new_j = new_v + fit.human_shift, new_j + fit.human_shift
+            h_sil = silhouette(human_v + d if new_v is None else new_v, human_f, view)
         if fit is not None:
             used["object"] = not (np.array_equal(fit.rotation, r) and np.array_equal(fit.translation, t))
             r, t = fit.rotation, fit.translation
@@ -452,7 +470,9 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             object_report = {"chosen": fit.source, "score": round(fit.score, 4), "trust_in_network": round(fit.trust, 3),
                              "contact_parts": fit.contact_parts, "contact_source": fit.contact_source,
                              "contact_cm": None if fit.contact_m is None else round(fit.contact_m * 100, 2),
-                             "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses}
+                             "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses,
+                             "human_shift_cm": None if fit.human_shift is None else
+                             [round(float(v) * 100, 2) for v in fit.human_shift]}
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
                    object_report)
 
