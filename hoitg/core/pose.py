@@ -170,6 +170,8 @@ class PoseFit:
 SIL_VERTICES = 180  # body vertices tracked for the silhouette terms
 SIL_OUTLINE = 100  # points of the person mask's outline
 SIL_AS_LANDMARKS = 15.0  # the silhouette's two terms weigh like this many landmarks each
+COVER_SCALE = 1.0
+COVER_CAP_PX = 1e9
 
 
 @dataclass
@@ -184,9 +186,10 @@ class SilhouetteTarget:
     x0: float
     y0: float
     k: float
+    image_wh: tuple | None = None  # the photo's (w, h): a point outside it may be anywhere
 
     @classmethod
-    def from_masks(cls, hw, ow, valid, x0: float, y0: float, k: float) -> "SilhouetteTarget | None":
+    def from_masks(cls, hw, ow, valid, x0: float, y0: float, k: float, image_hw=None) -> "SilhouetteTarget | None":
         import cv2
 
         if hw is None or hw.sum() < 50:
@@ -202,7 +205,8 @@ class SilhouetteTarget:
             return None
         pick = np.linspace(0, len(xs) - 1, min(SIL_OUTLINE, len(xs))).astype(int)
         outline = np.stack([xs[pick] / k + x0, ys[pick] / k + y0], 1).astype(np.float64)
-        return cls(outside.astype(np.float64), outline, float(x0), float(y0), float(k))
+        wh = None if image_hw is None else (float(image_hw[1]), float(image_hw[0]))
+        return cls(outside.astype(np.float64), outline, float(x0), float(y0), float(k), wh)
 
     def sample_outside(self, uv: np.ndarray) -> np.ndarray:
         """Photo px [..., 2] -> how far outside the allowed pixels (photo px), bilinear."""
@@ -214,7 +218,11 @@ class SilhouetteTarget:
         d = self.outside
         v = (d[y0, x0] * (1 - fx) * (1 - fy) + d[y0, x0 + 1] * fx * (1 - fy) + d[y0 + 1, x0] * (1 - fx) * fy
              + d[y0 + 1, x0 + 1] * fx * fy)
-        return (v + np.linalg.norm(w - q, axis=-1)) / self.k
+        out = (v + np.linalg.norm(w - q, axis=-1)) / self.k
+        if self.image_wh is not None:  # beyond the photo's edge (a person cut off by it): no evidence
+            off = (uv[..., 0] < 0) | (uv[..., 1] < 0) | (uv[..., 0] >= self.image_wh[0]) | (uv[..., 1] >= self.image_wh[1])
+            out = np.where(off, 0.0, out)
+        return out
 
 
 def mean_landmark_error(uv, obs, w, min_w: float = 0.5) -> float | None:
@@ -346,7 +354,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         o = silhouette.outline
         near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
         d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
-        cover = np.maximum(0.0, d - spacing) * sil_w_cov
+        cover = np.clip(d - spacing, 0.0, COVER_CAP_PX) * sil_w_cov * COVER_SCALE
         return [out, cover]
 
     if silhouette is not None:
@@ -446,7 +454,8 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         # the error is still above the landmarks' noise, kept only where it lowers it by a further 10%
         x_shape = solve(np.arange(n), x, 10)  # with the joints and the placement
         e_shape, s_shape = err(x_shape), sil_error(x_shape)
-        if e_shape is not None and total(e_shape, s_shape) <= SHAPE_GATE_RATIO * total(e_fit, s_fit):
+        if e_shape is not None and e_shape <= SHAPE_GATE_RATIO * e_fit and (
+                s_shape is None or s_shape <= s_fit / SHAPE_GATE_RATIO):
             x, e_fit, s_fit = x_shape, e_shape, s_shape
             shape_change = float(np.abs(x[3 * nf + 3:]).max())
     terms["landmarks_px"][1] = round(e_fit, 2)

@@ -428,7 +428,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     if "pose" in FITS[mode]:
         pose_report, fit, fit_sil = _pose_stage(pose_ctx, human_v + d, joints + d, landmarks_px, focal, principal,
-                                                human_f, hw, ow, valid, view, h_sil)
+                                                human_f, hw, ow, valid, view, h_sil, image_hw)
         if fit is not None:
             new_v, new_j = fit.vertices, fit.joints
             used["pose"] = True
@@ -513,9 +513,10 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
     return out
 
 
-def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now):
+def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now,
+                image_hw=None):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.pose import SilhouetteTarget, fit_pose, resolve_left_right
+    from hoitg.core.pose import GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, resolve_left_right
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -530,9 +531,21 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             sil = sil_now if v is verts else silhouette(v, faces, view)
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
-    target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k) if USE_SILHOUETTE else None
+    target = (SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw) if USE_SILHOUETTE
+              else None)
     fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
-                   iou, silhouette=target)
+                   iou)
+    if target is not None:
+        # with the person's mask too; kept where the landmarks still agree with it (within their noise) and it
+        # meets the mask better: a mask may hold what the body is not (a bulky suit, hair, a bag), the
+        # landmarks are the joints
+        with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
+                             principal, bones, iou, silhouette=target)
+        ys = [y for _, _, y, w in landmarks_px if w >= 0.5]
+        noise = max(3.0, GATE_HEIGHT_FRACTION * (max(ys) - min(ys))) if len(ys) >= 2 else 3.0
+        if with_mask.accepted and (not fit.accepted or with_mask.error_fit_px <= fit.error_fit_px + noise):
+            fit = with_mask
+            sils = {}  # its silhouette is drawn again by the caller
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
     report = {"ran": True, "accepted": fit.accepted, "reason": fit.reason or None,
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
