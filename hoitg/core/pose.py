@@ -170,8 +170,6 @@ class PoseFit:
 SIL_VERTICES = 180  # body vertices tracked for the silhouette terms
 SIL_OUTLINE = 100  # points of the person mask's outline
 SIL_AS_LANDMARKS = 15.0  # the silhouette's two terms weigh like this many landmarks each
-COVER_SCALE = 1.0
-COVER_CAP_PX = 1e9
 
 
 @dataclass
@@ -354,7 +352,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         o = silhouette.outline
         near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
         d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
-        cover = np.clip(d - spacing, 0.0, COVER_CAP_PX) * sil_w_cov * COVER_SCALE
+        cover = np.maximum(0.0, d - spacing) * sil_w_cov
         return [out, cover]
 
     if silhouette is not None:
