@@ -181,10 +181,13 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     for r in (health.router, metrics.router, objects.router, reconstruct.router, v2.router):
         app.include_router(r)
 
+    def endpoint_of(path):  # the metrics' label: a known endpoint, else "other" (paths are the client's to choose)
+        return path if path in ENDPOINTS else "other"
+
     def on_answer(path, code, seconds):
         if code == 499:  # the client left mid-upload: hoitg_client_disconnects_total, not an error answer
             return
-        endpoint = path if path in ENDPOINTS else "other"
+        endpoint = endpoint_of(path)
         state.metrics.requests.labels(endpoint, str(code)).inc()
         state.metrics.latency.labels(endpoint).observe(seconds)
         if code >= 400:
@@ -193,8 +196,8 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     app.add_middleware(Guard, max_body_bytes=int(settings.max_upload_mb * 2**20) + 64 * 1024,
                        drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer,
                        body_timeout_s=settings.body_timeout_s,
-                       on_disconnect=lambda path: state.metrics.disconnects.labels(
-                           path if path in ENDPOINTS else "other").inc(), busy=state.busy)
+                       on_disconnect=lambda path: state.metrics.disconnects.labels(endpoint_of(path)).inc(),
+                       busy=state.busy)
     if settings.cors_origins.strip():  # added last: the outermost layer, so preflights and 401s get CORS
         from starlette.middleware.cors import CORSMiddleware
 

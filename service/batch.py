@@ -16,8 +16,8 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -154,7 +154,7 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
         problems = []
         image = rel(_text_field(r, "image", problems))
         name = r.get("name")
-        if name is not None and not isinstance(name, (str, int)) or isinstance(name, bool):
+        if isinstance(name, bool) or (name is not None and not isinstance(name, (str, int))):
             problems.append(f"name must be a string, got {json.dumps(name)[:60]}")
             name = None
         name = str(name) if name not in (None, "") else (Path(image).stem if image else f"row{k}")
@@ -240,23 +240,18 @@ def validate_rows(rows: list[Row], catalog_names: list[str]) -> None:
 
 
 # ------------------------------------------------------------------ outputs
-def _file_mode() -> int:
-    """0666 less the process's umask (0644 under the usual 022), as open() would create files."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 class OutputError(OSError):
     """OUT cannot be written (full, read-only, gone): the job stops (exit 3)."""
 
 
 def atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    # a fresh temporary name, created 0666 less the umask as open() would (mkstemp's 0600 would keep the
+    # outputs from whoever reads OUT), then renamed over the target
+    tmp = str(path.parent / f".{path.name}.{uuid.uuid4().hex[:12]}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600: outputs are for whoever reads OUT
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -264,7 +259,6 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
-_FILE_MODE = _file_mode()
 DONE_DIR = ".done"  # OUT/.done/<name>.json: written last, it marks an image finished
 
 
@@ -398,13 +392,12 @@ class ServerRunner:
 
         t0 = time.perf_counter()
         try:
-            files = {"image": (Path(row.image).name, Path(row.image).read_bytes())}
-            for what in ("human_mask", "object_mask"):
-                p = getattr(row, what)
-                if p:
-                    files[what] = (Path(p).name, Path(p).read_bytes())
+            contents = _read_row(row)
         except OSError as e:
             return row, None, None, f"cannot read the row's files: {e}", time.perf_counter() - t0
+        files = {what: (Path(p).name, b) for what, p, b in
+                 zip(("image", "human_mask", "object_mask"), (row.image, row.human_mask, row.object_mask), contents)
+                 if b is not None}
         data = {"object": row.object}
         if row.bbox:
             data["bbox"] = json.dumps(row.bbox)

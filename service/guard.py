@@ -54,11 +54,8 @@ class _TooLarge(Exception):
 
 
 class _Refused(Exception):
-    """The body cannot be served (it stalled, or its multipart framing is cut short): answered here."""
-
-    def __init__(self, status: int, detail: str):
-        super().__init__(detail)
-        self.status, self.detail = status, detail
+    """The body cannot be served (it stalled, or its multipart framing is cut short): answered here, with
+    the status and message ``received["why"]`` holds (the app may have caught this on its way)."""
 
 
 class ClientGone(Exception):
@@ -147,7 +144,7 @@ class Guard:
 
         def refuse(status_code: int, detail: str):
             received["over"], received["why"] = True, (status_code, detail)
-            return _Refused(status_code, detail)
+            return _Refused(detail)
 
         async def counted_receive():
             if received["done"]:  # the body is in: what follows is the wait for a disconnect, with no limit
@@ -185,19 +182,20 @@ class Guard:
                                   "'Authorization: Bearer <key>'", {"WWW-Authenticate": "Bearer"})
                 return
             cl = headers.get("content-length", "")
-            if limited and cl.isascii() and cl.isdigit() and int(cl) > self.max_body:
-                # declared too large: answered without reading it. A client that waits for "100 Continue" gets
-                # none (the body is never asked for); others have what they sent read for at most a second
-                # without data, so they see the answer instead of a broken pipe
+            async def answer_unread(code, detail, hdrs=None):
+                """Answered without reading the body: a client that waits for "100 Continue" gets none (the body
+                is never asked for); others have what they sent read for at most a second without data, so they
+                see the answer instead of a broken pipe."""
                 if headers.get("expect", "").lower() != "100-continue":
                     await drain()
-                await answer(413, too_large, {"Connection": "close"})
+                await answer(code, detail, {**(hdrs or {}), "Connection": "close"})
+
+            if limited and cl.isascii() and cl.isdigit() and int(cl) > self.max_body:  # declared too large
+                await answer_unread(413, too_large)
                 return
             why_busy = self.busy() if (self.busy is not None and limited and scope.get("method") == "POST") else None
             if why_busy:  # before the body is parsed: a busy server spends nothing on the upload
-                if headers.get("expect", "").lower() != "100-continue":
-                    await drain()
-                await answer(503, why_busy, {"Retry-After": "1", "Connection": "close"})
+                await answer_unread(503, why_busy, {"Retry-After": "1"})
                 return
             try:
                 await self.app(scope, counted_receive, send_out)

@@ -39,7 +39,7 @@ photo agrees with it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -643,13 +643,8 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
     if fit.penetration_m <= PENETRATION_TOL_M or scene.near is None:
         return fit
     p3 = scene.pts @ fit.rotation.T + fit.translation
-    depth = scene.penetration(p3)
-    sunk = depth > 0.002
-    if not sunk.any():
-        return fit
-    _, q = scene.tree_h.query(p3[sunk])
-    n = (scene.hn[scene.near[q]] * depth[sunk, None]).sum(0)  # the body's outward normal there, weighted
-    if np.linalg.norm(n) < 1e-9:
+    n = _sunk_normal(scene, p3)  # the body's outward normal there
+    if n is None or np.linalg.norm(n) < 1e-12:
         return fit
     n = n / np.linalg.norm(n)
     best = None
@@ -665,9 +660,7 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
     if best is None or best[1] >= fit.penetration_m:
         return fit
     d, pen = best
-    c = scene.contact_m(scene.pts @ fit.rotation.T + fit.translation - d)
-    return ObjectFit(fit.rotation, fit.translation, fit.score, fit.iou, c, pen, fit.source, fit.contact_parts,
-                     fit.contact_source, fit.hypotheses, fit.trust, human_shift=d)
+    return replace(fit, contact_m=scene.contact_m(p3 - d), penetration_m=pen, human_shift=d)
 
 
 def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.08) -> ObjectFit:
@@ -680,13 +673,10 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
     t0 = np.asarray(fit.translation, np.float64)
     t = t0.copy()
     for _ in range(steps):
-        p3 = pts @ fit.rotation.T + t
-        depth = scene.penetration(p3)
-        sunk = depth > 0.002
-        if not sunk.any():
+        push = _sunk_normal(scene, pts @ fit.rotation.T + t)
+        if push is None:
             break
-        _, q = scene.tree_h.query(p3[sunk])
-        push = (scene.hn[scene.near[q]] * depth[sunk, None]).mean(0) * 2
+        push = push * 2
         t = t + push * min(1.0, 0.03 / max(float(np.linalg.norm(push)), 1e-9))
         if np.linalg.norm(t - t0) > limit_m:
             t = t0 + (t - t0) * limit_m / np.linalg.norm(t - t0)
@@ -711,5 +701,15 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
     if best is None:
         return fit
     s, iou, c, pen, t = best
-    return ObjectFit(fit.rotation, t, s, iou, c, pen, fit.source, fit.contact_parts, fit.contact_source,
-                     fit.hypotheses, fit.trust)
+    return replace(fit, translation=t, score=s, iou=iou, contact_m=c, penetration_m=pen)
+
+
+def _sunk_normal(scene: Scene, p3: np.ndarray) -> np.ndarray | None:
+    """The body's outward normals at the object points sunk into it (beyond 2 mm), weighted by how deep
+    and averaged; None where none is."""
+    depth = scene.penetration(p3)
+    sunk = depth > 0.002
+    if not sunk.any():
+        return None
+    _, q = scene.tree_h.query(p3[sunk])
+    return (scene.hn[scene.near[q]] * depth[sunk, None]).mean(0)

@@ -190,12 +190,12 @@ class SilhouetteTarget:
     def from_masks(cls, hw, ow, valid, x0: float, y0: float, k: float, image_hw=None) -> "SilhouetteTarget | None":
         import cv2
 
+        from hoitg.core.refine import _boundary, _dt_to
+
         if hw is None or hw.sum() < 50:
             return None
-        allowed = hw | (ow if ow is not None else False) | ~valid
-        outside = cv2.distanceTransform((~allowed).astype(np.uint8), cv2.DIST_L2, 3)
-        m = hw.astype(np.uint8)
-        edge = (m - cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
+        outside = _dt_to(hw | (ow if ow is not None else False) | ~valid)
+        edge = _boundary(hw)
         block = (ow if ow is not None else np.zeros_like(hw)) | ~valid
         near = cv2.dilate(block.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         ys, xs = np.nonzero(edge & ~near)
@@ -208,15 +208,10 @@ class SilhouetteTarget:
 
     def sample_outside(self, uv: np.ndarray) -> np.ndarray:
         """Photo px [..., 2] -> how far outside the allowed pixels (photo px), bilinear."""
-        s = self.outside.shape[0]
+        from hoitg.core.refine import _sample
+
         w = (uv - np.array([self.x0, self.y0])) * self.k
-        q = np.clip(w, 0, s - 1.001)
-        x0, y0 = np.floor(q[..., 0]).astype(int), np.floor(q[..., 1]).astype(int)
-        fx, fy = q[..., 0] - x0, q[..., 1] - y0
-        d = self.outside
-        v = (d[y0, x0] * (1 - fx) * (1 - fy) + d[y0, x0 + 1] * fx * (1 - fy) + d[y0 + 1, x0] * (1 - fx) * fy
-             + d[y0 + 1, x0 + 1] * fx * fy)
-        out = (v + np.linalg.norm(w - q, axis=-1)) / self.k
+        out = _sample(self.outside, w.reshape(-1, 2)).reshape(uv.shape[:-1]) / self.k
         if self.image_wh is not None:  # beyond the photo's edge (a person cut off by it): no evidence
             off = (uv[..., 0] < 0) | (uv[..., 1] < 0) | (uv[..., 0] >= self.image_wh[0]) | (uv[..., 1] >= self.image_wh[1])
             out = np.where(off, 0.0, out)
@@ -274,11 +269,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     if silhouette is not None:  # body vertices, each carried rigidly by the joint that skins it most
         verts_cam = np.asarray(verts_cam, np.float64)
         vidx = np.linspace(0, len(verts_cam) - 1, SIL_VERTICES).astype(int)
-        v_att = np.argmax(body.lbs_weights[vidx], 1)
-        for k_, j_ in enumerate(v_att):
-            while j_ >= BODY_JOINTS:
-                j_ = body.parents[j_]
-            v_att[k_] = j_
+        v_att = within_fit(body, np.argmax(body.lbs_weights[vidx], 1))
         p_rel = np.concatenate([p_rel, verts_cam[vidx] - pelvis])
         b_of = np.concatenate([b_of, v_att])
     # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame

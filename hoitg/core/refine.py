@@ -42,7 +42,6 @@ def needs_landmarks(mode: str) -> bool:
     return "pose" in FITS.get(mode, ()) or "human" in FITS.get(mode, ())
 CONTACT_M = 0.05
 log = logging.getLogger("hoitg.refine")
-USE_SILHOUETTE = True
 LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
@@ -531,8 +530,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             sil = sil_now if v is verts else silhouette(v, faces, view)
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
-    target = (SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw) if USE_SILHOUETTE
-              else None)
+    target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw)
     fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
                    iou)
     if target is not None:

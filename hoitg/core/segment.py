@@ -297,8 +297,9 @@ def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterat
     """The object inside ``box`` ([x, y, w, h], photo px) -> (bool mask, how) or None (a box outside the
     photo). OpenCV's GrabCut on the box grown by ``margin`` on each side (where it learns the background's
     colours), at most ``max_side`` px on the longer side: outside the box is sure background, inside it
-    probable foreground, the person's pixels inside it too (the object may lie in front of the person: held,
-    sat on; colour decides), OpenCV's random generator seeded (the same request, the same mask). ``how`` is
+    probable foreground but the person's pixels probable background (the person in front of the object is
+    not the object; colour may still claim a pixel a loose mask gave the person), OpenCV's random generator
+    seeded (the same request, the same mask). ``how`` is
     "grabcut"; or "box" where GrabCut found nothing or less than GRABCUT_MIN_FILL of the box (an object
     of the person's colours, a thin frame): the box less the person's pixels (all of it if the person
     covers it) is the mask then, and the answer says so."""

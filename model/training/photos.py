@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hoitg.core.scoring import iou_without, score_answer
+
 CASE_FILES = ("photo.jpg", "human_mask.png", "object_mask.png", "case.json")
 
 
@@ -71,10 +73,6 @@ def torso_lean_deg(joints, person: dict | None) -> float | None:
     return round(float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))), 2)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max(1, (a | b).sum()))
-
-
 def _confidence_gaps(answer: dict, used, truth) -> list:
     """[(source, confidence, IoU with the case's mask)] for each mask the service made (not given)."""
     out = []
@@ -82,7 +80,7 @@ def _confidence_gaps(answer: dict, used, truth) -> list:
         src, conf = answer["masks"].get(who), answer["masks"]["confidence"].get(who)
         if src in (None, "given", "none") or conf is None or used[k] is None:
             continue
-        out.append((src, round(float(conf), 4), round(_iou(used[k], truth[k]), 4)))
+        out.append((src, round(float(conf), 4), round(iou_without(used[k], truth[k], None), 4)))
     return out
 
 
@@ -94,7 +92,6 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
 
     from hoitg.core.bundle import Bundle
     from hoitg.core.reconstructor import Reconstructor, Request
-    from hoitg.core.scoring import score_answer
 
     bundle = Bundle.load(export)
     rec = Reconstructor.open(bundle, threads=threads, runtime=runtime, refine=refine)
@@ -106,15 +103,13 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         req = Request(image=photo, object=spec["object"], human_mask=(case / "human_mask.png").read_bytes(),
                       object_mask=(case / "object_mask.png").read_bytes())
         t = time.perf_counter()
-        prepared = rec.prepare(req)
-        out = rec.runtime.run(prepared.prep.crop[None], np.array([prepared.object_id]))
-        res = rec.finish(prepared, {k: v[0] for k, v in out.items()})
+        res = rec(req)
         dt = time.perf_counter() - t
         img = cv2.cvtColor(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
                "seconds": round(dt, 3), "refine_ms": res.answer.get("timings_ms", {}).get("refine")}
         row.update(score_answer(res, hm, om, spec.get("contact", [])))
-        lean = torso_lean_deg(res.answer["human"]["joints"], prepared.info.get("person"))
+        lean = torso_lean_deg(res.answer["human"]["joints"], res.answer.get("person"))
         if lean is not None:
             row["torso_lean_deg"] = lean
         gaps = []
@@ -123,7 +118,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
                               object_box=spec["object_box"])
             res_box, used = rec(req_box, return_masks=True)
             got = used[1] if used[1] is not None else np.zeros_like(om)
-            row["box_object_mask_iou"] = _iou(got, om)
+            row["box_object_mask_iou"] = iou_without(got, om, None)
             row["box_object_mesh_iou"] = score_answer(res_box, hm, om, [])["object_mesh_iou"]
             gaps += _confidence_gaps(res_box.answer, used, (hm, om))
             # the photo alone, and the photo with the box only: every mask the service makes

@@ -74,10 +74,11 @@ async def reconstruct(
     if bad:
         return error(422, f"include takes glb and/or vertices (comma-separated), not {sorted(bad)}")
     st = s.settings
-    # admission before any decoding: requests being prepared, queued or inferred count
-    if s.admitted >= st.queue_size + s.batcher.max_batch:
-        return error(503, f"the server is busy ({s.admitted} requests in progress); retry shortly",
-                      {"Retry-After": "1"})
+    # admission before any decoding (the Guard asked the same before the upload was read; it may have filled
+    # since): requests being prepared, queued or inferred count
+    busy = s.busy()
+    if busy:
+        return error(503, busy, {"Retry-After": "1"})
     s.admitted += 1
     s.before_inference += 1
     ticket = {"inferred": False}
