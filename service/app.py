@@ -42,13 +42,13 @@ ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics"
 
 
 def mount_docs(app: FastAPI) -> None:
-    """Swagger UI at /docs from the swagger-ui-bundle package's own files (Apache-2.0), not a CDN:
-    the page works offline."""
+    """Swagger UI 5 at /docs (it reads OpenAPI 3.1, which FastAPI writes) from files shipped in the wheel
+    (service/static/swagger/, swagger-ui-dist, Apache-2.0; scripts/build_web_vendor.sh rebuilds them), not a
+    CDN: the page works offline."""
     from fastapi.openapi.docs import get_swagger_ui_html
     from fastapi.staticfiles import StaticFiles
-    from swagger_ui_bundle import swagger_ui_path
 
-    app.mount("/docs-assets", StaticFiles(directory=swagger_ui_path), name="docs-assets")
+    app.mount("/docs-assets", StaticFiles(directory=STATIC / "swagger"), name="docs-assets")
 
     @app.get("/docs", include_in_schema=False)
     async def docs():
@@ -235,6 +235,14 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     @app.get("/", include_in_schema=False)
     async def index():
         return FileResponse(STATIC / "index.html")
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    async def favicon():
+        return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml")
+
+    from fastapi.staticfiles import StaticFiles
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")  # the page's scripts (vendor/)
 
     return app
 

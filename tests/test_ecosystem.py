@@ -61,6 +61,13 @@ def test_glb_is_in_gltfs_frame_with_camera_normals_and_materials(default_server,
     h, w = shape[:2]
     assert cam["aspectRatio"] == pytest.approx(w / h)
     assert cam["yfov"] == pytest.approx(2 * np.arctan(h / 2 / a["camera"]["focal_px"][1]))
+    # glTF has no principal point: the camera's extras carry it, as three.js' view offset and Blender's shift
+    ex = tree["cameras"][0]["extras"]
+    (cx, cy), side = a["camera"]["principal_px"], max(w, h)
+    assert ex["principal_px"] == pytest.approx([cx, cy]) and ex["image_size"] == [w, h]
+    assert ex["three_js_view_offset"] == pytest.approx([w, h, w / 2 - cx - 0.5, h / 2 - cy - 0.5, w, h])
+    assert ex["blender"]["shift_x"] == pytest.approx((w / 2 - cx - 0.5) / side)
+    assert ex["blender"]["shift_y"] == pytest.approx((cy + 0.5 - h / 2) / side)
     cam_node = next(nd for nd in tree["nodes"] if nd.get("camera") == 0)
     assert "translation" not in cam_node and "rotation" not in cam_node  # at the origin, looking down -Z
     assert all("NORMAL" in m["primitives"][0]["attributes"] for m in tree["meshes"])

@@ -28,7 +28,7 @@ def need_chromium():
 
 def launch(p):
     return p.chromium.launch(executable_path=CHROMIUM, args=[
-        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"])
 
 
@@ -51,33 +51,120 @@ def open_with_files(p, url, photo, human_mask=None):
     return browser, page
 
 
-def test_upload_and_see_the_reconstruction(web_server, tmp_path):
+@pytest.fixture(scope="module")
+def default_web():
+    from hoitg.service.settings import default_export_dir
+
+    proc, url = start_server(default_export_dir())
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+def canvas_pixels(page, canvas="viewer"):
+    """The canvas' pixels as an RGB array (the WebGL canvas keeps its drawing buffer)."""
+    import base64
+
+    url = page.evaluate(f"() => document.getElementById('{canvas}').toDataURL('image/png')")
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+    return img[..., ::-1].astype(np.int32)
+
+
+def projected_silhouette(answer, faces, size, scale):
+    """Both meshes drawn with the answer's own camera (OpenCV pinhole, pixel centres at integers), at the
+    canvas' scale: the reference the WebGL photo view must match."""
+    (fx, fy), (cx, cy) = answer["camera"]["focal_px"], answer["camera"]["principal_px"]
+    out = np.zeros(size, np.uint8)
+    for part in ("human", "object"):
+        v = np.asarray(answer[part]["vertices"])
+        uv = np.stack([fx * v[:, 0] / v[:, 2] + cx, fy * v[:, 1] / v[:, 2] + cy], 1)
+        uv = (uv + 0.5) * scale - 0.5  # the canvas' pixel centres
+        tris = np.round(uv[faces[part]] * 16).astype(np.int32)
+        cv2.fillPoly(out, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+    return out.astype(bool)
+
+
+def test_upload_and_see_the_reconstruction(default_web, tiny_data, tmp_path):
+    """A synthetic photo with its masks through the page: the photo view (three.js, the GLB's own camera with its
+    principal point applied) draws the meshes where the answer projects them (within 1 px) and the person's blue
+    where the person is; the free view (orbit controls, fit) draws both meshes whole; both downloads work."""
     need_chromium()
+    import json
+
+    import httpx
     from playwright.sync_api import sync_playwright
 
-    rng = np.random.default_rng(0)
-    img = cv2.GaussianBlur((rng.random((480, 640, 3)) * 255).astype(np.uint8), (7, 7), 2)
-    hm = np.zeros((480, 640), np.uint8)
-    hm[100:400, 250:380] = 255
-    files = write_photo_and_mask(tmp_path, img, hm)
+    from hoitg.core.catalog import load_catalog
+    from hoitg.model.data.dataset import SynthDataset
+
+    img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
+    name = load_catalog().names[int(gt["object_id"])]
+    cv2.imwrite(str(tmp_path / "photo.png"), img[..., ::-1])
+    cv2.imwrite(str(tmp_path / "human.png"), hm.astype(np.uint8) * 255)
+    cv2.imwrite(str(tmp_path / "object.png"), om.astype(np.uint8) * 255)
     with sync_playwright() as p:
-        browser, page = open_with_files(p, web_server, *files)
-        page.select_option("#object", "yogaball")
+        browser, page = open_with_files(p, default_web, tmp_path / "photo.png", tmp_path / "human.png")
+        page.set_input_files("#object_mask", str(tmp_path / "object.png"))
+        page.select_option("#object", name)
         page.click("#run")
         page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
         status = page.inner_text("#status")
-        assert "object yogaball" in status and "masks: given" in status
-        assert page.locator("#masks img").count() == 1  # the human mask it used
-        # the 3D view was drawn: some pixels are not background
-        painted = page.evaluate("""() => { const c = document.getElementById('viewer');
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
-        assert painted > 1000
-        # the GLB is in glTF's frame (-Z ahead); the page turns it back to the camera's (+Z ahead)
-        zmin = page.evaluate("() => { const v = meshes.human.v; let m = Infinity; "
-                             "for (let i = 2; i < v.length; i += 3) m = Math.min(m, v[i]); return m; }")
-        assert zmin > 0
-        page.screenshot(path=str(tmp_path / "page.png"))
+        assert f"object {name}" in status and "masks: given" in status
+        assert page.locator("#masks img").count() == 2  # the masks it used
+        assert page.get_attribute("#view_photo", "aria-pressed") == "true"
+        shown = canvas_pixels(page)
+        # the same request for the JSON with the vertices (the answers are deterministic)
+        files = {k: (f"{k}.png", (tmp_path / f).read_bytes(), "image/png")
+                 for k, f in (("image", "photo.png"), ("human_mask", "human.png"), ("object_mask", "object.png"))}
+        a = httpx.post(default_web + "/v1/reconstruct", files=files, data={"object": name},
+                       params={"include": "vertices"}, timeout=60).json()
+        assert a["object"]["translation"] == page.evaluate("() => hoitg.answer.object.translation")
+        faces = {"human": np.asarray(httpx.get(default_web + "/v1/body/faces").json()["faces"]),
+                 "object": np.asarray(httpx.get(default_web + f"/v1/objects/{name}/mesh").json()["faces"])}
+        h, w = img.shape[:2]
+        scale = min(480 / w, 360 / h)
+        assert shown.shape[:2] == (round(h * scale), round(w * scale))
+        ref = projected_silhouette(a, faces, shown.shape[:2], scale)
+        photo = cv2.resize(img, shown.shape[1::-1], interpolation=cv2.INTER_AREA).astype(np.int32)
+        drawn = np.abs(shown - photo).max(-1) > 40  # the meshes cover the photo there
+        # within 1 px: every drawn pixel is within 1 px of the answer's projection and back
+        near = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # noqa: E731
+        assert ref.sum() > 2000
+        assert (drawn & ~near(ref)).sum() <= 0.002 * ref.sum(), (drawn & ~near(ref)).sum()
+        assert (ref & ~near(drawn)).sum() <= 0.01 * ref.sum()
+        # the principal point matters: it is off the photo's centre here (else the check above proves little)
+        assert max(abs(a["camera"]["principal_px"][0] - w / 2), abs(a["camera"]["principal_px"][1] - h / 2)) > 5
+        # the person's mesh (blue) is where the person is
+        person = cv2.resize(hm.astype(np.uint8), shown.shape[1::-1], interpolation=cv2.INTER_NEAREST).astype(bool)
+        blue = (shown[..., 2] > shown[..., 0] + 40) & drawn
+        assert (blue & person).sum() > 0.5 * (blue.sum()) and (blue & person).sum() > 0.3 * person.sum()
+        # the free view: both meshes, whole, after fit
+        page.click("#view_free")
+        page.click("#fit")
+        free = canvas_pixels(page)
+        bg = (np.abs(free - 244).max(-1) <= 3)
+        blue = free[..., 2] > free[..., 0] + 40
+        orange = free[..., 0] > free[..., 2] + 60
+        assert blue.sum() > 3000 and orange.sum() > 200, (blue.sum(), orange.sum())
+        assert bg[0].all() and bg[-1].all() and bg[:, 0].all() and bg[:, -1].all()  # nothing cut off
+        # orbit: a drag turns the free view
+        box = page.locator("#viewer").bounding_box()
+        page.mouse.move(box["x"] + 200, box["y"] + 150)
+        page.mouse.down()
+        page.mouse.move(box["x"] + 300, box["y"] + 150, steps=8)
+        page.mouse.up()
+        assert np.abs(canvas_pixels(page) - free).max(-1).astype(bool).sum() > 1000
+        # downloads
+        with page.expect_download() as d:
+            page.click("#dl_glb")
+        glb = open(d.value.path(), "rb").read()
+        assert glb[:4] == b"glTF" and d.value.suggested_filename == f"hoitg-{name}.glb"
+        with page.expect_download() as d:
+            page.click("#dl_json")
+        got = json.load(open(d.value.path()))
+        assert got["object"]["rotation"] == a["object"]["rotation"] and "glb_base64" not in got
+        # the favicon is there
+        assert httpx.get(default_web + "/favicon.ico").status_code == 200
         browser.close()
 
 
@@ -115,7 +202,7 @@ def test_drag_an_object_box_on_the_photo(web_server, tmp_path):
         browser.close()
 
 
-def test_photo_only_shows_the_segmenter_masks(tiny_data):
+def test_photo_only_shows_the_segmenter_masks(default_web, tiny_data):
     """The bundled default on an unseen synthetic photo in which the person model finds the
     person: the page shows the two masks it used, labelled with their source, and the warning
     that the object's mask comes from the synthetic-trained segmenter."""
@@ -136,20 +223,36 @@ def test_photo_only_shows_the_segmenter_masks(tiny_data):
     assert seen, "the person model finds no person in any of the six scenes"
     k = seen[0]
     name = load_catalog().names[int(np.load(tiny_data / "samples" / f"{k:06d}.npz")["object_id"])]
-    proc, url = start_server(default_export_dir())
-    try:
-        with sync_playwright() as p:
-            browser, page = open_with_files(p, url, tiny_data / "samples" / f"{k:06d}.jpg")
-            page.select_option("#object", name)
-            page.click("#run")
-            page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
-            assert "masks: person_model+bundled_segmenter" in page.inner_text("#status")
-            alts = [page.locator("#masks img").nth(k).get_attribute("alt") for k in range(2)]
-            assert alts == ["human mask (person_model)", "object mask (bundled_segmenter)"]
-            warnings = page.locator("#warnings li").all_inner_texts()
-            assert any("trained on synthetic renders" in w for w in warnings)
-            assert page.locator("#warnings").is_visible()
-            browser.close()
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    with sync_playwright() as p:
+        browser, page = open_with_files(p, default_web, tiny_data / "samples" / f"{k:06d}.jpg")
+        page.select_option("#object", name)
+        page.click("#run")
+        page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
+        assert "masks: person_model+bundled_segmenter" in page.inner_text("#status")
+        alts = [page.locator("#masks img").nth(k).get_attribute("alt") for k in range(2)]
+        assert alts == ["human mask (person_model)", "object mask (bundled_segmenter)"]
+        warnings = page.locator("#warnings li").all_inner_texts()
+        assert any("trained on synthetic renders" in w for w in warnings)
+        assert page.locator("#warnings").is_visible()
+        browser.close()
+
+
+def test_docs_render_the_openapi_31_document(web_server):
+    """/docs (Swagger UI 5, shipped in the wheel) reads FastAPI's OpenAPI 3.1 and lists the operations;
+    its files come from this server, not a CDN."""
+    need_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = launch(p)
+        page = browser.new_page()
+        outside = []
+        page.on("request", lambda r: outside.append(r.url) if not r.url.startswith(web_server) else None)
+        page.goto(web_server + "/docs")
+        page.wait_for_selector(".opblock-summary-path", timeout=30000)
+        paths = page.locator(".opblock-summary-path").all_inner_texts()
+        assert {"/v1/reconstruct", "/v1/objects", "/healthz", "/metrics"} <= {x.strip() for x in paths}, paths
+        assert "Unable to render" not in page.inner_text("body")
+        assert page.locator(".version-stamp .version").first.inner_text().strip().startswith("OAS 3.1")
+        assert not [u for u in outside if not u.startswith("data:")], outside
+        browser.close()

@@ -123,6 +123,29 @@ FRAME_NOTE = ("glTF: +Y up, metres, the photo's camera at the origin looking dow
               "frame: p_opencv = R p_template + T; in this file: p_gltf = F R p_template + F T, F = diag(1, -1, -1)")
 
 
+def gltf_camera(cam: dict) -> dict:
+    """The answer's pinhole camera as a glTF perspective camera. glTF has no principal point, so its
+    ``extras`` carry it with the photo's size and the two usual ways to apply it (docs/CONVENTIONS.md):
+    three.js' ``camera.setViewOffset(*three_js_view_offset)`` and Blender's ``shift_x``/``shift_y``
+    (sensor fit AUTO: in units of the photo's larger side). Without them the view is centred on the photo,
+    and the meshes sit beside the person by the principal point's distance from the centre."""
+    w, h = (float(v) for v in cam["image_size"])
+    fx, fy = (float(v) for v in cam["focal_px"])
+    cx, cy = (float(v) for v in (cam.get("principal_px") or (w / 2, h / 2)))
+    side = max(w, h)
+    # pixel coordinates are OpenCV's (0, 0 the centre of the top-left pixel); a renderer's window runs from the
+    # pixel's corner, hence the half pixel
+    ox, oy = w / 2 - (cx + 0.5), h / 2 - (cy + 0.5)
+    return {"type": "perspective", "name": "photo",
+            "perspective": {"yfov": float(2 * np.arctan(h / (2 * fy))), "aspectRatio": (w / fx) / (h / fy),
+                            "znear": 0.01},
+            "extras": {"focal_px": [fx, fy], "principal_px": [cx, cy], "image_size": [w, h],
+                       "three_js_view_offset": [w, h, ox, oy, w, h],
+                       "blender": {"sensor_fit": "AUTO", "lens_unit": "FOV", "angle": float(2 * np.arctan(side / (2 * (fx if w >= h else fy)))),
+                                   "shift_x": ox / side, "shift_y": -oy / side,
+                                   "resolution": [int(round(w)), int(round(h))]}}}
+
+
 def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:
     """Both meshes in glTF's frame, with vertex normals, one plain material each, and a perspective
     camera node matching the answer's intrinsics (``extras["camera"]``)."""
@@ -142,11 +165,7 @@ def make_glb(human_v, human_f, obj_v, obj_f, extras: dict) -> bytes:
         tree["scenes"][0]["extras"] = extras
         tree.setdefault("asset", {})["extras"] = {"frame": FRAME_NOTE, "units": "metres"}
         if cam.get("focal_px") and cam.get("image_size"):
-            w, h = cam["image_size"]
-            fy = cam["focal_px"][1]
-            tree["cameras"] = [{"type": "perspective", "name": "photo",
-                                "perspective": {"yfov": float(2 * np.arctan(h / (2 * fy))),
-                                                "aspectRatio": float(w / h), "znear": 0.01}}]
+            tree["cameras"] = [gltf_camera(cam)]
             tree["nodes"].append({"name": "camera", "camera": 0})
             tree["scenes"][0]["nodes"].append(len(tree["nodes"]) - 1)
 
