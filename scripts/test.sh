@@ -16,6 +16,14 @@ if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null 2>&1 \
         || echo "warning: could not install chromium; the browser test will fail under CI" >&2
 fi
+# promtool (Prometheus' linter, for /metrics) out of Debian's prometheus package, unpacked, not installed: the
+# package would also install and start a Prometheus server
+if ! command -v promtool >/dev/null 2>&1 && [ ! -x .tools/bin/promtool ]; then
+    (set -e; d=$(mktemp -d); cd "$d"
+     apt-get download prometheus >/dev/null 2>&1 || { apt-get update -qq && apt-get download prometheus; }
+     dpkg-deb -x prometheus_*.deb x; cd - >/dev/null; mkdir -p .tools/bin; cp "$d/x/usr/bin/promtool" .tools/bin/
+     rm -rf "$d") >/dev/null 2>&1 || echo "warning: promtool could not be unpacked; the /metrics lint will fail under CI" >&2
+fi
 # mediapipe (the person model's reference answers) in a venv of its own: it drags jax and a
 # second OpenCV that would clash with the project's opencv-python-headless
 if [ ! -x .venv-mediapipe/bin/python ] || ! .venv-mediapipe/bin/python -c "import mediapipe, skimage" 2>/dev/null; then

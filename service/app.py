@@ -37,8 +37,6 @@ from hoitg.service.state import State, limit_malloc_arenas
 
 log = logging.getLogger("hoitg.service")
 STATIC = Path(__file__).resolve().parent / "static"
-ENDPOINTS = ("/v1/reconstruct", "/v1/objects", "/healthz", "/readyz", "/metrics", "/", "/v2/health/live",
-             "/v2/health/ready", "/v2/models", "/v1/body/faces")
 
 
 def mount_docs(app: FastAPI) -> None:
@@ -155,6 +153,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                 for _ in range(max(1, settings.warmup_runs)):
                     dt = await state.batcher.warmup()
                 log.info("warm-up inference: %.0f ms", dt * 1000)
+            state.metrics.model.info({
+                "model": state.bundle.name, "version": str(state.bundle.manifest.get("version", __version__)),
+                "runtime": str(getattr(state.runtime, "report", {}).get("chosen", settings.runtime)),
+                "precision": str(state.bundle.spec.precision), "config": str(state.bundle.spec.config),
+                "body": str(state.bundle.spec.body.model), "server": __version__})
             state.ready = True
             state.phase = "ready"
             log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
@@ -181,10 +184,23 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     for r in (health.router, metrics.router, objects.router, reconstruct.router, v2.router):
         app.include_router(r)
 
-    def endpoint_of(path):  # the metrics' label: a known endpoint, else "other" (paths are the client's to choose)
-        return path if path in ENDPOINTS else "other"
+    @functools.lru_cache(maxsize=1)
+    def templates():
+        """(regex, template) of every path served: the API's (from the OpenAPI document) and the app's own
+        (the page, /docs, the static mounts)."""
+        from starlette.routing import compile_path
+
+        out = [(compile_path(p)[0], p) for p in app.openapi().get("paths", {})]
+        return out + [(r.path_regex, r.path or "/") for r in app.router.routes if hasattr(r, "path_regex")]
+
+    @functools.lru_cache(maxsize=4096)  # paths are the client's to choose: bounded
+    def endpoint_of(path):
+        """The metrics' endpoint label: the route's template (``/v2/models/{name}``; ``/static`` for the files
+        under it), else "other" (a path no route serves)."""
+        return next((t for regex, t in templates() if regex.match(path)), "other")
 
     def on_answer(path, code, seconds):
+        state.metrics.in_flight.dec()
         if code == 499:  # the client left mid-upload: hoitg_client_disconnects_total, not an error answer
             return
         endpoint = endpoint_of(path)
@@ -197,7 +213,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
                        drain_bytes=int(settings.drain_mb * 2**20), api_key=settings.api_key, on_answer=on_answer,
                        body_timeout_s=settings.body_timeout_s,
                        on_disconnect=lambda path: state.metrics.disconnects.labels(endpoint_of(path)).inc(),
-                       busy=state.busy)
+                       busy=state.busy, on_start=state.metrics.in_flight.inc)
     if settings.cors_origins.strip():  # added last: the outermost layer, so preflights and 401s get CORS
         from starlette.middleware.cors import CORSMiddleware
 

@@ -84,7 +84,7 @@ def _json_response(status: int, detail: str, headers: dict | None = None):
 class Guard:
     def __init__(self, app, max_body_bytes: int, drain_bytes: int, api_key: str | None = None,
                  on_answer=None, limited_paths=("/v1/reconstruct", "/v2/"), body_timeout_s: float = 30.0,
-                 on_disconnect=None, busy=None):
+                 on_disconnect=None, busy=None, on_start=None):
         self.app = app
         self.busy = busy  # () -> str | None: why the server cannot take another upload now (503 before reading it)
         self.body_timeout = body_timeout_s
@@ -93,6 +93,7 @@ class Guard:
         self.drain = drain_bytes
         self.api_key = api_key or None
         self.on_answer = on_answer  # callback(path, status, seconds)
+        self.on_start = on_start  # callback(): a request starts (on_answer ends it)
         self.limited = limited_paths
 
     async def __call__(self, scope, receive, send):
@@ -103,6 +104,8 @@ class Guard:
         rid = headers.get("x-request-id", "")
         rid = rid if _ID_OK.match(rid) else uuid.uuid4().hex
         token = request_id.set(rid)
+        if self.on_start is not None:
+            self.on_start()
         scope["hoitg.request_id"] = rid  # for the 500 handler, which runs outside this layer
         path = scope.get("path", "")
         status = {"code": 500, "started": False}

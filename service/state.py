@@ -58,6 +58,11 @@ class Metrics:
                                registry=r)
         self.queue = Gauge("hoitg_queue_depth", "requests waiting for inference", registry=r)
         self.errors = Counter("hoitg_errors", "error answers", ["code"], registry=r)
+        self.in_flight = Gauge("hoitg_requests_in_flight", "HTTP requests being served now", registry=r)
+        from prometheus_client import Info
+
+        # which model this server answers with: hoitg_model_info{model,version,runtime,precision,...} 1
+        self.model = Info("hoitg_model", "the served bundle and the runtime chosen for it", registry=r)
         self.disconnects = Counter("hoitg_client_disconnects", "clients that disconnected before their upload "
                                    "was complete (no answer; not counted in hoitg_errors)", ["endpoint"], registry=r)
         # the process (memory, CPU, open files) and the interpreter (version, garbage collection)

@@ -150,6 +150,45 @@ def test_metrics_have_process_python_and_queue_wait(default_server, scene_reques
     m = httpx.get(url + "/metrics").text
     assert "process_resident_memory_bytes" in m and "python_info{" in m and "python_gc_collections_total" in m
     assert 'hoitg_stage_latency_seconds_count{stage="queue_wait"}' in m
+    # which model answers, the route templates as endpoints, requests in flight (this /metrics one)
+    import re
+
+    info = re.search(r'^hoitg_model_info\{(.*)\} 1\.0$', m, re.M)
+    assert info and 'runtime="ort"' in info.group(1) and 'precision="fp16w"' in info.group(1), info
+    httpx.get(url + "/v2/models/nosuch")
+    httpx.get(url + "/no/such/path")
+    m = httpx.get(url + "/metrics").text
+    assert 'hoitg_requests_total{code="404",endpoint="/v2/models/{name}"} 1.0' in m
+    assert 'hoitg_requests_total{code="404",endpoint="other"} 1.0' in m
+    assert 'hoitg_requests_total{code="200",endpoint="/v1/reconstruct"} 1.0' in m
+    assert re.search(r"^hoitg_requests_in_flight 1\.0$", m, re.M)  # the /metrics request being answered
+
+
+def promtool():
+    import shutil
+    from pathlib import Path
+
+    local = Path(__file__).resolve().parents[1] / ".tools" / "bin" / "promtool"
+    return shutil.which("promtool") or (str(local) if local.exists() else None)
+
+
+def test_metrics_pass_promtool(default_server, scene_request):
+    """Prometheus' own linter on /metrics (promtool from Debian's prometheus package: scripts/test.sh puts it in
+    .tools/bin)."""
+    import subprocess
+
+    tool = promtool()
+    if tool is None:
+        if os.environ.get("CI"):
+            pytest.fail("promtool is missing: scripts/test.sh extracts it from Debian's prometheus package")
+        pytest.skip("no promtool here")
+    url, _ = default_server
+    files, name, _ = scene_request
+    post(url, files, {"object": name, "refine": "none"})
+    text = httpx.get(url + "/metrics").text
+    r = subprocess.run([tool, "check", "metrics"], input=text, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip() == "" and r.stderr.strip() == "", r.stdout + r.stderr  # no lint warnings either
 
 
 def test_docs_are_served_offline(default_server):
