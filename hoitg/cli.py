@@ -142,6 +142,19 @@ COMMANDS = [
 ]
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Each flag's default once: argparse's "(default: X)" is added only where the help text does not already
+    say its default, and never for a default of None or False (nothing to show)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or "default" in text.lower() or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
 def build_parser(command: str | None = None, every: bool = False) -> argparse.ArgumentParser:
     """The parser with every command listed; the flags of ``command`` (or, with ``every``, of all:
     that imports every command's module) added from its own module."""
@@ -153,7 +166,7 @@ def build_parser(command: str | None = None, every: bool = False) -> argparse.Ar
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     for c in COMMANDS:
         p = sub.add_parser(c.name, help=c.help, description=c.description or c.help,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # every --help shows defaults
+                           formatter_class=HelpFormatter)  # every --help shows each default once
         p.set_defaults(spec=c)
         if every or c.name == command:
             c.function("arguments")(p)

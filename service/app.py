@@ -313,9 +313,9 @@ def serve_arguments(p) -> None:
     p.add_argument("--host", help="bind address (default 127.0.0.1; HOITG_HOST)")
     p.add_argument("--port", type=int, help="port (default 8000; HOITG_PORT)")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
-    p.add_argument("--max-batch", type=int)
-    p.add_argument("--max-wait-ms", type=float)
-    p.add_argument("--queue-size", type=int)
+    p.add_argument("--max-batch", type=int, help="largest micro-batch of crops per inference call (default 4; HOITG_MAX_BATCH)")
+    p.add_argument("--max-wait-ms", type=float, help="how long a batch waits to fill, ms (default 5; HOITG_MAX_WAIT_MS)")
+    p.add_argument("--queue-size", type=int, help="requests that may wait for inference before 503s (default 32; HOITG_QUEUE_SIZE)")
     p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="default refinement of answers (HOITG_REFINE; a request's refine overrides it): all")
     p.add_argument("--log-format", choices=["text", "json"], help="log lines as text or one JSON object each "

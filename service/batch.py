@@ -630,7 +630,7 @@ def batch_arguments(p) -> None:
 
     p.add_argument("--input", required=True, help="a folder with img/ [mask_h/ mask_o/ bbox/ obj_name/], or a .jsonl/.csv "
                                                   "manifest (columns: image, object, human_mask, object_mask, bbox, instances, name)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder: <name>.json, <name>.glb, summary.json (made if missing)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--server", help="URL of a running 'hoitg serve'")
     g.add_argument("--export", help="run this bundle in-process (default: the bundled one)")
@@ -651,7 +651,7 @@ def batch_arguments(p) -> None:
     p.add_argument("--refine", choices=list(REFINE_MODES),
                    help="fit the answers to the masks after the network (default all; with --server: the server's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--runtime", default="ort", choices=list(RUNTIMES),
+    p.add_argument("--runtime", default="auto", choices=list(RUNTIMES),
                    help="with --export or --ray: the inference runtime (auto: the fastest here within 1 mm of "
                         "onnxruntime fp32, as 'hoitg serve')")
     seg_args(p)
@@ -695,10 +695,10 @@ def predict_arguments(p) -> None:
     from hoitg.core.refine import MODES as REFINE_MODES
     from hoitg.core.cli_args import seg_args
 
-    p.add_argument("--image", required=True)
-    p.add_argument("--object", required=True)
-    p.add_argument("--human-mask")
-    p.add_argument("--object-mask")
+    p.add_argument("--image", required=True, help="the photo (JPEG or PNG)")
+    p.add_argument("--object", required=True, help="catalog name (e.g. chairblack) or id (hoitg objects)")
+    p.add_argument("--human-mask", help="the person's mask, photo-sized PNG (without: the person model finds it)")
+    p.add_argument("--object-mask", help="the object's mask, photo-sized PNG (without: the segmenter)")
     p.add_argument("--instances", help="a JSON file of Detectron2/COCO-style instances")
     p.add_argument("--bbox", help="[x, y, w, h]")
     p.add_argument("--object-box", help="[x, y, w, h] around the object: its mask is cut out by GrabCut "
@@ -710,7 +710,7 @@ def predict_arguments(p) -> None:
     g.add_argument("--export", help="run this bundle in-process (default: the bundled one)")
     p.add_argument("--api-key", default=os.environ.get("HOITG_API_KEY") or None,
                    help="with --server: the server's API key (default: $HOITG_API_KEY), sent as X-API-Key")
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     p.add_argument("--out", required=True, help="folder for <name>.json, <name>.glb and <name>_overlay.png")
     p.add_argument("--json", action="store_true", help="print the whole JSON answer instead of a one-line summary")
     seg_args(p)

@@ -209,11 +209,11 @@ def _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wa
 def bench_service_arguments(p) -> None:
     """``hoitg bench-service``'s flags (hoitg/cli.py lists the command)."""
     p.add_argument("--export", default=None, help="bundle folder (default: the bundled exports/default)")
-    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--runs", type=int, default=20, help="timed requests per row (after a warm-up)")
     p.add_argument("--clients", default="1,4,16", help="concurrent clients to measure throughput with")
-    p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--max-batch", type=int, default=4)
-    p.add_argument("--max-wait-ms", type=float, default=5.0)
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
+    p.add_argument("--max-batch", type=int, default=4, help="the micro-batcher's largest batch (throughput rows)")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="the micro-batcher's wait for a batch to fill, ms")
     p.add_argument("--json", action="store_true", help="print the whole result as JSON (default: a table)")
 
 

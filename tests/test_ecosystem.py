@@ -5,6 +5,7 @@ import base64
 import io
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -309,3 +310,34 @@ def test_serve_runtime_auto_says_what_it_chose(lite_bundle):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_every_flag_has_help_and_one_default():
+    """Every command's every flag explains itself, and shows its default once (never "(default: None)")."""
+    import argparse
+
+    from hoitg.cli import COMMANDS, build_parser
+
+    ap = build_parser(every=True)
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    missing, doubled = [], []
+    for c in COMMANDS:
+        p = sub.choices[c.name]
+        for a in p._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            if not (a.help or "").strip():
+                missing.append(f"{c.name} {'/'.join(a.option_strings) or a.dest}")
+        text = p.format_help()
+        if "(default: None)" in text or "(default: False)" in text:
+            doubled.append(c.name)
+        for block in re.split(r"\n  (?=-)", text):
+            if len(re.findall(r"(?<![/\w])default(?![/\w])", block.lower())) > 1 and "(default:" in block:
+                doubled.append(f"{c.name}: {block.split()[0]}")
+    assert not missing, missing
+    assert not doubled, doubled
+    # batch and serve pick the runtime the same way (so the two give the same answer on the same photo)
+    from hoitg.service.settings import Settings
+
+    runtime = lambda name: next(a for a in sub.choices[name]._actions if a.dest == "runtime")  # noqa: E731
+    assert runtime("batch").default == Settings.model_fields["runtime"].default == "auto"

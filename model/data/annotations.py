@@ -156,7 +156,7 @@ def intercap_arguments(p) -> None:
     p.add_argument("--root", required=True, help="the folder the annotation file's file_name entries are relative to")
     p.add_argument("--annotations", required=True, help="intercap_train.json or intercap_test.json")
     p.add_argument("--smplh-dir", required=True, help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder of samples (the synthetic scenes' format, docs/DATA.md)")
     p.add_argument("--catalog", help="InterCap's object templates (_info.json folder); required for its objects")
     p.add_argument("--limit", type=int, help="at most N samples")
     p.add_argument("--image-long-side", type=int, default=640, help="downscale photos to this (0: keep)")

@@ -228,7 +228,7 @@ def behave_arguments(p) -> None:
                    help="folder holding SMPLH_NEUTRAL.pkl/.npz (licensed; not shipped)")
     p.add_argument("--annotations", help="a CONTHO-style COCO annotation file (data/base_data/annotations/"
                    "behave_{train,test}.json) to read instead of the raw release layout")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder of samples (the synthetic scenes' format, docs/DATA.md)")
     p.add_argument("--split", help="train or test: the sequences of split.json")
     p.add_argument("--kinects", default="1", help="cameras to use, e.g. 0,1,2,3 (default 1)")
     p.add_argument("--every", type=int, default=1, help="every Nth frame")

@@ -260,7 +260,7 @@ def bench_arguments(p) -> None:
     p.add_argument("--runtimes", help="comma-separated subset: torch-fp32,torch-bf16,ort-fp32,ort-fp16w,ort-fp16,ort-int8,"
                                       f"ort-openvino,openvino (with --export: {','.join(BUNDLE_RUNTIMES)})")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0 = all cores)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the table as JSON")
 
 
 def bench_cli(args) -> int:

@@ -186,8 +186,8 @@ def import_arguments(p) -> None:
     p.add_argument("--smplh-dir", required=True, help="folder of SMPLH_NEUTRAL.pkl/.npz (or its parent)")
     p.add_argument("--base-data", required=True, help="the reference's data/base_data folder")
     p.add_argument("--out", required=True, help="bundle folder to write")
-    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"])
-    p.add_argument("--no-parity", action="store_true")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "int8"], help="the bundle's weights")
+    p.add_argument("--no-parity", action="store_true", help="skip the ONNX-vs-torch parity check after the export")
 
 
 def import_cli(args) -> int:

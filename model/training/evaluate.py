@@ -463,8 +463,8 @@ def evaluate_arguments(p) -> None:
                    "object_mask.png, case.json; the layout of docs/SERVICE.md, 'Evaluate on photos'), scored from "
                    "the answer alone: mesh-vs-mask IoU, touching parts' distance, penetration, box-only mask IoU")
     p.add_argument("--pictures", help="with --photos: write each case's picture (outlines over the photo, side view) here")
-    p.add_argument("--config", default="lite")
-    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--config", default="lite", help="with --checkpoint: the network configuration (lite or paper)")
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"], help="with --checkpoint: the body model")
     p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
     p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
                    help="contact to the predicted object's vertices (the reference's protocol) or to 6000 "
@@ -489,8 +489,8 @@ def evaluate_arguments(p) -> None:
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
                         "the image goes the service's way (crop from the masks used, whole image without)")
     p.add_argument("--limit", type=int, help="only the first N samples")
-    p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--threads", type=int, default=0, help="threads for torch / onnxruntime (0: all cores)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     seg_args(p)
 
 
@@ -524,7 +524,7 @@ def score_arguments(p) -> None:
     p.add_argument("--gt", required=True, help="npz: the same, with human_faces, object_faces, contacts [N,V]")
     p.add_argument("--contact-on", default="vertices", choices=["vertices", "surface"],
                    help="contact to the predicted object's vertices (the reference's protocol) or to its surface")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
 
 
 def score_cli(args) -> int:

@@ -317,10 +317,10 @@ def train_arguments(p) -> None:
     p.add_argument("--init", help="fine-tune from this segmenter.pt instead of starting from scratch")
     p.add_argument("--minutes", type=float, default=20.0, help="training time budget (cosine schedule over it)")
     p.add_argument("--max-steps", type=int, help="a step budget instead of --minutes")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=16, help="crops per step")
+    p.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--no-person-input", action="store_true",
                    help="the earlier 3-channel segmenter (by default the person's mask is a fourth input channel, "
                         "perturbed in training like a person model's)")

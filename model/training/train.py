@@ -259,28 +259,28 @@ def train(cfg: TrainConfig) -> dict:
 def train_arguments(p) -> None:
     """``hoitg train``'s flags (hoitg/cli.py lists the command)."""
     p.add_argument("--config", default="lite", help="paper or lite (default lite)")
-    p.add_argument("--body", default="anny", choices=["anny", "smplh"])
+    p.add_argument("--body", default="anny", choices=["anny", "smplh"], help="body model: anny (shipped) or smplh (--smplh-dir)")
     p.add_argument("--smplh-dir", help="with --body smplh (required): folder holding SMPLH_NEUTRAL.pkl/.npz")
     p.add_argument("--catalog", help="object templates (_info.json folder): BEHAVE's or InterCap's for converted "
                    "data (default: the shipped procedural catalog)")
     p.add_argument("--data", required=True, help="a 'hoitg synth' folder")
     p.add_argument("--out", required=True, help="run folder: log.csv, last.pt, best.pt, summary.json")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--epochs", type=int, default=10, help="passes over the data (--max-steps stops earlier)")
+    p.add_argument("--batch-size", type=int, default=16, help="samples per step")
+    p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate")
     p.add_argument("--val-fraction", type=float, default=0.05, help="held-out share of the folder for validation")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
     p.add_argument("--resume", help="a checkpoint (last.pt) to continue from, optimizer state included")
     p.add_argument("--init", help="start from the weights of this checkpoint (fine-tune) with a new optimizer and "
                    "schedule; ignored with --resume")
-    p.add_argument("--max-steps", type=int)
+    p.add_argument("--max-steps", type=int, help="stop after this many steps (default: the epochs' count)")
     p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
-    p.add_argument("--ckpt-every", type=int, default=200)
-    p.add_argument("--val-every", type=int, default=500)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=200, help="write RUN/last.pt every N steps")
+    p.add_argument("--val-every", type=int, default=500, help="validate every N steps (with --val-data)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (initialisation, shuffling, augmentation)")
     p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
                    help="auto: bf16 autocast where the CPU has bf16 kernels, else fp32")
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
 
 
 def train_cli(args) -> int:
