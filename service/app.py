@@ -29,7 +29,7 @@ from hoitg.core.refine import MODES as REFINE_MODES
 from hoitg.core.runtime import RUNTIMES, Runtime
 from hoitg.core.segment import SegmenterError, build_chain
 from hoitg.service.batcher import MicroBatcher
-from hoitg.service.guard import Guard, RequestIdFilter, request_id
+from hoitg.service.guard import Guard, RequestIdFilter, error_key, request_id
 from hoitg.service.http import error
 from hoitg.service.routers import health, metrics, objects, reconstruct, v2
 from hoitg.service.settings import Settings
@@ -178,6 +178,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         state.pool.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
+                  generate_unique_id_function=lambda route: route.name,  # operation ids: the handlers' names
                   description="3D human-object interaction from one image: human mesh, object R and T, GLB.")
     mount_docs(app)
     app.state.hoitg = state  # read by hoitg.service.state.get_state
@@ -224,17 +225,25 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     if settings.api_key:
         declare_api_key(app)
 
+    def answer_error(request, status: int, message: str, headers=None):
+        """The JSON error, ``{"error"}`` on /v2 (the Open Inference Protocol's shape), else ``{"detail"}``."""
+        if error_key(request.url.path) == "error":
+            from fastapi.responses import JSONResponse
+
+            return JSONResponse({"error": message}, status, headers)
+        return error(status, message, headers)
+
     @app.exception_handler(Exception)
     async def unexpected(request, exc: Exception):
         rid = request.scope.get("hoitg.request_id") or request_id.get()
         log.error("unexpected error in %s %s (request %s)", request.method, request.url.path, rid,
                   exc_info=(type(exc), exc, exc.__traceback__))
-        return error(500, f"internal error (request id {rid}): the server logged it; please report it with "
-                           "this id", {"X-Request-ID": rid, "X-Content-Type-Options": "nosniff"})
+        return answer_error(request, 500, f"internal error (request id {rid}): the server logged it; please report "
+                                          "it with this id", {"X-Request-ID": rid, "X-Content-Type-Options": "nosniff"})
 
     @app.exception_handler(InputError)
     async def input_error(request, exc: InputError):
-        return error(exc.status, exc.message)
+        return answer_error(request, exc.status, exc.message)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request, exc: RequestValidationError):
@@ -242,11 +251,11 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         for e in exc.errors():
             loc = ".".join(str(x) for x in e.get("loc", []) if x not in ("body", "query"))
             parts.append(f"{loc}: {e.get('msg')}")
-        return error(422, "; ".join(parts) or "invalid request")
+        return answer_error(request, 422, "; ".join(parts) or "invalid request")
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request, exc: StarletteHTTPException):
-        return error(exc.status_code, str(exc.detail), exc.headers)
+        return answer_error(request, exc.status_code, str(exc.detail), exc.headers)
 
     @app.get("/", include_in_schema=False)
     async def index():

@@ -73,8 +73,14 @@ def multipart_boundary(content_type: str) -> bytes | None:
     return None
 
 
-def _json_response(status: int, detail: str, headers: dict | None = None):
-    body = json.dumps({"detail": detail}).encode()
+def error_key(path: str) -> str:
+    """The error body's key: ``error`` on the Open Inference Protocol's /v2 paths (as v2 says), else
+    ``detail`` (FastAPI's)."""
+    return "error" if path == "/v2" or path.startswith("/v2/") else "detail"
+
+
+def _json_response(status: int, detail: str, headers: dict | None = None, path: str = ""):
+    body = json.dumps({error_key(path): detail}).encode()
     hs = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     hs += [(k.lower().encode(), str(v).encode()) for k, v in (headers or {}).items()]
     return {"type": "http.response.start", "status": status, "headers": hs}, {"type": "http.response.body",
@@ -124,7 +130,7 @@ class Guard:
             await send(message)
 
         async def answer(code, detail, hdrs=None):
-            start, body = _json_response(code, detail, hdrs)
+            start, body = _json_response(code, detail, hdrs, path)
             await send_out(start)
             await send(body)
 

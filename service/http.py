@@ -11,15 +11,21 @@ class ErrorBody(BaseModel):
     detail: str
 
 
-def error_responses(*codes: int) -> dict:
+class V2ErrorBody(BaseModel):
+    """Every error answer on /v2 (the Open Inference Protocol's shape): what was wrong and what to do."""
+    error: str
+
+
+def error_responses(*codes: int, v2: bool = False) -> dict:
     why = {400: "the upload could not be read (empty, corrupt or truncated)",
            401: "an API key is needed (HOITG_API_KEY is set)", 404: "unknown object name or id",
            406: "the Accept header allows neither application/json nor model/gltf-binary",
+           408: "the upload stalled (no data for HOITG_BODY_TIMEOUT_S)",
            413: "the upload or the image is too large", 415: "the image is not a JPEG or PNG",
            422: "a field is malformed or out of bounds (the message names it)",
            500: "an unexpected error; the message has the request id to report",
            503: "not ready yet, busy, or the request ran out of time (see Retry-After)"}
-    return {c: {"model": ErrorBody, "description": why[c]} for c in codes}
+    return {c: {"model": V2ErrorBody if v2 else ErrorBody, "description": why[c]} for c in codes}
 
 
 def not_ready(s) -> JSONResponse:
@@ -64,3 +70,12 @@ def _q_for(accept: str, media: str) -> float:
         if match > spec:  # the most specific range decides
             spec, best = match, q
     return best if spec >= 0 else 0.0
+
+
+def get_and_head(router, path: str, **kw):
+    """A GET route that answers HEAD too (probes that use it), listed once in the OpenAPI document (one
+    operation id, no duplicate)."""
+    def register(fn):
+        router.head(path, include_in_schema=False, response_model=kw.get("response_model"))(fn)
+        return router.get(path, **kw)(fn)
+    return register

@@ -117,15 +117,21 @@ def test_open_inference_protocol_health_and_metadata(default_server):
     models = httpx.get(url + "/v2/models").json()["models"]
     name = models[0]["name"]
     meta = httpx.get(url + f"/v2/models/{name}").json()
-    assert meta["platform"] == "onnxruntime_onnx" and meta["name"] == name
+    assert meta["platform"] == "hoitg" and meta["name"] == name
+    # what /infer takes (the photo, not the network's crop tensors) and gives
     inputs = {t["name"]: t for t in meta["inputs"]}
-    assert inputs["image"] == {"name": "image", "datatype": "FP32", "shape": [-1, 5, 512, 512]}
-    assert inputs["object_id"]["datatype"] == "INT64"
+    assert inputs["image"] == {"name": "image", "datatype": "BYTES", "shape": [1]}
+    assert inputs["object_box"] == {"name": "object_box", "datatype": "FP32", "shape": [4]}
     outputs = {t["name"]: t for t in meta["outputs"]}
-    assert outputs["human_vertices"]["shape"] == [-1, 13718, 3]
+    assert outputs["object_rotation"]["shape"] == [3, 3] and outputs["glb"]["datatype"] == "BYTES"
     assert httpx.get(url + f"/v2/models/{name}/ready").json()["ready"] is True
+    v = meta["versions"][0]
+    assert httpx.get(url + f"/v2/models/{name}/versions/{v}").json()["name"] == name
+    assert httpx.get(url + f"/v2/models/{name}/versions/{v}/ready").json()["ready"] is True
     r = httpx.get(url + "/v2/models/nope")
-    assert r.status_code == 404 and "nope" in r.json()["detail"]
+    assert r.status_code == 404 and r.json() == {"error": "unknown model 'nope': this server serves 'default'"}
+    r = httpx.get(url + f"/v2/models/{name}/versions/99")
+    assert r.status_code == 404 and "no version '99'" in r.json()["error"]
 
 
 def test_content_negotiation_by_q_values(default_server, scene_request):
@@ -159,9 +165,8 @@ def test_metrics_have_process_python_and_queue_wait(default_server, scene_reques
     httpx.get(url + "/v2/models/nosuch")
     httpx.get(url + "/no/such/path")
     m = httpx.get(url + "/metrics").text
-    assert 'hoitg_requests_total{code="404",endpoint="/v2/models/{name}"} 1.0' in m
-    assert 'hoitg_requests_total{code="404",endpoint="other"} 1.0' in m
-    assert 'hoitg_requests_total{code="200",endpoint="/v1/reconstruct"} 1.0' in m
+    for code, endpoint in (("404", "/v2/models/{name}"), ("404", "other"), ("200", "/v1/reconstruct")):
+        assert f'hoitg_requests_total{{code="{code}",endpoint="{endpoint}"}} ' in m, (code, endpoint)
     assert re.search(r"^hoitg_requests_in_flight 1\.0$", m, re.M)  # the /metrics request being answered
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from enum import Enum
 
 import cv2
 import numpy as np
@@ -31,7 +32,28 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 WORK_PX = 192
-MODES = ("none", "object", "human", "pose", "all", "thorough")
+class RefineMode(str, Enum):
+    """A request's ``refine``: which fits run after the network (``FITS``); case and spaces are forgiven."""
+
+    NONE = "none"
+    OBJECT = "object"
+    HUMAN = "human"
+    POSE = "pose"
+    ALL = "all"
+    THOROUGH = "thorough"
+
+    @classmethod
+    def _missing_(cls, value):
+        if isinstance(value, str):
+            return next((m for m in cls if m.value == value.strip().lower()), None)
+        return None
+
+    @property
+    def needs_landmarks(self) -> bool:
+        return needs_landmarks(self.value)
+
+
+MODES = tuple(m.value for m in RefineMode)
 # what each mode fits: ``thorough`` is ``all`` with the object search's larger budget (batch work)
 FITS = {"none": (), "object": ("object",), "human": ("human",), "pose": ("pose",),
         "all": ("human", "pose", "object"), "thorough": ("human", "pose", "object")}

@@ -6,19 +6,19 @@ from fastapi import APIRouter
 
 from hoitg.core.results import model_info
 from hoitg.service import schemas as S
-from hoitg.service.http import error, error_responses, not_ready
+from hoitg.service.http import error, error_responses, get_and_head, not_ready
 from hoitg.service.state import StateDep
 
 router = APIRouter(tags=["health"])
 
 
-@router.api_route("/healthz", methods=["GET", "HEAD"], summary="liveness: the process answers", response_model=S.Health,
+@get_and_head(router, "/healthz", summary="liveness: the process answers", response_model=S.Health,
             responses=error_responses(500))
 async def healthz():
     return {"status": "alive"}
 
 
-@router.api_route("/readyz", methods=["GET", "HEAD"], summary="readiness: bundle loaded and warm-up inference done",
+@get_and_head(router, "/readyz", summary="readiness: bundle loaded and warm-up inference done",
                   response_model=S.Ready,
             responses=error_responses(500, 503))
 async def readyz(s: StateDep):

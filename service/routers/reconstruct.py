@@ -7,16 +7,18 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from typing import Annotated, Optional, Union
+from dataclasses import dataclass
+from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Query, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
+from pydantic import BeforeValidator
 
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.core.object_search import parse_contact
 from hoitg.core.preprocess import InputError, prepare_inputs
-from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
+from hoitg.core.refine import MODES, RefineMode, landmarks_for_fit, needs_landmarks, refine_result
 from hoitg.core.results import b64, build_result, mask_png
 from hoitg.service.batcher import QueueFull
 from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
@@ -24,16 +26,34 @@ from hoitg.service.schemas import Answer
 from hoitg.service.state import StateDep
 
 router = APIRouter(tags=["reconstruct"])
+Include = Literal["glb", "vertices"]
 
 
-@router.post("/v1/reconstruct", summary="reconstruct the human and the object from one image",
-          responses={200: {"model": Answer,
-                           "content": {"model/gltf-binary": {"schema": {"type": "string", "format": "binary"}}},
-                           "description": "the answer as JSON, or the GLB (format=glb or Accept)"},
-                     **error_responses(400, 401, 404, 406, 413, 415, 422, 500, 503)})
-async def reconstruct(
-    request: Request,
-    s: StateDep,
+def _split_commas(v):
+    """``include=glb,vertices`` (one value, comma-separated) as well as ``include=glb&include=vertices``."""
+    if v is None:
+        return None
+    return [x.strip() for item in (v if isinstance(v, list) else [v]) for x in str(item).split(",") if x.strip()]
+
+
+@dataclass
+class ReconstructForm:
+    """The multipart form of POST /v1/reconstruct and /v1/reconstruct/glb (one dependency, two operations)."""
+
+    image: object
+    object: str
+    human_mask: object = None
+    object_mask: object = None
+    instances: str | None = None
+    bbox: str | None = None
+    object_box: str | None = None
+    keypoints: str | None = None
+    refine: RefineMode | None = None
+    contact: str | None = None
+    camera: dict | None = None
+
+
+def reconstruct_form(
     image: Annotated[Union[UploadFile, str], File(description="JPEG or PNG photo (a file part; a plain form part "
                                                               "holding the bytes is read too)")],
     object: Annotated[str, Form(min_length=1, description="catalog name (e.g. chairblack) or id")],
@@ -45,7 +65,8 @@ async def reconstruct(
                                                           "out of the box by GrabCut when no object mask is sent")] = None,
     keypoints: Annotated[Optional[str], Form(description="the person's 2D landmarks, JSON [[x, y, score], ...]: "
                                                          "17 (COCO) or 33 (BlazePose) rows, photo px")] = None,
-    refine_form: Annotated[Optional[str], Form(alias="refine", description="none|object|human|pose|all|thorough")] = None,
+    refine: Annotated[Optional[RefineMode], Form(description="which fits run after the network (the query's "
+                                                             "refine wins; default: the server's)")] = None,
     contact: Annotated[Optional[str], Form(description="the body parts that touch the object, comma-separated: "
                                                        "hands, left_hand, right_hand, pelvis, back, feet (or none); "
                                                        "without it they are found from the photo")] = None,
@@ -54,41 +75,105 @@ async def reconstruct(
     intrinsics: Annotated[Optional[str], Form(description="[fx, fy, cx, cy] of the photo's camera, px")] = None,
     focal_35mm: Annotated[Optional[str], Form(description="35 mm-equivalent focal length, mm (as phones "
                                                           "report it)")] = None,
-    refine: Annotated[Optional[str], Query(description="fit the answer to the masks after the network: "
-                                                       "none|object|human|pose|all (default: the server's)")] = None,
-    format: Annotated[Optional[str], Query(pattern="^(json|glb)$")] = None,
-    include: Annotated[Optional[str], Query(description="comma-separated: 'glb' embeds the GLB (base64) in "
-                                                        "the JSON; 'vertices' adds both meshes' vertices "
-                                                        "(faces: /v1/objects/{name}/mesh, /v1/body/faces)")] = None,
-    return_masks: Annotated[bool, Query(description="return the masks used, as base64 PNG")] = False,
+) -> ReconstructForm:
+    return ReconstructForm(image, object, human_mask, object_mask, instances, bbox, object_box, keypoints, refine,
+                           contact, {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm})
+
+
+FormDep = Annotated[ReconstructForm, Depends(reconstruct_form)]
+RefineQuery = Annotated[Optional[RefineMode], Query(description="which fits run after the network, to the masks and "
+                                                                "landmarks (default: the server's, HOITG_REFINE)")]
+IncludeQuery = Annotated[Optional[list[Include]], BeforeValidator(_split_commas),
+                         Query(description="'glb' embeds the GLB (base64) in the JSON; 'vertices' adds both meshes' "
+                                           "vertices (faces: /v1/objects/{name}/mesh, /v1/body/faces); repeat the "
+                                           "parameter or separate with commas")]
+MasksQuery = Annotated[bool, Query(description="return the masks used, as base64 PNG")]
+OCTETS = "application/octet-stream"
+ERRORS = error_responses(400, 401, 404, 406, 408, 413, 415, 422, 500, 503)
+
+
+@router.post("/v1/reconstruct", summary="reconstruct the human and the object from one image (JSON)",
+             responses={200: {"model": Answer, "description": "the answer: the object's R and T, the human's "
+                                                              "joints, the camera, the masks used, the fit's report "
+                                                              "(the GLB itself: /v1/reconstruct/glb)"}, **ERRORS})
+async def reconstruct(
+    request: Request, s: StateDep, form: FormDep, refine: RefineQuery = None,
+    format: Annotated[Optional[Literal["json", "glb"]], Query(
+        deprecated=True, description="glb answers with the GLB instead (kept for curl and older clients: "
+                                     "POST /v1/reconstruct/glb is the GLB's own operation); so does an Accept "
+                                     "header that prefers model/gltf-binary")] = None,
+    include: IncludeQuery = None, return_masks: MasksQuery = False,
 ):
-    if not s.ready:
-        return error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
     answer_type = (GLB if format == "glb" else JSON) if format is not None else negotiate(
         request.headers.get("accept"))
     if answer_type is None:
         return error(406, f"cannot answer as {request.headers.get('accept')!r}: this endpoint gives "
                            f"{JSON} or {GLB} (or send format=json|glb)")
-    includes = {x.strip() for x in (include or "").split(",") if x.strip()}
-    bad = includes - {"glb", "vertices"}
-    if bad:
-        return error(422, f"include takes glb and/or vertices (comma-separated), not {sorted(bad)}")
-    st = s.settings
-    # admission before any decoding (the Guard asked the same before the upload was read; it may have filled
-    # since): requests being prepared, queued or inferred count
+    includes = set(include or ())
+    out = await run(s, form, refine, answer_type == GLB or "glb" in includes, includes, return_masks)
+    return out if isinstance(out, Response) else _v1_answer(out, answer_type == GLB, includes)
+
+
+@router.post("/v1/reconstruct/glb", summary="reconstruct the human and the object from one image (GLB)",
+             response_class=Response,
+             responses={200: {"content": {GLB: {"schema": {"type": "string", "format": "binary"}},
+                                          OCTETS: {"schema": {"type": "string", "format": "binary"}}},
+                              "description": "both meshes as one GLB (glTF's frame, the photo's camera, R and T in "
+                                             "its extras); R and T also in the X-HOITG-Rotation / "
+                                             "X-HOITG-Translation headers"}, **ERRORS})
+async def reconstruct_glb(request: Request, s: StateDep, form: FormDep, refine: RefineQuery = None):
+    out = await run(s, form, refine, True, set(), False)
+    if isinstance(out, Response):
+        return out
+    out = _v1_answer(out, True, set())
+    accept = (request.headers.get("accept") or "").lower()
+    if out.status_code == 200 and OCTETS in accept and GLB not in accept:
+        # the same bytes, labelled for clients (and generators) that know only octet streams
+        out.headers["content-type"] = OCTETS
+    return out
+
+
+@dataclass
+class Outcome:
+    """One request's answer (the JSON's dict), its GLB (when asked for) and the typed result behind both."""
+
+    answer: dict
+    glb: bytes | None
+    result: object  # hoitg.core.results.Result
+
+
+def _v1_answer(out: Outcome, want_glb: bool, includes: set) -> Response:
+    answer = out.answer
+    if want_glb:
+        return Response(out.glb, media_type=GLB,
+                        headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
+                                 "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
+    if "glb" in includes:
+        answer["glb_base64"] = b64(out.glb)
+    # the answer as its typed model (the OpenAPI schema), sent with exactly the fields it was given
+    return JSONResponse(Answer.model_validate(answer).model_dump(mode="json", exclude_unset=True))
+
+
+async def run(s, form: ReconstructForm, refine, want_glb: bool, includes: set, return_masks: bool):
+    """One reconstruction as the service runs it (/v1 and the Open Inference Protocol's /v2 infer): admission
+    (before any decoding; the Guard asked the same before the upload was read, and it may have filled since:
+    requests being prepared, queued or inferred count), then the request under its deadline. -> an
+    :class:`Outcome`, or the error's Response."""
+    if not s.ready:
+        return error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
     busy = s.busy()
     if busy:
         return error(503, busy, {"Retry-After": "1"})
     s.admitted += 1
     s.before_inference += 1
     ticket = {"inferred": False}
+    mode = refine or form.refine
     try:
-        cam = {"focal_px": focal_px, "intrinsics": intrinsics, "focal_35mm": focal_35mm}
-        return await _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                                  keypoints, refine or refine_form, answer_type == GLB, includes, return_masks,
-                                  ticket, cam, contact)
+        return await _reconstruct(s, form.image, form.object, form.human_mask, form.object_mask, form.instances,
+                                  form.bbox, form.object_box, form.keypoints, mode.value if mode else None,
+                                  want_glb, includes, return_masks, ticket, form.camera, form.contact)
     except asyncio.TimeoutError:
-        return error(503, f"the request took longer than {st.request_timeout_s:g} s; retry later",
+        return error(503, f"the request took longer than {s.settings.request_timeout_s:g} s; retry later",
                       {"Retry-After": "5"})
     finally:
         s.admitted -= 1
@@ -96,6 +181,7 @@ async def reconstruct(
             s.before_inference -= 1
         if s.admitted == 0:
             s.trim_memory()
+
 
 async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
                        keypoints, refine, want_glb, includes, return_masks, ticket, camera=None, contact=None):
@@ -138,9 +224,7 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
                      mask_info.get("person"), parts)
     t_ref = time.perf_counter()
     answer = result.answer
-    glb = None
-    if want_glb or "glb" in includes:
-        glb = await s.off_loop(left(), result.glb)
+    glb = await s.off_loop(left(), result.glb) if want_glb else None
     if "vertices" in includes:
         answer["human"]["vertices"] = np.round(result.human_vertices, 5).tolist()
         answer["object"]["vertices"] = np.round(result.object_vertices, 5).tolist()
@@ -157,21 +241,16 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
         s.metrics.stage.labels(k).observe(v)
     answer["timings_ms"] = {k: round(v * 1000, 2) for k, v in timings.items()}
     answer["timings_ms"]["ort_batch"] = batch.size
-    if want_glb:
-        return Response(glb, media_type="model/gltf-binary",
-                        headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
-                                 "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
-    if "glb" in includes:
-        answer["glb_base64"] = b64(glb)
-    # the answer as its typed model (the OpenAPI schema), sent with exactly the fields it was given
-    return JSONResponse(Answer.model_validate(answer).model_dump(mode="json", exclude_unset=True))
+    return Outcome(answer, glb, result)
 
 
 async def _read(f, what: str, limit: int) -> bytes:
     """A file field's bytes: an uploaded file part, or a plain form part (no filename), as some clients send
     them, whose bytes the form parser decoded as text (Latin-1 for anything that is not UTF-8: every JPEG and
     PNG; so encoding it back gives the bytes sent)."""
-    if isinstance(f, str):
+    if isinstance(f, (bytes, bytearray)):
+        data = bytes(f)
+    elif isinstance(f, str):
         try:
             data = f.encode("latin-1")
         except UnicodeEncodeError:
