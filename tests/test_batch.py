@@ -74,7 +74,7 @@ def test_rerun_skips_and_a_corrupt_image_is_one_failure(demo, lite_bundle, tmp_p
     (demo / "obj_name" / "broken.json").write_text(json.dumps({"obj_name": ["stool"]}))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "hoitg.cli", "batch", "--input", str(demo), "--out", str(out), "--export",
-           str(lite_bundle[0]), "--quiet"]
+           str(lite_bundle[0]), "--runtime", "ort", "--quiet"]
     first = subprocess.run(cmd, capture_output=True, text=True)
     assert first.returncode == 1, first.stderr
     s = json.loads((out / "summary.json").read_text())
@@ -103,7 +103,7 @@ def test_manifest_validation_and_strict(tmp_path, demo, lite_bundle):
         json.dumps({"image": str(demo / "img" / "im2.jpg"), "object": "sofa"}),
     ]))
     r = subprocess.run([sys.executable, "-m", "hoitg.cli", "batch", "--input", str(man), "--out", str(tmp_path / "o"),
-                        "--export", str(lite_bundle[0]), "--strict", "--quiet"], capture_output=True, text=True)
+                        "--export", str(lite_bundle[0]), "--runtime", "ort", "--strict", "--quiet"], capture_output=True, text=True)
     assert r.returncode == 2 and "nope.jpg not found" in r.stderr and "unknown object 'sofa'" in r.stderr
     assert not (tmp_path / "o" / "im0.json").exists()  # nothing ran
     csv = tmp_path / "m.csv"
@@ -115,7 +115,7 @@ def test_manifest_validation_and_strict(tmp_path, demo, lite_bundle):
 def test_predict_writes_an_overlay(demo, lite_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "hoitg.cli", "predict", "--image", str(demo / "img" / "im0.jpg"),
                         "--human-mask", str(demo / "mask_h" / "im0.jpg"), "--object", "chairblack",
-                        "--export", str(lite_bundle[0]), "--out", str(tmp_path)], capture_output=True, text=True)
+                        "--export", str(lite_bundle[0]), "--runtime", "ort", "--out", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     ov = cv2.imread(str(tmp_path / "im0_overlay.png"))
     assert ov.shape == (H, W, 3)
@@ -218,7 +218,7 @@ def test_bad_rows_are_failures_with_reasons_and_nothing_is_written_outside_out(d
     man.write_text("\n".join([json.dumps(r) for r in good] + [json.dumps(r) for r in bad] + ["{not json"]))
     out = tmp_path / "out"
     before = sorted(p.name for p in tmp_path.iterdir())
-    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--refine",
+    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--runtime", "ort", "--refine",
                  "none", "--quiet"])
     assert code == 1
     s = json.loads((out / "summary.json").read_text())
@@ -238,7 +238,7 @@ def test_bad_rows_are_failures_with_reasons_and_nothing_is_written_outside_out(d
     modes = {p.stat().st_mode & 0o777 for p in out.rglob("*") if p.is_file()}
     assert modes == {0o666 & ~umask}, modes  # as open() makes them: 0644 under the usual umask 022
     # with --follow-symlinks the link is read
-    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--refine",
+    code = main(["batch", "--input", str(man), "--out", str(out), "--export", str(lite_bundle[0]), "--runtime", "ort", "--refine",
                  "none", "--quiet", "--follow-symlinks"])
     s = json.loads((out / "summary.json").read_text())
     assert not any("symbolic link" in f["reason"] for f in s["failures"]) and s["done"] == 1  # link.jpg, as 'link'
@@ -256,7 +256,7 @@ def test_a_full_or_read_only_out_stops_with_exit_3_and_a_failed_summary(demo, li
     from hoitg.cli import main
     from hoitg.service import batch
 
-    cmd = ["batch", "--input", str(demo), "--export", str(lite_bundle[0]), "--refine", "none", "--quiet",
+    cmd = ["batch", "--input", str(demo), "--export", str(lite_bundle[0]), "--runtime", "ort", "--refine", "none", "--quiet",
            "--batch-size", "1"]
     small = tmp_path / "small"
     if _mount_tmpfs(small, 400):  # room for the summary and about one answer (a GLB is ~600 KB... or less)

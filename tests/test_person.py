@@ -203,7 +203,7 @@ def test_noise_photo_fails_in_batch_with_the_reason(tmp_path):
     cv2.imwrite(str(tmp_path / "in" / "noise.png"), noise)
     (tmp_path / "m.jsonl").write_text(json.dumps({"image": str(tmp_path / "in" / "noise.png"), "object": "stool"}))
     r = subprocess.run([sys.executable, "-m", "hoitg.cli", "batch", "--input", str(tmp_path / "m.jsonl"), "--out",
-                        str(tmp_path / "out"), "--export", str(default_export_dir())], capture_output=True, text=True)
+                        str(tmp_path / "out"), "--export", str(default_export_dir()), "--runtime", "ort"], capture_output=True, text=True)
     assert r.returncode == 1
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["failed"] == 1 and "no person found" in summary["failures"][0]["reason"]

@@ -154,7 +154,8 @@ def test_bad_keypoints_and_refine_get_422(lite_bundle):
         assert r.status_code == 422 and "17 (COCO) or 33" in r.json()["detail"]
         r = httpx.post(url + "/v1/reconstruct", files=files, data={"object": "stool"}, params={"refine": "most"},
                        timeout=60)
-        assert r.status_code == 422 and "none|object|human|pose|all" in r.json()["detail"]
+        assert r.status_code == 422 and "refine" in r.json()["detail"]
+        assert "'none', 'object', 'human', 'pose', 'all' or 'thorough'" in r.json()["detail"]
         ok = httpx.post(url + "/v1/reconstruct", files=files, timeout=60,
                         data={"object": "stool", "keypoints": json.dumps([[320, 200, 0.9]] * 17)}).json()
         assert ok["refine"]["mode"] == "all" and "refine" in ok["timings_ms"]
