@@ -23,6 +23,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import httpx
 import numpy as np
 
@@ -117,11 +118,14 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         files = {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", hm, "image/png"),
                  "object_mask": ("o.png", om, "image/png")}
 
-        def one(client, f=files, refine="none"):
+        def one(client, f=files, refine="none", glb=False):
             t = time.perf_counter()
-            r = client.post(url + "/v1/reconstruct", files=f, data={"object": "chairblack", "refine": refine},
-                            timeout=120)
+            # the GLB's stage timings: the same request as JSON with the GLB inside (include=glb)
+            r = client.post(url + "/v1/reconstruct" + ("/glb" if glb else ""), files=f,
+                            data={"object": "chairblack", "refine": refine}, timeout=120)
             r.raise_for_status()
+            if glb:
+                return time.perf_counter() - t, None, None
             return time.perf_counter() - t, r.json()["timings_ms"], r.json()["masks"]["source"]
 
         with httpx.Client() as c:
@@ -137,12 +141,16 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
             if person_jpg is not None or not pm_entry:  # noise has no person: a person model refuses it
                 one(c, image_only, "all")
                 seg = [one(c, image_only, "all") for _ in range(runs)]
-            # a 12-megapixel phone photo (4000x3000) with its masks, the same way
-            jpg12, hm12, om12 = masked_photo(4000, 3000)
-            files12 = {"image": ("p.jpg", jpg12, "image/jpeg"), "human_mask": ("h.png", hm12, "image/png"),
-                       "object_mask": ("o.png", om12, "image/png")}
-            one(c, files12)
-            big = [one(c, files12) for _ in range(max(5, runs // 2))]
+            glb_1080 = [one(c, files, glb=True)[0] for _ in range(runs)]
+            # phone photos (12 and 48 megapixels) with their masks, the same way, as JSON and as the GLB
+            big = {}
+            for key, (w, h), n in (("photo_12mp", (4000, 3000), max(5, runs // 2)),
+                                   ("photo_48mp", (8000, 6000), max(5, runs // 4))):
+                jb, hb, ob = masked_photo(w, h)
+                fb = {"image": ("p.jpg", jb, "image/jpeg"), "human_mask": ("h.png", hb, "image/png"),
+                      "object_mask": ("o.png", ob, "image/png")}
+                one(c, fb)
+                big[key] = ((w, h), [one(c, fb) for _ in range(n)], [one(c, fb, glb=True)[0] for _ in range(n)])
         lat = [x[0] for x in e2e]
         stages = {k: statistics.median(x[1][k] for x in e2e) for k in STAGES}
         refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
@@ -171,10 +179,15 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     else:
         segmenter = _image_only_summary(seg, person_jpg, person_ms)
     res = _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
-    p50_big = _pct([x[0] for x in big], 50)
-    res["photo_12mp"] = {"image": "4000x3000 JPEG + 2 PNG masks", "e2e_p50_ms": round(p50_big, 1),
-                         "overhead_ratio": round(p50_big / _pct(bare, 50), 3),
-                         "stage_median_ms": {k: round(statistics.median(x[1][k] for x in big), 1) for k in STAGES}}
+    p50_1080 = _pct(lat, 50)
+    res["glb_e2e_p50_ms"] = round(_pct(glb_1080, 50), 1)
+    for key, ((w, h), js, glbs) in big.items():
+        p50 = _pct([x[0] for x in js], 50)
+        res[key] = {"image": f"{w}x{h} JPEG + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
+                    "glb_e2e_p50_ms": round(_pct(glbs, 50), 1),
+                    "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / p50_1080, 3),
+                    "glb_vs_1080p": round(_pct(glbs, 50) / _pct(glb_1080, 50), 3),
+                    "stage_median_ms": {k: round(statistics.median(x[1][k] for x in js), 1) for k in STAGES}}
     return res
 
 
@@ -215,19 +228,28 @@ def bench_service_arguments(p) -> None:
     p.add_argument("--max-batch", type=int, default=4, help="the micro-batcher's largest batch (throughput rows)")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="the micro-batcher's wait for a batch to fill, ms")
     p.add_argument("--json", action="store_true", help="print the whole result as JSON (default: a table)")
+    p.add_argument("--decode-check", metavar="SCENES", default=None,
+                   help="instead of timing: on a folder of synthetic scenes (hoitg synth), each upscaled to "
+                        "--megapixels, how far the reduced JPEG decoding moves the answers, against the floor "
+                        "that re-encoding the same photo as JPEG quality 95 makes")
+    p.add_argument("--scenes", type=int, default=20, help="with --decode-check: how many scenes")
+    p.add_argument("--megapixels", type=float, default=12.0, help="with --decode-check: the upscaled photos' size")
 
 
 def print_table(res: dict) -> None:
     """The headline numbers: end to end against the bare runtime call, and where the time goes."""
     cpu = res.get("cpu", {})
     print(f"bundle {res['bundle']} on {cpu.get('cpu')} ({cpu.get('cores')} cores; {', '.join(cpu.get('isa', []))})")
-    rows = [("1080p JPEG + 2 PNG masks", res)]
-    if "photo_12mp" in res:
-        rows.append(("12 MP JPEG + 2 PNG masks", dict(res["photo_12mp"], bare_p50_ms=res["bare_p50_ms"])))
+    rows = [("1080p JPEG + 2 PNG masks", dict(res, vs_1080p=1.0, glb_vs_1080p=1.0))]
+    for key, name in (("photo_12mp", "12 MP JPEG + 2 PNG masks"), ("photo_48mp", "48 MP JPEG + 2 PNG masks")):
+        if key in res:
+            rows.append((name, dict(res[key], bare_p50_ms=res["bare_p50_ms"])))
     stages = list(res["stage_median_ms"])
-    print(f"{'photo':<26}{'e2e p50':>9}{'bare p50':>10}{'ratio':>7}  " + "".join(f"{s:>12}" for s in stages))
+    print(f"{'photo':<26}{'e2e p50':>9}{'vs 1080p':>9}{'GLB p50':>9}{'vs 1080p':>9}{'bare p50':>10}{'ratio':>7}  "
+          + "".join(f"{s:>12}" for s in stages))
     for name, r in rows:
-        print(f"{name:<26}{r['e2e_p50_ms']:>9.1f}{r['bare_p50_ms']:>10.1f}{r['overhead_ratio']:>7.2f}  "
+        print(f"{name:<26}{r['e2e_p50_ms']:>9.1f}{r['vs_1080p']:>9.2f}{r.get('glb_e2e_p50_ms', float('nan')):>9.1f}"
+              f"{r['glb_vs_1080p']:>9.2f}{r['bare_p50_ms']:>10.1f}{r['overhead_ratio']:>7.2f}  "
               + "".join(f"{r['stage_median_ms'].get(s, float('nan')):>12.1f}" for s in stages))
     rf = res.get("refine_all_ms") or {}
     if rf:
@@ -238,8 +260,87 @@ def print_table(res: dict) -> None:
               f"mean batch {tp['mean_ort_batch']}")
 
 
+def answer_moves(a, b) -> dict:
+    """How far answer ``b`` is from ``a`` (two hoitg.core.results.Result): the meshes' mean and largest vertex
+    displacement (mm), the object's translation (mm) and rotation (degrees)."""
+    dh = np.linalg.norm(a.human_vertices - b.human_vertices, axis=1) * 1000
+    do = np.linalg.norm(a.object_vertices - b.object_vertices, axis=1) * 1000
+    ra, rb = (np.asarray(x.answer["object"]["rotation"]) for x in (a, b))
+    cos = np.clip((np.trace(ra.T @ rb) - 1) / 2, -1, 1)
+    dt = np.linalg.norm(np.subtract(a.answer["object"]["translation"], b.answer["object"]["translation"])) * 1000
+    return {"human_mean_mm": float(dh.mean()), "human_max_mm": float(dh.max()), "object_mean_mm": float(do.mean()),
+            "object_t_mm": float(dt), "object_r_deg": float(np.degrees(np.arccos(cos)))}
+
+
+def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12.0, refine: str = "none",
+                 threads: int = 0) -> dict:
+    """Reduced JPEG decoding against the noise floor. Each scene (a render with its masks) is upscaled to
+    ``megapixels`` (bicubic; masks nearest) and sent as a JPEG of quality 95 with its PNG masks: the answer
+    with the full decode is the reference; the floor is the answer to the same photo decoded and re-encoded
+    at quality 95 once more; the reduced answer decodes the first JPEG at 1/2-1/8 as the service does."""
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.runtime import Runtime
+    from hoitg.core.segment import build_chain
+
+    bundle = Bundle.load(export)
+    runtime = Runtime(bundle, threads, runtime="ort")
+    chain = build_chain(bundle, threads=threads)
+    full = Reconstructor(bundle, runtime, chain, refine, max_megapixels=megapixels * 1.1, reduced_decode=False)
+    reduced = Reconstructor(bundle, runtime, chain, refine, max_megapixels=megapixels * 1.1, reduced_decode=True)
+
+    def answer(rc, req):
+        p = rc.prepare(req)
+        out = rc.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+        return rc.finish(p, {k: v[0] for k, v in out.items()}), p.info["decoded_at"]
+
+    enc = lambda a, ext, *o: cv2.imencode(ext, a, list(o))[1].tobytes()  # noqa: E731
+    rows = []
+    for k in range(n):
+        stem = scenes / "samples" / f"{k:06d}"
+        img = cv2.imread(str(stem) + ".jpg")
+        h, w = img.shape[:2]
+        s = (megapixels * 1e6 / (w * h)) ** 0.5
+        size = (int(round(w * s)), int(round(h * s)))
+        big = cv2.resize(img, size, interpolation=cv2.INTER_CUBIC)
+        photo = enc(big, ".jpg", cv2.IMWRITE_JPEG_QUALITY, 95)
+        again = enc(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), ".jpg", cv2.IMWRITE_JPEG_QUALITY, 95)
+        masks = [enc(cv2.resize(cv2.imread(f"{stem}_{m}.png", cv2.IMREAD_GRAYSCALE), size,
+                                interpolation=cv2.INTER_NEAREST), ".png") for m in ("human", "object")]
+        oid = str(int(np.load(str(stem) + ".npz")["object_id"]))
+        req = lambda data: Request(data, oid, human_mask=masks[0], object_mask=masks[1])  # noqa: E731
+        ref, _ = answer(full, req(photo))
+        floor, _ = answer(full, req(again))
+        red, at = answer(reduced, req(photo))
+        rows.append({"scene": k, "size": list(size), "decoded_at": at, "floor": answer_moves(ref, floor),
+                     "reduced": answer_moves(ref, red)})
+    keys = list(rows[0]["floor"])
+    summary = {which: {key: {"mean": round(float(np.mean([r[which][key] for r in rows])), 3),
+                             "max": round(float(np.max([r[which][key] for r in rows])), 3)} for key in keys}
+               for which in ("floor", "reduced")}
+    from hoitg.core.machine import cpu_info
+
+    return {"scenes": str(scenes), "n": n, "megapixels": megapixels, "refine": refine, "cpu": cpu_info(),
+            "decoded_at": {a: sum(r["decoded_at"] == a for r in rows) for a in sorted({r["decoded_at"] for r in rows})},
+            "summary": summary, "rows": rows}
+
+
 def bench_service_cli(args) -> int:
     from hoitg.service.settings import default_export_dir
+
+    if args.decode_check:
+        res = decode_check(Path(args.export or default_export_dir()), Path(args.decode_check), args.scenes,
+                           args.megapixels, threads=args.threads)
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print(f"{res['n']} scenes at {res['megapixels']:g} MP, decoded at {res['decoded_at']}; "
+                  "mean / max over the scenes, against the full decode:")
+            for key in res["summary"]["floor"]:
+                f, r = res["summary"]["floor"][key], res["summary"]["reduced"][key]
+                print(f"  {key:<16} re-encoded q95 {f['mean']:8.3f} / {f['max']:8.3f}   reduced {r['mean']:8.3f} / "
+                      f"{r['max']:8.3f}")
+        return 0
 
     res = bench_service(Path(args.export or default_export_dir()), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,
                         args.max_batch, args.max_wait_ms)

@@ -161,7 +161,7 @@ def png_bomb(w, h) -> bytes:
 def test_limits_reach_ordinary_clients(hostile, scene):
     _, url = hostile
     jpg, hm, om = scene
-    for w, h in ((30000, 30000), (6000, 5000)):  # past PIL's bomb limit, and just past ours (20 MP)
+    for w, h in ((30000, 30000), (9000, 6000)):  # past PIL's bomb limit, and just past ours (50 MP)
         r = post(url, {"image": ("b.png", png_bomb(w, h), "image/png")}, {"object": "stool"})
         assert r.status_code == 413 and "megapixels" in r.json()["detail"] or "too many pixels" in r.json()["detail"], r.text
     r = post(url, {"image": ("p.jpg", jpg, "image/jpeg"), "human_mask": ("h.png", png_bomb(30000, 30000), "image/png")},
@@ -489,3 +489,38 @@ def test_a_request_cannot_forge_a_log_line(lite_bundle, fmt):
         assert json.loads(hit[0])["message"].startswith("GET /v1/x\r\n")
     else:
         assert "/v1/x\\x0d\\n2026-01-01" in hit[0]
+
+
+def test_the_fast_jpeg_decoder_gives_opencvs_pixels_in_every_orientation():
+    """simplejpeg (libjpeg-turbo) decodes JPEGs for the service: the pixels OpenCV's decoder gives, bit for bit,
+    upright by each of the eight EXIF orientations as OpenCV turns them, at full size and reduced."""
+    import io
+
+    from PIL import Image
+
+    from hoitg.core.preprocess import decode_image
+
+    a = (np.random.default_rng(3).random((60, 88, 3)) * 255).astype(np.uint8)
+    for orientation in range(1, 9):
+        im = Image.fromarray(a)
+        exif = im.getexif()
+        exif[0x0112] = orientation
+        buf = io.BytesIO()
+        im.save(buf, "JPEG", exif=exif.tobytes(), quality=93)
+        data = np.frombuffer(buf.getvalue(), np.uint8)
+        for flag, reduce in ((cv2.IMREAD_COLOR, 1), (cv2.IMREAD_REDUCED_COLOR_2, 2), (cv2.IMREAD_REDUCED_COLOR_4, 4)):
+            want = cv2.cvtColor(cv2.imdecode(data, flag), cv2.COLOR_BGR2RGB)
+            got = decode_image(buf.getvalue(), reduce=reduce)
+            assert got.shape == want.shape and np.array_equal(got, want), (orientation, reduce)
+    # a PNG mask's header does not decode the file (PIL would, for its EXIF), yet a PNG with EXIF is turned
+    from hoitg.core.preprocess import image_header
+
+    im = Image.fromarray(a)
+    exif = im.getexif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    im.save(buf, "PNG", exif=exif.tobytes())
+    assert image_header(buf.getvalue())[2] == 6
+    buf = io.BytesIO()
+    im.save(buf, "PNG")
+    assert image_header(buf.getvalue())[2] == 1

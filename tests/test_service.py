@@ -181,7 +181,7 @@ def test_error_codes_and_messages(server, photo, small_server):
 
 
 def test_huge_image_dimensions_are_413(server):
-    big = cv2.imencode(".png", np.zeros((5000, 4500), np.uint8))[1].tobytes()  # 22.5 MP, a small file
+    big = cv2.imencode(".png", np.zeros((7500, 7000), np.uint8))[1].tobytes()  # 52.5 MP (over 50), a small file
     r = post(server, {"image": ("b.png", big, "image/png")}, {"object": "stool"})
     assert r.status_code == 413 and "megapixels" in r.json()["detail"]
 

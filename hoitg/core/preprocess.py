@@ -58,7 +58,9 @@ def image_header(data: bytes, what: str = "image"):
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(data)) as im:
                 size = im.size
-                orient, f35 = _exif_orientation_and_focal(im)  # JPEG APP1 or PNG eXIf: OpenCV turns both
+                # JPEG APP1 or PNG eXIf: OpenCV turns both. PIL reads a PNG's EXIF by decoding the whole
+                # file (the chunk may follow the pixels): only where the file has one (a 12 MP mask: 40 ms)
+                orient, f35 = _exif_orientation_and_focal(im) if kind != "png" or b"eXIf" in data else (1, None)
     except Image.DecompressionBombError:
         # PIL refuses to open past 2x its pixel limit; the header still says the size
         size, orient, f35 = _header_size(data, kind), 1, None
@@ -105,14 +107,35 @@ def check_pixels(w: int, h: int, what: str, max_megapixels: float) -> None:
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-def jpeg_reduction(crop_side_px: float, crop_px: int = 0) -> int:
+REDUCTION_MARGIN = 2.0
+
+
+def jpeg_reduction(crop_side_px: float, crop_px: int = 0, margin: float | None = None) -> int:
     """The largest of 8, 4, 2 (else 1) by which a JPEG may be decoded smaller while the crop of
-    ``crop_side_px`` photo pixels still has at least ``crop_px`` (the network's input) of them."""
+    ``crop_side_px`` photo pixels still has at least ``margin`` x ``crop_px`` (the network's input) of them."""
     crop_px = crop_px or DEFAULT.crop_px
+    margin = REDUCTION_MARGIN if margin is None else margin
     for r in (8, 4, 2):
-        if crop_side_px / r >= crop_px:
+        if crop_side_px / r >= margin * crop_px:
             return r
     return 1
+
+
+def _turbo_jpeg(data: bytes, w: int, h: int, reduce: int, orientation: int):
+    """A JPEG decoded by libjpeg-turbo through simplejpeg (the pixels OpenCV's decoder gives, bit for bit, in
+    half the time; at 1/``reduce`` in the DCT domain), upright by its EXIF ``orientation`` as OpenCV turns
+    it; None where simplejpeg is missing or refuses the file (CMYK, a damaged stream): OpenCV then decodes
+    it as before."""
+    try:
+        import simplejpeg
+    except ImportError:
+        return None
+    try:
+        img = simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=-(-h // reduce) if reduce > 1 else 0,
+                                     min_width=-(-w // reduce) if reduce > 1 else 0)
+    except (ValueError, RuntimeError):
+        return None
+    return orient_like_photo(img, orientation) if orientation != 1 else img
 
 
 def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0, grayscale: bool = False,
@@ -120,8 +143,13 @@ def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0,
     """JPEG/PNG bytes -> RGB uint8 [H,W,3] upright by its EXIF orientation (or, with
     ``grayscale``, [H,W]: the brightest colour channel, so a red or blue mask is not dark).
     The pixel count is checked from the header before any pixel is decoded (413)."""
-    kind, (w, h) = (header or image_header(data, what))[:2]
+    hdr = header or image_header(data, what)
+    kind, (w, h) = hdr[:2]
     check_pixels(w, h, what, max_megapixels)
+    if kind == "jpeg" and not grayscale:
+        fast = _turbo_jpeg(data, w, h, reduce, hdr[2] if len(hdr) > 2 else 1)
+        if fast is not None:
+            return fast
     if reduce > 1 and not grayscale and kind == "jpeg":
         img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[reduce])
         if img is None:
@@ -295,24 +323,29 @@ def _warp_mask(mask: np.ndarray, warp: np.ndarray, crop_px: int = DEFAULT.crop_p
     return cv2.warpAffine(roi, shifted, (crop_px, crop_px), flags=cv2.INTER_LINEAR)
 
 
-def interaction_box(image_shape, human_mask, object_mask, bbox=None) -> np.ndarray:
+def interaction_box(image_shape, human_mask, object_mask, bbox=None, boxes=None) -> np.ndarray:
     """The given bbox (validated), else the union of the masks' boxes, else the whole image."""
     h, w = image_shape[:2]
     if bbox is not None:
         return validate_bbox(bbox, image_shape)
-    boxes = [mask_box(m) for m in (human_mask, object_mask) if m is not None]
+    boxes = [b for b in (boxes or mask_boxes((human_mask, object_mask))) if b is not None]
     return union_box(boxes) if boxes else np.array([0, 0, w, h], np.float64)
 
 
+def mask_boxes(masks) -> tuple:
+    """Each mask's box (None for a missing mask): worked out once a request (3 ms each at 12 MP)."""
+    return tuple(mask_box(m) if m is not None else None for m in masks)
+
+
 def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
-            bbox=None, reduce: int = 1, shape=None, pre=None) -> Prepared:
+            bbox=None, reduce: int = 1, shape=None, pre=None, boxes=None) -> Prepared:
     """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
     image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's.
     ``pre``: the bundle's preprocessing (``Bundle.preprocessing``; default: the reference's)."""
 
     pre = pre or Preprocessing()
     h, w = shape[:2] if shape is not None else image.shape[:2]
-    crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox), pre.box_expansion)
+    crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox, boxes), pre.box_expansion)
     warp = crop_warp(crop_box, crop_px=pre.crop_px)
     image_warp = warp
     if reduce > 1:
@@ -357,8 +390,9 @@ APART_FRACTION = 0.03  # of the photo's diagonal: masks farther apart "barely to
 LOW_PERSON_CONFIDENCE = 0.7  # the person model's calibrated confidence (its score 0.6)
 
 
-def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
+def mask_warnings(masks, sources, confidence, image_shape, boxes=None) -> list[str]:
     h, w = image_shape[:2]
+    boxes = boxes or mask_boxes(masks)
     out = []
     names = ("human", "object")
     for k in range(2):
@@ -371,15 +405,17 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
             out.append(f"the {names[k]} mask comes from the bundled segmenter, which was trained on synthetic "
                        "renders only: on a real photo check it (return_masks=1) and send "
                        + ("object_mask or object_box" if k == 1 else "human_mask") + " where it is wrong")
-        frac = float(m.sum()) / (h * w)
+        bx, by, bw, bh = (int(v) for v in boxes[k])
+        area = cv2.countNonZero(m[by:by + bh, bx:bx + bw].view(np.uint8))
+        frac = area / (h * w)
         if frac < TINY_MASK_FRACTION:
-            out.append(f"the {names[k]} mask is tiny ({int(m.sum())} px, {100 * frac:.2f}% of the photo): "
+            out.append(f"the {names[k]} mask is tiny ({area} px, {100 * frac:.2f}% of the photo): "
                        "the crop and the answer may be unreliable")
     if sources[0] == "person_model" and confidence[0] is not None and confidence[0] < LOW_PERSON_CONFIDENCE:
         out.append(f"the person model is unsure of the person (confidence {confidence[0]:.2f})")
     if masks[0] is not None and masks[1] is not None:
         d = int(max(3, APART_FRACTION * np.hypot(h, w)))
-        if not _within(masks[0], masks[1], d):
+        if not _within(masks[0], masks[1], d, boxes):
             out.append(f"the human and object masks barely touch (more than {d} px apart): is this the object "
                        "the person is using?")
     return out
@@ -387,6 +423,7 @@ def mask_warnings(masks, sources, confidence, image_shape) -> list[str]:
 
 _POOL = None
 EARLY_DECODE_MAX_SIDE = 2048
+
 
 
 def _decoder_pool():
@@ -398,11 +435,11 @@ def _decoder_pool():
     return _POOL
 
 
-def _within(a: np.ndarray, b: np.ndarray, d: int) -> bool:
+def _within(a: np.ndarray, b: np.ndarray, d: int, boxes=None) -> bool:
     """Whether any pixel of ``b`` lies within ``d`` px (a square) of ``a``: a dilation, but only
     over the part of the photo where both boxes, grown by ``d``, meet."""
-    ax, ay, aw, ah = (int(v) for v in mask_box(a))
-    bx, by, bw, bh = (int(v) for v in mask_box(b))
+    ax, ay, aw, ah = (int(v) for v in (boxes[0] if boxes else mask_box(a)))
+    bx, by, bw, bh = (int(v) for v in (boxes[1] if boxes else mask_box(b)))
     x0, y0 = max(ax - d, bx), max(ay - d, by)
     x1, y1 = min(ax + aw + d, bx + bw), min(ay + ah + d, by + bh)
     if x1 <= x0 or y1 <= y0:
@@ -466,8 +503,10 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         # two PNG masks decode at once (OpenCV lets go of the GIL): ~6 ms each at 1080p
         decode = lambda g: binarise_mask(decode_image(g[1], g[2], max_megapixels, grayscale=True), shape,  # noqa: E731
                                          g[2], orient, pre.mask_threshold)
-        decoded = [decode(g) for g in given] if early is not None or len(given) == 1 else \
-            list(_decoder_pool().map(decode, given))
+        # the first on the pool (beside the photo), the last here: three decodes on two cores, none waiting
+        pending = [_decoder_pool().submit(decode, g) for g in given[:-1]]
+        last = decode(given[-1])
+        decoded = [f.result() for f in pending] + [last]
         for (k, _, _), m in zip(given, decoded):
             st.set(k, m, "given", 1.0)
     elif instances:
@@ -479,18 +518,24 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                 st.set(k, found[k], "instances", 1.0)
     pm = getattr(segmenter, "person_model", None)
     wants_person = want_landmarks and kps is None and pm is not None
-    # The photo is decoded only now. With ``reduced_decode``, where nothing else reads it (no mask
-    # to make, no landmarks to find), a JPEG is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its
-    # size when the crop still gets at least its 512 px from it: much faster on 12 MP photos, but the
-    # crop is then an averaged one instead of a bilinear sample, which moves the answers by a few mm
-    # (docs/SERVICE.md, "Cost"); off by default
-    reduce = 1
+    # The photo is decoded only now. With ``reduced_decode`` (the default), where both masks are known and so
+    # the crop box is, a JPEG larger than 2048 px is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its size
+    # when the crop still gets at least its 512 px from it, and the person model (when it runs, for the
+    # landmarks) its 256 px crop of the person: a 12 MP photo then costs about a 1080p one, and the answers
+    # move less than re-encoding the photo moves them (docs/SERVICE.md, "Large photos")
+    reduce, boxes = 1, None
     if early is not None:
         img = early.result()
     else:
-        if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks) and not wants_person:
-            side = square_crop_box(interaction_box(shape, st.masks[0], st.masks[1], box), pre.box_expansion)[2]
+        if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks):
+            boxes = mask_boxes(st.masks)
+            side = square_crop_box(interaction_box(shape, *st.masks, box, boxes), pre.box_expansion)[2]
             reduce = jpeg_reduction(side, pre.crop_px)
+            if wants_person:  # BlazePose's landmark crop: the person's box, squared and expanded 1.25x
+                _, _, pw, ph = boxes[0]
+                from hoitg.core.person import LANDMARK_PX, ROI_SCALE
+
+                reduce = min(reduce, jpeg_reduction(ROI_SCALE * max(pw, ph), LANDMARK_PX))
         img = decode_image(data, "image", max_megapixels, header=header, reduce=reduce)
     t_decode = time.perf_counter()
     seg_s = 0.0
@@ -499,15 +544,17 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     landmark_warning = None
     if wants_person and st.person is None and not st.person_model_ran:
         t = time.perf_counter()
-        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0])
+        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0], reduce)
         seg_s += time.perf_counter() - t
+    if boxes is None:  # the masks are final now (where the reduction found both, they were then)
+        boxes = mask_boxes(st.masks)
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
     info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
-            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape), "keypoints": kps,
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape, boxes), "keypoints": kps,
             "decoded_at": f"1/{reduce}", "camera": real_camera}
     info["warnings"].extend(st.notes)
     if landmark_warning:
@@ -517,14 +564,14 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
     if st.person is not None:
         info["person"] = person_summary(st.person)
-    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre), st.masks, info, t_decode
+    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre, boxes), st.masks, info, t_decode
 
 
 SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame
 LANDMARKS_ON_MASK = 0.6  # share of the visible landmarks that must lie on (near) the given person mask
 
 
-def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None):
+def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None, reduce: int = 1):
     """The person model's landmarks for the person of ``person_mask`` (or anyone, without one) ->
     (PersonResult or None, a warning or None): landmarks mostly off the given mask are another
     person's (or a wrong detection) and are not used.
@@ -533,6 +580,8 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     finds nobody. On the first 50 fresh renders it fitted 48% of the people instead of 30% and made
     the 3D worse: PA-MPJPE +4.5%, Chamfer +4% / +9%, object translation +14%; not kept.)"""
     person = person_model.run(img)
+    if person is not None and reduce > 1:  # ``img`` was decoded at 1/reduce: back to the photo's pixels
+        person = person.scaled(reduce)
     if person is None or person_mask is None:
         return person, None
     share = landmarks_on_mask(person, person_mask)

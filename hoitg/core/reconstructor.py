@@ -47,11 +47,12 @@ class Prepared:
 class Reconstructor:
     """A bundle, its runtime and its mask chain, and the default refinement mode."""
 
-    def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 20.0):
+    def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 20.0,
+                 reduced_decode: bool = False):
         if refine not in MODES:
             raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {refine!r}")
         self.bundle, self.runtime, self.chain = bundle, runtime, chain
-        self.refine, self.max_megapixels = refine, max_megapixels
+        self.refine, self.max_megapixels, self.reduced_decode = refine, max_megapixels, reduced_decode
 
     @classmethod
     def open(cls, bundle, threads: int = 0, runtime: str = "ort", refine: str = "all", seg: dict | None = None):
@@ -72,7 +73,7 @@ class Reconstructor:
         prep, masks, info, _ = prepare_inputs(
             req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
             self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, needs_landmarks(mode),
-            camera=req.camera, pre=self.bundle.preprocessing)
+            reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing)
         return Prepared(req, oid, mode, prep, masks, info, t0)
 
     def finish(self, p: Prepared, outputs: dict) -> Result:
