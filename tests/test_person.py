@@ -372,5 +372,5 @@ def test_landmarks_of_a_reduced_decode_are_in_the_photos_pixels():
     err = np.linalg.norm(full.landmarks_px[seen, :2] - half.landmarks_px[seen, :2], axis=1)
     # (the landmark model's own jitter between two resolutions is a few px; a wrong scale would be hundreds)
     assert seen.sum() >= 10 and np.median(err) < 5.0 and np.percentile(err, 80) < 15, err
-    assert np.allclose(full.box_xyxy, half.box_xyxy, atol=8) and half.mask_prob is None
-    assert abs(full.region.w - half.region.w) < 8
+    assert np.allclose(full.box_xyxy, half.box_xyxy, atol=0.03 * (full.box_xyxy[3] - full.box_xyxy[1])) and half.mask_prob is None
+    assert abs(full.region.w - half.region.w) < 0.03 * full.region.w
