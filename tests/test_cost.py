@@ -23,7 +23,8 @@ def _answer(rt, bundle, jpg, hm, om, oid, reduced=False):
     return res, info
 
 
-def test_reduced_decoding_moves_the_answers_by_millimetres(tiny_data):
+def test_reduced_decoding_moves_the_answers_by_millimetres(tiny_data, monkeypatch):
+    monkeypatch.setattr(pre, "REDUCTION_MARGIN", 1.0)  # the crop's 512 px and no more: the reduction runs often
     bundle = Bundle.load(default_export_dir())
     rt = Runtime(bundle, 2)
     ds = SynthDataset(tiny_data)
