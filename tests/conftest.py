@@ -52,3 +52,16 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="module")
+def default_url():
+    """A server on the bundled default bundle (onnxruntime), one per test module; its URL."""
+    from test_service import start_server
+
+    from hoitg.service.settings import default_export_dir
+
+    proc, url = start_server(default_export_dir())
+    yield url
+    proc.terminate()
+    proc.wait(10)

@@ -115,7 +115,7 @@ def test_manifest_validation_and_strict(tmp_path, demo, lite_bundle):
 def test_predict_writes_an_overlay(demo, lite_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "hoitg.cli", "predict", "--image", str(demo / "img" / "im0.jpg"),
                         "--human-mask", str(demo / "mask_h" / "im0.jpg"), "--object", "chairblack",
-                        "--export", str(lite_bundle[0]), "--runtime", "ort", "--out", str(tmp_path)], capture_output=True, text=True)
+                        "--export", str(lite_bundle[0]), "--out", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     ov = cv2.imread(str(tmp_path / "im0_overlay.png"))
     assert ov.shape == (H, W, 3)

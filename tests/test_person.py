@@ -93,16 +93,6 @@ def test_no_person_in_noise(person_model):
     assert person_model.run(noise) is None
 
 
-@pytest.fixture(scope="module")
-def default_server():
-    from hoitg.service.settings import default_export_dir
-
-    proc, url = start_server(default_export_dir())
-    yield url
-    proc.terminate()
-    proc.wait(10)
-
-
 def post(url, photo: np.ndarray, data, params=None):
     import httpx
 
@@ -110,15 +100,15 @@ def post(url, photo: np.ndarray, data, params=None):
     return httpx.post(url + "/v1/reconstruct", files=files, data=data, params=params, timeout=120)
 
 
-def test_photo_only_request_on_a_real_photo(default_server):
+def test_photo_only_request_on_a_real_photo(default_url):
     import base64
 
     import httpx
 
-    ready = httpx.get(default_server + "/readyz").json()
+    ready = httpx.get(default_url + "/readyz").json()
     assert ready["person_model"]["kind"] == "mediapipe-blazepose" and ready["person_model"]["licence"] == "Apache-2.0"
     assert ready["segmenters"][0] == "person_model"
-    r = post(default_server, astronaut(), {"object": "backpack"}, {"return_masks": "1"})
+    r = post(default_url, astronaut(), {"object": "backpack"}, {"return_masks": "1"})
     assert r.status_code == 200, r.text
     a = r.json()
     assert a["masks"]["human"] == "person_model" and 0.5 < a["masks"]["confidence"]["human"] <= 1
@@ -135,11 +125,11 @@ def test_photo_only_request_on_a_real_photo(default_server):
         assert any("trained on synthetic" in w for w in a["warnings"])
 
 
-def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
+def test_the_pose_follows_her_landmarks_on_the_real_photo(default_url):
     """The astronaut: the network (trained on renders) gives a generic pose; fitted to the person
     model's landmarks, the answer's joints land on them (refine=all), and with refine=none the
     network's pose is returned and says so."""
-    a = post(default_server, astronaut(), {"object": "backpack"}).json()
+    a = post(default_url, astronaut(), {"object": "backpack"}).json()
     from hoitg.service.schemas import Answer
 
     Answer.model_validate(a)  # a photo-only answer, with the person model's landmarks, keeps the schema
@@ -161,11 +151,11 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_server):
     d = [np.linalg.norm(uv[jj] - lm[i, :2]) for i, jj in landmark_joint_pairs(BLAZEPOSE_NAMES)
          if lm[i, 2] >= 0.5 and 0 <= lm[i, 0] < 512 and 0 <= lm[i, 1] < 512]
     assert len(d) >= 8 and np.mean(d) < 10, d
-    n = post(default_server, astronaut(), {"object": "backpack", "refine": "none"}).json()
+    n = post(default_url, astronaut(), {"object": "backpack", "refine": "none"}).json()
     assert n["human"]["pose_source"] == "network" and "pose_stage" not in n["refine"]
 
 
-def test_landmarks_of_someone_else_are_not_used(default_server):
+def test_landmarks_of_someone_else_are_not_used(default_url):
     """Masks sent with the photo: the person model runs for landmarks only; landmarks that lie off
     the given person mask (another person, a wrong detection) are dropped, with a warning."""
     import httpx
@@ -176,21 +166,21 @@ def test_landmarks_of_someone_else_are_not_used(default_server):
     elsewhere[380:500, 400:500] = 255  # a "person" in the corner: not her
     files = {"image": ("p.jpg", cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()),
              "human_mask": ("h.png", cv2.imencode(".png", elsewhere)[1].tobytes())}
-    a = httpx.post(default_server + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
+    a = httpx.post(default_url + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
     assert "person" not in a and a["human"]["pose_source"] == "network"
     assert any("off the given human mask" in x for x in a["warnings"])
     # her own mask (the person model's, returned earlier): her landmarks are used
-    first = post(default_server, img, {"object": "backpack", "refine": "none"}, {"return_masks": "1"}).json()
+    first = post(default_url, img, {"object": "backpack", "refine": "none"}, {"return_masks": "1"}).json()
     import base64
 
     files["human_mask"] = ("h.png", base64.b64decode(first["masks"]["human_png"]))
-    a = httpx.post(default_server + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
+    a = httpx.post(default_url + "/v1/reconstruct", files=files, data={"object": "backpack"}, timeout=120).json()
     assert "person" in a and a["human"]["pose_source"] == "landmarks"
 
 
-def test_photo_without_a_person_is_refused(default_server):
+def test_photo_without_a_person_is_refused(default_url):
     noise = (np.random.default_rng(1).random((480, 640, 3)) * 255).astype(np.uint8)
-    r = post(default_server, noise, {"object": "backpack"})
+    r = post(default_url, noise, {"object": "backpack"})
     assert r.status_code == 422
     assert "no person found" in r.json()["detail"] and "human_mask" in r.json()["detail"]
 
@@ -253,7 +243,7 @@ def test_a_box_grabcut_cannot_cut_is_the_box_less_the_person_and_says_so():
     assert any("GrabCut found no object in object_box" in w for w in info["warnings"])
 
 
-def test_object_box_in_a_request(default_server, tiny_data):
+def test_object_box_in_a_request(default_url, tiny_data):
     """The service takes object_box: the object mask then comes from GrabCut in it."""
     from hoitg.core.catalog import load_catalog
     from hoitg.model.data.dataset import SynthDataset
@@ -271,14 +261,14 @@ def test_object_box_in_a_request(default_server, tiny_data):
     import httpx
 
     name = load_catalog().names[int(meta["object_id"])]
-    a = httpx.post(default_server + "/v1/reconstruct", files=files, params={"return_masks": "1"}, timeout=120,
+    a = httpx.post(default_url + "/v1/reconstruct", files=files, params={"return_masks": "1"}, timeout=120,
                    data={"object": name, "object_box": json.dumps(box)}).json()
     from hoitg.core.segment import GRABCUT_CONFIDENCE
 
     assert a["masks"]["object"] == "object_box" and a["masks"]["confidence"]["object"] == GRABCUT_CONFIDENCE
     got = cv2.imdecode(np.frombuffer(base64.b64decode(a["masks"]["object_png"]), np.uint8), 0) > 127
     assert iou(got, om) >= 0.7
-    bad = httpx.post(default_server + "/v1/reconstruct", files=files, timeout=60,
+    bad = httpx.post(default_url + "/v1/reconstruct", files=files, timeout=60,
                      data={"object": name, "object_box": "[10, 10, 0, 5]"})
     assert bad.status_code == 422 and "object_box" in bad.json()["detail"]
 

@@ -51,16 +51,6 @@ def open_with_files(p, url, photo, human_mask=None):
     return browser, page
 
 
-@pytest.fixture(scope="module")
-def default_web():
-    from hoitg.service.settings import default_export_dir
-
-    proc, url = start_server(default_export_dir())
-    yield url
-    proc.terminate()
-    proc.wait(10)
-
-
 def canvas_pixels(page, canvas="viewer"):
     """The canvas' pixels as an RGB array (the WebGL canvas keeps its drawing buffer)."""
     import base64
@@ -84,7 +74,7 @@ def projected_silhouette(answer, faces, size, scale):
     return out.astype(bool)
 
 
-def test_upload_and_see_the_reconstruction(default_web, tiny_data, tmp_path):
+def test_upload_and_see_the_reconstruction(default_url, tiny_data, tmp_path):
     """A synthetic photo with its masks through the page: the photo view (three.js, the GLB's own camera with its
     principal point applied) draws the meshes where the answer projects them (within 1 px) and the person's blue
     where the person is; the free view (orbit controls, fit) draws both meshes whole; both downloads work."""
@@ -103,7 +93,7 @@ def test_upload_and_see_the_reconstruction(default_web, tiny_data, tmp_path):
     cv2.imwrite(str(tmp_path / "human.png"), hm.astype(np.uint8) * 255)
     cv2.imwrite(str(tmp_path / "object.png"), om.astype(np.uint8) * 255)
     with sync_playwright() as p:
-        browser, page = open_with_files(p, default_web, tmp_path / "photo.png", tmp_path / "human.png")
+        browser, page = open_with_files(p, default_url, tmp_path / "photo.png", tmp_path / "human.png")
         page.set_input_files("#object_mask", str(tmp_path / "object.png"))
         page.select_option("#object", name)
         page.click("#run")
@@ -116,11 +106,11 @@ def test_upload_and_see_the_reconstruction(default_web, tiny_data, tmp_path):
         # the same request for the JSON with the vertices (the answers are deterministic)
         files = {k: (f"{k}.png", (tmp_path / f).read_bytes(), "image/png")
                  for k, f in (("image", "photo.png"), ("human_mask", "human.png"), ("object_mask", "object.png"))}
-        a = httpx.post(default_web + "/v1/reconstruct", files=files, data={"object": name},
+        a = httpx.post(default_url + "/v1/reconstruct", files=files, data={"object": name},
                        params={"include": "vertices"}, timeout=60).json()
         assert a["object"]["translation"] == page.evaluate("() => hoitg.answer.object.translation")
-        faces = {"human": np.asarray(httpx.get(default_web + "/v1/body/faces").json()["faces"]),
-                 "object": np.asarray(httpx.get(default_web + f"/v1/objects/{name}/mesh").json()["faces"])}
+        faces = {"human": np.asarray(httpx.get(default_url + "/v1/body/faces").json()["faces"]),
+                 "object": np.asarray(httpx.get(default_url + f"/v1/objects/{name}/mesh").json()["faces"])}
         h, w = img.shape[:2]
         scale = min(480 / w, 360 / h)
         assert shown.shape[:2] == (round(h * scale), round(w * scale))
@@ -164,7 +154,7 @@ def test_upload_and_see_the_reconstruction(default_web, tiny_data, tmp_path):
         got = json.load(open(d.value.path()))
         assert got["object"]["rotation"] == a["object"]["rotation"] and "glb_base64" not in got
         # the favicon is there
-        assert httpx.get(default_web + "/favicon.ico").status_code == 200
+        assert httpx.get(default_url + "/favicon.ico").status_code == 200
         browser.close()
 
 
@@ -202,7 +192,7 @@ def test_drag_an_object_box_on_the_photo(web_server, tmp_path):
         browser.close()
 
 
-def test_photo_only_shows_the_segmenter_masks(default_web, tiny_data):
+def test_photo_only_shows_the_segmenter_masks(default_url, tiny_data):
     """The bundled default on an unseen synthetic photo in which the person model finds the
     person: the page shows the two masks it used, labelled with their source, and the warning
     that the object's mask comes from the synthetic-trained segmenter."""
@@ -224,7 +214,7 @@ def test_photo_only_shows_the_segmenter_masks(default_web, tiny_data):
     k = seen[0]
     name = load_catalog().names[int(np.load(tiny_data / "samples" / f"{k:06d}.npz")["object_id"])]
     with sync_playwright() as p:
-        browser, page = open_with_files(p, default_web, tiny_data / "samples" / f"{k:06d}.jpg")
+        browser, page = open_with_files(p, default_url, tiny_data / "samples" / f"{k:06d}.jpg")
         page.select_option("#object", name)
         page.click("#run")
         page.wait_for_function("document.body.dataset.done === '1'", timeout=60000)
