@@ -89,7 +89,23 @@ class State:
         # request work (decoding, masks, refinement, GLB) runs here, apart from the inference thread,
         # so a deadline can give up on it (the thread finishes its bounded step; the answer is a 503)
         self._trimmed = 0.0
+        self._reconstructor, self._reconstructor_key = None, None
         self.pool = ThreadPoolExecutor(max(2, settings.max_batch + 2), thread_name_prefix="hoitg-request")
+
+    @property
+    def reconstructor(self):
+        """The request's path (hoitg.core.reconstructor.Reconstructor) over this server's bundle, mask chain and
+        settings; the network runs in the micro-batcher between its two halves. Made once they are there (a
+        test that swaps the bundle or the chain gets a new one)."""
+        key = (id(self.bundle), id(self.segmenter))
+        if self._reconstructor is None or self._reconstructor_key != key:
+            from hoitg.core.reconstructor import Reconstructor
+
+            st = self.settings
+            self._reconstructor = Reconstructor(self.bundle, self.runtime, self.segmenter, st.refine, st.max_megapixels,
+                                                st.reduced_decode)
+            self._reconstructor_key = key
+        return self._reconstructor
 
     def busy(self) -> str | None:
         """Why another /v1/reconstruct cannot be taken now (the admission limit, checked by the Guard before the

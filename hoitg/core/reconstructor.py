@@ -8,12 +8,20 @@ the two, and ``__call__`` runs all three for one request. Torch-free.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
 from hoitg.core.results import Result, build_result
+
+
+class FieldError(ValueError):
+    """A request field that cannot be used, with the field's name (``service/`` answers it with a 422)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass
@@ -42,13 +50,16 @@ class Prepared:
     masks: list
     info: dict
     started: float
+    decoded: float = 0.0  # perf_counter() once the photo was decoded
 
 
 class Reconstructor:
     """A bundle, its runtime and its mask chain, and the default refinement mode."""
 
-    def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 20.0,
+    def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 50.0,
                  reduced_decode: bool = False):
+        """``runtime``: what ``__call__`` runs the network with (a caller that batches, like the service's
+        micro-batcher, runs it itself between ``prepare`` and ``finish``; it may be None there)."""
         if refine not in MODES:
             raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {refine!r}")
         self.bundle, self.runtime, self.chain = bundle, runtime, chain
@@ -63,18 +74,26 @@ class Reconstructor:
                    refine)
 
     def prepare(self, req: Request) -> Prepared:
+        """Everything before the network. Raises UnknownObjectError (the object), FieldError (refine,
+        contact) and hoitg.core.preprocess.InputError (the files and the other fields)."""
+        from hoitg.core.object_search import parse_contact
         from hoitg.core.preprocess import prepare_inputs
 
         t0 = time.perf_counter()
         oid = self.bundle.catalog.index(req.object)
         mode = (req.refine or self.refine).strip().lower()
         if mode not in MODES:
-            raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
-        prep, masks, info, _ = prepare_inputs(
+            raise FieldError("refine", f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
+        try:
+            contact = parse_contact(req.contact)
+        except ValueError as e:
+            raise FieldError("contact", str(e)[:300]) from None
+        req = replace(req, contact=contact)
+        prep, masks, info, t_decode = prepare_inputs(
             req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
             self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, needs_landmarks(mode),
             reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing)
-        return Prepared(req, oid, mode, prep, masks, info, t0)
+        return Prepared(req, oid, mode, prep, masks, info, t0, t_decode)
 
     def finish(self, p: Prepared, outputs: dict) -> Result:
         res = build_result(self.bundle, p.prep, outputs, p.object_id, p.info)

@@ -16,10 +16,11 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BeforeValidator
 
 from hoitg.core.catalog import UnknownObjectError
-from hoitg.core.object_search import parse_contact
-from hoitg.core.preprocess import InputError, prepare_inputs
-from hoitg.core.refine import MODES, RefineMode, landmarks_for_fit, needs_landmarks, refine_result
-from hoitg.core.results import b64, build_result, mask_png
+from hoitg.core.preprocess import InputError
+from hoitg.core.reconstructor import FieldError
+from hoitg.core.reconstructor import Request as ReconstructRequest
+from hoitg.core.refine import RefineMode
+from hoitg.core.results import b64, mask_png
 from hoitg.service.batcher import QueueFull
 from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
 from hoitg.service.schemas import Answer
@@ -169,9 +170,7 @@ async def run(s, form: ReconstructForm, refine, want_glb: bool, includes: set, r
     ticket = {"inferred": False}
     mode = refine or form.refine
     try:
-        return await _reconstruct(s, form.image, form.object, form.human_mask, form.object_mask, form.instances,
-                                  form.bbox, form.object_box, form.keypoints, mode.value if mode else None,
-                                  want_glb, includes, return_masks, ticket, form.camera, form.contact)
+        return await _reconstruct(s, form, mode.value if mode else None, want_glb, includes, return_masks, ticket)
     except asyncio.TimeoutError:
         return error(503, f"the request took longer than {s.settings.request_timeout_s:g} s; retry later",
                       {"Retry-After": "5"})
@@ -183,45 +182,39 @@ async def run(s, form: ReconstructForm, refine, want_glb: bool, includes: set, r
             s.trim_memory()
 
 
-async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbox, object_box,
-                       keypoints, refine, want_glb, includes, return_masks, ticket, camera=None, contact=None):
+async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: bool, includes: set,
+                       return_masks: bool, ticket: dict):
+    """The request through the server's Reconstructor (hoitg.core.reconstructor): its first half off the event
+    loop, the micro-batcher for the network, its second half off the loop again; then the GLB, the extras the
+    query asked for and the timings."""
     t0 = time.perf_counter()
     st = s.settings
     deadline = t0 + st.request_timeout_s
     left = lambda: max(0.001, deadline - time.perf_counter())  # noqa: E731
     limit = int(st.max_upload_mb * 1024 * 1024)
-    data = await _read(image, "image", limit)
-    try:
-        object_id = s.bundle.catalog.index(object)
+    data = await _read(form.image, "image", limit)
+    # an empty file part (a form submitted without choosing a mask) means "no mask"
+    hm = (await _read(form.human_mask, "human_mask", limit) or None) if form.human_mask is not None else None
+    om = (await _read(form.object_mask, "object_mask", limit) or None) if form.object_mask is not None else None
+    rc = s.reconstructor
+    req = ReconstructRequest(data, form.object, hm, om, form.instances, form.bbox, form.object_box, form.keypoints, refine,
+                  form.camera or {}, form.contact)
+    try:  # decoding and warping take tens of ms on a photo: off the event loop
+        p = await s.off_loop(left(), rc.prepare, req)
     except UnknownObjectError as e:
         return error(404, str(e))
-    # an empty file part (a form submitted without choosing a mask) means "no mask"
-    hm_bytes = (await _read(human_mask, "human_mask", limit) or None) if human_mask is not None else None
-    om_bytes = (await _read(object_mask, "object_mask", limit) or None) if object_mask is not None else None
-    mode = (refine or st.refine).strip().lower()
-    if mode not in MODES:
-        return error(422, f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
-    try:
-        parts = parse_contact(contact)
-    except ValueError as e:
-        return error(422, str(e)[:300])
-    # decoding and warping take tens of ms on a photo: off the event loop
-    prep, masks, mask_info, t_decode = await s.off_loop(
-        left(), prepare_inputs, data, hm_bytes, om_bytes, instances, bbox, s.bundle.catalog.names[object_id],
-        st.max_megapixels, object_id, s.segmenter, object_box, keypoints, needs_landmarks(mode),
-        st.reduced_decode, camera, s.bundle.preprocessing)
+    except FieldError as e:
+        return error(422, str(e))
+    t_decode, mask_info = p.decoded, p.info
     t_pre = time.perf_counter()
     try:
-        out, batch = await asyncio.wait_for(s.batcher.submit(prep.crop, object_id), left())
+        out, batch = await asyncio.wait_for(s.batcher.submit(p.prep.crop, p.object_id), left())
     except QueueFull as e:
         return error(503, f"{e}; retry shortly", {"Retry-After": "1"})
     ticket["inferred"] = True
     s.before_inference -= 1
     t_inf = time.perf_counter()
-    result = build_result(s.bundle, prep, out, object_id, mask_info)
-    await s.off_loop(left(), refine_result, result, prep, masks, mode,
-                     landmarks_for_fit(mask_info.get("keypoints"), mask_info.get("person")),
-                     mask_info.get("person"), parts)
+    result = await s.off_loop(left(), rc.finish, p, out)
     t_ref = time.perf_counter()
     answer = result.answer
     glb = await s.off_loop(left(), result.glb) if want_glb else None
@@ -230,7 +223,7 @@ async def _reconstruct(s, image, object, human_mask, object_mask, instances, bbo
         answer["object"]["vertices"] = np.round(result.object_vertices, 5).tolist()
     if return_masks:
         answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
-                                for k, m in zip(("human_png", "object_png"), masks)})
+                                for k, m in zip(("human_png", "object_png"), p.masks)})
     t_post = time.perf_counter()
     t_ort = min(batch.inference_s, t_inf - t_pre)
     timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
