@@ -175,7 +175,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
         task.cancel()
         if state.batcher is not None:
             await state.batcher.stop()
-        state.pool.shutdown(wait=False, cancel_futures=True)
+        state.close()
 
     app = FastAPI(title="HOI-TG", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
                   generate_unique_id_function=lambda route: route.name,  # operation ids: the handlers' names

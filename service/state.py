@@ -102,10 +102,18 @@ class State:
             from hoitg.core.reconstructor import Reconstructor
 
             st = self.settings
+            if self._reconstructor is not None:
+                self._reconstructor.close()
             self._reconstructor = Reconstructor(self.bundle, self.runtime, self.segmenter, st.refine, st.max_megapixels,
                                                 st.reduced_decode)
             self._reconstructor_key = key
         return self._reconstructor
+
+    def close(self) -> None:
+        """At shutdown: the request pool and the Reconstructor's decoding threads."""
+        if self._reconstructor is not None:
+            self._reconstructor.close()
+        self.pool.shutdown(wait=False, cancel_futures=True)
 
     def busy(self) -> str | None:
         """Why another /v1/reconstruct cannot be taken now (the admission limit, checked by the Guard before the

@@ -223,3 +223,24 @@ def test_a_bad_refine_setting_stops_the_server_at_start():
                        timeout=120)
     assert r.returncode == 2
     assert "refine must be one of none|object|human|pose|all|thorough, not 'bogus'" in r.stderr
+
+
+def test_the_reconstructor_owns_its_decoding_threads(lite_bundle, tiny_data):
+    """The photo and a mask decode on the Reconstructor's own pool (not a module's); close() lets it go."""
+    import cv2
+
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.model.data.dataset import SynthDataset
+
+    img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
+    enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
+    rec = Reconstructor.open(Bundle.load(lite_bundle[0]), threads=1, refine="none")
+    req = Request(enc(img[..., ::-1], ".jpg"), str(int(gt["object_id"])), enc(hm.astype(np.uint8) * 255, ".png"),
+                  enc(om.astype(np.uint8) * 255, ".png"))
+    rec.prepare(req)
+    ours = {t.name for t in rec.pool._threads}
+    assert ours and all(n.startswith("hoitg-decode") for n in ours)
+    rec.close()
+    with pytest.raises(RuntimeError):
+        rec.prepare(req)

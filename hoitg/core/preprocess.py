@@ -456,7 +456,7 @@ def _within(a: np.ndarray, b: np.ndarray, d: int, boxes=None) -> bool:
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
                    object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False,
-                   camera: dict | None = None, pre=None):
+                   camera: dict | None = None, pre=None, pool=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
     Every field is checked (boxes, ``keypoints``, mask sizes) before masks are made or any
@@ -495,7 +495,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     st = MaskState()
     # the photo decodes at once, beside the masks, unless a reduced decode may apply (it needs the
     # masks' box first; below 2048 px it would save at most a 1/2 reduction)
-    early = _decoder_pool().submit(decode_image, data, "image", max_megapixels, False, header) \
+    pool = pool or _decoder_pool()  # the caller's (a Reconstructor's), else the module's own
+    early = pool.submit(decode_image, data, "image", max_megapixels, False, header) \
         if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
     if hm_bytes is not None or om_bytes is not None:
         given = [(k, raw, what) for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask")))
@@ -504,7 +505,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         decode = lambda g: binarise_mask(decode_image(g[1], g[2], max_megapixels, grayscale=True), shape,  # noqa: E731
                                          g[2], orient, pre.mask_threshold)
         # the first on the pool (beside the photo), the last here: three decodes on two cores, none waiting
-        pending = [_decoder_pool().submit(decode, g) for g in given[:-1]]
+        pending = [pool.submit(decode, g) for g in given[:-1]]
         last = decode(given[-1])
         decoded = [f.result() for f in pending] + [last]
         for (k, _, _), m in zip(given, decoded):

@@ -64,6 +64,14 @@ class Reconstructor:
             raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {refine!r}")
         self.bundle, self.runtime, self.chain = bundle, runtime, chain
         self.refine, self.max_megapixels, self.reduced_decode = refine, max_megapixels, reduced_decode
+        from concurrent.futures import ThreadPoolExecutor
+
+        # the photo and a mask decode here beside the request's thread; closed by close()
+        self.pool = ThreadPoolExecutor(2, thread_name_prefix="hoitg-decode")
+
+    def close(self) -> None:
+        """Let the decoding threads go (a server's shutdown); a later prepare() raises RuntimeError."""
+        self.pool.shutdown(wait=False, cancel_futures=True)
 
     @classmethod
     def open(cls, bundle, threads: int = 0, runtime: str = "ort", refine: str = "all", seg: dict | None = None):
@@ -92,7 +100,7 @@ class Reconstructor:
         prep, masks, info, t_decode = prepare_inputs(
             req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
             self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, needs_landmarks(mode),
-            reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing)
+            reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing, pool=self.pool)
         return Prepared(req, oid, mode, prep, masks, info, t0, t_decode)
 
     def finish(self, p: Prepared, outputs: dict) -> Result:
