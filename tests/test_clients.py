@@ -152,6 +152,9 @@ def test_tritonclient_infers_r_t_meshes_and_the_glb(keyed_server, scene):
         c.infer("default", [inputs[0], tensor("object", b"no-such-object")], headers=auth())
     r = httpx.post(keyed_server + "/v2/models/default/infer", content=b"{not json", headers=auth())
     assert r.status_code == 400 and "not JSON" in r.json()["error"]
+    r = httpx.post(keyed_server + "/v2/models/default/infer", content=b"{}",
+                   headers={**auth(), "Inference-Header-Content-Length": "x1"})
+    assert r.status_code == 400 and "JSON header's length in bytes" in r.json()["error"]
     r = httpx.post(keyed_server + "/v2/models/default/infer", json={"inputs": []})
     assert r.status_code == 401 and "API key" in r.json()["error"]
     c.close()

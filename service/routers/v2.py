@@ -183,7 +183,10 @@ def _parse_request(body: bytes, header_length: Optional[str]):
     """-> (the JSON header, {input name: (datatype, shape, value)}); binary inputs are cut from after the
     header in the order the header lists them."""
     if header_length is not None:
-        if not header_length.strip().isdigit() or int(header_length) > len(body):
+        if not (header_length.strip().isascii() and header_length.strip().isdigit()):
+            raise OipError(400, "Inference-Header-Content-Length must be the JSON header's length in bytes, not "
+                                f"{header_length[:40]!r}")
+        if int(header_length) > len(body):
             raise OipError(400, f"Inference-Header-Content-Length is {header_length!r} but the body has "
                                 f"{len(body)} bytes")
         n = int(header_length)
