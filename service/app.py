@@ -20,6 +20,7 @@ from fastapi import FastAPI
 from pydantic import ValidationError
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hoitg import __version__
@@ -44,7 +45,6 @@ def mount_docs(app: FastAPI) -> None:
     (service/static/swagger/, swagger-ui-dist, Apache-2.0; scripts/build_web_vendor.sh rebuilds them), not a
     CDN: the page works offline."""
     from fastapi.openapi.docs import get_swagger_ui_html
-    from fastapi.staticfiles import StaticFiles
 
     app.mount("/docs-assets", StaticFiles(directory=STATIC / "swagger"), name="docs-assets")
 
@@ -227,11 +227,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
 
     def answer_error(request, status: int, message: str, headers=None):
         """The JSON error, ``{"error"}`` on /v2 (the Open Inference Protocol's shape), else ``{"detail"}``."""
-        if error_key(request.url.path) == "error":
-            from fastapi.responses import JSONResponse
-
-            return JSONResponse({"error": message}, status, headers)
-        return error(status, message, headers)
+        return error(status, message, headers, error_key(request.url.path))
 
     @app.exception_handler(Exception)
     async def unexpected(request, exc: Exception):
@@ -264,8 +260,6 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     @app.get("/favicon.ico", include_in_schema=False)
     async def favicon():
         return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml")
-
-    from fastapi.staticfiles import StaticFiles
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")  # the page's scripts (vendor/)
 

@@ -120,7 +120,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
 
         def one(client, f=files, refine="none", glb=False):
             t = time.perf_counter()
-            # the GLB's stage timings: the same request as JSON with the GLB inside (include=glb)
+            # glb: the GLB's own operation (its end-to-end time only: the GLB carries no stage timings)
             r = client.post(url + "/v1/reconstruct" + ("/glb" if glb else ""), files=f,
                             data={"object": "chairblack", "refine": refine}, timeout=120)
             r.raise_for_status()
@@ -265,11 +265,12 @@ def answer_moves(a, b) -> dict:
     displacement (mm), the object's translation (mm) and rotation (degrees)."""
     dh = np.linalg.norm(a.human_vertices - b.human_vertices, axis=1) * 1000
     do = np.linalg.norm(a.object_vertices - b.object_vertices, axis=1) * 1000
+    from hoitg.core.object_search import _angle
+
     ra, rb = (np.asarray(x.answer["object"]["rotation"]) for x in (a, b))
-    cos = np.clip((np.trace(ra.T @ rb) - 1) / 2, -1, 1)
     dt = np.linalg.norm(np.subtract(a.answer["object"]["translation"], b.answer["object"]["translation"])) * 1000
     return {"human_mean_mm": float(dh.mean()), "human_max_mm": float(dh.max()), "object_mean_mm": float(do.mean()),
-            "object_t_mm": float(dt), "object_r_deg": float(np.degrees(np.arccos(cos)))}
+            "object_t_mm": float(dt), "object_r_deg": float(np.degrees(_angle(ra, rb)))}
 
 
 def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12.0, refine: str = "none",

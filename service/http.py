@@ -32,8 +32,9 @@ def not_ready(s) -> JSONResponse:
     return error(503, f"not ready: {s.phase}", {"Retry-After": "1"})
 
 
-def error(code: int, message: str, headers=None) -> JSONResponse:
-    return JSONResponse({"detail": message}, status_code=code, headers=headers)
+def error(code: int, message: str, headers=None, key: str = "detail") -> JSONResponse:
+    """The JSON error answer: ``{"detail": message}``, or ``{"error": ...}`` with ``key="error"`` (/v2)."""
+    return JSONResponse({key: message}, status_code=code, headers=headers)
 
 
 JSON, GLB = "application/json", "model/gltf-binary"

@@ -89,24 +89,20 @@ class State:
         # request work (decoding, masks, refinement, GLB) runs here, apart from the inference thread,
         # so a deadline can give up on it (the thread finishes its bounded step; the answer is a 503)
         self._trimmed = 0.0
-        self._reconstructor, self._reconstructor_key = None, None
+        self._reconstructor = None
         self.pool = ThreadPoolExecutor(max(2, settings.max_batch + 2), thread_name_prefix="hoitg-request")
 
     @property
     def reconstructor(self):
         """The request's path (hoitg.core.reconstructor.Reconstructor) over this server's bundle, mask chain and
-        settings; the network runs in the micro-batcher between its two halves. Made once they are there (a
-        test that swaps the bundle or the chain gets a new one)."""
-        key = (id(self.bundle), id(self.segmenter))
-        if self._reconstructor is None or self._reconstructor_key != key:
+        settings; the network runs in the micro-batcher between its two halves. Made at the first request, once
+        start-up has set the three."""
+        if self._reconstructor is None:
             from hoitg.core.reconstructor import Reconstructor
 
             st = self.settings
-            if self._reconstructor is not None:
-                self._reconstructor.close()
             self._reconstructor = Reconstructor(self.bundle, self.runtime, self.segmenter, st.refine, st.max_megapixels,
                                                 st.reduced_decode)
-            self._reconstructor_key = key
         return self._reconstructor
 
     def close(self) -> None:

@@ -76,4 +76,4 @@ def test_within_equals_a_dilation(d):
             y, x = rng.integers(0, h), rng.integers(0, w)
             m[y:y + rng.integers(1, 20), x:x + rng.integers(1, 20)] = True
         full = (cv2.dilate(a.astype(np.uint8), np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool) & b).any()
-        assert full == pre._within(a, b, d)
+        assert full == pre._within(a, b, d, pre.mask_boxes((a, b)))

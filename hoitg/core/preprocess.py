@@ -110,13 +110,12 @@ _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2
 REDUCTION_MARGIN = 2.0
 
 
-def jpeg_reduction(crop_side_px: float, crop_px: int = 0, margin: float | None = None) -> int:
+def jpeg_reduction(crop_side_px: float, crop_px: int = 0) -> int:
     """The largest of 8, 4, 2 (else 1) by which a JPEG may be decoded smaller while the crop of
-    ``crop_side_px`` photo pixels still has at least ``margin`` x ``crop_px`` (the network's input) of them."""
+    ``crop_side_px`` photo pixels still has at least REDUCTION_MARGIN x ``crop_px`` (the network's input) of them."""
     crop_px = crop_px or DEFAULT.crop_px
-    margin = REDUCTION_MARGIN if margin is None else margin
     for r in (8, 4, 2):
-        if crop_side_px / r >= margin * crop_px:
+        if crop_side_px / r >= REDUCTION_MARGIN * crop_px:
             return r
     return 1
 
@@ -147,7 +146,7 @@ def decode_image(data: bytes, what: str = "image", max_megapixels: float = 20.0,
     kind, (w, h) = hdr[:2]
     check_pixels(w, h, what, max_megapixels)
     if kind == "jpeg" and not grayscale:
-        fast = _turbo_jpeg(data, w, h, reduce, hdr[2] if len(hdr) > 2 else 1)
+        fast = _turbo_jpeg(data, w, h, reduce, hdr[2])
         if fast is not None:
             return fast
     if reduce > 1 and not grayscale and kind == "jpeg":
@@ -425,7 +424,6 @@ _POOL = None
 EARLY_DECODE_MAX_SIDE = 2048
 
 
-
 def _decoder_pool():
     global _POOL
     if _POOL is None:
@@ -435,11 +433,11 @@ def _decoder_pool():
     return _POOL
 
 
-def _within(a: np.ndarray, b: np.ndarray, d: int, boxes=None) -> bool:
+def _within(a: np.ndarray, b: np.ndarray, d: int, boxes) -> bool:
     """Whether any pixel of ``b`` lies within ``d`` px (a square) of ``a``: a dilation, but only
-    over the part of the photo where both boxes, grown by ``d``, meet."""
-    ax, ay, aw, ah = (int(v) for v in (boxes[0] if boxes else mask_box(a)))
-    bx, by, bw, bh = (int(v) for v in (boxes[1] if boxes else mask_box(b)))
+    over the part of the photo where both boxes (``boxes``: theirs), grown by ``d``, meet."""
+    ax, ay, aw, ah = (int(v) for v in boxes[0])
+    bx, by, bw, bh = (int(v) for v in boxes[1])
     x0, y0 = max(ax - d, bx), max(ay - d, by)
     x1, y1 = min(ax + aw + d, bx + bw), min(ay + ah + d, by + bh)
     if x1 <= x0 or y1 <= y0:
@@ -519,11 +517,11 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                 st.set(k, found[k], "instances", 1.0)
     pm = getattr(segmenter, "person_model", None)
     wants_person = want_landmarks and kps is None and pm is not None
-    # The photo is decoded only now. With ``reduced_decode`` (the default), where both masks are known and so
-    # the crop box is, a JPEG larger than 2048 px is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its size
-    # when the crop still gets at least its 512 px from it, and the person model (when it runs, for the
-    # landmarks) its 256 px crop of the person: a 12 MP photo then costs about a 1080p one, and the answers
-    # move less than re-encoding the photo moves them (docs/SERVICE.md, "Large photos")
+    # The photo is decoded only now. With ``reduced_decode`` (off by default), where both masks are known and
+    # so the crop box is, a JPEG larger than 2048 px is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its
+    # size while the crop still gets REDUCTION_MARGIN x its 512 px from it, and the person model (when it runs,
+    # for the landmarks) as much of its 256 px crop of the person. It saves little beside the exact decode,
+    # and moves the answers about 4x what re-encoding the photo does (docs/SERVICE.md, "Large photos")
     reduce, boxes = 1, None
     if early is not None:
         img = early.result()

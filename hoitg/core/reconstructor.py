@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from hoitg.core.refine import MODES, landmarks_for_fit, needs_landmarks, refine_result
+from hoitg.core.refine import MODES, RefineMode, landmarks_for_fit, refine_result
 from hoitg.core.results import Result, build_result
 
 
@@ -89,9 +89,11 @@ class Reconstructor:
 
         t0 = time.perf_counter()
         oid = self.bundle.catalog.index(req.object)
-        mode = (req.refine or self.refine).strip().lower()
-        if mode not in MODES:
-            raise FieldError("refine", f"refine must be one of {'|'.join(MODES)}, got {mode[:40]!r}")
+        try:
+            mode = RefineMode(req.refine or self.refine)
+        except ValueError:
+            raise FieldError("refine", f"refine must be one of {'|'.join(MODES)}, got "
+                                       f"{str(req.refine).strip().lower()[:40]!r}") from None
         try:
             contact = parse_contact(req.contact)
         except ValueError as e:
@@ -99,9 +101,9 @@ class Reconstructor:
         req = replace(req, contact=contact)
         prep, masks, info, t_decode = prepare_inputs(
             req.image, req.human_mask, req.object_mask, req.instances, req.bbox, self.bundle.catalog.names[oid],
-            self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, needs_landmarks(mode),
+            self.max_megapixels, oid, self.chain, req.object_box, req.keypoints, mode.needs_landmarks,
             reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing, pool=self.pool)
-        return Prepared(req, oid, mode, prep, masks, info, t0, t_decode)
+        return Prepared(req, oid, mode.value, prep, masks, info, t0, t_decode)
 
     def finish(self, p: Prepared, outputs: dict) -> Result:
         res = build_result(self.bundle, p.prep, outputs, p.object_id, p.info)

@@ -32,6 +32,8 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 WORK_PX = 192
+
+
 class RefineMode(str, Enum):
     """A request's ``refine``: which fits run after the network (``FITS``); case and spaces are forgiven."""
 
@@ -66,9 +68,6 @@ CONTACT_M = 0.05
 log = logging.getLogger("hoitg.refine")
 LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
-
-
-_BOOL_TO_255 = np.array([0, 255] + [255] * 254, np.uint8)
 
 
 @dataclass
@@ -110,7 +109,7 @@ class View:
         x1, y1 = min(w, int(np.ceil(self.x0 + side)) + 1), min(h, int(np.ceil(self.y0 + side)) + 1)
         if x1 <= x0 or y1 <= y0:
             return np.zeros((self.size, self.size), bool)
-        src = cv2.LUT(mask[y0:y1, x0:x1].view(np.uint8), _BOOL_TO_255)  # one pass, no copy of the slice
+        src = mask[y0:y1, x0:x1].astype(np.uint8) * 255
         a = np.array([[self.k, 0, (x0 - self.x0) * self.k], [0, self.k, (y0 - self.y0) * self.k]], np.float32)
         if self.k < 0.5:  # shrink first, so that the warp does not skip pixels
             s = max(self.k * 2, 1e-3)

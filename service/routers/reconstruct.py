@@ -14,6 +14,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 from pydantic import BeforeValidator
+from starlette.exceptions import HTTPException
 
 from hoitg.core.catalog import UnknownObjectError
 from hoitg.core.preprocess import InputError
@@ -112,7 +113,7 @@ async def reconstruct(
                            f"{JSON} or {GLB} (or send format=json|glb)")
     includes = set(include or ())
     out = await run(s, form, refine, answer_type == GLB or "glb" in includes, includes, return_masks)
-    return out if isinstance(out, Response) else _v1_answer(out, answer_type == GLB, includes)
+    return _v1_answer(out, answer_type == GLB, includes)
 
 
 @router.post("/v1/reconstruct/glb", summary="reconstruct the human and the object from one image (GLB)",
@@ -123,10 +124,7 @@ async def reconstruct(
                                              "its extras); R and T also in the X-HOITG-Rotation / "
                                              "X-HOITG-Translation headers"}, **ERRORS})
 async def reconstruct_glb(request: Request, s: StateDep, form: FormDep, refine: RefineQuery = None):
-    out = await run(s, form, refine, True, set(), False)
-    if isinstance(out, Response):
-        return out
-    out = _v1_answer(out, True, set())
+    out = _v1_answer(await run(s, form, refine, True, set(), False), True, set())
     accept = (request.headers.get("accept") or "").lower()
     if out.status_code == 200 and OCTETS in accept and GLB not in accept:
         # the same bytes, labelled for clients (and generators) that know only octet streams
@@ -159,12 +157,13 @@ async def run(s, form: ReconstructForm, refine, want_glb: bool, includes: set, r
     """One reconstruction as the service runs it (/v1 and the Open Inference Protocol's /v2 infer): admission
     (before any decoding; the Guard asked the same before the upload was read, and it may have filled since:
     requests being prepared, queued or inferred count), then the request under its deadline. -> an
-    :class:`Outcome`, or the error's Response."""
+    :class:`Outcome`; a refusal is an HTTPException, which the app answers in the path's error shape
+    (``{"detail"}`` on /v1, ``{"error"}`` on /v2)."""
     if not s.ready:
-        return error(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
+        raise HTTPException(503, f"not ready yet: {s.phase}", {"Retry-After": "1"})
     busy = s.busy()
     if busy:
-        return error(503, busy, {"Retry-After": "1"})
+        raise HTTPException(503, busy, {"Retry-After": "1"})
     s.admitted += 1
     s.before_inference += 1
     ticket = {"inferred": False}
@@ -172,8 +171,8 @@ async def run(s, form: ReconstructForm, refine, want_glb: bool, includes: set, r
     try:
         return await _reconstruct(s, form, mode.value if mode else None, want_glb, includes, return_masks, ticket)
     except asyncio.TimeoutError:
-        return error(503, f"the request took longer than {s.settings.request_timeout_s:g} s; retry later",
-                      {"Retry-After": "5"})
+        raise HTTPException(503, f"the request took longer than {s.settings.request_timeout_s:g} s; retry later",
+                            {"Retry-After": "5"}) from None
     finally:
         s.admitted -= 1
         if not ticket["inferred"]:
@@ -197,20 +196,20 @@ async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: b
     hm = (await _read(form.human_mask, "human_mask", limit) or None) if form.human_mask is not None else None
     om = (await _read(form.object_mask, "object_mask", limit) or None) if form.object_mask is not None else None
     rc = s.reconstructor
-    req = ReconstructRequest(data, form.object, hm, om, form.instances, form.bbox, form.object_box, form.keypoints, refine,
-                  form.camera or {}, form.contact)
+    req = ReconstructRequest(data, form.object, hm, om, form.instances, form.bbox, form.object_box, form.keypoints,
+                             refine, form.camera or {}, form.contact)
     try:  # decoding and warping take tens of ms on a photo: off the event loop
         p = await s.off_loop(left(), rc.prepare, req)
     except UnknownObjectError as e:
-        return error(404, str(e))
+        raise HTTPException(404, str(e)) from None
     except FieldError as e:
-        return error(422, str(e))
+        raise HTTPException(422, str(e)) from None
     t_decode, mask_info = p.decoded, p.info
     t_pre = time.perf_counter()
     try:
         out, batch = await asyncio.wait_for(s.batcher.submit(p.prep.crop, p.object_id), left())
     except QueueFull as e:
-        return error(503, f"{e}; retry shortly", {"Retry-After": "1"})
+        raise HTTPException(503, f"{e}; retry shortly", {"Retry-After": "1"}) from None
     ticket["inferred"] = True
     s.before_inference -= 1
     t_inf = time.perf_counter()

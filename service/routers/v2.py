@@ -24,7 +24,7 @@ from fastapi.responses import JSONResponse, Response
 from hoitg import __version__
 from hoitg.core.refine import RefineMode
 from hoitg.service import schemas as S
-from hoitg.service.http import error_responses, get_and_head
+from hoitg.service.http import error, error_responses, get_and_head
 from hoitg.service.routers.reconstruct import ReconstructForm, run
 from hoitg.service.state import StateDep
 
@@ -62,7 +62,7 @@ class OipError(Exception):
 
 
 def v2_error(status: int, message: str, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse({"error": message}, status, headers)
+    return error(status, message, headers, "error")
 
 
 def oip_metadata(bundle) -> dict:
@@ -72,13 +72,17 @@ def oip_metadata(bundle) -> dict:
     def tensors(rows):
         return [{"name": r["name"], "datatype": r["datatype"], "shape": r["shape"]} for r in rows]
 
-    return {"name": bundle.name, "versions": [str(bundle.manifest.get("version", __version__))],
+    return {"name": bundle.name, "versions": _versions(bundle),
             "platform": "hoitg", "inputs": tensors(INPUTS), "outputs": tensors(OUTPUTS),
             "parameters": {"config": spec.config, "body": spec.body.model, "precision": spec.precision,
                            "inputs": {r["name"]: r["doc"] + ("" if r.get("required") else " (optional)")
                                       for r in INPUTS},
                            "outputs": {r["name"]: r["doc"] for r in OUTPUTS},
                            "request_parameters": list(PARAMETERS)}}
+
+
+def _versions(bundle) -> list[str]:
+    return [str(bundle.manifest.get("version", __version__))]
 
 
 def oip_model(state) -> dict:
@@ -94,7 +98,7 @@ def _check_model(s, name: str, version: Optional[str]):
         return v2_error(503, f"not ready yet: {s.error or s.phase}", {"Retry-After": "1"})
     if name != s.bundle.name:
         return v2_error(404, f"unknown model {name!r}: this server serves {s.bundle.name!r}")
-    versions = oip_metadata(s.bundle)["versions"]
+    versions = _versions(s.bundle)
     if version is not None and version not in versions:
         return v2_error(404, f"model {name!r} has no version {version!r}: it has {versions}")
     return None
@@ -172,11 +176,8 @@ async def v2_infer(name: str, request: Request, s: StateDep, version: Optional[s
         form, wanted, binary = _form(header, inputs)
     except OipError as e:
         return v2_error(e.status, e.message)
-    out = await run(s, form, None, "glb" in wanted, set(), False)
-    if isinstance(out, Response):  # the reconstruction's own error, in v2's shape
-        detail = json.loads(out.body).get("detail", "error")
-        return v2_error(out.status_code, detail, {k: v for k, v in out.headers.items() if k == "retry-after"})
-    return _answer(name, version or oip_metadata(s.bundle)["versions"][0], header.get("id"), out, wanted, binary)
+    out = await run(s, form, None, "glb" in wanted, set(), False)  # its refusals: v2's shape (the app's handler)
+    return _answer(name, version or _versions(s.bundle)[0], header.get("id"), out, wanted, binary)
 
 
 def _parse_request(body: bytes, header_length: Optional[str]):
