@@ -253,3 +253,34 @@ def test_the_persons_mask_brings_back_a_limb_no_landmark_sees(body):
     assert t["silhouette_px"][1] < 0.6 * t["silhouette_px"][0] and t["landmarks_px"][1] <= t["landmarks_px"][0] + 1
     iou = lambda vv: float((silhouette(vv, body.faces, view) & hw).sum() / (silhouette(vv, body.faces, view) | hw).sum())  # noqa: E731
     assert iou(with_mask.vertices) > iou(v) + 0.03
+
+
+def test_the_pose_solver_recovers_known_parameters_despite_outliers_and_keeps_its_bounds():
+    """soft_l1_lm, the pose fit's solver, on a problem with a known answer: a 2D rotation, scale and shift
+    of 40 points, 4 of them moved 50 px away (the soft-L1 weights must not follow them); a held parameter
+    stays at its start, a bound holds."""
+    from hoitg.core.pose import soft_l1_lm
+
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-50, 50, (40, 2))
+    truth = np.array([0.4, 1.3, 12.0, -7.0])  # angle (rad), scale, dx, dy
+
+    def warp(x, p):
+        c, s = np.cos(x[0]), np.sin(x[0])
+        return x[1] * p @ np.array([[c, -s], [s, c]]).T + x[2:4]
+
+    dst = warp(truth, src) + rng.normal(0, 0.2, src.shape)
+    dst[:4] += 50.0
+
+    def residuals(X):
+        return np.stack([(warp(x, src) - dst).ravel() for x in X])
+
+    start = np.array([0.0, 1.0, 0.0, 0.0, 5.0])  # a fifth, unused parameter: held
+    got = soft_l1_lm(residuals, start, np.arange(4), np.full(4, -100.0), np.full(4, 100.0), 60, f_scale=3.0)
+    assert np.allclose(got[:4], truth, atol=[0.01, 0.01, 0.5, 0.5]), got
+    assert got[4] == 5.0
+    # the shift's x bounded at 5: it ends on the bound, the other parameters still near theirs
+    lo, hi = np.array([-1.0, 0.5, -5.0, -20.0]), np.array([1.0, 2.0, 5.0, 20.0])
+    bounded = soft_l1_lm(residuals, start, np.arange(4), lo, hi, 60, f_scale=3.0)
+    assert bounded[2] == pytest.approx(5.0)
+    assert np.all(bounded[:4] >= lo) and np.all(bounded[:4] <= hi)

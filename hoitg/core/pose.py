@@ -236,6 +236,54 @@ def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
     return mean_landmark_error(uv, [lm[1:3] for lm in landmarks], [lm[3] for lm in landmarks])
 
 
+def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_scale: float = F_SCALE_PX,
+               eps: float = 1e-4) -> np.ndarray:
+    """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` of ``x_start`` (the
+    others held), each kept within [lo, hi] (arrays over ``active``). ``residuals(X [P, n]) -> [P, m]``
+    evaluates P parameter vectors at once, so the forward-difference Jacobian is one batched call. Small
+    and dense (the pose fit has at most 61 unknowns): the damped normal equations are solved directly;
+    stops after ``iters`` steps, when no damping lowers the cost, or when a step is under 1e-5."""
+    active = np.asarray(active)
+    k = len(active)
+    fs = float(f_scale)
+
+    def at(y):
+        X = np.repeat(x_start[None], len(y), 0)
+        X[:, active] = y
+        return X
+
+    def cost(r):
+        return float((2 * fs * fs * (np.sqrt(1 + (r / fs) ** 2) - 1)).sum())
+
+    y = x_start[active].copy()
+    r = residuals(at(y[None]))[0]
+    c = cost(r)
+    lam = 1e-3
+    for _ in range(iters):
+        R = residuals(at(np.concatenate([y[None], y[None] + eps * np.eye(k)])))
+        J = ((R[1:] - R[0]) / eps).T
+        w = 1 / np.sqrt(1 + (r / fs) ** 2)
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        d_a = np.diag(A).copy() + 1e-9
+        for _ in range(6):
+            y_new = np.clip(y - np.linalg.solve(A + lam * np.diag(d_a), g), lo, hi)
+            r_new = residuals(at(y_new[None]))[0]
+            c_new = cost(r_new)
+            if c_new < c:
+                break
+            lam *= 4
+        else:
+            break
+        step = np.abs(y_new - y).max()
+        y, r, c, lam = y_new, r_new, c_new, max(lam / 3, 1e-7)
+        if step < 1e-5:
+            break
+    out = x_start.copy()
+    out[active] = y
+    return out
+
+
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
              silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None) -> PoseFit:
     """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring.
@@ -363,52 +411,10 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         return float(a.mean() / sil_w_in + b.mean() / sil_w_cov) / 2
 
     n = 3 * nf + 3 + nb
-    eps = 1e-4
     lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5), np.full(nb, SHAPE_LIMIT)])
 
     def solve(active, x_start, iters):
-        """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` (the
-        others held at ``x_start``), within the bounds. Small and dense (at most 61 unknowns):
-        the normal equations are solved directly, the Jacobian is one batched evaluation."""
-        k = len(active)
-        fs = F_SCALE_PX
-
-        def at(y):
-            X = np.repeat(x_start[None], len(y), 0)
-            X[:, active] = y
-            return X
-
-        def cost(r):
-            return float((2 * fs * fs * (np.sqrt(1 + (r / fs) ** 2) - 1)).sum())
-
-        y = x_start[active].copy()
-        lo, hi = -lim[active], lim[active]
-        r = residuals(at(y[None]))[0]
-        c = cost(r)
-        lam = 1e-3
-        for _ in range(iters):
-            R = residuals(at(np.concatenate([y[None], y[None] + eps * np.eye(k)])))
-            J = ((R[1:] - R[0]) / eps).T
-            w = 1 / np.sqrt(1 + (r / fs) ** 2)
-            A = J.T @ (J * w[:, None])
-            g = J.T @ (w * r)
-            d_a = np.diag(A).copy() + 1e-9
-            for _ in range(6):
-                y_new = np.clip(y - np.linalg.solve(A + lam * np.diag(d_a), g), lo, hi)
-                r_new = residuals(at(y_new[None]))[0]
-                c_new = cost(r_new)
-                if c_new < c:
-                    break
-                lam *= 4
-            else:
-                break
-            step = np.abs(y_new - y).max()
-            y, r, c, lam = y_new, r_new, c_new, max(lam / 3, 1e-7)
-            if step < 1e-5:
-                break
-        out = x_start.copy()
-        out[active] = y
-        return out
+        return soft_l1_lm(residuals, x_start, active, -lim[active], lim[active], iters)
 
     x0 = np.zeros(n)
     # first the body as a whole (pelvis rotation and placement: where the network's camera and the
