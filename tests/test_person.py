@@ -364,3 +364,29 @@ def test_landmarks_of_a_reduced_decode_are_in_the_photos_pixels():
     assert seen.sum() >= 10 and np.median(err) < 5.0 and np.percentile(err, 80) < 15, err
     assert np.allclose(full.box_xyxy, half.box_xyxy, atol=0.03 * (full.box_xyxy[3] - full.box_xyxy[1])) and half.mask_prob is None
     assert abs(full.region.w - half.region.w) < 0.03 * full.region.w
+
+
+def test_the_converter_rebuilds_the_shipped_person_model_exactly(tmp_path):
+    """hoitg.model.export.tflite_onnx (one function per operator) converts MediaPipe's two TFLite files into the
+    graphs the bundle ships: the same nodes in the same order, the same initialisers bit for bit."""
+    import onnx
+    from onnx import numpy_helper
+
+    from hoitg.model.export.tflite_onnx import convert
+    from hoitg.service.settings import default_export_dir
+
+    r = subprocess.run([MP_PYTHON, "-c", "import mediapipe, os; print(os.path.dirname(mediapipe.__file__))"],
+                       capture_output=True, text=True) if Path(MP_PYTHON).is_file() else None
+    if r is None or r.returncode != 0:
+        pytest.skip(f"mediapipe==0.10.14 is not installed at {MP_PYTHON} (scripts/test.sh makes .venv-mediapipe)")
+    modules = Path(r.stdout.strip()) / "modules"
+    shipped = default_export_dir() / "person"
+    for module, name in (("pose_detection", "pose_detection"), ("pose_landmark", "pose_landmark_full")):
+        info = convert(modules / module / f"{name}.tflite", tmp_path / f"{name}.onnx")
+        got, want = onnx.load(str(tmp_path / f"{name}.onnx")), onnx.load(str(shipped / f"{name}.onnx"))
+        assert [n.SerializeToString() for n in got.graph.node] == [n.SerializeToString() for n in want.graph.node]
+        gi = {i.name: numpy_helper.to_array(i) for i in got.graph.initializer}
+        wi = {i.name: numpy_helper.to_array(i) for i in want.graph.initializer}
+        assert gi.keys() == wi.keys() and all(np.array_equal(gi[k], wi[k]) and gi[k].dtype == wi[k].dtype for k in gi)
+        assert [o.SerializeToString() for o in got.graph.output] == [o.SerializeToString() for o in want.graph.output]
+        assert info["ops"]["CONV_2D"] > 40 and "DEQUANTIZE" in info["ops"]
