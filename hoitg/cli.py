@@ -98,7 +98,7 @@ COMMANDS = [
             "time the network on every available runtime"),
     Command("synth", "hoitg.model.data.synth", "synth_cli", "synth_arguments",
             "render synthetic human-object scenes with ground truth (Anny + catalog)"),
-    Command("behave", "hoitg.model.data.behave", "behave_cli", "behave_arguments",
+    Command("behave", "hoitg.model.data.annotations", "behave_cli", "behave_arguments",
             "convert a BEHAVE copy into training samples (the 'hoitg synth' format)",
             description="Read BEHAVE's release layout (sequences/, calibs/, split.json; masks "
             "k*.person_mask.jpg / k*.obj_rend_mask.jpg; SMPL-H and object fits) and write "

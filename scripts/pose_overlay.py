@@ -15,9 +15,7 @@ from hoitg.core.bundle import Bundle
 from hoitg.core.geometry import project_points
 from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 from hoitg.core.render import overlay
-from hoitg.core.preprocess import prepare_inputs
-from hoitg.core.refine import landmarks_for_fit, refine_result
-from hoitg.core.results import build_result
+from hoitg.core.reconstructor import Reconstructor, Request
 from hoitg.core.runtime import Runtime
 from hoitg.core.segment import build_chain
 from hoitg.service.settings import default_export_dir
@@ -33,15 +31,15 @@ def main() -> int:
     rgb = data.astronaut()
     jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
     b = Bundle.load(a.export)
-    rt, chain = Runtime(b, 2), build_chain(b, threads=2)
-    oid = b.catalog.index("backpack")
+    rec = Reconstructor(b, Runtime(b, 2), build_chain(b, threads=2))
     panels = []
     for mode in ("none", "all"):
-        prep, masks, info, _ = prepare_inputs(jpg, None, None, None, None, "backpack", 20, oid, chain, None,
-                                              want_landmarks=True)
-        out = rt.run(prep.crop[None], np.array([oid]))
-        res = build_result(b, prep, {k: v[0] for k, v in out.items()}, oid, info)
-        refine_result(res, prep, masks, mode, landmarks_for_fit(None, info["person"]), info["person"])
+        # the landmarks are found for both panels (refine=none alone would not ask the person model for them)
+        p = rec.prepare(Request(image=jpg, object="backpack", refine="all"))
+        p.mode = mode
+        out = rec.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+        res = rec.finish(p, {k: v[0] for k, v in out.items()})
+        info = p.info
         ans = res.answer
         f, c = ans["camera"]["focal_px"], ans["camera"]["principal_px"]
         img = overlay(rgb, [(res.human_vertices, res.human_faces, (90, 140, 230))], f, c, alpha=0.5)

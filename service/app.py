@@ -25,10 +25,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hoitg import __version__
 from hoitg.core.bundle import Bundle
-from hoitg.core.preprocess import InputError
+from hoitg.core.errors import InputError, SegmenterError
 from hoitg.core.refine import MODES as REFINE_MODES
 from hoitg.core.runtime import RUNTIMES, Runtime
-from hoitg.core.segment import SegmenterError, build_chain
+from hoitg.core.segment import build_chain
 from hoitg.service.batcher import MicroBatcher
 from hoitg.service.guard import Guard, RequestIdFilter, error_key, request_id
 from hoitg.service.http import error

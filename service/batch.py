@@ -326,7 +326,7 @@ class LocalRunner:
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
         ``stop`` (a threading.Event) is set, no new batch is started. The network runs once per chunk of
         ``batch_size`` rows, between the Reconstructor's two halves."""
-        from hoitg.core.preprocess import InputError
+        from hoitg.core.errors import InputError
         from hoitg.core.reconstructor import Request
 
         rec = self.reconstructor

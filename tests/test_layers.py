@@ -2,7 +2,8 @@
 model nor torch; model/ never imports the service; the service never imports torch or the model.
 And one place for each job: one onnxruntime session factory, one reader of torch files, the
 preprocessing values written down once (in core's Preprocessing, read from the bundle), no CLI
-function over 120 lines."""
+function over 120 lines; no import cycle among the project's modules (in-function imports too); no
+new function over 80 lines."""
 import ast
 import re
 from pathlib import Path
@@ -97,3 +98,87 @@ def test_no_cli_function_over_120_lines():
     assert sorted(sub.choices) == sorted(c.name for c in COMMANDS)
     for name, p in sub.choices.items():
         assert any(a.option_strings for a in p._actions if a.dest != "help"), name
+
+
+def module_name(path: Path) -> str:
+    """A file's import name: hoitg/core/x.py -> hoitg.core.x; model/ and service/ are hoitg.model, hoitg.service."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[0] in ("model", "service"):
+        parts = ["hoitg"] + parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict:
+    """module -> the project's modules it imports, at module level and inside functions alike
+    (``from a import b`` counts ``a`` and, where ``a.b`` is a module, ``a.b``)."""
+    mods = {module_name(f): f for f in package_files()}
+    graph = {}
+    for m, f in mods.items():
+        found = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                found |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        graph[m] = {n for n in found if n in mods and n != m}
+    return graph
+
+
+def cycles(graph: dict) -> list:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_cycle_among_the_projects_modules():
+    graph = import_graph()
+    assert len(graph) > 60 and "hoitg.core.work_grid" in graph["hoitg.core.refine"]
+    assert cycles(graph) == []
+
+
+def test_the_cycle_check_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+# Functions still over 80 lines (issue #28 asks for none): each may only shrink, and no other may join them.
+LONG_FUNCTIONS = {"hoitg/core/pose.py:fit_pose": 180, "hoitg/core/preprocess.py:prepare_inputs": 112,
+                  "hoitg/core/refine.py:fit_object": 82, "service/app.py:create_app": 142,
+                  "service/batch.py:run_batch": 86, "service/bench.py:bench_service": 117,
+                  "service/guard.py:__call__": 127, "model/body/build_anny.py:build": 107,
+                  "model/training/evaluate.py:_evaluate_chain": 129, "model/training/train.py:train": 125}
+
+
+def test_no_new_function_over_80_lines():
+    long = {}
+    for f in package_files():
+        for n in ast.walk(ast.parse(f.read_text())):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80:
+                long[f"{f.relative_to(ROOT).as_posix()}:{n.name}"] = n.end_lineno - n.lineno + 1
+    grown = {k: v for k, v in long.items() if v > LONG_FUNCTIONS.get(k, 80)}
+    assert grown == {}, "functions over 80 lines (split them): " + ", ".join(f"{k} ({v})" for k, v in grown.items())

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hoitg.core.object_search import infer_contact, parse_contact, search_object
-from hoitg.core.refine import _rot
+from hoitg.core.work_grid import rotation_from_vector
 from hoitg.core.scoring import contact_cm, project_silhouette
 
 W, H = 640, 480
@@ -65,9 +65,9 @@ def search(catalog, name, r_true, t_true, r_start, t_start, human_v, human_f, jo
 def test_a_chair_turned_90_degrees_from_the_network_is_found(person):
     human_v, joints, faces, catalog = person
     # the chair beside the person, turned 35 degrees about the vertical (its sides and back show)
-    r_true = _rot(np.array([0.0, np.radians(35), 0.0]))
+    r_true = rotation_from_vector(np.array([0.0, np.radians(35), 0.0]))
     t_true = np.array([0.75, 0.35, 2.7])
-    r_net = _rot(np.array([0.0, np.radians(90), 0.0])) @ r_true
+    r_net = rotation_from_vector(np.array([0.0, np.radians(90), 0.0])) @ r_true
     fit, tmpl, obj_v, om, hm = search(catalog, "chairblack", r_true, t_true, r_net, t_true + [0.1, 0.0, 0.2],
                                       human_v, faces, joints, contact=[])
     got = tmpl.vertices @ fit.rotation.T + fit.translation
@@ -106,16 +106,16 @@ def test_a_ball_held_out_in_the_hand_ends_in_the_hand(person):
 
 def test_the_same_request_gives_the_same_answer_and_tiny_changes_do_not_flip_it(person):
     human_v, joints, faces, catalog = person
-    r_true = _rot(np.array([0.2, 0.9, 0.1]))
+    r_true = rotation_from_vector(np.array([0.2, 0.9, 0.1]))
     t_true = np.array([0.6, 0.1, 2.6])
-    r_net = _rot(np.array([1.2, 0.0, 0.4])) @ r_true
+    r_net = rotation_from_vector(np.array([1.2, 0.0, 0.4])) @ r_true
     t_net = t_true + [0.2, -0.1, 0.3]
     a = search(catalog, "suitcase", r_true, t_true, r_net, t_net, human_v, faces, joints, contact=[])[0]
     b = search(catalog, "suitcase", r_true, t_true, r_net, t_net, human_v, faces, joints, contact=[])[0]
     np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-9)
     np.testing.assert_allclose(a.translation, b.translation, atol=1e-9)
     # the network's outputs moved by 1e-5: the same answer (no other hypothesis wins)
-    c = search(catalog, "suitcase", r_true, t_true, _rot(np.full(3, 1e-5)) @ r_net, t_net + 1e-5, human_v, faces,
+    c = search(catalog, "suitcase", r_true, t_true, rotation_from_vector(np.full(3, 1e-5)) @ r_net, t_net + 1e-5, human_v, faces,
                joints, contact=[])[0]
     tmpl = catalog["suitcase"]
     assert adds(tmpl.vertices @ c.rotation.T + c.translation, tmpl.vertices @ a.rotation.T + a.translation) < 0.005
@@ -177,7 +177,7 @@ def test_the_search_mesh_keeps_the_outline_with_fewer_triangles():
 
     from hoitg.core.catalog import load_catalog
     from hoitg.core.object_search import coarse_mesh
-    from hoitg.core.refine import View, silhouette
+    from hoitg.core.work_grid import View, silhouette
 
     chair = load_catalog()["chairwood"]
     v, f = coarse_mesh(chair.vertices, chair.faces)

@@ -201,7 +201,8 @@ def test_landmarks_with_left_and_right_exchanged_are_put_back_on_their_sides(bod
 
 
 def test_a_landmark_off_the_persons_mask_loses_its_weight():
-    from hoitg.core.refine import View, landmarks_on_person
+    from hoitg.core.refine import landmarks_on_person
+    from hoitg.core.work_grid import View
 
     view = View.from_answer((0.0, 0.0, 400.0), (500.0, 500.0), (200.0, 200.0), size=200)
     hm = np.zeros((400, 400), bool)
@@ -219,7 +220,7 @@ def test_the_persons_mask_brings_back_a_limb_no_landmark_sees(body):
     leave it where it is; with the person's mask (rendered from the true pose) in the objective it comes
     back, and the answer reports both terms before and after."""
     from hoitg.core.pose import SilhouetteTarget
-    from hoitg.core.refine import View, silhouette
+    from hoitg.core.work_grid import View, silhouette
 
     rng = np.random.default_rng(11)
     betas = rng.normal(size=10) * 0.3

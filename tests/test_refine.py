@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from hoitg.core.refine import View, _rot, fit_human, fit_object, masked_iou, silhouette
+from hoitg.core.refine import fit_human, fit_object
+from hoitg.core.work_grid import View, masked_iou, rotation_from_vector, silhouette
 
 W, H = 640, 480
 FOCAL = 600.0
@@ -29,7 +30,7 @@ def box():
 
 def test_a_moved_and_turned_object_is_brought_back(box):
     view = photo_view()
-    r_true = _rot(np.array([0.3, 0.8, -0.2]))
+    r_true = rotation_from_vector(np.array([0.3, 0.8, -0.2]))
     t_true = np.array([0.05, 0.1, 2.2])
     mask = silhouette(box.vertices @ r_true.T + t_true, box.faces, view)
     assert mask.sum() > 1500
@@ -37,7 +38,7 @@ def test_a_moved_and_turned_object_is_brought_back(box):
     # within what the service lets the fit change (10 degrees a rotation component, 25 cm sideways;
     # the depth stays: docs/SERVICE.md, "Refinement")
     for axis, deg, dt in ((np.array([0, 0, 1.0]), 8, [0.06, -0.04, 0.0]), (np.array([1, 0.5, 0]), 8, [-0.05, 0.05, 0.0])):
-        r0 = _rot(np.radians(deg) * axis / np.linalg.norm(axis)) @ r_true
+        r0 = rotation_from_vector(np.radians(deg) * axis / np.linalg.norm(axis)) @ r_true
         t0 = t_true + dt
         r, t = fit_object(r0, t0, box.vertices, box.faces, mask, None, valid, view)
         assert rotation_deg(r, r_true) < 3.0, rotation_deg(r, r_true)
@@ -52,7 +53,7 @@ def test_occlusion_by_the_person_does_not_pull_the_object(box):
     """The person covers the left half of the object: the visible mask is only the right half. From
     the true pose the fit stays; without the occluder it would shrink the object into that half."""
     view = photo_view()
-    r_true = _rot(np.array([0.2, 1.2, 0.1]))
+    r_true = rotation_from_vector(np.array([0.2, 1.2, 0.1]))
     t_true = np.array([0.0, 0.05, 2.0])
     full = silhouette(box.vertices @ r_true.T + t_true, box.faces, view)
     xs = np.nonzero(full.any(0))[0]
@@ -133,7 +134,7 @@ def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     ("[[1, 2]", "JSON"),
 ])
 def test_bad_keypoints_are_refused(kps, message):
-    from hoitg.core.refine import parse_keypoints
+    from hoitg.core.preprocess import parse_keypoints
 
     with pytest.raises(ValueError, match=message):
         parse_keypoints(kps if isinstance(kps, str) else json.dumps(kps).replace("NaN", "NaN"), (480, 640))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,14 @@ class Bundle:
     @property
     def num_vertices(self) -> int:
         return int(self.spec.body.vertex_count)
+
+    @cached_property
+    def pose_body(self):
+        """(BodyLBS or None, why not): the body's skinning data for the pose stage, read once per Bundle
+        object (``hoitg.core.body.body_for_bundle``)."""
+        from hoitg.core.body import body_for_bundle
+
+        return body_for_bundle(self)
 
     def path(self, key: str) -> Path | None:
         rel = self.manifest.get("extras", {}).get(key)

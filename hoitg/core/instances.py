@@ -22,7 +22,8 @@ import math
 import cv2
 import numpy as np
 
-from hoitg.core.preprocess import InputError
+from hoitg.core.errors import InputError
+from hoitg.core.work_grid import mask_box
 
 MIN_SCORE = 0.05
 
@@ -266,8 +267,6 @@ def instance_box(inst: dict, shape) -> np.ndarray:
     if "bbox" in inst and isinstance(inst["bbox"], (list, tuple)) and len(inst["bbox"]) == 4:
         return np.asarray(inst["bbox"], np.float64)
     if "mask" in inst:
-        from hoitg.core.preprocess import mask_box
-
         return mask_box(np.asarray(inst["mask"], bool))
     seg = inst["segmentation"]
     return rle_box(seg, shape) if isinstance(seg, dict) else polygon_box(seg, shape)

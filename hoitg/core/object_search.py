@@ -47,8 +47,9 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
 from hoitg.core.joints import JOINT_NAMES
-from hoitg.core.refine import View, _dt_to
 from hoitg.core.scoring import HAND_JOINTS, contact_points
+from hoitg.core.work_grid import (View, dist_to_polygon, dist_transform_to, rotation_from_vector, rotation_vector,
+                                  sample_bilinear, silhouette, surface_samples, vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
@@ -291,8 +292,6 @@ class Scene:
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
                  seed: int = 0, contact_all: bool = True):
-        from hoitg.core.refine import surface_samples, vertex_normals
-
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
@@ -315,7 +314,7 @@ class Scene:
             self.grids[name] = dict(om=o & valid, hm=h & valid, region=valid & ~(h & ~o), valid=valid,
                                     z_behind=np.where(inner.astype(bool), zb, np.inf))
         fg = self.grids["fine"]
-        fg["dt_allowed"] = _dt_to(fg["om"] | fg["hm"] | ~fg["valid"])
+        fg["dt_allowed"] = dist_transform_to(fg["om"] | fg["hm"] | ~fg["valid"])
         edge = _hull_edge(fg["om"], fg["hm"], fg["valid"])
         self.edge = edge
         # the person's surface near the object: for penetration
@@ -394,15 +393,13 @@ class Scene:
 
 def _hull_edge(om, hm, valid) -> np.ndarray:
     """The object mask's outline points on its convex hull, away from the person and the photo's border."""
-    from hoitg.core.refine import _dist_to_polygon
-
     cs, _ = cv2.findContours(om.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cs:
         return np.zeros((0, 2))
     p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
     if len(p) >= 3:
         hull = cv2.convexHull(p.astype(np.float32))[:, 0, :].astype(np.float64)
-        p = p[_dist_to_polygon(p, hull) < 1.5]
+        p = p[dist_to_polygon(p, hull) < 1.5]
     near = cv2.dilate((hm | ~valid).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     p = p[~near[p[:, 1].astype(int), p[:, 0].astype(int)]]
     return p[:: max(1, len(p) // 80)] + 0.5
@@ -451,8 +448,6 @@ def _coarse_mesh(verts: np.ndarray, faces: np.ndarray, max_faces: int = 1500):
 
 def _fine_iou(scene: Scene, r, t) -> float:
     """The occlusion-aware IoU of the template's filled silhouette on the fine grid (its clustered mesh)."""
-    from hoitg.core.refine import silhouette
-
     g = scene.grids["fine"]
     sil = silhouette(scene.sil_v @ r.T + t, scene.sil_f, scene.fine)
     reg = g["region"]
@@ -490,24 +485,22 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
 
 def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
-    from hoitg.core.refine import _dist_to_polygon, _rot, _sample
-
     g = scene.grids["fine"]
     px_per_m = float(scene.fine.fx / max(t0[2], 0.2))
     pts = scene.pts[::3]
     edge = scene.edge
 
     def pose(x):
-        return _rot(x[:3]) @ r0, t0 + x[3:]
+        return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
 
     def fun(x):
         r, t = pose(x)
         p3 = pts @ r.T + t
         uv = scene.fine.project(p3)
-        res = [_sample(g["dt_allowed"], uv) / math.sqrt(len(uv))]
+        res = [sample_bilinear(g["dt_allowed"], uv) / math.sqrt(len(uv))]
         if len(edge):
             hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-            res.append(_dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
+            res.append(dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
         c = scene.contact_m(p3)
         if c is not None:
             res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
@@ -523,9 +516,7 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
 
 
 def _rounded(r, t, step: float = 1e-3):
-    from hoitg.core.refine import _rot, _rotvec
-
-    return _rot(np.round(_rotvec(r) / step) * step), np.round(np.asarray(t, np.float64) / step) * step
+    return rotation_from_vector(np.round(rotation_vector(r) / step) * step), np.round(np.asarray(t, np.float64) / step) * step
 
 
 def _angle(r1, r2) -> float:

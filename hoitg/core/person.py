@@ -130,7 +130,7 @@ class PersonModel:
 
     def __init__(self, detector: Path, landmarks: Path, threads: int = 1):
         from hoitg.core.onnx_session import open_session
-        from hoitg.core.segment import SegmenterError
+        from hoitg.core.errors import SegmenterError
 
         self.detector_path, self.landmarks_path = Path(detector), Path(landmarks)
         self.detector = open_session(self.detector_path, threads, SegmenterError, spin=False)

@@ -52,6 +52,7 @@ import numpy as np
 from hoitg.core.body import BodyLBS
 from hoitg.core.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
 from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
+from hoitg.core.work_grid import dist_transform_to, mask_boundary, sample_bilinear
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
@@ -190,12 +191,10 @@ class SilhouetteTarget:
     def from_masks(cls, hw, ow, valid, x0: float, y0: float, k: float, image_hw=None) -> "SilhouetteTarget | None":
         import cv2
 
-        from hoitg.core.refine import _boundary, _dt_to
-
         if hw is None or hw.sum() < 50:
             return None
-        outside = _dt_to(hw | (ow if ow is not None else False) | ~valid)
-        edge = _boundary(hw)
+        outside = dist_transform_to(hw | (ow if ow is not None else False) | ~valid)
+        edge = mask_boundary(hw)
         block = (ow if ow is not None else np.zeros_like(hw)) | ~valid
         near = cv2.dilate(block.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         ys, xs = np.nonzero(edge & ~near)
@@ -208,10 +207,8 @@ class SilhouetteTarget:
 
     def sample_outside(self, uv: np.ndarray) -> np.ndarray:
         """Photo px [..., 2] -> how far outside the allowed pixels (photo px), bilinear."""
-        from hoitg.core.refine import _sample
-
         w = (uv - np.array([self.x0, self.y0])) * self.k
-        out = _sample(self.outside, w.reshape(-1, 2)).reshape(uv.shape[:-1]) / self.k
+        out = sample_bilinear(self.outside, w.reshape(-1, 2)).reshape(uv.shape[:-1]) / self.k
         if self.image_wh is not None:  # beyond the photo's edge (a person cut off by it): no evidence
             off = (uv[..., 0] < 0) | (uv[..., 1] < 0) | (uv[..., 0] >= self.image_wh[0]) | (uv[..., 1] >= self.image_wh[1])
             out = np.where(off, 0.0, out)

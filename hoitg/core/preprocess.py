@@ -17,17 +17,10 @@ import cv2
 import numpy as np
 
 from hoitg.core.bundle import Preprocessing
+from hoitg.core.errors import InputError
+from hoitg.core.work_grid import mask_box, mask_boxes
 
 DEFAULT = Preprocessing()  # the paper's values; a bundle's own come from Bundle.preprocessing
-
-
-class InputError(ValueError):
-    """Bad input; ``status`` is the HTTP code that says why."""
-
-    def __init__(self, status: int, message: str):
-        super().__init__(message)
-        self.status = status
-        self.message = message
 
 
 def sniff_image_type(data: bytes) -> str | None:
@@ -227,12 +220,6 @@ def binarise_mask(mask: np.ndarray, shape: tuple, what: str, orientation: int = 
     return out
 
 
-def mask_box(mask: np.ndarray) -> np.ndarray:
-    """Tight [x, y, w, h] of a bool mask (OpenCV's boundingRect: ~10x faster than np.nonzero)."""
-    m = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
-    return np.array(cv2.boundingRect(m), np.float64)
-
-
 def union_box(boxes) -> np.ndarray:
     b = np.array(boxes, np.float64)
     x0, y0 = b[:, 0].min(), b[:, 1].min()
@@ -331,11 +318,6 @@ def interaction_box(image_shape, human_mask, object_mask, bbox=None, boxes=None)
     return union_box(boxes) if boxes else np.array([0, 0, w, h], np.float64)
 
 
-def mask_boxes(masks) -> tuple:
-    """Each mask's box (None for a missing mask): worked out once a request (3 ms each at 12 MP)."""
-    return tuple(mask_box(m) if m is not None else None for m in masks)
-
-
 def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
             bbox=None, reduce: int = 1, shape=None, pre=None, boxes=None) -> Prepared:
     """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
@@ -420,17 +402,23 @@ def mask_warnings(masks, sources, confidence, image_shape, boxes=None) -> list[s
     return out
 
 
-_POOL = None
 EARLY_DECODE_MAX_SIDE = 2048
 
 
-def _decoder_pool():
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+class _Inline:
+    """``prepare_inputs``' executor where the caller gives none: each task runs at once on the calling
+    thread (no threads, nothing to shut down); a Reconstructor passes its own pool."""
 
-        _POOL = ThreadPoolExecutor(2, thread_name_prefix="hoitg-decode")
-    return _POOL
+    @staticmethod
+    def submit(fn, *args):
+        from concurrent.futures import Future
+
+        f = Future()
+        try:
+            f.set_result(fn(*args))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller by result(), as a pool would
+            f.set_exception(e)
+        return f
 
 
 def _within(a: np.ndarray, b: np.ndarray, d: int, boxes) -> bool:
@@ -475,7 +463,6 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     from hoitg.core import instances as inst
     from hoitg.core.segment import MaskChain, MaskState
 
-    from hoitg.core.refine import parse_keypoints
 
 
     pre = pre or Preprocessing()
@@ -493,7 +480,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     st = MaskState()
     # the photo decodes at once, beside the masks, unless a reduced decode may apply (it needs the
     # masks' box first; below 2048 px it would save at most a 1/2 reduction)
-    pool = pool or _decoder_pool()  # the caller's (a Reconstructor's), else the module's own
+    pool = pool or _Inline  # the caller's (a Reconstructor's), else one after the other here
     early = pool.submit(decode_image, data, "image", max_megapixels, False, header) \
         if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
     if hm_bytes is not None or om_bytes is not None:
@@ -680,3 +667,29 @@ def person_summary(p) -> dict:
             "landmarks_px": [[round(float(x), 2), round(float(y), 2), round(float(v), 4)]
                              for (x, y, _), v in zip(p.landmarks_px, p.visibility)],
             "world_landmarks_m": np.round(p.world_m.astype(np.float64), 4).tolist()}
+
+
+def parse_keypoints(value, image_hw) -> tuple[list, str] | None:
+    """A request's ``keypoints``: JSON [[x, y, score], ...] with 17 (COCO) or 33 (BlazePose) rows,
+    photo px -> (rows, "coco17" | "blazepose33"); ValueError with what is wrong."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    rows = load_json_field(value, "keypoints", 2) if isinstance(value, str) else value
+    if not isinstance(rows, list) or len(rows) not in (17, 33):
+        n = len(rows) if isinstance(rows, list) else type(rows).__name__
+        raise ValueError(f"keypoints must list 17 (COCO) or 33 (BlazePose) [x, y, score] rows, got {n}")
+    h, w = image_hw
+    out = []
+    for i, r in enumerate(rows):
+        if not isinstance(r, (list, tuple)) or len(r) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in r):
+            raise ValueError(f"keypoints[{i}] must be [x, y, score] numbers, got {r!r}")
+        x, y, sc = (float(v) for v in r)
+        if not all(math.isfinite(v) for v in (x, y, sc)):
+            raise ValueError(f"keypoints[{i}] has a non-finite value: {r!r}")
+        if not 0 <= sc <= 1:
+            raise ValueError(f"keypoints[{i}] score {sc} is outside 0..1")
+        if sc > 0 and not (-0.1 * w <= x <= 1.1 * w and -0.1 * h <= y <= 1.1 * h):
+            raise ValueError(f"keypoints[{i}] ({x:g}, {y:g}) lies outside the {w}x{h} photo")
+        out.append((x, y, sc))
+    return out, ("coco17" if len(rows) == 17 else "blazepose33")

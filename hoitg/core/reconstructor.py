@@ -105,8 +105,26 @@ class Reconstructor:
             reduced_decode=self.reduced_decode, camera=req.camera, pre=self.bundle.preprocessing, pool=self.pool)
         return Prepared(req, oid, mode.value, prep, masks, info, t0, t_decode)
 
-    def finish(self, p: Prepared, outputs: dict) -> Result:
+    def prepare_arrays(self, image: np.ndarray, human_mask, object_mask, object_id: int, mode: str,
+                       info: dict | None = None) -> Prepared:
+        """``prepare`` for a photo already decoded (RGB) with its bool masks (or None): ``hoitg evaluate
+        --data`` feeds a scene's own arrays. ``info`` as ``prepare`` makes it: ``person`` (the person model's
+        summary, whose landmarks the fits use), ``keypoints``, ``camera`` (real intrinsics), ``source``."""
+        from hoitg.core.preprocess import prepare
+
+        t0 = time.perf_counter()
+        mode = RefineMode(mode).value
+        name = self.bundle.catalog.names[int(object_id)]
+        prep = prepare(image, human_mask, object_mask, pre=self.bundle.preprocessing)
+        return Prepared(Request(image=b"", object=name, refine=mode), int(object_id), mode, prep,
+                        [human_mask, object_mask], dict(info or {}), t0, t0)
+
+    def finish(self, p: Prepared, outputs: dict, start=None) -> Result:
+        """The answer from the network's outputs, then the fits. ``start(result)``, where given, may change the
+        network's answer before the fits (``hoitg evaluate --start random`` puts the object somewhere wrong)."""
         res = build_result(self.bundle, p.prep, outputs, p.object_id, p.info)
+        if start is not None:
+            start(res)
         t = time.perf_counter()
         refine_result(res, p.prep, p.masks, p.mode, landmarks_for_fit(p.info.get("keypoints"), p.info.get("person")),
                       p.info.get("person"), contact=p.request.contact)

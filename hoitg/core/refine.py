@@ -31,7 +31,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
-WORK_PX = 192
+from hoitg.core.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, mask_boundary,
+                                  masked_iou, rotation_from_vector, rotation_vector, sample_bilinear, silhouette,
+                                  surface_samples, vertex_normals)
+
 
 
 class RefineMode(str, Enum):
@@ -70,137 +73,10 @@ LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
 
-@dataclass
-class View:
-    """The work grid over the crop box: photo px -> work px ``w = (u - x0) * k``; the answer's camera."""
-
-    x0: float
-    y0: float
-    k: float
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    size: int = WORK_PX
-
-    @classmethod
-    def from_answer(cls, crop_box, focal, principal, size: int = WORK_PX) -> "View":
-        x0, y0, side = (float(v) for v in crop_box)
-        k = size / side
-        return cls(x0, y0, k, focal[0] * k, focal[1] * k, (principal[0] - x0) * k, (principal[1] - y0) * k, size)
-
-    def project(self, p: np.ndarray) -> np.ndarray:
-        """Camera-frame points [..., 3] -> work px [..., 2]."""
-        z = np.maximum(p[..., 2:3], 1e-3)
-        return p[..., :2] / z * np.array([self.fx, self.fy]) + np.array([self.cx, self.cy])
-
-    def ray(self, u: np.ndarray) -> np.ndarray:
-        """The viewing ray (z = 1) through work pixel u."""
-        return np.array([(u[0] - self.cx) / self.fx, (u[1] - self.cy) / self.fy, 1.0])
-
-    def to_work(self, mask: np.ndarray | None) -> np.ndarray | None:
-        """A photo-sized bool mask -> the work grid (area-averaged, > 0.5); only the crop box's part
-        of the photo is read."""
-        if mask is None:
-            return None
-        h, w = mask.shape[:2]
-        side = self.size / self.k
-        x0, y0 = max(0, int(np.floor(self.x0))), max(0, int(np.floor(self.y0)))
-        x1, y1 = min(w, int(np.ceil(self.x0 + side)) + 1), min(h, int(np.ceil(self.y0 + side)) + 1)
-        if x1 <= x0 or y1 <= y0:
-            return np.zeros((self.size, self.size), bool)
-        src = mask[y0:y1, x0:x1].astype(np.uint8) * 255
-        a = np.array([[self.k, 0, (x0 - self.x0) * self.k], [0, self.k, (y0 - self.y0) * self.k]], np.float32)
-        if self.k < 0.5:  # shrink first, so that the warp does not skip pixels
-            s = max(self.k * 2, 1e-3)
-            src = cv2.resize(src, (max(1, round(src.shape[1] * s)), max(1, round(src.shape[0] * s))),
-                             interpolation=cv2.INTER_AREA)
-            a[0, 0] = self.k * (x1 - x0) / src.shape[1]
-            a[1, 1] = self.k * (y1 - y0) / src.shape[0]
-        return cv2.warpAffine(src, a, (self.size, self.size), flags=cv2.INTER_LINEAR) > 127
-
-    def valid(self, image_hw) -> np.ndarray:
-        """Work pixels that lie inside the photo."""
-        h, w = image_hw
-        ys, xs = np.mgrid[0:self.size, 0:self.size]
-        u, v = xs / self.k + self.x0, ys / self.k + self.y0
-        return (u >= 0) & (u < w) & (v >= 0) & (v < h)
-
-
-def silhouette(verts: np.ndarray, faces: np.ndarray, view: View) -> np.ndarray:
-    """Bool [size, size]: the mesh's projection (front-facing triangles in front of the camera).
-
-    A dense mesh (the body: 27k triangles) whose projected triangles are under 1.5 px is splatted
-    (its vertices and triangle centres, then a 3x3 closing: the same outline to a pixel, ~15x
-    faster than filling every triangle); a coarse one (an object) is filled triangle by triangle."""
-    out = np.zeros((view.size, view.size), np.uint8)
-    if len(faces) > 4000 and verts[:, 2].min() > 0.05:
-        uv = view.project(verts)
-        sub = faces[::16]
-        if np.median(np.linalg.norm(uv[sub[:, 0]] - uv[sub[:, 1]], axis=1)) < 1.5:
-            # back-facing points project inside the outline anyway: no culling needed
-            pts = np.concatenate([uv, (uv[faces[:, 0]] + uv[faces[:, 1]] + uv[faces[:, 2]]) / 3])
-            ij = np.round(pts).astype(np.int32)
-            ok = (ij[:, 0] >= 0) & (ij[:, 0] < view.size) & (ij[:, 1] >= 0) & (ij[:, 1] < view.size)
-            out[ij[ok, 1], ij[ok, 0]] = 1
-            return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
-    tri = verts[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    keep = ((n * tri.mean(1)).sum(1) < 0) & (tri[:, :, 2].min(1) > 0.05)
-    if not keep.any():
-        return out.astype(bool)
-    uv = view.project(verts)
-    pts = np.round(uv[faces[keep]] * 4).astype(np.int32)
-    lim = 4 * view.size * 8
-    pts = np.clip(pts, -lim, lim)
-    for t in pts:
-        cv2.fillConvexPoly(out, t, 1, lineType=cv2.LINE_8, shift=2)
-    return out.astype(bool)
-
-
-def masked_iou(sil: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None, valid: np.ndarray) -> float | None:
-    region = valid if ignore is None else valid & ~ignore
-    union = ((sil | mask) & region).sum()
-    return float(((sil & mask) & region).sum() / union) if union else None
-
-
 def agreement(h_sil, o_sil, hm, om, valid) -> dict:
     """IoU of each projected mesh with its mask, leaving out the other mask's pixels."""
     return {"human_mask_iou": None if hm is None else masked_iou(h_sil, hm, om, valid),
             "object_mask_iou": None if om is None else masked_iou(o_sil, om, hm, valid)}
-
-
-def _contour(mask: np.ndarray, max_n: int, rng) -> np.ndarray:
-    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not cs:
-        return np.zeros((0, 2))
-    p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
-    if len(p) > max_n:
-        p = p[rng.choice(len(p), max_n, replace=False)]
-    return p
-
-
-def _dt_to(mask: np.ndarray) -> np.ndarray:
-    """Distance (work px) of every pixel to the nearest pixel of ``mask`` (0 inside it)."""
-    if not mask.any():
-        return np.full(mask.shape, float(mask.shape[0]), np.float32)
-    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
-
-
-def _boundary(mask: np.ndarray) -> np.ndarray:
-    m = mask.astype(np.uint8)
-    return (m - cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
-
-
-def _sample(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of a distance map at float points (outside: distance to the border added)."""
-    s = dt.shape[0]
-    q = np.clip(p, 0, s - 1.001)
-    x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
-    fx, fy = q[:, 0] - x0, q[:, 1] - y0
-    v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
-         + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
-    return v + np.linalg.norm(p - q, axis=1)
 
 
 # ------------------------------------------------------------------ human
@@ -218,10 +94,10 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
     if not have_mask and len(lm) < 3:
         return np.zeros(3), s0
     if have_mask:
-        p_s = _contour(s0, 300, rng)
-        dt_m = _dt_to(_boundary(hm))
+        p_s = contour_points(s0, 300, rng)
+        dt_m = dist_transform_to(mask_boundary(hm))
         near_obj = cv2.dilate(om.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) if om is not None else None
-        p_m = _contour(hm, 300, rng)
+        p_m = contour_points(hm, 300, rng)
         keep = valid[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
         if near_obj is not None:  # the person's contour against the object is the object's, not the person's
             keep &= ~near_obj[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
@@ -229,7 +105,7 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
         # points of the rendered contour where the object hides the person do not count either
         if near_obj is not None:
             p_s = p_s[~near_obj[p_s[:, 1].astype(int), p_s[:, 0].astype(int)]]
-        dt_s = _dt_to(_boundary(s0))
+        dt_s = dist_transform_to(mask_boundary(s0))
     jz = np.array([joints[j] for j, _, _ in lm]) if lm else np.zeros((0, 3))
 
     def fun(d):
@@ -238,10 +114,10 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
         r = []
         if have_mask:
             if len(p_s):
-                r.append(_sample(dt_m, c + (p_s - c + shift) * scale) / math.sqrt(len(p_s)))
+                r.append(sample_bilinear(dt_m, c + (p_s - c + shift) * scale) / math.sqrt(len(p_s)))
             if len(p_m):
                 back = c + (p_m - c) / scale - shift
-                r.append(_sample(dt_s, back) * scale / math.sqrt(len(p_m)))
+                r.append(sample_bilinear(dt_s, back) * scale / math.sqrt(len(p_m)))
         if lm:
             proj = view.project(jz + d)
             w = np.array([math.sqrt(w) for _, _, w in lm])[:, None]
@@ -264,59 +140,6 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
 
 
 # ------------------------------------------------------------------ object
-def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0) -> np.ndarray:
-    """Area-uniform points on the mesh [n, 3]."""
-    tri = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(len(faces), n, p=area / area.sum())
-    a, b = rng.random((2, n))
-    flip = a + b > 1
-    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-    t = tri[idx]
-    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
-
-
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = verts[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
-def _dist_to_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance of points [N,2] to a closed polygon's outline [M,2]."""
-    a, b = poly, np.roll(poly, -1, 0)
-    ab = b - a
-    t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0, 1)
-    q = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(p[:, None, :] - q, axis=-1).min(1)
-
-
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    """Axis-angle of a rotation matrix (small-angle safe), without scipy's object overhead."""
-    c = np.clip((np.trace(r) - 1) / 2, -1, 1)
-    a = math.acos(c)
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return w * (0.5 if a < 1e-6 else a / (2 * math.sin(a))) if a < math.pi - 1e-4 else w * 0 + a * _axis_pi(r)
-
-
-def _axis_pi(r: np.ndarray) -> np.ndarray:
-    k = int(np.argmax(np.diag(r)))
-    v = r[:, k] + np.eye(3)[k]
-    return v / np.linalg.norm(v)
-
-
-def _rot(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: axis-angle -> matrix."""
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    k = w / a
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
 
 
 def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, human_verts=None,
@@ -332,17 +155,17 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
         corners = corners[rng.choice(len(corners), 300, replace=False)]
     pts = np.concatenate([surface_samples(tmpl_verts, tmpl_faces, 250), corners])
     allowed = om | (occluder if occluder is not None else False) | ~valid
-    dt_allowed = _dt_to(allowed)
+    dt_allowed = dist_transform_to(allowed)
     ys, xs = np.nonzero(om & valid)
     if len(xs) == 0:
         return r0, t0
     # coverage: the mask's outline where nothing hides it (the points of its contour on its convex
     # hull, away from the person) must lie on the outline of the projected object (the convex hull
     # of its projected points): both hulls, so a silhouette neither too large nor too small wins
-    edge = _contour(om, 600, rng)
+    edge = contour_points(om, 600, rng)
     if len(edge) >= 3:
         hull_m = cv2.convexHull(edge.astype(np.float32))[:, 0, :].astype(np.float64)
-        edge = edge[_dist_to_polygon(edge, hull_m) < 1.5]
+        edge = edge[dist_to_polygon(edge, hull_m) < 1.5]
     if occluder is not None and len(edge):
         near = cv2.dilate(occluder.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
@@ -363,19 +186,19 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     contact_idx = np.asarray(contact_idx if contact_idx is not None else [], int)
 
     def pose(x):
-        return _rot(x[:3]) @ r0, t0 + x[3:]
+        return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
 
     def fun(x):
         r, t = pose(x)
         p3 = pts @ r.T + t
         uv = view.project(p3)
-        res = [_sample(dt_allowed, uv) / math.sqrt(len(uv))]
+        res = [sample_bilinear(dt_allowed, uv) / math.sqrt(len(uv))]
         if len(m_pts):
             hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-            res.append(_dist_to_polygon(m_pts, hull) / math.sqrt(len(m_pts)))
+            res.append(dist_to_polygon(m_pts, hull) / math.sqrt(len(m_pts)))
         p3 = p3[::max(1, len(p3) // 300)]  # contact and interpenetration: 300 points are plenty
         # prior: toward the network's rotation (of the start) and translation
-        res.append(3.0 * _rotvec(r @ r0.T))
+        res.append(3.0 * rotation_vector(r @ r0.T))
         res.append(0.02 * px_per_m * x[3:])
         if len(contact_idx):
             d_now = cKDTree(p3).query(human_verts[contact_idx])[0]
@@ -526,12 +349,12 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
         return landmarks_px
     ys = np.nonzero(hw.any(1))[0]
     m = max(2.0, margin * float(ys[-1] - ys[0] + 1))
-    dt = _dt_to(hw | (ow if ow is not None else False) | ~valid)
+    dt = dist_transform_to(hw | (ow if ow is not None else False) | ~valid)
     out = []
     for j, x, y, w in landmarks_px:
         u = np.array([[(x - view.x0) * view.k, (y - view.y0) * view.k]])
         inside = 0 <= u[0, 0] < view.size and 0 <= u[0, 1] < view.size
-        d = float(_sample(dt, u)[0]) if inside else 0.0
+        d = float(sample_bilinear(dt, u)[0]) if inside else 0.0
         out.append((j, x, y, w * float(np.clip(2.0 - d / m, 0.0, 1.0))))
     return out
 
@@ -578,32 +401,6 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
 
 
 # ------------------------------------------------------------------ requests
-def parse_keypoints(value, image_hw) -> tuple[list, str] | None:
-    """A request's ``keypoints``: JSON [[x, y, score], ...] with 17 (COCO) or 33 (BlazePose) rows,
-    photo px -> (rows, "coco17" | "blazepose33"); ValueError with what is wrong."""
-    from hoitg.core.preprocess import load_json_field
-
-    if value is None or (isinstance(value, str) and not value.strip()):
-        return None
-    rows = load_json_field(value, "keypoints", 2) if isinstance(value, str) else value
-    if not isinstance(rows, list) or len(rows) not in (17, 33):
-        n = len(rows) if isinstance(rows, list) else type(rows).__name__
-        raise ValueError(f"keypoints must list 17 (COCO) or 33 (BlazePose) [x, y, score] rows, got {n}")
-    h, w = image_hw
-    out = []
-    for i, r in enumerate(rows):
-        if not isinstance(r, (list, tuple)) or len(r) != 3 or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in r):
-            raise ValueError(f"keypoints[{i}] must be [x, y, score] numbers, got {r!r}")
-        x, y, sc = (float(v) for v in r)
-        if not all(math.isfinite(v) for v in (x, y, sc)):
-            raise ValueError(f"keypoints[{i}] has a non-finite value: {r!r}")
-        if not 0 <= sc <= 1:
-            raise ValueError(f"keypoints[{i}] score {sc} is outside 0..1")
-        if sc > 0 and not (-0.1 * w <= x <= 1.1 * w and -0.1 * h <= y <= 1.1 * h):
-            raise ValueError(f"keypoints[{i}] ({x:g}, {y:g}) lies outside the {w}x{h} photo")
-        out.append((x, y, sc))
-    return out, ("coco17" if len(rows) == 17 else "blazepose33")
 
 
 def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:

@@ -94,23 +94,10 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
         answer["person"] = mask_info["person"]
     pose_ctx = None
     if "betas" in out and "pose6d" in out:
-        body, why = pose_body(bundle)
+        body, why = bundle.pose_body
         pose_ctx = {"body": body, "why": why, "betas": np.asarray(out["betas"], np.float64),
                     "pose6d": np.asarray(out["pose6d"], np.float64)}
     return Result(answer, human_v, bundle.faces, obj_v, template.faces, template.vertices, pose_ctx)
-
-
-_POSE_BODIES: dict = {}
-
-
-def pose_body(bundle):
-    """The bundle's skinning data (hoitg.core.body), read once per bundle folder."""
-    from hoitg.core.body import body_for_bundle
-
-    key = str(bundle.root)
-    if key not in _POSE_BODIES:
-        _POSE_BODIES[key] = body_for_bundle(bundle)
-    return _POSE_BODIES[key]
 
 
 # glTF's frame: +Y up, +Z toward the viewer, a camera looking down -Z. The answer's OpenCV camera frame

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from hoitg.core.joints import JOINT_NAMES
+from hoitg.core.work_grid import surface_samples
 
 PARTS = ("left_hand", "right_hand", "any_hand", "both_hands", "hands", "pelvis", "back", "feet")
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -82,8 +83,6 @@ def penetration_cm(human_v, human_f, obj_v, obj_f, n: int = 3000) -> float:
     where the body's mesh is watertight (the shipped bodies are), else behind the surface at the nearest
     point by that face's normal."""
     import trimesh
-
-    from hoitg.core.refine import surface_samples
 
     hv = np.asarray(human_v, np.float64)
     pts = surface_samples(np.asarray(obj_v, np.float64), np.asarray(obj_f), n, seed=0)

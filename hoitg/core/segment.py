@@ -22,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hoitg.core.errors import SegmenterError
+
 # COCO's 80 thing classes in Detectron2's contiguous order (class 0 = person)
 COCO_CLASSES = (
     "person bicycle car motorcycle airplane bus train truck boat traffic_light fire_hydrant stop_sign "
@@ -31,10 +33,6 @@ COCO_CLASSES = (
     "hot_dog pizza donut cake chair couch potted_plant bed dining_table toilet tv laptop mouse remote keyboard "
     "cell_phone microwave oven toaster sink refrigerator book clock vase scissors teddy_bear hair_drier toothbrush"
 ).split()
-
-
-class SegmenterError(ValueError):
-    """A segmenter file or its description is unusable."""
 
 
 def letterbox(image: np.ndarray, size: int):

@@ -25,7 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.model.data.behave import BehaveError, sample_from_fits
+from hoitg.model.data.behave import BehaveError, behave_arguments, sample_from_fits  # noqa: F401 - behave_arguments: the CLI's
+from hoitg.model.data.behave import behave_cli as behave_release_cli
 
 log = logging.getLogger("hoitg.annotations")
 DATASETS = ("behave", "intercap")
@@ -164,3 +165,12 @@ def intercap_arguments(p) -> None:
 
 def intercap_cli(args) -> int:
     return annotations_cli(args, "intercap")
+
+
+def behave_cli(args) -> int:
+    """``hoitg behave``: a CONTHO-style annotation file (``--annotations``) read here, else BEHAVE's release
+    layout (hoitg.model.data.behave)."""
+    if args.annotations:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+        return annotations_cli(args, "behave")
+    return behave_release_cli(args)

@@ -238,11 +238,8 @@ def behave_arguments(p) -> None:
 
 
 def behave_cli(args) -> int:
+    """``hoitg behave`` on the release layout (``--annotations`` files go through hoitg.model.data.annotations)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    if args.annotations:
-        from hoitg.model.data.annotations import annotations_cli
-
-        return annotations_cli(args, "behave")
     meta = convert(Path(args.root), Path(args.out), Path(args.smplh_dir), args.split,
                    tuple(int(k) for k in args.kinects.split(",")), args.every, args.limit,
                    Path(args.catalog) if args.catalog else None, args.image_long_side or None)

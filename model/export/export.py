@@ -266,7 +266,7 @@ def export_cli(args) -> int:
         provenance["metrics"] = json.loads(Path(args.metrics).read_text())
     extras = {}
     if args.baseline_data:
-        from hoitg.model.training.evaluate import mean_baseline
+        from hoitg.model.training.baseline import mean_baseline
 
         extras["baseline.npz"] = mean_baseline(Path(args.baseline_data), body=net.body)
     log.info("exporting %s/%s (%s) to %s", args.config, net.body.name, args.precision, args.out)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from hoitg.core.geometry import apply_similarity, procrustes
+from hoitg.model.training.baseline import gt_meshes
 
 N_SAMPLES = 6000
 CONTACT_M = 0.05
@@ -90,12 +91,6 @@ def aggregate(rows: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------ predictions
-def _gt_meshes(body, batch):
-    from hoitg.model.data.dataset import targets_from_batch
-
-    t = targets_from_batch(body, batch)
-    kps_r, kps_t = t["object_rotation"].numpy(), t["object_translation"].numpy()
-    return t["vertices"].numpy().astype(np.float64), kps_r.astype(np.float64), kps_t.astype(np.float64)
 
 
 def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = None, config: str = "lite",
@@ -171,7 +166,7 @@ def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, cont
         raise ValueError("--masks predicted runs a bundle's segmenter: use --export")
     rows = []
     for batch in tqdm(DataLoader(ds, batch_size=batch_size, num_workers=0), desc="evaluate", unit="batch"):
-        gt_v, gt_r, gt_t = _gt_meshes(body, batch)
+        gt_v, gt_r, gt_t = gt_meshes(body, batch)
         ids = batch["object_id"].numpy()
         image = batch["image"].numpy().copy()
         if masks == "none":
@@ -243,9 +238,9 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
     from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary, prepare
-    from hoitg.core.refine import landmarks_for_fit, needs_landmarks, refine_result
-    from hoitg.core.results import build_result
+    from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.refine import landmarks_for_fit, needs_landmarks
     from hoitg.core.segment import MaskChain, MaskState, build_chain
 
     from hoitg.core.pose import landmark_error_px, pa_mpjpe
@@ -270,6 +265,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
                              "and no external segmenter was given")
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
+    rec = Reconstructor(bundle, runtime, chain, refine)  # the service's two halves, the network between
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
         img, hm, om, gt = ds.load_raw(i)
         oid = int(gt["object_id"])
@@ -291,22 +287,24 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         if landmarks == "simulated":
             psum = simulated_person(gt, i)
         lms = landmarks_for_fit(None, psum)
-        prep = prepare(img, hm, om, pre=bundle.preprocessing)
-        t = time.perf_counter()
-        out = runtime.run(prep.crop[None], np.array([oid]))
-        t_net.append(time.perf_counter() - t)
-        info = {"source": masks}
+        info = {"source": masks, "person": psum}
         if camera == "scene":  # the scene's own intrinsics: the answer in the photo's camera
             k = np.asarray(gt["K"], np.float64)
             info["camera"] = parse_camera({"intrinsics": [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]}, img.shape, None)
-        res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, info)
-        if start == "random":
-            wrong_start(res, i)
+        prepared = rec.prepare_arrays(img, hm, om, oid, refine, info)
         t = time.perf_counter()
-        cam = res.answer["camera"]
-        joints_network = np.asarray(res.answer["human"]["joints"], np.float64)
-        refine_result(res, prep, [hm, om], refine, lms, psum)
-        t_ref.append(time.perf_counter() - t)
+        out = runtime.run(prepared.prep.crop[None], np.array([oid]))
+        t_net.append(time.perf_counter() - t)
+        seen = {}
+
+        def start_from(res, i=i):  # the network's answer, before the fits: kept for the errors below
+            if start == "random":
+                wrong_start(res, i)
+            seen["camera"], seen["joints"] = res.answer["camera"], np.asarray(res.answer["human"]["joints"], np.float64)
+
+        res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
+        t_ref.append(res.answer["timings_ms"]["refine"] / 1000)
+        cam, joints_network = seen["camera"], seen["joints"]
         ans = res.answer
         joints_final = np.asarray(ans["human"]["joints"], np.float64)
         pr, pt = np.asarray(ans["object"]["rotation"]), np.asarray(ans["object"]["translation"])
@@ -359,6 +357,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         extra.update({"segmenter_ms": float(np.mean(t_seg) * 1000), "segmenters": chain.names,
                       "mask_iou_human": float(np.mean(ious["human"])) if ious["human"] else None,
                       "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
+    rec.close()
     return rows, extra
 
 
@@ -392,40 +391,6 @@ def object_diameter(v: np.ndarray) -> float:
     except Exception:
         h = v
     return float(np.linalg.norm(h[:, None] - h[None], axis=-1).max())
-
-
-def mean_baseline(data: Path, body_name: str = "anny", limit: int | None = None, body=None) -> dict:
-    """Mean pelvis-relative human mesh and per-object mean pose (R projected to SO(3))."""
-    from torch.utils.data import DataLoader
-
-    from hoitg.model.body import load_body_model
-    from hoitg.model.data.dataset import SynthDataset, list_samples
-
-    body = body if body is not None else load_body_model(body_name, real=True)
-    n = len(list_samples(data))
-    ds = SynthDataset(data, list(range(min(n, limit))) if limit else None, num_vertices=body.num_vertices)
-    n_obj = len(ds.catalog)
-    v_sum = np.zeros((body.num_vertices, 3))
-    r_sum, t_sum, count = np.zeros((n_obj, 3, 3)), np.zeros((n_obj, 3)), np.zeros(n_obj)
-    total = 0
-    for batch in DataLoader(ds, batch_size=32, num_workers=0):
-        gt_v, gt_r, gt_t = _gt_meshes(body, batch)
-        v_sum += gt_v.sum(0)
-        total += len(gt_v)
-        for b, i in enumerate(batch["object_id"].numpy()):
-            r_sum[i] += gt_r[b]
-            t_sum[i] += gt_t[b]
-            count[i] += 1
-    all_r, all_t = r_sum.sum(0) / max(total, 1), t_sum.sum(0) / max(total, 1)
-    rots, trans = [], []
-    for i in range(n_obj):
-        m = r_sum[i] / count[i] if count[i] else all_r
-        u, _, vt = np.linalg.svd(m)
-        d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
-        rots.append(u @ d @ vt)
-        trans.append(t_sum[i] / count[i] if count[i] else all_t)
-    return {"human_vertices": (v_sum / max(total, 1)).astype(np.float32), "object_rotation": np.array(rots, np.float32),
-            "object_translation": np.array(trans, np.float32), "samples": np.int64(total)}
 
 
 def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:

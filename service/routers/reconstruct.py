@@ -17,7 +17,7 @@ from pydantic import BeforeValidator
 from starlette.exceptions import HTTPException
 
 from hoitg.core.catalog import UnknownObjectError
-from hoitg.core.preprocess import InputError
+from hoitg.core.errors import InputError
 from hoitg.core.reconstructor import FieldError
 from hoitg.core.reconstructor import Request as ReconstructRequest
 from hoitg.core.refine import RefineMode

@@ -1,0 +1,207 @@
+"""The work grid and the geometry every fit shares (torch-free): the grid over the crop box on which
+silhouettes are drawn and compared (``View``), rasterised silhouettes and their IoU, distance
+transforms and their bilinear samples, surface samples and normals of a mesh, small rotation
+helpers, and the boxes of photo masks. ``refine``, ``object_search``, ``pose``, ``scoring``,
+``instances`` and ``preprocess`` build on it; it imports none of them."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+WORK_PX = 192
+
+
+@dataclass
+class View:
+    """The work grid over the crop box: photo px -> work px ``w = (u - x0) * k``; the answer's camera."""
+
+    x0: float
+    y0: float
+    k: float
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    size: int = WORK_PX
+
+    @classmethod
+    def from_answer(cls, crop_box, focal, principal, size: int = WORK_PX) -> "View":
+        x0, y0, side = (float(v) for v in crop_box)
+        k = size / side
+        return cls(x0, y0, k, focal[0] * k, focal[1] * k, (principal[0] - x0) * k, (principal[1] - y0) * k, size)
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        """Camera-frame points [..., 3] -> work px [..., 2]."""
+        z = np.maximum(p[..., 2:3], 1e-3)
+        return p[..., :2] / z * np.array([self.fx, self.fy]) + np.array([self.cx, self.cy])
+
+    def ray(self, u: np.ndarray) -> np.ndarray:
+        """The viewing ray (z = 1) through work pixel u."""
+        return np.array([(u[0] - self.cx) / self.fx, (u[1] - self.cy) / self.fy, 1.0])
+
+    def to_work(self, mask: np.ndarray | None) -> np.ndarray | None:
+        """A photo-sized bool mask -> the work grid (area-averaged, > 0.5); only the crop box's part
+        of the photo is read."""
+        if mask is None:
+            return None
+        h, w = mask.shape[:2]
+        side = self.size / self.k
+        x0, y0 = max(0, int(np.floor(self.x0))), max(0, int(np.floor(self.y0)))
+        x1, y1 = min(w, int(np.ceil(self.x0 + side)) + 1), min(h, int(np.ceil(self.y0 + side)) + 1)
+        if x1 <= x0 or y1 <= y0:
+            return np.zeros((self.size, self.size), bool)
+        src = mask[y0:y1, x0:x1].astype(np.uint8) * 255
+        a = np.array([[self.k, 0, (x0 - self.x0) * self.k], [0, self.k, (y0 - self.y0) * self.k]], np.float32)
+        if self.k < 0.5:  # shrink first, so that the warp does not skip pixels
+            s = max(self.k * 2, 1e-3)
+            src = cv2.resize(src, (max(1, round(src.shape[1] * s)), max(1, round(src.shape[0] * s))),
+                             interpolation=cv2.INTER_AREA)
+            a[0, 0] = self.k * (x1 - x0) / src.shape[1]
+            a[1, 1] = self.k * (y1 - y0) / src.shape[0]
+        return cv2.warpAffine(src, a, (self.size, self.size), flags=cv2.INTER_LINEAR) > 127
+
+    def valid(self, image_hw) -> np.ndarray:
+        """Work pixels that lie inside the photo."""
+        h, w = image_hw
+        ys, xs = np.mgrid[0:self.size, 0:self.size]
+        u, v = xs / self.k + self.x0, ys / self.k + self.y0
+        return (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+def silhouette(verts: np.ndarray, faces: np.ndarray, view: View) -> np.ndarray:
+    """Bool [size, size]: the mesh's projection (front-facing triangles in front of the camera).
+
+    A dense mesh (the body: 27k triangles) whose projected triangles are under 1.5 px is splatted
+    (its vertices and triangle centres, then a 3x3 closing: the same outline to a pixel, ~15x
+    faster than filling every triangle); a coarse one (an object) is filled triangle by triangle."""
+    out = np.zeros((view.size, view.size), np.uint8)
+    if len(faces) > 4000 and verts[:, 2].min() > 0.05:
+        uv = view.project(verts)
+        sub = faces[::16]
+        if np.median(np.linalg.norm(uv[sub[:, 0]] - uv[sub[:, 1]], axis=1)) < 1.5:
+            # back-facing points project inside the outline anyway: no culling needed
+            pts = np.concatenate([uv, (uv[faces[:, 0]] + uv[faces[:, 1]] + uv[faces[:, 2]]) / 3])
+            ij = np.round(pts).astype(np.int32)
+            ok = (ij[:, 0] >= 0) & (ij[:, 0] < view.size) & (ij[:, 1] >= 0) & (ij[:, 1] < view.size)
+            out[ij[ok, 1], ij[ok, 0]] = 1
+            return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
+    tri = verts[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    keep = ((n * tri.mean(1)).sum(1) < 0) & (tri[:, :, 2].min(1) > 0.05)
+    if not keep.any():
+        return out.astype(bool)
+    uv = view.project(verts)
+    pts = np.round(uv[faces[keep]] * 4).astype(np.int32)
+    lim = 4 * view.size * 8
+    pts = np.clip(pts, -lim, lim)
+    for t in pts:
+        cv2.fillConvexPoly(out, t, 1, lineType=cv2.LINE_8, shift=2)
+    return out.astype(bool)
+
+
+def masked_iou(sil: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None, valid: np.ndarray) -> float | None:
+    region = valid if ignore is None else valid & ~ignore
+    union = ((sil | mask) & region).sum()
+    return float(((sil & mask) & region).sum() / union) if union else None
+
+
+def contour_points(mask: np.ndarray, max_n: int, rng) -> np.ndarray:
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return np.zeros((0, 2))
+    p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
+    if len(p) > max_n:
+        p = p[rng.choice(len(p), max_n, replace=False)]
+    return p
+
+
+def dist_transform_to(mask: np.ndarray) -> np.ndarray:
+    """Distance (work px) of every pixel to the nearest pixel of ``mask`` (0 inside it)."""
+    if not mask.any():
+        return np.full(mask.shape, float(mask.shape[0]), np.float32)
+    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def mask_boundary(mask: np.ndarray) -> np.ndarray:
+    m = mask.astype(np.uint8)
+    return (m - cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
+
+
+def sample_bilinear(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of a distance map at float points (outside: distance to the border added)."""
+    s = dt.shape[0]
+    q = np.clip(p, 0, s - 1.001)
+    x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
+    fx, fy = q[:, 0] - x0, q[:, 1] - y0
+    v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
+         + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
+    return v + np.linalg.norm(p - q, axis=1)
+
+
+def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0) -> np.ndarray:
+    """Area-uniform points on the mesh [n, 3]."""
+    tri = verts[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(faces), n, p=area / area.sum())
+    a, b = rng.random((2, n))
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[idx]
+    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    tri = verts[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def dist_to_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of points [N,2] to a closed polygon's outline [M,2]."""
+    a, b = poly, np.roll(poly, -1, 0)
+    ab = b - a
+    t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(p[:, None, :] - q, axis=-1).min(1)
+
+
+def rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Axis-angle of a rotation matrix (small-angle safe), without scipy's object overhead."""
+    c = np.clip((np.trace(r) - 1) / 2, -1, 1)
+    a = math.acos(c)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w * (0.5 if a < 1e-6 else a / (2 * math.sin(a))) if a < math.pi - 1e-4 else w * 0 + a * _axis_pi(r)
+
+
+def _axis_pi(r: np.ndarray) -> np.ndarray:
+    k = int(np.argmax(np.diag(r)))
+    v = r[:, k] + np.eye(3)[k]
+    return v / np.linalg.norm(v)
+
+
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle -> matrix."""
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = w / a
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """Tight [x, y, w, h] of a bool mask (OpenCV's boundingRect: ~10x faster than np.nonzero)."""
+    m = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    return np.array(cv2.boundingRect(m), np.float64)
+
+
+def mask_boxes(masks) -> tuple:
+    """Each mask's box (None for a missing mask): worked out once a request (3 ms each at 12 MP)."""
+    return tuple(mask_box(m) if m is not None else None for m in masks)

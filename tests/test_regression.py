@@ -1,0 +1,116 @@
+"""Answers recorded before a refactor, kept as a regression test (issue #28): the served path
+(``hoitg.core.reconstructor.Reconstructor``, no HTTP) on the shipped CC0 sample (docs/sample), as the
+network answers it and as every fit refines it, must give what tests/data/recorded_answers.json holds.
+
+Re-record only for a change that is meant to move answers (a new bundle, a changed fit), and say so in
+the commit: ``.venv/bin/python tests/test_regression.py --record``.
+
+Tolerances: the network's answer to 2e-5 (m, and for R), the refined ones to 2e-4: onnxruntime's
+kernels differ in the last bits between CPU kinds (AVX2, AVX-512), and a fit amplifies that a little;
+a real change moves answers by millimetres to centimetres.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "docs" / "sample"
+RECORD = ROOT / "tests" / "data" / "recorded_answers.json"
+TOL = {"none": 2e-5, "refined": 2e-4}
+
+
+def _flipped(name: str) -> bytes:
+    """A sample file mirrored left-right (another photo with the same bytes every time)."""
+    img = cv2.imread(str(SAMPLE / name), cv2.IMREAD_UNCHANGED)
+    ok, buf = cv2.imencode(".png", img[:, ::-1].copy())
+    assert ok
+    return buf.tobytes()
+
+
+def cases():
+    """name -> (Request fields, refine mode)."""
+    photo, hm, om = ((SAMPLE / f).read_bytes() for f in ("photo.jpg", "human_mask.png", "object_mask.png"))
+    masks = dict(image=photo, object="stool", human_mask=hm, object_mask=om)
+    box = [float(v) for v in cv2.boundingRect((cv2.imread(str(SAMPLE / "object_mask.png"), 0) > 127).astype(np.uint8))]
+    return {
+        "sample_none": (masks, "none"),
+        "sample_all": (masks, "all"),
+        "sample_all_contact_hands": (dict(masks, contact="hands"), "all"),
+        "sample_object_only": (masks, "object"),
+        "sample_box_all": (dict(image=photo, object="stool", human_mask=hm, object_box=box), "all"),
+        "mirrored_all": (dict(image=_flipped("photo.jpg"), object="stool", human_mask=_flipped("human_mask.png"),
+                              object_mask=_flipped("object_mask.png")), "all"),
+    }
+
+
+def summary(answer: dict) -> dict:
+    """The numbers a change must not move: R, T, the camera, the body joints, every 250th human vertex and
+    every 20th object vertex (camera frame, m)."""
+    return {"rotation": answer["object"]["rotation"], "translation": answer["object"]["translation"],
+            "focal_px": answer["camera"]["focal_px"], "principal_px": answer["camera"]["principal_px"],
+            "joints": np.asarray(answer["human"]["joints"])[:22].tolist(),
+            "human_vertices": np.asarray(answer["human"]["vertices"])[::250].tolist(),
+            "object_vertices": np.asarray(answer["object"]["vertices"])[::20].tolist()}
+
+
+def answers() -> dict:
+    from hoitg.core.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.service.settings import default_export_dir
+
+    rec = Reconstructor.open(Bundle.load(default_export_dir()), threads=2)
+    out = {}
+    try:
+        for name, (fields, mode) in cases().items():
+            res = rec(Request(**fields, refine=mode))
+            a = dict(res.answer)
+            a["human"] = dict(a["human"], vertices=res.human_vertices.tolist())
+            a["object"] = dict(a["object"], vertices=res.object_vertices.tolist())
+            out[name] = summary(a)
+    finally:
+        rec.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def now():
+    return answers()
+
+
+@pytest.mark.parametrize("name", list(cases()))
+def test_the_served_path_gives_the_recorded_answer(now, name):
+    want = json.loads(RECORD.read_text())["answers"][name]
+    tol = TOL["none"] if name.endswith("_none") else TOL["refined"]
+    for key, value in want.items():
+        got = np.asarray(now[name][key], np.float64)
+        ref = np.asarray(value, np.float64)
+        assert got.shape == ref.shape, key
+        # pixels (the camera) scale with the photo: relative there, metres elsewhere
+        scale = np.maximum(np.abs(ref), 1.0) if key in ("focal_px", "principal_px") else 1.0
+        worst = float(np.max(np.abs(got - ref) / scale))
+        assert worst <= tol, f"{name}: {key} moved by {worst:.2e} (allowed {tol:.0e}): re-record only if meant"
+
+
+def test_the_recording_would_catch_a_real_change(now):
+    """The test is not vacuous: the answers of different requests differ by far more than the tolerance."""
+    a, b = now["sample_none"], now["sample_all"]
+    assert np.abs(np.asarray(a["translation"]) - np.asarray(b["translation"])).max() > 10 * TOL["refined"]
+    c = now["mirrored_all"]
+    assert np.abs(np.asarray(b["joints"]) - np.asarray(c["joints"])).max() > 10 * TOL["refined"]
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--record"]:
+        sys.exit("usage: python tests/test_regression.py --record   (writes tests/data/recorded_answers.json)")
+    sys.path.insert(0, str(ROOT))
+    from hoitg.core.machine import cpu_info
+
+    RECORD.parent.mkdir(parents=True, exist_ok=True)
+    RECORD.write_text(json.dumps({"recorded_on": cpu_info(), "answers": answers()}, indent=1) + "\n")
+    print(f"wrote {RECORD}")
