@@ -460,10 +460,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     "segment_ms", "warnings", "person"}``. A photo-only request in which the person model finds
     no person is refused (422): the answer would have nothing to do with the photo.
     """
-    from hoitg.core import instances as inst
     from hoitg.core.segment import MaskChain, MaskState
-
-
 
     pre = pre or Preprocessing()
     header = image_header(data, "image")
@@ -483,6 +480,37 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     pool = pool or _Inline  # the caller's (a Reconstructor's), else one after the other here
     early = pool.submit(decode_image, data, "image", max_megapixels, False, header) \
         if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
+    _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+    pm = getattr(segmenter, "person_model", None)
+    wants_person = want_landmarks and kps is None and pm is not None
+    if early is not None:
+        img, reduce, boxes = early.result(), 1, None
+    else:
+        img, reduce, boxes = _late_decode(data, header, st, box, shape, max_megapixels, pre,
+                                          reduced_decode and kind == "jpeg", wants_person)
+    t_decode = time.perf_counter()
+    seg_s = 0.0
+    if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
+        seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
+    landmark_warning = None
+    if wants_person and st.person is None and not st.person_model_ran:
+        t = time.perf_counter()
+        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0], reduce)
+        seg_s += time.perf_counter() - t
+    if boxes is None:  # the masks are final now (where the reduction found both, they were then)
+        boxes = mask_boxes(st.masks)
+    if st.masks[0] is None and st.person_model_ran:
+        raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
+                              "(human_mask) or instances with a person, or a photo in which the person is visible")
+    info = _mask_info(st, shape, boxes, seg_s, landmark_warning)
+    info.update(keypoints=kps, decoded_at=f"1/{reduce}", camera=real_camera)
+    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre, boxes), st.masks, info, t_decode
+
+
+def _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre) -> None:
+    """The masks a request sends (PNG files, else COCO instances) into the mask state ``st``."""
+    from hoitg.core import instances as inst
+
     if hm_bytes is not None or om_bytes is not None:
         given = [(k, raw, what) for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask")))
                  if raw is not None]
@@ -502,46 +530,34 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         for k in range(2):
             if found[k] is not None:
                 st.set(k, found[k], "instances", 1.0)
-    pm = getattr(segmenter, "person_model", None)
-    wants_person = want_landmarks and kps is None and pm is not None
-    # The photo is decoded only now. With ``reduced_decode`` (off by default), where both masks are known and
-    # so the crop box is, a JPEG larger than 2048 px is decoded in the DCT domain at 1/2, 1/4 or 1/8 of its
-    # size while the crop still gets REDUCTION_MARGIN x its 512 px from it, and the person model (when it runs,
-    # for the landmarks) as much of its 256 px crop of the person. It saves little beside the exact decode,
-    # and moves the answers about 4x what re-encoding the photo does (docs/SERVICE.md, "Large photos")
-    reduce, boxes = 1, None
-    if early is not None:
-        img = early.result()
-    else:
-        if reduced_decode and kind == "jpeg" and all(m is not None for m in st.masks):
-            boxes = mask_boxes(st.masks)
-            side = square_crop_box(interaction_box(shape, *st.masks, box, boxes), pre.box_expansion)[2]
-            reduce = jpeg_reduction(side, pre.crop_px)
-            if wants_person:  # BlazePose's landmark crop: the person's box, squared and expanded 1.25x
-                _, _, pw, ph = boxes[0]
-                from hoitg.core.person import LANDMARK_PX, ROI_SCALE
 
-                reduce = min(reduce, jpeg_reduction(ROI_SCALE * max(pw, ph), LANDMARK_PX))
-        img = decode_image(data, "image", max_megapixels, header=header, reduce=reduce)
-    t_decode = time.perf_counter()
-    seg_s = 0.0
-    if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
-        seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
-    landmark_warning = None
-    if wants_person and st.person is None and not st.person_model_ran:
-        t = time.perf_counter()
-        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0], reduce)
-        seg_s += time.perf_counter() - t
-    if boxes is None:  # the masks are final now (where the reduction found both, they were then)
+
+def _late_decode(data, header, st, box, shape, max_megapixels, pre, may_reduce: bool, wants_person: bool):
+    """The photo decoded after the masks -> (RGB, reduction, the masks' boxes or None). With ``reduced_decode``
+    (off by default), where both masks are known and so the crop box is, a JPEG larger than 2048 px is decoded
+    in the DCT domain at 1/2, 1/4 or 1/8 of its size while the network's input still gets REDUCTION_MARGIN x its
+    size from it, and the person model (when it runs, for the landmarks) as much as its own input of the person.
+    It saves little beside the exact decode, and moves the answers about 4x what re-encoding the photo does
+    (docs/SERVICE.md, "Large photos")."""
+    reduce, boxes = 1, None
+    if may_reduce and all(m is not None for m in st.masks):
         boxes = mask_boxes(st.masks)
-    if st.masks[0] is None and st.person_model_ran:
-        raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
-                              "(human_mask) or instances with a person, or a photo in which the person is visible")
+        side = square_crop_box(interaction_box(shape, *st.masks, box, boxes), pre.box_expansion)[2]
+        reduce = jpeg_reduction(side, pre.crop_px)
+        if wants_person:  # BlazePose's landmark crop: the person's box, squared and expanded 1.25x
+            _, _, pw, ph = boxes[0]
+            from hoitg.core.person import LANDMARK_PX, ROI_SCALE
+
+            reduce = min(reduce, jpeg_reduction(ROI_SCALE * max(pw, ph), LANDMARK_PX))
+    return decode_image(data, "image", max_megapixels, header=header, reduce=reduce), reduce, boxes
+
+
+def _mask_info(st, shape, boxes, seg_s: float, landmark_warning) -> dict:
+    """The answer's ``masks`` facts from the final mask state: sources, confidence, time, warnings, person."""
     info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
-            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape, boxes), "keypoints": kps,
-            "decoded_at": f"1/{reduce}", "camera": real_camera}
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape, boxes)}
     info["warnings"].extend(st.notes)
     if landmark_warning:
         info["warnings"].append(landmark_warning)
@@ -550,7 +566,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                                    "segmenter instead: check it (return_masks=1) or send human_mask")
     if st.person is not None:
         info["person"] = person_summary(st.person)
-    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre, boxes), st.masks, info, t_decode
+    return info
 
 
 SENSOR_35MM_DIAGONAL_MM = 43.2666  # a 36 x 24 mm frame

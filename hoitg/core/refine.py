@@ -142,6 +142,23 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
 # ------------------------------------------------------------------ object
 
 
+def _free_outline(om, occluder, valid, rng, n: int = 100) -> np.ndarray:
+    """Up to ``n`` points (pixel centres) of the object mask's outline on its convex hull, away from the
+    ``occluder`` and inside the photo: where the projected object's outline must lie."""
+    edge = contour_points(om, 600, rng)
+    if len(edge) >= 3:
+        hull_m = cv2.convexHull(edge.astype(np.float32))[:, 0, :].astype(np.float64)
+        edge = edge[dist_to_polygon(edge, hull_m) < 1.5]
+    if occluder is not None and len(edge):
+        near = cv2.dilate(occluder.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
+    if len(edge):
+        edge = edge[valid[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
+    if len(edge) > n:
+        edge = edge[rng.choice(len(edge), n, replace=False)]
+    return edge + 0.5
+
+
 def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, human_verts=None,
                human_normals=None, contact_idx=None, contact_d0=None, rng=None, max_nfev: int = 20):
     """R, T of the object that best match its mask (``occluder``: pixels where the person may hide it)."""
@@ -162,18 +179,7 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # coverage: the mask's outline where nothing hides it (the points of its contour on its convex
     # hull, away from the person) must lie on the outline of the projected object (the convex hull
     # of its projected points): both hulls, so a silhouette neither too large nor too small wins
-    edge = contour_points(om, 600, rng)
-    if len(edge) >= 3:
-        hull_m = cv2.convexHull(edge.astype(np.float32))[:, 0, :].astype(np.float64)
-        edge = edge[dist_to_polygon(edge, hull_m) < 1.5]
-    if occluder is not None and len(edge):
-        near = cv2.dilate(occluder.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-        edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
-    if len(edge):
-        edge = edge[valid[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
-    if len(edge) > 100:
-        edge = edge[rng.choice(len(edge), 100, replace=False)]
-    m_pts = edge + 0.5
+    m_pts = _free_outline(om, occluder, valid, rng)
     z = max(float(t0[2]), 0.2)
     px_per_m = view.fx / z
     tree_h, near_h = None, None

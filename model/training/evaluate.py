@@ -233,10 +233,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     and translation errors, the segmenter's mask IoU and the time of each stage."""
     import time
 
-    import torch
     from tqdm import tqdm
 
-    from hoitg.core.geometry import axis_angle_to_matrix
     from hoitg.model.training.segmenter import iou
     from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary
     from hoitg.core.reconstructor import Reconstructor
@@ -318,14 +316,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         # its parts: along the camera's z axis (depth: what an outline tells least) and across it
         t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
         t_err = float(np.linalg.norm(t_vec) * 100)
-        with torch.no_grad():
-            gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
-                      torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
-        gv = gv.numpy().astype(np.float64)
-        gv = gv + gt["pelvis_cam"]
-        tmpl = bundle.catalog.objects[oid]
-        go = tmpl.vertices @ gt["object_rotation"].T + gt["object_translation"]
-        contacts = np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
+        gv, go, tmpl, contacts = _truth(body, bundle, gt)
         rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
                               res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
                               contact_on=contact_on))
@@ -359,6 +350,22 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                       "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
     rec.close()
     return rows, extra
+
+
+def _truth(body, bundle, gt: dict):
+    """A scene's ground truth in its camera: the human's vertices, the object's, its template and the
+    per-vertex contacts."""
+    import torch
+
+    from hoitg.core.geometry import axis_angle_to_matrix
+
+    with torch.no_grad():
+        gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
+                  torch.from_numpy(axis_angle_to_matrix(gt["pose"])[None].astype(np.float32)))["vertices"][0]
+    gv = gv.numpy().astype(np.float64) + gt["pelvis_cam"]
+    tmpl = bundle.catalog.objects[int(gt["object_id"])]
+    go = tmpl.vertices @ gt["object_rotation"].T + gt["object_translation"]
+    return gv, go, tmpl, np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
 
 
 def wrong_start(res, seed: int, shift_m: float = 0.30) -> None:
