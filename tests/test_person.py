@@ -390,3 +390,49 @@ def test_the_converter_rebuilds_the_shipped_person_model_exactly(tmp_path):
         assert gi.keys() == wi.keys() and all(np.array_equal(gi[k], wi[k]) and gi[k].dtype == wi[k].dtype for k in gi)
         assert [o.SerializeToString() for o in got.graph.output] == [o.SerializeToString() for o in want.graph.output]
         assert info["ops"]["CONV_2D"] > 40 and "DEQUANTIZE" in info["ops"]
+
+
+def _two_astronauts(person_model):
+    """The astronaut beside her mirror image, and each one's person mask (the person model's own, on the
+    single photo): two people in one photo."""
+    a = astronaut()
+    m = person_model.run(a).mask
+    two = np.concatenate([a, a[:, ::-1]], 1).copy()
+    z = np.zeros_like(m)
+    return a, two, np.concatenate([m, z], 1), np.concatenate([z, m[:, ::-1]], 1)
+
+
+def test_the_landmarks_are_the_masked_persons_where_two_people_are_in_the_photo(person_model):
+    """Where the detector's most confident person is not the one the request's mask shows, the detection
+    that overlaps the mask is used (before: no landmarks, and a warning)."""
+    from hoitg.core.preprocess import find_landmarks, landmarks_on_mask
+
+    a, two, left, right = _two_astronauts(person_model)
+    w = a.shape[1]
+    top = person_model.run(two)
+    on_right = top.box_xyxy[0] > w  # which of the two the detector prefers
+    for mask, side in ((left, "left"), (right, "right")):
+        got, warning = find_landmarks(person_model, two, mask)
+        assert warning is None and got is not None, side
+        x = float(np.median(got.landmarks_px[:, 0]))
+        assert (x > w) == (side == "right"), (side, x)
+        assert landmarks_on_mask(got, mask) >= 0.9
+    assert on_right in (True, False)
+
+
+def test_a_person_the_detector_cannot_see_gets_landmarks_from_the_masks_box(person_model):
+    """The detector keys on the face: with the left astronaut's face painted over and the right one's kept,
+    the detector sees only the right one; the left one's mask still gets landmarks (the landmark model on
+    the mask's box), on her side and on her mask. (How
+    well they fit: the real photo of a man seen from behind, docs/SERVICE.md.)"""
+    from hoitg.core.preprocess import LANDMARKS_ON_MASK, find_landmarks, landmarks_on_mask
+
+    a, two, left, _ = _two_astronauts(person_model)
+    x0, y0, x1, y1 = (int(v) for v in person_model.run(a).box_xyxy)  # the detection box: her face and hair
+    two[y0:y1, x0:x1] = two[y0:y1, x0:x1].reshape(-1, 3).mean(0).astype(np.uint8)
+    assert person_model.run(two).box_xyxy[0] > a.shape[1]  # only the right one is detected
+    assert person_model.run(two, prefer_xyxy=[0, 0, a.shape[1], a.shape[0]]) is None  # none on the left
+    got, warning = find_landmarks(person_model, two, left)
+    assert warning is None and got is not None
+    assert np.median(got.landmarks_px[:, 0]) < a.shape[1]
+    assert landmarks_on_mask(got, left) >= LANDMARKS_ON_MASK

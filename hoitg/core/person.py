@@ -33,6 +33,7 @@ import numpy as np
 from hoitg.core.joints import BLAZEPOSE_NAMES as LANDMARK_NAMES  # BlazePose's 33, in its order
 
 DETECTOR_PX = 224
+PREFER_MIN_IOU = 0.3  # a detection is the preferred person's where its box overlaps theirs this much
 LANDMARK_PX = 256
 NUM_LANDMARKS = 33
 MIN_DETECTION_SCORE = 0.5
@@ -138,8 +139,10 @@ class PersonModel:
         self.anchors = ssd_anchors()
 
     # ----------------------------------------------------------------- detection
-    def detect(self, rgb: np.ndarray):
-        """-> (score, box [4] normalised xyxy, keypoints [4, 2] normalised) of the best person, or None."""
+    def detect(self, rgb: np.ndarray, prefer_xyxy=None):
+        """-> (score, box [4] normalised xyxy, keypoints [4, 2] normalised) of the best person, or None. With
+        ``prefer_xyxy`` (a box in photo px: the person a request's mask shows), the detection that overlaps it
+        most (IoU at least PREFER_MIN_IOU) instead of the most confident one."""
         h, w = rgb.shape[:2]
         side = max(w, h)
         pad_x, pad_y = (1 - w / side) / 2, (1 - h / side) / 2
@@ -158,13 +161,20 @@ class PersonModel:
         kps = r[:, 4:12].reshape(-1, 4, 2) + a[:, None, :]
         s = scores[keep]
         top = int(np.argmax(s))
+        sx, sy = 1 - 2 * pad_x, 1 - 2 * pad_y
+        if prefer_xyxy is not None:  # the preferred box in the detector's letterboxed square
+            px0, py0, px1, py1 = (float(v) for v in prefer_xyxy)
+            want = np.array([px0 / w * sx + pad_x, py0 / h * sy + pad_y, px1 / w * sx + pad_x, py1 / h * sy + pad_y])
+            overlap = _iou(want, boxes)
+            top = int(np.argmax(overlap + 1e-6 * s))
+            if overlap[top] < PREFER_MIN_IOU:
+                return None
         iou = _iou(boxes[top], boxes)
         cand = iou > NMS_IOU
         wts = s[cand][:, None]
         box = (boxes[cand] * wts).sum(0) / wts.sum()
         kp = (kps[cand] * wts[:, :, None]).sum(0) / wts.sum()
         # letterbox removal
-        sx, sy = 1 - 2 * pad_x, 1 - 2 * pad_y
         box = np.array([(box[0] - pad_x) / sx, (box[1] - pad_y) / sy, (box[2] - pad_x) / sx, (box[3] - pad_y) / sy])
         kp = np.stack([(kp[:, 0] - pad_x) / sx, (kp[:, 1] - pad_y) / sy], 1)
         return float(s[top]), box, kp
@@ -185,14 +195,31 @@ class PersonModel:
         return Region(float(nx * f(w)), float(ny * f(h)), float(nw * f(w)), float(nh * f(h)), float(rot))
 
     # ----------------------------------------------------------------- landmarks
-    def run(self, rgb: np.ndarray) -> PersonResult | None:
-        """The person in an RGB uint8 photo, or None when the detector or the landmark model finds none."""
+    def run(self, rgb: np.ndarray, prefer_xyxy=None) -> PersonResult | None:
+        """The person in an RGB uint8 photo, or None when the detector or the landmark model finds none;
+        ``prefer_xyxy``: the person in that box (``detect``)."""
         h, w = rgb.shape[:2]
-        det = self.detect(rgb)
+        det = self.detect(rgb, prefer_xyxy)
         if det is None:
             return None
         score, box, kp = det
-        region = self.region_from_keypoints(kp, w, h)
+        return self.landmarks_in(rgb, self.region_from_keypoints(kp, w, h), score, box)
+
+    def run_in_box(self, rgb: np.ndarray, xyxy) -> PersonResult | None:
+        """The landmark model on the region of a person's box (photo px; upright, squared and expanded as
+        MediaPipe's region is), without the detector: for a person the detector cannot see (its detector
+        keys on the face: a person seen from behind). None where the landmark model finds nobody there."""
+        x0, y0, x1, y1 = (float(v) for v in xyxy)
+        side = max(x1 - x0, y1 - y0) * ROI_SCALE
+        h, w = rgb.shape[:2]
+        box = np.array([x0 / w, y0 / h, x1 / w, y1 / h])
+        # (re-running it on the region its own alignment points give, as MediaPipe tracks a person from frame to
+        # frame, was tried: on the real photo of a man seen from behind the human IoU fell 0.747 -> 0.720)
+        return self.landmarks_in(rgb, Region((x0 + x1) / 2, (y0 + y1) / 2, side, side, 0.0), 0.0, box)
+
+    def landmarks_in(self, rgb: np.ndarray, region: Region, score: float, box) -> PersonResult | None:
+        """The landmark model on ``region`` of the photo (``box``: the detection, normalised xyxy)."""
+        h, w = rgb.shape[:2]
         tensor = region.warp(rgb, LANDMARK_PX, LANDMARK_BORDER).astype(np.float32) / 255.0
         outs = self.landmarks.run(None, {"input": tensor[None]})
         raw_lm, flag, seg, heat, world = (o[0] for o in outs)

@@ -589,6 +589,17 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     share = landmarks_on_mask(person, person_mask)
     if share >= LANDMARKS_ON_MASK:
         return person, None
+    # the detector's most confident person is someone else: the detection that overlaps the mask's person,
+    # else (the detector keys on faces: a person seen from behind) the landmark model on the mask's box; kept
+    # only where those landmarks lie on the mask
+    x, y, bw, bh = mask_box(person_mask)
+    xyxy = np.array([x, y, x + bw, y + bh]) / reduce
+    for find in (lambda: person_model.run(img, prefer_xyxy=xyxy), lambda: person_model.run_in_box(img, xyxy)):
+        other = find()
+        if other is not None:
+            other = other.scaled(reduce) if reduce > 1 else other
+            if landmarks_on_mask(other, person_mask) >= LANDMARKS_ON_MASK:
+                return other, None
     return None, (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% on it): "
                   "another person? They were not used; send keypoints for this person")
 

@@ -124,9 +124,13 @@ class PersonSegmenter:
 
         self.model = PersonModel(detector, landmarks, threads)
 
-    def run(self, image: np.ndarray):
+    def run(self, image: np.ndarray, prefer_xyxy=None):
         """-> PersonResult or None (no person in the photo)."""
-        return self.model.run(image)
+        return self.model.run(image, prefer_xyxy)
+
+    def run_in_box(self, image: np.ndarray, xyxy):
+        """-> PersonResult or None: the landmark model on a person's box (``PersonModel.run_in_box``)."""
+        return self.model.run_in_box(image, xyxy)
 
 
 @dataclass
