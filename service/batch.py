@@ -537,14 +537,7 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
     failures = [{"name": r.name, "reason": "; ".join(r.problems)} for r in bad]
     if strict and bad:
         return {"refused": True, "failures": failures, "total": len(rows)}
-    todo, skipped = [], 0
-    for r in rows:
-        if r.problems:
-            continue
-        if not overwrite and outputs_valid(out, r.name):
-            skipped += 1
-        else:
-            todo.append(r)
+    todo, skipped = _to_do(rows, out, overwrite)
     lat, done, interrupted = [], 0, False
     stop = threading.Event()
     t0 = time.perf_counter()
@@ -565,15 +558,7 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
             s["summary_unwritten"] = str(e)  # OUT itself is what failed: the caller prints the summary
         return s
 
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        def on_sigint(signum, frame):
-            if stop.is_set():
-                raise KeyboardInterrupt
-            stop.set()
-            print("\nstopping: finishing the images in flight (Ctrl-C again to abort)", file=sys.stderr)
-
-        previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = _stop_on_sigint(stop)
     bar = tqdm(total=len(todo), desc="batch", unit="img", disable=not progress)
     write_error = None
     last = time.monotonic()
@@ -604,6 +589,37 @@ def run_batch(rows: list[Row], runner, out: Path, overwrite: bool = False, stric
         s["error"] = write_error
         return s
     return summary("interrupted" if interrupted or stop.is_set() else "finished")
+
+
+def _to_do(rows: list[Row], out: Path, overwrite: bool) -> tuple[list[Row], int]:
+    """The valid rows still to run, and how many are skipped (their outputs are in OUT and whole)."""
+    todo, skipped = [], 0
+    for r in rows:
+        if r.problems:
+            continue
+        if not overwrite and outputs_valid(out, r.name):
+            skipped += 1
+        else:
+            todo.append(r)
+    return todo, skipped
+
+
+def _stop_on_sigint(stop):
+    """On the main thread: the first SIGINT sets ``stop``, a second raises KeyboardInterrupt. -> the handler it
+    replaced (None off the main thread, where signals cannot be caught)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_sigint(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print("\nstopping: finishing the images in flight (Ctrl-C again to abort)", file=sys.stderr)
+
+    return signal.signal(signal.SIGINT, on_sigint)
 
 
 def make_runner(args):

@@ -166,12 +166,13 @@ def test_the_cycle_check_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": set()}) == []
 
 
-# Functions still over 80 lines (issue #28 asks for none; prepare_inputs and fit_object were split in session 11):
+# Functions still over 80 lines (issue #28 asks for none; prepare_inputs, fit_object and run_batch were split
+# in session 11):
 # each may only shrink, and no other may join them.
 LONG_FUNCTIONS = {"hoitg/core/pose.py:fit_pose": 180, "service/app.py:create_app": 142,
-                  "service/batch.py:run_batch": 86, "service/bench.py:bench_service": 117,
+                  "service/bench.py:bench_service": 117,
                   "service/guard.py:__call__": 127, "model/body/build_anny.py:build": 107,
-                  "model/training/evaluate.py:_evaluate_chain": 124, "model/training/train.py:train": 125}
+                  "model/training/evaluate.py:_evaluate_chain": 106, "model/training/train.py:train": 125}
 
 
 def test_no_new_function_over_80_lines():

@@ -238,30 +238,12 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.model.training.segmenter import iou
     from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary
     from hoitg.core.reconstructor import Reconstructor
-    from hoitg.core.refine import landmarks_for_fit, needs_landmarks
-    from hoitg.core.segment import MaskChain, MaskState, build_chain
+    from hoitg.core.refine import landmarks_for_fit
+    from hoitg.core.segment import MaskState
 
     from hoitg.core.pose import landmark_error_px, pa_mpjpe
 
-    if landmarks not in LANDMARKS:
-        raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
-    person_model = None
-    # auto: the person model's landmarks wherever the refinement uses them, as the service does
-    if landmarks == "auto" and needs_landmarks(refine) and masks != "predicted":
-        landmarks = "person" if bundle.manifest.get("person_model") else "none"
-    if landmarks == "person" and masks != "predicted":
-        found = [s for s in build_chain(bundle, threads=threads, use_bundled=False).segmenters
-                 if s.source == "person_model"]
-        if not found:
-            raise ValueError(f"{bundle.root} has no person model (person/): --landmarks person needs it")
-        person_model = found[0]
-    chain = MaskChain()
-    if masks == "predicted":
-        opts = dict(seg_options or {})
-        chain = build_chain(bundle, threads=threads, **opts)
-        if not chain:
-            raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
-                             "and no external segmenter was given")
+    landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
     rec = Reconstructor(bundle, runtime, chain, refine)  # the service's two halves, the network between
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
@@ -350,6 +332,33 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                       "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
     rec.close()
     return rows, extra
+
+
+def _landmarks_and_chain(bundle, masks: str, landmarks: str, refine: str, threads: int, seg_options):
+    """-> (the landmarks' source, the person model or None, the mask chain) of an evaluation: ``auto`` is the
+    person model's landmarks wherever the refinement uses them, as the service does; ``--masks predicted``
+    runs the bundle's mask chain."""
+    from hoitg.core.refine import needs_landmarks
+    from hoitg.core.segment import MaskChain, build_chain
+
+    if landmarks not in LANDMARKS:
+        raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
+    person_model = None
+    if landmarks == "auto" and needs_landmarks(refine) and masks != "predicted":
+        landmarks = "person" if bundle.manifest.get("person_model") else "none"
+    if landmarks == "person" and masks != "predicted":
+        found = [s for s in build_chain(bundle, threads=threads, use_bundled=False).segmenters
+                 if s.source == "person_model"]
+        if not found:
+            raise ValueError(f"{bundle.root} has no person model (person/): --landmarks person needs it")
+        person_model = found[0]
+    chain = MaskChain()
+    if masks == "predicted":
+        chain = build_chain(bundle, threads=threads, **dict(seg_options or {}))
+        if not chain:
+            raise ValueError(f"{bundle.root} has no segmenter.onnx (add one with 'hoitg export-segmenter') "
+                             "and no external segmenter was given")
+    return landmarks, person_model, chain
 
 
 def _truth(body, bundle, gt: dict):
