@@ -115,8 +115,8 @@ def test_the_same_request_gives_the_same_answer_and_tiny_changes_do_not_flip_it(
     np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-9)
     np.testing.assert_allclose(a.translation, b.translation, atol=1e-9)
     # the network's outputs moved by 1e-5: the same answer (no other hypothesis wins)
-    c = search(catalog, "suitcase", r_true, t_true, rotation_from_vector(np.full(3, 1e-5)) @ r_net, t_net + 1e-5, human_v, faces,
-               joints, contact=[])[0]
+    nudged = rotation_from_vector(np.full(3, 1e-5)) @ r_net
+    c = search(catalog, "suitcase", r_true, t_true, nudged, t_net + 1e-5, human_v, faces, joints, contact=[])[0]
     tmpl = catalog["suitcase"]
     assert adds(tmpl.vertices @ c.rotation.T + c.translation, tmpl.vertices @ a.rotation.T + a.translation) < 0.005
     # and the search found the rendered pose from a start 70 degrees off (up to the box's look-alike flips:

@@ -299,7 +299,8 @@ def test_unet_person_counts_only_when_sure(tiny_data):
     warning), and a photo-only noise image is still refused."""
     from hoitg.core.bundle import Bundle
     from hoitg.model.data.dataset import SynthDataset
-    from hoitg.core.preprocess import InputError, prepare_inputs
+    from hoitg.core.errors import InputError
+    from hoitg.core.preprocess import prepare_inputs
     from hoitg.core.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
     from hoitg.service.settings import default_export_dir
 

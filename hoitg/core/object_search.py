@@ -516,7 +516,8 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
 
 
 def _rounded(r, t, step: float = 1e-3):
-    return rotation_from_vector(np.round(rotation_vector(r) / step) * step), np.round(np.asarray(t, np.float64) / step) * step
+    r = rotation_from_vector(np.round(rotation_vector(r) / step) * step)
+    return r, np.round(np.asarray(t, np.float64) / step) * step
 
 
 def _angle(r1, r2) -> float:

@@ -581,9 +581,10 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     (Tried in session 6: running the landmark model on the mask's own region where the detector
     finds nobody. On the first 50 fresh renders it fitted 48% of the people instead of 30% and made
     the 3D worse: PA-MPJPE +4.5%, Chamfer +4% / +9%, object translation +14%; not kept.)"""
-    person = person_model.run(img)
-    if person is not None and reduce > 1:  # ``img`` was decoded at 1/reduce: back to the photo's pixels
-        person = person.scaled(reduce)
+    def in_photo(p):  # ``img`` was decoded at 1/reduce: back to the photo's pixels
+        return p.scaled(reduce) if p is not None and reduce > 1 else p
+
+    person = in_photo(person_model.run(img))
     if person is None or person_mask is None:
         return person, None
     share = landmarks_on_mask(person, person_mask)
@@ -595,11 +596,9 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     x, y, bw, bh = mask_box(person_mask)
     xyxy = np.array([x, y, x + bw, y + bh]) / reduce
     for find in (lambda: person_model.run(img, prefer_xyxy=xyxy), lambda: person_model.run_in_box(img, xyxy)):
-        other = find()
-        if other is not None:
-            other = other.scaled(reduce) if reduce > 1 else other
-            if landmarks_on_mask(other, person_mask) >= LANDMARKS_ON_MASK:
-                return other, None
+        other = in_photo(find())
+        if other is not None and landmarks_on_mask(other, person_mask) >= LANDMARKS_ON_MASK:
+            return other, None
     return None, (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% on it): "
                   "another person? They were not used; send keypoints for this person")
 

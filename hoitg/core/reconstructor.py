@@ -83,7 +83,7 @@ class Reconstructor:
 
     def prepare(self, req: Request) -> Prepared:
         """Everything before the network. Raises UnknownObjectError (the object), FieldError (refine,
-        contact) and hoitg.core.preprocess.InputError (the files and the other fields)."""
+        contact) and hoitg.core.errors.InputError (the files and the other fields)."""
         from hoitg.core.object_search import parse_contact
         from hoitg.core.preprocess import prepare_inputs
 

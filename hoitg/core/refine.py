@@ -36,7 +36,6 @@ from hoitg.core.work_grid import (View, contour_points, dist_to_polygon, dist_tr
                                   surface_samples, vertex_normals)
 
 
-
 class RefineMode(str, Enum):
     """A request's ``refine``: which fits run after the network (``FITS``); case and spaces are forgiven."""
 

@@ -25,7 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.model.data.behave import BehaveError, behave_arguments, sample_from_fits  # noqa: F401 - behave_arguments: the CLI's
+from hoitg.model.data.behave import BehaveError, sample_from_fits
+from hoitg.model.data.behave import behave_arguments  # noqa: F401 - 'hoitg behave' reads its flags here
 from hoitg.model.data.behave import behave_cli as behave_release_cli
 
 log = logging.getLogger("hoitg.annotations")
