@@ -215,3 +215,42 @@ def test_the_person_moves_out_of_an_object_that_sinks_into_it(person):
     assert np.array_equal(moved.rotation, r) and np.array_equal(moved.translation, t)  # the object stays
     kept = separate(scene, fit, lambda d: 0.05)  # every move would cost the person's agreement
     assert kept is fit
+
+
+def test_an_object_sunk_into_the_body_is_fitted_out_against_it(person):
+    """A box whose mask shows it against the belly, started 4.5 cm under the skin: the wall fit alone brings its
+    dense samples out (penetration under the tolerance) and raises its score; the whole settling step (the push
+    out, then the wall fit) moves it toward the camera by about that much with its outline kept; a pose that
+    does not sink in comes back as it is."""
+    from hoitg.core.object_search import ObjectFit, PENETRATION_TOL_M, Scene, _wall_fit, score_pose, settle
+    from hoitg.core.joints import JOINT_NAMES
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["boxmedium"]
+    belly = joints[JOINT_NAMES.index("spine1")]
+    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
+    half = float(np.ptp(tmpl.vertices[:, 2])) / 2
+    r = np.eye(3)
+    t_true = np.array([belly[0], belly[1], front - half - 0.005])  # its back face 5 mm in front of the skin
+    om = render(tmpl.vertices @ r.T + t_true, tmpl.faces)  # in front of the person
+    hm = render(human_v, faces) & ~om
+    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+
+    def fit_at(t):
+        s, iou, c, pen = score_pose(scene, r, t)
+        return ObjectFit(r, t, s, iou, c, pen, "search", ["hands"], "request")
+
+    def dense_pen(f):
+        return float(scene.penetration(scene.pts_dense @ f.rotation.T + f.translation).max())
+
+    sunk = fit_at(t_true + np.array([0.0, 0.0, 0.045]))
+    assert dense_pen(sunk) > 0.03
+    walled = _wall_fit(scene, sunk)
+    assert dense_pen(walled) <= PENETRATION_TOL_M and walled.score > sunk.score
+    out = settle(scene, sunk)
+    assert dense_pen(out) <= PENETRATION_TOL_M
+    assert -0.07 < out.translation[2] - sunk.translation[2] < -0.025  # toward the camera
+    assert np.linalg.norm(out.translation[:2] - sunk.translation[:2]) < 0.01
+    assert out.iou >= sunk.iou - 0.02 and out.score > walled.score
+    free = fit_at(t_true - np.array([0.0, 0.0, 0.02]))
+    assert _wall_fit(scene, free) is free and settle(scene, free) is free

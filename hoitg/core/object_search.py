@@ -32,7 +32,10 @@ photo agrees with it.
    agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
    min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)``. The
    best score is the answer; where it sinks into the body it is pushed out (along the body's normals, or
-   along its viewing ray, which keeps its outline) if that does not lower its score. Every random draw is
+   along its viewing ray, which keeps its outline) if that does not lower its score, and what still sinks in
+   (tested on 2,000 surface samples, as densely as a user's check would) is fitted once more against the
+   body as a wall (``_wall_fit``: silhouette, contact, depth order, every sunk sample pushed out), kept where
+   the score with that dense penetration does not fall. Every random draw is
    seeded and the local fits start from poses rounded to 1 mm / 1 mrad: the same request gives the same
    answer, and float noise of the network's outputs does not flip it.
 """
@@ -297,6 +300,7 @@ class Scene:
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]
+        self.pts_dense = surface_samples(tmpl_v, tmpl_f, 2000, seed + 1)
         self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
         self.contact_sets = _contact_sets(joints, parts)
         # which of the point sets is a hand (both_hands/hands give one set per hand)
@@ -483,12 +487,24 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
     return t + steps[int(np.argmin(cost))] * ray
 
 
+def _outline_and_contact(scene: Scene, p3: np.ndarray, px_per_m: float) -> list:
+    """The local fits' residuals (fine grid px) for the object's points p3: each point inside the mask or where
+    the person may hide it, the mask's free outline on the projected outline, the touching parts' excess."""
+    uv = scene.fine.project(p3)
+    res = [sample_bilinear(scene.grids["fine"]["dt_allowed"], uv) / math.sqrt(len(uv))]
+    if len(scene.edge):
+        hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
+        res.append(dist_to_polygon(scene.edge, hull) / math.sqrt(len(scene.edge)))
+    c = scene.contact_m(p3)
+    if c is not None:
+        res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
+    return res
+
+
 def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
-    g = scene.grids["fine"]
     px_per_m = float(scene.fine.fx / max(t0[2], 0.2))
     pts = scene.pts[::3]
-    edge = scene.edge
 
     def pose(x):
         return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
@@ -496,14 +512,7 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     def fun(x):
         r, t = pose(x)
         p3 = pts @ r.T + t
-        uv = scene.fine.project(p3)
-        res = [sample_bilinear(g["dt_allowed"], uv) / math.sqrt(len(uv))]
-        if len(edge):
-            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-            res.append(dist_to_polygon(edge, hull) / math.sqrt(len(edge)))
-        c = scene.contact_m(p3)
-        if c is not None:
-            res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
+        res = _outline_and_contact(scene, p3, px_per_m)
         few = p3[::3]
         res.append(scene.penetration(few) * px_per_m / math.sqrt(len(few)) * 2)
         res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
@@ -616,7 +625,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
             s, iou, c, pen = score_pose(scene, rr, tt)
             if s > best.score + 1e-9:
                 best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
-    best = _push_out(scene, best)
+    best = settle(scene, best)
     if human_shift_cost is not None:
         best = separate(scene, best, human_shift_cost)
     return best
@@ -653,6 +662,77 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
         return fit
     d, pen = best
     return replace(fit, contact_m=scene.contact_m(p3 - d), penetration_m=pen, human_shift=d)
+
+
+def settle(scene: Scene, fit: ObjectFit) -> ObjectFit:
+    """The chosen pose out of the body where it sinks in: pushed out rigidly (``_push_out``), then what still
+    sinks in fitted against the body as a wall (``_wall_fit``); each kept only where the score allows."""
+    return _wall_fit(scene, _push_out(scene, fit))
+
+
+WALL_PX_PER_M = 4.0  # _wall_fit: a sunk point's depth weighs this many work px per cm of the object's size
+
+
+def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
+    """The chosen pose fitted once more (6 DoF, small) with the body's surface as a wall: its silhouette on the
+    mask and the contact as in the local fit, and every one of the object's dense surface samples that lies
+    inside the body pushed out (its depth inside, strongly weighted). Kept where it lowers the penetration
+    on the dense samples and the selection's score, with the penetration measured on them, does not fall
+    (the score decides: a pose out of the body that loses more of the mask than the penetration's cost is not
+    taken)."""
+    if scene.near is None:
+        return fit
+    dense = scene.pts_dense
+    pen0 = float(scene.penetration(dense @ fit.rotation.T + fit.translation).max())
+    if pen0 <= PENETRATION_TOL_M:
+        return fit
+    lim = np.array([0.15, 0.15, 0.15, 0.08, 0.08, 0.08])
+    # only the samples the bounded move can bring into the body: those near it now
+    reach = lim[3:].max() * math.sqrt(3) + lim[:3].max() * scene.radius + 0.02
+    near_d, _ = scene.tree_h.query(dense @ fit.rotation.T + fit.translation, distance_upper_bound=reach)
+    dense = dense[np.isfinite(near_d)]
+    r0, t0 = fit.rotation, np.asarray(fit.translation, np.float64)
+    px_per_m = float(scene.fine.fx / max(t0[2], 0.2))
+    pts = scene.pts[::3]
+
+    def pose(x):
+        return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
+
+    pairs = {}
+
+    def sunk(x, p3):
+        """Each sample's depth inside the body by its nearest body vertex, the pairs found again only where x
+        moved beyond a finite-difference step (the Jacobian's columns keep them, as in ICP)."""
+        if "x" not in pairs or np.abs(x - pairs["x"]).max() > 2.5e-3:
+            d, q = scene.tree_h.query(p3, distance_upper_bound=0.15)
+            pairs.update(x=x.copy(), hit=np.isfinite(d), q=scene.near[np.where(np.isfinite(d), q, 0)])
+        q = pairs["q"]
+        return np.where(pairs["hit"], np.maximum(0.0, -((p3 - scene.hv[q]) * scene.hn[q]).sum(1)), 0.0)
+
+    def fun(x):
+        r, t = pose(x)
+        p3 = pts @ r.T + t
+        res = _outline_and_contact(scene, p3, px_per_m)
+        few = p3[::3]
+        res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
+        depth = np.maximum(0.0, sunk(x, dense @ r.T + t) - 0.5 * PENETRATION_TOL_M)
+        res.append(depth * px_per_m * WALL_PX_PER_M)
+        return np.concatenate(res)
+
+    sol = least_squares(fun, np.zeros(6), loss="linear", diff_step=1e-3, max_nfev=max_nfev, bounds=(-lim, lim))
+    r, t = pose(sol.x)
+    pen = float(scene.penetration(scene.pts_dense @ r.T + t).max())
+    _, iou, c, _ = score_pose(scene, r, t)
+
+    def score(iou_, c_, pen_):  # the selection's score, with the penetration on the dense samples
+        if fit.source == "network":
+            return network_score(iou_, fit.trust, pen_)
+        return iou_ - contact_penalty(c_) - penetration_penalty(pen_)
+
+    s = score(iou, c, pen)
+    if pen >= pen0 or s < score(fit.iou, fit.contact_m, pen0):
+        return fit
+    return replace(fit, rotation=r, translation=t, score=s, iou=iou, contact_m=c, penetration_m=pen)
 
 
 def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.08) -> ObjectFit:
