@@ -285,3 +285,19 @@ def test_the_pose_solver_recovers_known_parameters_despite_outliers_and_keeps_it
     bounded = soft_l1_lm(residuals, start, np.arange(4), lo, hi, 60, f_scale=3.0)
     assert bounded[2] == pytest.approx(5.0)
     assert np.all(bounded[:4] >= lo) and np.all(bounded[:4] <= hi)
+
+
+def test_a_fit_can_start_where_another_ended(body):
+    """``PoseFit.x`` is the fitted change itself (deforming the network's mesh by it gives the fit's mesh), and a
+    fit started there (``start=``, as the fit with the person's mask starts from the landmarks' fit where its
+    own start led it elsewhere) stays at that optimum and is still judged against the network's pose."""
+    rng = np.random.default_rng(11)
+    betas, rot_net, v, j, _, lms, bones = scene(body, rng, perturb=True)
+    fit = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones)
+    assert fit.accepted and fit.x is not None
+    v_x, j_x = deform(body, betas, rot_net, fit.x, v, j)
+    assert np.abs(v_x - fit.vertices).max() < 1e-9 and np.abs(j_x - fit.joints).max() < 1e-9
+    again = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones, start=fit.x)
+    assert again.accepted and again.error_network_px == fit.error_network_px
+    assert again.error_fit_px <= fit.error_fit_px + 0.05
+    assert np.linalg.norm(again.joints[:22] - fit.joints[:22], axis=1).max() < 0.005

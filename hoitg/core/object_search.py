@@ -384,6 +384,11 @@ class Scene:
         out[hit] = np.maximum(0.0, -((p3[hit] - self.hv[qi]) * self.hn[qi]).sum(1))
         return out
 
+    def sunk_m(self, r, t) -> float:
+        """How deep the object at (r, t) sinks into the body at most (m), on its 2,000 dense surface samples:
+        as densely as a user's check, which a few hundred samples miss (a chair's leg in a thigh)."""
+        return float(self.penetration(self.pts_dense @ np.asarray(r).T + t).max())
+
     def order(self, p3: np.ndarray, grid: str = "fine") -> np.ndarray:
         """Per point: how far (m, beyond 2 cm) it lies in front of the person's surface where it projects
         onto the person's pixels (away from the person's outline), 0 elsewhere. (The converse, the object's
@@ -560,7 +565,7 @@ def score_pose(scene: Scene, r, t):
     p3 = scene.pts @ r.T + t
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
-    pen = float(scene.penetration(p3[::2]).max())
+    pen = scene.sunk_m(r, t)
     return iou - contact_penalty(c) - penetration_penalty(pen), iou, c, pen
 
 
@@ -613,7 +618,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     iou_nl = _fine_iou(scene, r_nl, t_nl)
     trust = trust_in_network(iou_nl)
     p3 = scene.pts @ r_nl.T + t_nl
-    pen_nl = float(scene.penetration(p3[::2]).max())
+    pen_nl = scene.sunk_m(r_nl, t_nl)
     best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl), iou_nl, scene.contact_m(p3), pen_nl,
                      "network", parts, source, len(rots), trust)
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
@@ -644,7 +649,8 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
     if fit.penetration_m <= PENETRATION_TOL_M or scene.near is None:
         return fit
     p3 = scene.pts @ fit.rotation.T + fit.translation
-    n = _sunk_normal(scene, p3)  # the body's outward normal there
+    dense = scene.pts_dense @ fit.rotation.T + fit.translation
+    n = _sunk_normal(scene, dense)  # the body's outward normal there
     if n is None or np.linalg.norm(n) < 1e-12:
         return fit
     n = n / np.linalg.norm(n)
@@ -653,7 +659,7 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
         d = -n * step  # the person's move; relative to it the object moves by -d
         if human_shift_cost(d) > HUMAN_SHIFT_IOU_DROP:
             break
-        pen = float(scene.penetration(p3[::2] - d).max())
+        pen = float(scene.penetration(dense - d).max())
         if best is None or pen < best[1] - 1e-4:
             best = (d, pen)
         if pen <= PENETRATION_TOL_M:
@@ -683,7 +689,7 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
     if scene.near is None:
         return fit
     dense = scene.pts_dense
-    pen0 = float(scene.penetration(dense @ fit.rotation.T + fit.translation).max())
+    pen0 = scene.sunk_m(fit.rotation, fit.translation)
     if pen0 <= PENETRATION_TOL_M:
         return fit
     lim = np.array([0.15, 0.15, 0.15, 0.08, 0.08, 0.08])
@@ -721,8 +727,7 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
 
     sol = least_squares(fun, np.zeros(6), loss="linear", diff_step=1e-3, max_nfev=max_nfev, bounds=(-lim, lim))
     r, t = pose(sol.x)
-    pen = float(scene.penetration(scene.pts_dense @ r.T + t).max())
-    _, iou, c, _ = score_pose(scene, r, t)
+    _, iou, c, pen = score_pose(scene, r, t)
 
     def score(iou_, c_, pen_):  # the selection's score, with the penetration on the dense samples
         if fit.source == "network":

@@ -162,6 +162,7 @@ class PoseFit:
     kind: str = ""  # "articulated" (joints bent) or "rigid" (the body turned and moved as a whole)
     shape_change: float = 0.0  # the largest change of a shape coefficient (0: the network's shape kept)
     terms: dict | None = None  # each term's error (px) [before, after]: landmarks_px, silhouette_px
+    x: np.ndarray | None = None  # the fitted change (fit_pose's unknowns), when accepted: another fit may start there
 
     def move_rigidly(self, r: np.ndarray, t: np.ndarray):
         """An object's R, T carried along with the body's rigid change."""
@@ -282,10 +283,10 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
-             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None) -> PoseFit:
-    """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring.
-    ``silhouette``: the person's mask, fitted with the landmarks (``SilhouetteTarget``); without it,
-    ``silhouette_iou(verts) -> IoU or None`` (the person mask's agreement) gates the fit instead."""
+             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None) -> PoseFit:
+    """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring. ``silhouette``:
+    the person's mask (``SilhouetteTarget``); without it, ``silhouette_iou(verts) -> IoU or None`` gates the fit.
+    ``start``: another fit's ``PoseFit.x``, where the joints' fit starts (else at the rigid fit; gates as ever)."""
     lm = [(j, x, y, w) for j, x, y, w in landmarks if w > 0.3]
     if len(lm) < 6:
         return PoseFit(False, f"too few landmarks ({len(lm)} with score > 0.3; 6 needed)", None, None)
@@ -418,7 +419,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     # photo's disagree), then every joint from there, so that limbs do not bend to fix a misplacement
     rigid = np.r_[0:3, 3 * nf:3 * nf + 3]
     x_rigid = solve(rigid, x0, 15)
-    x = solve(np.arange(3 * nf + 3), x_rigid, max_nfev)
+    x = solve(np.arange(3 * nf + 3), x_rigid if start is None else np.asarray(start, float), max_nfev)
     err = lambda y: mean_landmark_error(project_points(points(y[None])[0][lm_slots], f, c), obs, wts)  # noqa: E731
     e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
@@ -460,7 +461,7 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
                            e_net, e_fit, pose_change_deg=change, terms=terms)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
     return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis,
-                   x[3 * nf:3 * nf + 3].copy(), kind, shape_change, terms)
+                   x[3 * nf:3 * nf + 3].copy(), kind, shape_change, terms, x.copy())
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):

@@ -389,11 +389,20 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
         # with the person's mask too; kept where the landmarks still agree with it (within their noise) and it
         # meets the mask better: a mask may hold what the body is not (a bulky suit, hair, a bag), the
         # landmarks are the joints
-        with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                             principal, bones, iou, silhouette=target)
         ys = [y for _, _, y, w in landmarks_px if w >= 0.5]
         noise = max(3.0, GATE_HEIGHT_FRACTION * (max(ys) - min(ys))) if len(ys) >= 2 else 3.0
-        if with_mask.accepted and (not fit.accepted or with_mask.error_fit_px <= fit.error_fit_px + noise):
+
+        def agrees(f):  # accepted, and the landmarks still agree with it within their noise
+            return f.accepted and (not fit.accepted or f.error_fit_px <= fit.error_fit_px + noise)
+
+        with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
+                             principal, bones, iou, silhouette=target)
+        if not agrees(with_mask) and fit.accepted:
+            # the silhouette led the fit from the network's pose into another basin than the landmarks':
+            # started where the landmarks put the body, the mask only refines it
+            with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
+                                 principal, bones, iou, silhouette=target, start=fit.x)
+        if agrees(with_mask):
             fit = with_mask
             sils = {}  # its silhouette is drawn again by the caller
     rnd = lambda v: None if v is None else round(float(v), 2)  # noqa: E731
