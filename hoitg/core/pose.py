@@ -283,7 +283,7 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
-             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None) -> PoseFit:
+             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None):
     """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring. ``silhouette``:
     the person's mask (``SilhouetteTarget``); without it, ``silhouette_iou(verts) -> IoU or None`` gates the fit.
     ``start``: another fit's ``PoseFit.x``, where the joints' fit starts (else at the rigid fit; gates as ever)."""

@@ -386,9 +386,8 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
     fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
                    iou)
     if target is not None:
-        # with the person's mask too; kept where the landmarks still agree with it (within their noise) and it
-        # meets the mask better: a mask may hold what the body is not (a bulky suit, hair, a bag), the
-        # landmarks are the joints
+        # with the person's mask too; kept where the landmarks still agree with it (within their noise): a mask
+        # may hold what the body is not (a bulky suit, hair, a bag), the landmarks are the joints
         ys = [y for _, _, y, w in landmarks_px if w >= 0.5]
         noise = max(3.0, GATE_HEIGHT_FRACTION * (max(ys) - min(ys))) if len(ys) >= 2 else 3.0
 
