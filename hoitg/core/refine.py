@@ -69,6 +69,7 @@ def needs_landmarks(mode: str) -> bool:
 CONTACT_M = 0.05
 log = logging.getLogger("hoitg.refine")
 LANDMARK_MARGIN = 0.04  # of the person mask's height: see landmarks_on_person
+WARM_STEPS = 6  # the pose fit with the mask, started from the landmarks' fit: steps
 LOW_OBJECT_AGREEMENT = 0.3  # under it, the answer warns that the object's pose is uncertain
 
 
@@ -398,9 +399,12 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
                              principal, bones, iou, silhouette=target)
         if not agrees(with_mask) and fit.accepted:
             # the silhouette led the fit from the network's pose into another basin than the landmarks':
-            # started where the landmarks put the body, the mask only refines it
-            with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                                 principal, bones, iou, silhouette=target, start=fit.x)
+            # started where the landmarks put the body (a few steps), kept only where the landmarks agree with
+            # it at least as well: the mask refines their pose, it does not move it
+            warm = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
+                            principal, bones, iou, max_nfev=WARM_STEPS, silhouette=target, start=fit.x)
+            if warm.accepted and warm.error_fit_px <= fit.error_fit_px:
+                with_mask = warm
         if agrees(with_mask):
             fit = with_mask
             sils = {}  # its silhouette is drawn again by the caller
