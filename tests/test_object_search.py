@@ -147,6 +147,30 @@ def test_contact_parts_from_the_photo_and_the_request(person):
         parse_contact("hands,elbow")
 
 
+def test_a_mask_cut_from_a_box_finds_the_hand_that_holds_the_object(person):
+    """A held object's box covers the hand; the mask GrabCut cuts in it leaves the person's pixels out, so the
+    mask stops short of the fingers. From the mask alone no part touches it; with the box (the person's pixels
+    inside it may be the object's), the holding hand does, and only that one."""
+    human_v, joints, faces, catalog = person
+    hm = render(human_v, faces)
+    from hoitg.core.object_search import HAND_JOINTS
+
+    uv = joints[:, :2] / joints[:, 2:3] * FOCAL + PRINCIPAL
+    hand = uv[HAND_JOINTS["right"]]
+    x, y = hand[:, 0].mean(), hand[:, 1].max()  # under the hand's lowest point
+    height = float(np.ptp(np.nonzero(hm.any(1))[0]))
+    om = np.zeros((H, W), bool)
+    gap = int(0.1 * height)  # the object 10% of the person's height below the hand, as a cut mask leaves it
+    om[int(y) + gap:int(y) + gap + 40, int(x) - 20:int(x) + 20] = True
+    om &= ~hm
+    assert om.sum() > 500
+    assert infer_contact(joints, om, hm, FOCAL, PRINCIPAL) == []
+    box = [x - 25, y - 10, 50, gap + 50]  # the box the user drew: the object and the fingers on it
+    assert infer_contact(joints, om, hm, FOCAL, PRINCIPAL, box=box) == ["right_hand"]
+    elsewhere = [10, 10, 40, 40]  # a box away from the person adds nothing
+    assert infer_contact(joints, om, hm, FOCAL, PRINCIPAL, box=elsewhere) == []
+
+
 def test_grabcut_from_a_box_is_the_same_every_time():
     """The same photo and box give the same mask, call after call and on the service's worker threads
     (GrabCut's k-means draws from OpenCV's thread-local generator, which the cut seeds)."""

@@ -11,7 +11,8 @@ photo agrees with it.
    height (a seat, not a box held at the waist); the back when the object lies against the torso and no
    hand is on it; the feet when it lies at and below them. Parts the request names must each touch (their
    mean distance counts); parts the photo suggests count as the pelvis, back and feet each and the hands
-   as the nearer one (a hand next to a mask may only be near it).
+   as the nearer one (a hand next to a mask may only be near it). Where the mask was cut from the
+   request's ``object_box``, the person's pixels inside the box count as the object's for this.
 2. **Hypotheses**: rotations covering SO(3) (a seeded uniform set: 240; ``thorough`` 1,000), the object
    upright (its -y axis) along the camera's and the person's vertical with 24 turns each (36), and the
    network's own. Each is put on the object mask's ray at the depth of the touching parts (else of the
@@ -151,10 +152,18 @@ def _mask_distance(mask: np.ndarray):
     return dist
 
 
-def infer_contact(joints, om, hm, focal, principal, landmarks_px=()) -> list[str]:
+def infer_contact(joints, om, hm, focal, principal, landmarks_px=(), box=None) -> list[str]:
     """The body parts that touch the object, from the photo (see the module's docstring). A hand is
-    its projected wrist and finger joints and, where the person model saw it, its wrist landmark."""
+    its projected wrist and finger joints and, where the person model saw it, its wrist landmark. ``box``
+    ([x, y, w, h]): the request's ``object_box`` where the object's mask was cut from it; a mask cut from a box
+    leaves out the person's pixels, where the hand holding the object, the back under a backpack or the lap on
+    a seat lie, so the person's pixels inside the box count as the object's here."""
     j = np.asarray(joints, np.float64)
+    if box is not None and hm is not None:
+        x, y, w, h = box
+        inside = np.zeros_like(om, dtype=bool)
+        inside[max(0, int(y)):max(0, int(np.ceil(y + h))), max(0, int(x)):max(0, int(np.ceil(x + w)))] = True
+        om = om | (inside & hm)
     uv = j[:, :2] / np.maximum(j[:, 2:3], 1e-3) * np.asarray(focal) + np.asarray(principal)
     seen = {jj: np.array([x, y]) for jj, x, y, w in landmarks_px or () if w >= 0.5}
     if hm is not None and hm.any():
@@ -571,7 +580,7 @@ def score_pose(scene: Scene, r, t):
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
                   joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
-                  human_shift_cost=None) -> ObjectFit | None:
+                  human_shift_cost=None, object_box=None) -> ObjectFit | None:
     """The object's R, T from a global search (module docstring); None without an object mask.
     ``human_shift_cost(d) -> how much the person's mask agreement falls with the person moved by d``: where
     the chosen pose still sinks into the body, the person may move a little out of it (``separate``)."""
@@ -580,7 +589,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     budget = Budget.for_mode(mode)
     j = np.asarray(joints, np.float64)
     if contact is None:
-        parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px), "photo"
+        parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px, object_box), "photo"
     else:
         parts, source = list(contact), "request"
     scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,

@@ -504,6 +504,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
     info = _mask_info(st, shape, boxes, seg_s, landmark_warning)
     info.update(keypoints=kps, decoded_at=f"1/{reduce}", camera=real_camera)
+    if st.sources[1] == "object_box":  # the box the object's mask was cut from: evidence for the object fit too
+        info["object_box"] = [float(v) for v in obox]
     return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre, boxes), st.masks, info, t_decode
 
 

@@ -248,7 +248,8 @@ class Refined:
 
 
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
-           image_hw, landmarks_px=None, pose_ctx: dict | None = None, contact=None, object_name: str = "") -> Refined:
+           image_hw, landmarks_px=None, pose_ctx: dict | None = None, contact=None, object_name: str = "",
+           object_box=None) -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
     [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
     (their interaction as the network predicted it); the object's own fit starts from there.
@@ -308,7 +309,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
-                            human_shift_cost=human_shift_cost)
+                            human_shift_cost=human_shift_cost, object_box=object_box)
         if fit is not None and fit.human_shift is not None:  # the joint step moved the person out of the object
             d = d + fit.human_shift
             used["human"] = True
@@ -434,7 +435,8 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
     return [(j, rows[i][0], rows[i][1], rows[i][2]) for i, j in landmark_joint_pairs(names)]
 
 
-def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None, contact=None):
+def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None, contact=None,
+                  object_box=None):
     """Refine a ``hoitg.core.results.Result`` in place: meshes, R, T, joints; the answer gains
     ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
     (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
@@ -452,7 +454,7 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     try:
         ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
                      masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
-                     landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"])
+                     landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"], object_box)
     except Exception as e:  # noqa: BLE001 - a fit must never fail a request that passed validation
         log.warning("refinement failed (%s: %s); answering with the network's pose", type(e).__name__, e,
                     exc_info=True)
