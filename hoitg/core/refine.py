@@ -250,12 +250,11 @@ class Refined:
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
            image_hw, landmarks_px=None, pose_ctx: dict | None = None, contact=None, object_name: str = "",
            object_box=None) -> Refined:
-    """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px:
-    [(joint index, x, y, weight)] in photo px. The human's translation carries the object with it
-    (their interaction as the network predicted it); the object's own fit starts from there.
-    ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.pose``);
-    without it ``pose`` does nothing. ``contact``: the body parts that touch the object (a request's
-    ``contact``), else found from the photo (``hoitg.core.object_search``)."""
+    """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px: [(joint index, x, y,
+    weight)] in photo px. The human's translation carries the object with it; the object's own fit starts from
+    there. ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.pose``). ``contact``:
+    the touching parts (a request's), else found from the photo (``hoitg.core.object_search``, with ``object_box``
+    where the object's mask was cut from it)."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
     view = View.from_answer(crop_box, focal, principal)
