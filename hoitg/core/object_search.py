@@ -31,12 +31,12 @@ photo agrees with it.
    ``W_NETWORK * trust``, where the trust (0..1) grows with that IoU from TRUST_FROM to TRUST_FULL (in its
    own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
    agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
-   min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)``. The
-   best score is the answer; where it sinks into the body it is pushed out (along the body's normals, or
+   min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)`` (the
+   penetration on 2,000 surface samples, ``Scene.sunk_m``: as densely as a user's check). The best score is
+   the answer; where it sinks into the body it is pushed out (along the body's normals, or
    along its viewing ray, which keeps its outline) if that does not lower its score, and what still sinks in
-   (tested on 2,000 surface samples, as densely as a user's check would) is fitted once more against the
-   body as a wall (``_wall_fit``: silhouette, contact, depth order, every sunk sample pushed out), kept where
-   the score with that dense penetration does not fall. Every random draw is
+   is fitted once more against the body as a wall (``_wall_fit``: silhouette, contact, depth order, every
+   sunk sample pushed out), kept where the score does not fall. Every random draw is
    seeded and the local fits start from poses rounded to 1 mm / 1 mrad: the same request gives the same
    answer, and float noise of the network's outputs does not flip it.
 """
@@ -685,7 +685,7 @@ def settle(scene: Scene, fit: ObjectFit) -> ObjectFit:
     return _wall_fit(scene, _push_out(scene, fit))
 
 
-WALL_PX_PER_M = 4.0  # _wall_fit: a sunk point's depth weighs this many work px per cm of the object's size
+WALL_PX_PER_M = 4.0  # _wall_fit: a sunk sample's depth weighs this many times the fine-grid px it spans there
 
 
 def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
