@@ -52,8 +52,8 @@ from scipy.spatial import cKDTree
 
 from hoitg.core.joints import JOINT_NAMES
 from hoitg.core.scoring import HAND_JOINTS, contact_points
-from hoitg.core.work_grid import (View, dist_to_polygon, dist_transform_to, rotation_from_vector, rotation_vector,
-                                  sample_bilinear, silhouette, surface_samples, vertex_normals)
+from hoitg.core.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, rotation_from_vector,
+                                  rotation_vector, sample_bilinear, silhouette, surface_samples, vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
@@ -160,10 +160,7 @@ def infer_contact(joints, om, hm, focal, principal, landmarks_px=(), box=None) -
     a seat lie, so the person's pixels inside the box count as the object's here."""
     j = np.asarray(joints, np.float64)
     if box is not None and hm is not None:
-        x, y, w, h = box
-        inside = np.zeros_like(om, dtype=bool)
-        inside[max(0, int(y)):max(0, int(np.ceil(y + h))), max(0, int(x)):max(0, int(np.ceil(x + w)))] = True
-        om = om | (inside & hm)
+        om = om | (box_pixels(box, om.shape) & hm)
     uv = j[:, :2] / np.maximum(j[:, 2:3], 1e-3) * np.asarray(focal) + np.asarray(principal)
     seen = {jj: np.array([x, y]) for jj, x, y, w in landmarks_px or () if w >= 0.5}
     if hm is not None and hm.any():
@@ -384,14 +381,19 @@ class Scene:
 
     def penetration(self, p3: np.ndarray) -> np.ndarray:
         """Per point: how deep it lies inside the body (m, 0 outside)."""
-        out = np.zeros(len(p3))
         if self.near is None:
-            return out
+            return np.zeros(len(p3))
+        return self.depth_at(p3, *self.body_pairs(p3))
+
+    def body_pairs(self, p3: np.ndarray):
+        """Each point's nearest body vertex within 15 cm -> (found [N] bool, the vertex's index [N])."""
         d, q = self.tree_h.query(p3, distance_upper_bound=0.15)
         hit = np.isfinite(d)
-        qi = self.near[q[hit]]
-        out[hit] = np.maximum(0.0, -((p3[hit] - self.hv[qi]) * self.hn[qi]).sum(1))
-        return out
+        return hit, self.near[np.where(hit, q, 0)]
+
+    def depth_at(self, p3: np.ndarray, hit: np.ndarray, qi: np.ndarray) -> np.ndarray:
+        """How deep each point lies behind its paired body vertex's surface (m, 0 outside or unpaired)."""
+        return np.where(hit, np.maximum(0.0, -((p3 - self.hv[qi]) * self.hn[qi]).sum(1)), 0.0)
 
     def sunk_m(self, r, t) -> float:
         """How deep the object at (r, t) sinks into the body at most (m), on its 2,000 dense surface samples:
@@ -578,6 +580,12 @@ def score_pose(scene: Scene, r, t):
     return iou - contact_penalty(c) - penetration_penalty(pen), iou, c, pen
 
 
+def rescore(scene: Scene, fit: ObjectFit, r, t):
+    """``score_pose`` of ``fit`` moved to (r, t), scored as its kind is (the network's candidate as the network's)."""
+    s, iou, c, pen = score_pose(scene, r, t)
+    return (network_score(iou, fit.trust, pen) if fit.source == "network" else s), iou, c, pen
+
+
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
                   joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
                   human_shift_cost=None, object_box=None) -> ObjectFit | None:
@@ -695,12 +703,9 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
     on the dense samples and the selection's score, with the penetration measured on them, does not fall
     (the score decides: a pose out of the body that loses more of the mask than the penetration's cost is not
     taken)."""
-    if scene.near is None:
+    if scene.near is None or fit.penetration_m <= PENETRATION_TOL_M:  # (measured on the dense samples)
         return fit
     dense = scene.pts_dense
-    pen0 = scene.sunk_m(fit.rotation, fit.translation)
-    if pen0 <= PENETRATION_TOL_M:
-        return fit
     lim = np.array([0.15, 0.15, 0.15, 0.08, 0.08, 0.08])
     # only the samples the bounded move can bring into the body: those near it now
     reach = lim[3:].max() * math.sqrt(3) + lim[:3].max() * scene.radius + 0.02
@@ -719,10 +724,8 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
         """Each sample's depth inside the body by its nearest body vertex, the pairs found again only where x
         moved beyond a finite-difference step (the Jacobian's columns keep them, as in ICP)."""
         if "x" not in pairs or np.abs(x - pairs["x"]).max() > 2.5e-3:
-            d, q = scene.tree_h.query(p3, distance_upper_bound=0.15)
-            pairs.update(x=x.copy(), hit=np.isfinite(d), q=scene.near[np.where(np.isfinite(d), q, 0)])
-        q = pairs["q"]
-        return np.where(pairs["hit"], np.maximum(0.0, -((p3 - scene.hv[q]) * scene.hn[q]).sum(1)), 0.0)
+            pairs.update(x=x.copy(), at=scene.body_pairs(p3))
+        return scene.depth_at(p3, *pairs["at"])
 
     def fun(x):
         r, t = pose(x)
@@ -736,15 +739,8 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
 
     sol = least_squares(fun, np.zeros(6), loss="linear", diff_step=1e-3, max_nfev=max_nfev, bounds=(-lim, lim))
     r, t = pose(sol.x)
-    _, iou, c, pen = score_pose(scene, r, t)
-
-    def score(iou_, c_, pen_):  # the selection's score, with the penetration on the dense samples
-        if fit.source == "network":
-            return network_score(iou_, fit.trust, pen_)
-        return iou_ - contact_penalty(c_) - penetration_penalty(pen_)
-
-    s = score(iou, c, pen)
-    if pen >= pen0 or s < score(fit.iou, fit.contact_m, pen0):
+    s, iou, c, pen = rescore(scene, fit, r, t)
+    if pen >= fit.penetration_m or s < fit.score:
         return fit
     return replace(fit, rotation=r, translation=t, score=s, iou=iou, contact_m=c, penetration_m=pen)
 
@@ -779,9 +775,7 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
     for cand in (t, t_ray):
         if cand is None:
             continue
-        s, iou, c, pen = score_pose(scene, fit.rotation, cand)
-        if fit.source == "network":
-            s = network_score(iou, fit.trust, pen)
+        s, iou, c, pen = rescore(scene, fit, fit.rotation, cand)
         if pen < fit.penetration_m and s >= fit.score - 0.02 and (best is None or s > best[0]):
             best = (s, iou, c, pen, cand)
     if best is None:

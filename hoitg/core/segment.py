@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from hoitg.core.errors import SegmenterError
+from hoitg.core.work_grid import box_pixels
 
 # COCO's 80 thing classes in Detectron2's contiguous order (class 0 = person)
 COCO_CLASSES = (
@@ -311,8 +312,7 @@ def grabcut_object(image: np.ndarray, box, human_mask: np.ndarray | None, iterat
     rx1, ry1 = int(min(w, np.ceil(x + bw + margin * bw))), int(min(h, np.ceil(y + bh + margin * bh)))
     if rx1 - rx0 < 2 or ry1 - ry0 < 2:
         return None
-    inside = np.zeros((h, w), bool)
-    inside[int(max(0, np.floor(y))):int(min(h, np.ceil(y + bh))), int(max(0, np.floor(x))):int(min(w, np.ceil(x + bw)))] = True
+    inside = box_pixels(box, (h, w))
     if not inside.any():
         return None
     roi = image[ry0:ry1, rx0:rx1]

@@ -202,6 +202,16 @@ def mask_box(mask: np.ndarray) -> np.ndarray:
     return np.array(cv2.boundingRect(m), np.float64)
 
 
+def box_pixels(box, shape) -> np.ndarray:
+    """A bool mask of ``shape`` (h, w) true on the pixels an [x, y, w, h] box (photo px) covers, cut at the edges."""
+    h, w = shape[:2]
+    x, y, bw, bh = (float(v) for v in box)
+    out = np.zeros((h, w), bool)
+    rows = slice(int(max(0, np.floor(y))), int(min(h, np.ceil(y + bh))))
+    out[rows, int(max(0, np.floor(x))):int(min(w, np.ceil(x + bw)))] = True
+    return out
+
+
 def mask_boxes(masks) -> tuple:
     """Each mask's box (None for a missing mask): worked out once a request (3 ms each at 12 MP)."""
     return tuple(mask_box(m) if m is not None else None for m in masks)
