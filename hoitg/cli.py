@@ -31,7 +31,7 @@ class Command:
 
 
 def _objects(args) -> int:
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     cat = load_catalog(args.catalog)
     rows = [{"id": i, "name": o.name, "keypoints": int(len(o.keypoints)), "vertices": int(len(o.vertices)),
@@ -56,7 +56,7 @@ def objects_arguments(p) -> None:
 
 def _info(args) -> int:
     if args.export:
-        from hoitg.core.bundle import Bundle, describe_bundle
+        from hoitg.core.bundle.bundle import Bundle, describe_bundle
 
         out = describe_bundle(Bundle.load(args.export))
     elif args.checkpoint:
@@ -73,7 +73,7 @@ def _info(args) -> int:
 
 def info_arguments(p) -> None:
     """``hoitg info``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.cli_args import model_args
+    from hoitg.core.common.cli_args import model_args
 
     model_args(p)
     p.add_argument("--export", help="a bundle folder: print its configuration, body (arrays' SHA-256), catalog, "

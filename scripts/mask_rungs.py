@@ -29,13 +29,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.runtime.machine import cpu_info
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.person import PersonModel
-    from hoitg.core.preprocess import mask_box
-    from hoitg.core.segment import BundledSegmenter, grabcut_object
+    from hoitg.core.masks.person import PersonModel
+    from hoitg.core.common.work_grid import mask_box
+    from hoitg.core.masks.segment import BundledSegmenter, grabcut_object
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(args.export or default_export_dir())
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     seg_path = b.path("segmenter")
     if args.segmenter:
         seg_path = Path(args.segmenter)
-        from hoitg.core.onnx_session import open_session
+        from hoitg.core.runtime.onnx_session import open_session
 
         meta["person_mask_input"] = any(i.name == "human_mask" for i in open_session(seg_path).get_inputs())
     unet = BundledSegmenter(seg_path, meta, args.threads)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import httpx
 
-from hoitg.core.machine import cpu_info
-from hoitg.core.probe import masked_photo, person_photo
+from hoitg.core.runtime.machine import cpu_info
+from hoitg.core.bundle.probe import masked_photo, person_photo
 from hoitg.service.bench import spawn_server
 
 

@@ -11,13 +11,14 @@ import argparse
 import cv2
 import numpy as np
 
-from hoitg.core.bundle import Bundle
-from hoitg.core.geometry import project_points
-from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
-from hoitg.core.render import overlay
-from hoitg.core.reconstructor import Reconstructor, Request
-from hoitg.core.runtime import Runtime
-from hoitg.core.segment import build_chain
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.common.geometry import project_points
+from hoitg.core.common.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
+from hoitg.core.common.render import overlay
+from hoitg.core.reconstructor import Reconstructor
+from hoitg.core.request.request import Request
+from hoitg.core.runtime.runtime import Runtime
+from hoitg.core.masks.segment import build_chain
 from hoitg.service.settings import default_export_dir
 
 

@@ -21,8 +21,8 @@ import sys
 def one(export: str, runtime: str, runs: int, threads: int) -> float:
     code = f"""
 import time, numpy as np
-from hoitg.core.bundle import Bundle
-from hoitg.core.runtime import make_engine, network_feeds, probe_feeds
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.runtime.runtime import make_engine, network_feeds, probe_feeds
 b = Bundle.load({export!r})
 f = network_feeds(b, *probe_feeds(b)[0])
 e = make_engine({runtime!r}, b, {threads})
@@ -43,13 +43,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--export", default="exports/default", help="the bundle")
     ap.add_argument("--runtimes", default="openvino,openvino-mixed,openvino-bf16",
-                    help="comma-separated runtimes to compare with ort (hoitg.core.runtime.RUNTIMES)")
+                    help="comma-separated runtimes to compare with ort (hoitg.core.runtime.runtime.RUNTIMES)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--runs", type=int, default=25, help="timed calls per process (median kept)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     names = ["ort"] + [n for n in a.runtimes.split(",") if n and n != "ort"]
     rounds = []

@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 
-from hoitg.core.bundle import Bundle
-from hoitg.core.machine import cpu_info
-from hoitg.core.onnx_session import open_session
-from hoitg.core.runtime import network_feeds
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.runtime.machine import cpu_info
+from hoitg.core.runtime.onnx_session import open_session
+from hoitg.core.runtime.runtime import network_feeds
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("aux", type=int, choices=[0, 1])

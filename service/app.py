@@ -24,11 +24,11 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hoitg import __version__
-from hoitg.core.bundle import Bundle
-from hoitg.core.errors import InputError, SegmenterError
-from hoitg.core.refine import MODES as REFINE_MODES
-from hoitg.core.runtime import RUNTIMES, Runtime
-from hoitg.core.segment import build_chain
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.common.errors import InputError, SegmenterError
+from hoitg.core.fit.refine import MODES as REFINE_MODES
+from hoitg.core.runtime.runtime import RUNTIMES, Runtime
+from hoitg.core.masks.segment import build_chain
 from hoitg.service.batcher import MicroBatcher
 from hoitg.service.guard import Guard, RequestIdFilter, error_key, request_id
 from hoitg.service.http import error
@@ -310,7 +310,7 @@ def configure_logging(fmt: str = "text") -> None:
 
 def serve_arguments(p) -> None:
     """``hoitg serve``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.cli_args import seg_args
+    from hoitg.core.common.cli_args import seg_args
 
     p.add_argument("--export", help="bundle folder (default: the bundled exports/default)")
     p.add_argument("--host", help="bind address (default 127.0.0.1; HOITG_HOST)")
@@ -367,7 +367,7 @@ def serve_cli(args) -> int:
     # on SIGTERM uvicorn stops accepting and lets in-flight requests finish (up to the grace period)
     runtime = None
     if settings.runtime not in ("auto", "ort"):  # an explicit runtime: refuse to start if it deviates
-        from hoitg.core.runtime import RuntimeDeviates
+        from hoitg.core.runtime.runtime import RuntimeDeviates
 
         try:
             runtime = Runtime(bundle, settings.threads, runtime=settings.runtime,

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hoitg.core.segment import seg_options
+from hoitg.core.masks.segment import seg_options
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
@@ -91,7 +91,7 @@ class Row:
     instances: str | None = None  # a JSON string (the contents of the instances file)
     problems: list = field(default_factory=list)
     object_box: list | None = None  # [x, y, w, h] around the object: GrabCut cuts its mask out
-    contact: list | None = None  # the body parts touching the object (hoitg.core.object_search.parse_contact)
+    contact: list | None = None  # the body parts touching the object (hoitg.core.fit.object_search.parse_contact)
 
 
 # ------------------------------------------------------------------ inputs
@@ -173,7 +173,7 @@ def rows_from_manifest(path: Path, default_object: str | None = None) -> list[Ro
         row.bbox = _box_column(r, "bbox", row.problems)
         row.object_box = _box_column(r, "object_box", row.problems)
         if r.get("contact") not in (None, ""):
-            from hoitg.core.object_search import parse_contact
+            from hoitg.core.fit.object_search import parse_contact
 
             try:
                 row.contact = parse_contact(r["contact"] if isinstance(r["contact"], (str, list)) else str(r["contact"]))
@@ -312,7 +312,7 @@ class LocalRunner:
 
     def __init__(self, export: Path, threads: int = 0, batch_size: int = 4, seg: dict | None = None,
                  refine: str = "all", runtime: str = "ort"):
-        from hoitg.core.bundle import Bundle
+        from hoitg.core.bundle.bundle import Bundle
         from hoitg.core.reconstructor import Reconstructor
 
         self.bundle = Bundle.load(export)
@@ -326,8 +326,8 @@ class LocalRunner:
         """Yields (row, answer | None, glb | None, error | None, seconds) for each row; once
         ``stop`` (a threading.Event) is set, no new batch is started. The network runs once per chunk of
         ``batch_size`` rows, between the Reconstructor's two halves."""
-        from hoitg.core.errors import InputError
-        from hoitg.core.reconstructor import Request
+        from hoitg.core.common.errors import InputError
+        from hoitg.core.request.request import Request
 
         rec = self.reconstructor
         for k in range(0, len(rows), self.batch_size):
@@ -492,7 +492,7 @@ class RayRunner:
             import ray
         except ImportError as e:
             raise RuntimeError("Ray is not installed: pip install -e '.[ray]'") from e
-        from hoitg.core.bundle import Bundle
+        from hoitg.core.bundle.bundle import Bundle
 
         self.export = str(Path(export).resolve())
         self.catalog_names = Bundle.load(export).catalog.names
@@ -640,9 +640,9 @@ def _default_export():
 
 def batch_arguments(p) -> None:
     """``hoitg batch``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.refine import MODES as REFINE_MODES
-    from hoitg.core.cli_args import seg_args
-    from hoitg.core.runtime import RUNTIMES
+    from hoitg.core.fit.refine import MODES as REFINE_MODES
+    from hoitg.core.common.cli_args import seg_args
+    from hoitg.core.runtime.runtime import RUNTIMES
 
     p.add_argument("--input", required=True, help="a folder with img/ [mask_h/ mask_o/ bbox/ obj_name/], or a .jsonl/.csv "
                                                   "manifest (columns: image, object, human_mask, object_mask, bbox, instances, name)")
@@ -708,8 +708,8 @@ def batch_cli(args) -> int:
 
 def predict_arguments(p) -> None:
     """``hoitg predict``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.refine import MODES as REFINE_MODES
-    from hoitg.core.cli_args import seg_args
+    from hoitg.core.fit.refine import MODES as REFINE_MODES
+    from hoitg.core.common.cli_args import seg_args
 
     p.add_argument("--image", required=True, help="the photo (JPEG or PNG)")
     p.add_argument("--object", required=True, help="catalog name (e.g. chairblack) or id (hoitg objects)")
@@ -735,7 +735,7 @@ def predict_arguments(p) -> None:
 def predict_cli(args) -> int:
     import cv2
 
-    from hoitg.core.render import overlay
+    from hoitg.core.common.render import overlay
 
     row = Row(Path(args.image).stem, args.image, args.object, args.human_mask, args.object_mask,
               json.loads(args.bbox) if args.bbox else None,
@@ -761,7 +761,7 @@ def predict_cli(args) -> int:
 
         scene = trimesh.load(io.BytesIO(glb), file_type="glb")
         img = cv2.cvtColor(cv2.imread(r.image), cv2.COLOR_BGR2RGB)
-        from hoitg.core.results import GLTF_FROM_OPENCV  # the GLB is in glTF's frame: back to the camera's
+        from hoitg.core.answer.results import GLTF_FROM_OPENCV  # the GLB is in glTF's frame: back to the camera's
 
         meshes = [(scene.geometry["human"].vertices * GLTF_FROM_OPENCV, scene.geometry["human"].faces, (90, 140, 230)),
                   (scene.geometry["object"].vertices * GLTF_FROM_OPENCV, scene.geometry["object"].faces, (230, 140, 60))]

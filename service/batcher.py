@@ -2,7 +2,7 @@
 
 Requests wait in a bounded queue; one worker takes up to ``max_batch`` of them (waiting at most
 ``max_wait_ms`` for the batch to fill, and not at all for a lone request) and runs them in a single
-call of the :class:`~hoitg.core.runtime.Runtime` on a worker thread, off the event loop. A full
+call of the :class:`~hoitg.core.runtime.runtime.Runtime` on a worker thread, off the event loop. A full
 queue raises :class:`QueueFull` at once (the route answers 503 with Retry-After). ``submit``
 returns ``(outputs, BatchInfo)``: the request's own slice of the outputs, and the batch it rode in.
 """
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hoitg.core.runtime import Runtime
+from hoitg.core.runtime.runtime import Runtime
 
 log = logging.getLogger("hoitg.service")
 

@@ -27,7 +27,7 @@ import cv2
 import httpx
 import numpy as np
 
-from hoitg.core.probe import masked_photo, person_photo
+from hoitg.core.bundle.probe import masked_photo, person_photo
 
 
 STAGES = ("decode", "preprocess", "queue_wait", "inference", "refine", "postprocess")
@@ -74,9 +74,10 @@ def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeou
 
 def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int = 0, max_batch: int = 4,
                   max_wait_ms: float = 5.0) -> dict:
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.preprocess import binarise_mask, decode_image, prepare
-    from hoitg.core.runtime import Runtime
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.crop.crop import prepare
+    from hoitg.core.decode.image import binarise_mask, decode_image
+    from hoitg.core.runtime.runtime import Runtime
 
     jpg, hm, om = masked_photo()
     bundle = Bundle.load(export)
@@ -96,7 +97,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     person_ms = None
     pm_entry = bundle.manifest.get("person_model")
     if pm_entry and person_jpg is not None:
-        from hoitg.core.person import PersonModel
+        from hoitg.core.masks.person import PersonModel
 
         pm = PersonModel(bundle.root / pm_entry["files"]["detector"], bundle.root / pm_entry["files"]["landmarks"],
                          threads)
@@ -204,7 +205,7 @@ def _image_only_summary(seg, person_jpg, person_ms) -> dict:
 
 
 def _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms) -> dict:
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     p50_bare, p50_e2e = _pct(bare, 50), _pct(lat, 50)
     return {"bundle": str(export), "cpu": cpu_info(), "image": "1920x1080 JPEG + 2 PNG masks", "runs": runs,
@@ -261,11 +262,11 @@ def print_table(res: dict) -> None:
 
 
 def answer_moves(a, b) -> dict:
-    """How far answer ``b`` is from ``a`` (two hoitg.core.results.Result): the meshes' mean and largest vertex
+    """How far answer ``b`` is from ``a`` (two hoitg.core.answer.results.Result): the meshes' mean and largest vertex
     displacement (mm), the object's translation (mm) and rotation (degrees)."""
     dh = np.linalg.norm(a.human_vertices - b.human_vertices, axis=1) * 1000
     do = np.linalg.norm(a.object_vertices - b.object_vertices, axis=1) * 1000
-    from hoitg.core.object_search import _angle
+    from hoitg.core.fit.object_search import _angle
 
     ra, rb = (np.asarray(x.answer["object"]["rotation"]) for x in (a, b))
     dt = np.linalg.norm(np.subtract(a.answer["object"]["translation"], b.answer["object"]["translation"])) * 1000
@@ -279,10 +280,11 @@ def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12
     ``megapixels`` (bicubic; masks nearest) and sent as a JPEG of quality 95 with its PNG masks: the answer
     with the full decode is the reference; the floor is the answer to the same photo decoded and re-encoded
     at quality 95 once more; the reduced answer decodes the first JPEG at 1/2-1/8 as the service does."""
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
-    from hoitg.core.runtime import Runtime
-    from hoitg.core.segment import build_chain
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
+    from hoitg.core.runtime.runtime import Runtime
+    from hoitg.core.masks.segment import build_chain
 
     bundle = Bundle.load(export)
     runtime = Runtime(bundle, threads, runtime="ort")
@@ -319,7 +321,7 @@ def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12
     summary = {which: {key: {"mean": round(float(np.mean([r[which][key] for r in rows])), 3),
                              "max": round(float(np.max([r[which][key] for r in rows])), 3)} for key in keys}
                for which in ("floor", "reduced")}
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     return {"scenes": str(scenes), "n": n, "megapixels": megapixels, "refine": refine, "cpu": cpu_info(),
             "decoded_at": {a: sum(r["decoded_at"] == a for r in rows) for a in sorted({r["decoded_at"] for r in rows})},

@@ -1,6 +1,6 @@
 """The JSON answer of /v1/reconstruct as pydantic models: its OpenAPI schema (a generated client
 can trust it; schemathesis checks real answers against it in the test suite). The answer itself
-is built as a dict (hoitg/core/results.py) and is not re-validated per request."""
+is built as a dict (hoitg/core/answer/results.py) and is not re-validated per request."""
 from __future__ import annotations
 
 from typing import Optional

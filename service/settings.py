@@ -62,7 +62,7 @@ class Settings(BaseSettings):
     @field_validator("refine")
     @classmethod
     def _refine_mode(cls, v: str) -> str:
-        from hoitg.core.refine import MODES
+        from hoitg.core.fit.refine import MODES
 
         v = v.strip().lower()
         if v not in MODES:

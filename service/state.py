@@ -13,8 +13,8 @@ from typing import Annotated
 from fastapi import Depends, Request
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from hoitg.core.bundle import Bundle
-from hoitg.core.runtime import Runtime
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.runtime.runtime import Runtime
 from hoitg.service.batcher import MicroBatcher
 from hoitg.service.settings import Settings
 
@@ -80,7 +80,7 @@ class State:
         self.bundle: Bundle | None = None
         self.runtime: Runtime | None = None
         self.batcher: MicroBatcher | None = None
-        self.segmenter = None  # a hoitg.core.segment.MaskChain
+        self.segmenter = None  # a hoitg.core.masks.segment.MaskChain
         self.ready = False
         self.error: str | None = None
         self.phase = "starting"

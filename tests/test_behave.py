@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from hoitg.core.geometry import axis_angle_to_matrix
+from hoitg.core.common.geometry import axis_angle_to_matrix
 from test_body import make_fake_smplh
 
 W, H = 800, 600
@@ -62,7 +62,7 @@ def behave(tmp_path_factory):
 
 def test_behave_frames_convert_to_the_camera_frame(behave, tmp_path):
     smplx = pytest.importorskip("smplx")
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.behave import convert
     from hoitg.model.body import load_body_model
     from hoitg.model.data.dataset import SynthDataset
@@ -167,7 +167,7 @@ def test_contho_annotations_convert_to_the_camera_frame(behave, tmp_path, datase
     import sys
 
     smplx = pytest.importorskip("smplx")
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
 
     smplh_root = behave[0]

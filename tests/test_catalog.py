@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from hoitg.core.catalog import BEHAVE_OBJECTS, Catalog, UnknownObjectError, keypoint_adjacency, load_catalog
+from hoitg.core.bundle.catalog import BEHAVE_OBJECTS, Catalog, UnknownObjectError, keypoint_adjacency, load_catalog
 
 
 def test_default_catalog_is_behave_in_order_with_64_keypoints():

@@ -29,7 +29,7 @@ def keyed_server():
 
 @pytest.fixture(scope="module")
 def scene(tiny_data):
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.dataset import SynthDataset
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(1)

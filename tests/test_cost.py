@@ -7,24 +7,28 @@ import cv2
 import numpy as np
 import pytest
 
-import hoitg.core.preprocess as pre
-from hoitg.core.bundle import Bundle
+import hoitg.core.decode.image as decode
+from hoitg.core.common.work_grid import mask_boxes
+from hoitg.core.crop.crop import _warp_mask, crop_warp
+from hoitg.core.masks.checks import _within
+from hoitg.core.prepare import prepare_inputs
+from hoitg.core.bundle.bundle import Bundle
 from hoitg.model.data.dataset import SynthDataset
-from hoitg.core.results import build_result
-from hoitg.core.runtime import Runtime
+from hoitg.core.answer.results import build_result
+from hoitg.core.runtime.runtime import Runtime
 from hoitg.service.settings import default_export_dir
 
 
 def _answer(rt, bundle, jpg, hm, om, oid, reduced=False):
-    prep, masks, info, _ = pre.prepare_inputs(jpg, hm, om, None, None, bundle.catalog.names[oid], 40, oid,
-                                              reduced_decode=reduced)
+    prep, masks, info, _ = prepare_inputs(jpg, hm, om, None, None, bundle.catalog.names[oid], 40, oid,
+                                          reduced_decode=reduced)
     out = rt.run(prep.crop[None], np.array([oid]))
     res = build_result(bundle, prep, {k: v[0] for k, v in out.items()}, oid, info)
     return res, info
 
 
 def test_reduced_decoding_moves_the_answers_by_millimetres(tiny_data, monkeypatch):
-    monkeypatch.setattr(pre, "REDUCTION_MARGIN", 1.0)  # the crop's 512 px and no more: the reduction runs often
+    monkeypatch.setattr(decode, "REDUCTION_MARGIN", 1.0)  # the crop's 512 px and no more: the reduction runs often
     bundle = Bundle.load(default_export_dir())
     rt = Runtime(bundle, 2)
     ds = SynthDataset(tiny_data)
@@ -53,17 +57,17 @@ def test_reduced_decoding_moves_the_answers_by_millimetres(tiny_data, monkeypatc
 def test_brightest_channel_and_mask_warp_match_the_plain_ones():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
-    assert np.array_equal(pre.brightest_channel(img), img.max(-1))
-    assert np.array_equal(pre.brightest_channel(img.astype(np.uint16) * 257), img.max(-1))
+    assert np.array_equal(decode.brightest_channel(img), img.max(-1))
+    assert np.array_equal(decode.brightest_channel(img.astype(np.uint16) * 257), img.max(-1))
     for t in range(40):
         h, w = rng.integers(100, 700, 2)
         m = np.zeros((h, w), bool)
         m[rng.integers(0, h // 2):rng.integers(h // 2, h), rng.integers(0, w // 2):rng.integers(w // 2, w)] = True
-        warp = pre.crop_warp(np.array([rng.uniform(-100, w), rng.uniform(-100, h), rng.uniform(20, 1500)]),
+        warp = crop_warp(np.array([rng.uniform(-100, w), rng.uniform(-100, h), rng.uniform(20, 1500)]),
                              rotation_deg=float(rng.uniform(-20, 20)))
         ref = cv2.warpAffine(m.astype(np.uint8) * 255, warp, (512, 512), flags=cv2.INTER_LINEAR) >= 128
         # fixed-point interpolation may round one boundary pixel the other way
-        assert ((pre._warp_mask(m, warp) >= 128) != ref).sum() <= 2
+        assert ((_warp_mask(m, warp) >= 128) != ref).sum() <= 2
 
 
 @pytest.mark.parametrize("d", [3, 10])
@@ -76,4 +80,4 @@ def test_within_equals_a_dilation(d):
             y, x = rng.integers(0, h), rng.integers(0, w)
             m[y:y + rng.integers(1, 20), x:x + rng.integers(1, 20)] = True
         full = (cv2.dilate(a.astype(np.uint8), np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool) & b).any()
-        assert full == pre._within(a, b, d, pre.mask_boxes((a, b)))
+        assert full == _within(a, b, d, mask_boxes((a, b)))

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from hoitg.core.runtime import RUNTIMES
+from hoitg.core.runtime.runtime import RUNTIMES
 from test_service import png, post, start_server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,7 +33,7 @@ def scene_request(tiny_data):
     files = {"image": ("p.jpg", cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes(), "image/jpeg"),
              "human_mask": ("h.png", png(hm.astype(np.uint8) * 255), "image/png"),
              "object_mask": ("o.png", png(om.astype(np.uint8) * 255), "image/png")}
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     return files, load_catalog().names[int(gt["object_id"])], img.shape
 
@@ -82,7 +82,7 @@ def test_glb_is_in_gltfs_frame_with_camera_normals_and_materials(default_server,
     assert np.allclose(np.array(a["human"]["vertices"]), human * [1, -1, -1], atol=1e-4)
     assert np.allclose(np.array(a["object"]["vertices"]), sc.geometry["object"].vertices * [1, -1, -1], atol=1e-4)
     # +Y is up: the head above the feet; the scene in front of the camera (-Z)
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.common.joints import JOINT_NAMES
 
     j = np.array(a["human"]["joints"]) * [1, -1, -1]
     assert j[JOINT_NAMES.index("head")][1] > j[JOINT_NAMES.index("left_ankle")][1] + 0.5

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from hoitg.core.bundle import Bundle, BundleError
-from hoitg.core.onnx_session import open_session
+from hoitg.core.bundle.bundle import Bundle, BundleError
+from hoitg.core.runtime.onnx_session import open_session
 from hoitg.model.export.export import export_onnx, parity
 
 
@@ -100,7 +100,7 @@ def test_export_cli(tmp_path):
     assert report["parity_fp32"]["max_vertex_dev_mm"] <= 0.1
     assert Bundle.load(out).manifest["precision"] == "fp32"
     # what the bundle can reproduce: configuration, body arrays, catalog, preprocessing
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
     from hoitg.model.body.lbs import body_arrays_sha256
 
@@ -117,8 +117,8 @@ def test_export_cli(tmp_path):
 def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bundle, monkeypatch):
     """auto: every runtime here on the bundle's probe inputs; the chosen one is the fastest of
     those within the tolerance; an explicit runtime over the tolerance is refused."""
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.runtime import Runtime, RuntimeDeviates, choose_engine
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.runtime.runtime import Runtime, RuntimeDeviates, choose_engine
 
     b = Bundle.load(lite_bundle[0])
     pytest.importorskip("openvino")
@@ -133,7 +133,7 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     rt = Runtime(b, 1, runtime="openvino", tolerance_mm=-1.0, allow_deviation=True)
     assert rt.report["chosen"] == "openvino" and rt.session is None
     # asked for, it runs even where onnxruntime measured faster (the reference made artificially fast)
-    import hoitg.core.runtime as runtime_mod
+    import hoitg.core.runtime.runtime as runtime_mod
 
     real = runtime_mod.measure
 
@@ -145,7 +145,7 @@ def test_runtime_choice_measures_and_keeps_the_fastest_within_tolerance(lite_bun
     assert choose_engine(b, threads=1, wanted="openvino", runs=1)[0].name == "openvino"
     # the outputs carry the bundle's names whatever the runtime (the pose stage reads betas, pose6d)
     assert rt.output_names == Runtime(b, 1).output_names
-    from hoitg.core.runtime import cuda_available
+    from hoitg.core.runtime.runtime import cuda_available
 
     if not cuda_available():  # the CUDA provider is offered only where onnxruntime has it
         assert "cuda" not in table
@@ -158,7 +158,7 @@ def test_bench_export_scores_the_bundles_own_weights_on_each_runtime(lite_bundle
     float noise and scores the same Chamfer distances; a runtime that cannot run here is listed as
     skipped with its reason."""
     pytest.importorskip("openvino")
-    from hoitg.core.runtime import cuda_available
+    from hoitg.core.runtime.runtime import cuda_available
     from hoitg.model.export.bench import bench_bundle, format_bundle_table
 
     rep = bench_bundle(lite_bundle[0], runs=1, threads=1, scenes=2, runtimes=("ort", "openvino", "cuda"))
@@ -189,9 +189,9 @@ def test_procedural_backdrops_draw_no_photo(monkeypatch):
 def test_probe_set_stores_the_services_crops_of_synthetic_scenes(lite_bundle, tmp_path):
     """``export-probe``: crops of synthetic scenes, made as the service makes them, stored in the
     bundle and sealed in its manifest; the runtime choice measures on them instead of noise."""
-    from hoitg.core.preprocess import prepare
-    from hoitg.core.probe import bundle_probe_crops
-    from hoitg.core.runtime import probe_feeds, probe_source
+    from hoitg.core.crop.crop import prepare
+    from hoitg.core.bundle.probe import bundle_probe_crops
+    from hoitg.core.runtime.runtime import probe_feeds, probe_source
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.data.synth import synthesize
     from hoitg.model.export.probe_set import write_probe_set
@@ -226,9 +226,9 @@ def test_mixed_engine_cuts_the_graph_into_segments_that_compute_the_same(lite_bu
     as onnxruntime on the whole file; a graph without the network's module names is refused."""
     pytest.importorskip("openvino")
     onnx = pytest.importorskip("onnx")
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.mixed import MixedEngine, _static_nodes, cut_points, partition
-    from hoitg.core.runtime import make_engine, network_feeds, probe_feeds
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.runtime.mixed import MixedEngine, _static_nodes, cut_points, partition
+    from hoitg.core.runtime.runtime import make_engine, network_feeds, probe_feeds
 
     b = Bundle.load(lite_bundle[0])
     model = onnx.shape_inference.infer_shapes(onnx.load(str(b.onnx_path)))
@@ -275,7 +275,7 @@ def test_roialign_sums_rewritten_as_row_sums_give_the_same_numbers():
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
-    from hoitg.core.mixed import sum_blocks_by_rows
+    from hoitg.core.runtime.mixed import sum_blocks_by_rows
 
     o, r = 5, 3
     const = lambda name, v: helper.make_node("Constant", [], [name], value=numpy_helper.from_array(np.array(v, np.int64)))  # noqa: E731
@@ -304,8 +304,8 @@ def test_mixed_precision_is_within_the_tolerance_where_bf16_is_not():
     keeps the mixed one over bf16."""
     pytest.importorskip("openvino")
     pytest.importorskip("onnx")
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.runtime import bf16_cpu, make_engine, measure, network_feeds, probe_feeds
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.runtime.runtime import bf16_cpu, make_engine, measure, network_feeds, probe_feeds
 
     if not bf16_cpu():
         pytest.skip("this CPU has no bf16 units (AVX-512-BF16 / AMX): bf16 candidates are not tried here")
@@ -327,7 +327,7 @@ def test_bundle_spec_is_what_export_writes_and_consumers_read(lite_bundle, tmp_p
 
     import pytest
 
-    from hoitg.core.bundle import Bundle, BundleError, BundleSpec, Preprocessing
+    from hoitg.core.bundle.bundle import Bundle, BundleError, BundleSpec, Preprocessing
 
     b = Bundle.load(lite_bundle[0])
     spec = b.spec

@@ -4,7 +4,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from hoitg.core import geometry as gnp
+from hoitg.core.common import geometry as gnp
 from hoitg.model.network import geometry as gt
 
 

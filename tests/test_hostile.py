@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from hoitg.core.instances import rle_encode
+from hoitg.core.masks.instances import rle_encode
 from test_service import blur_photo, png, post, start_server
 
 W, H = 640, 480
@@ -319,7 +319,7 @@ def test_api_key_cors_and_headers(lite_bundle, scene, tmp_path_factory, capsys):
 def test_an_unexpected_error_is_a_json_500_with_the_request_id(lite_bundle):
     from fastapi.testclient import TestClient
 
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.service.app import create_app
     from hoitg.service.settings import Settings
 
@@ -349,7 +349,8 @@ def test_every_exif_orientation_of_jpeg_and_png_gives_the_upright_answer(scene, 
     (orientations 5-8), with masks of the stored size too."""
     from PIL import Image
 
-    from hoitg.core.preprocess import orient_like_photo, prepare_inputs
+    from hoitg.core.decode.image import orient_like_photo
+    from hoitg.core.prepare import prepare_inputs
 
     jpg, hm, om = scene
     upright = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
@@ -498,7 +499,7 @@ def test_the_fast_jpeg_decoder_gives_opencvs_pixels_in_every_orientation():
 
     from PIL import Image
 
-    from hoitg.core.preprocess import decode_image
+    from hoitg.core.decode.image import decode_image
 
     a = (np.random.default_rng(3).random((60, 88, 3)) * 255).astype(np.uint8)
     for orientation in range(1, 9):
@@ -513,7 +514,7 @@ def test_the_fast_jpeg_decoder_gives_opencvs_pixels_in_every_orientation():
             got = decode_image(buf.getvalue(), reduce=reduce)
             assert got.shape == want.shape and np.array_equal(got, want), (orientation, reduce)
     # a PNG mask's header does not decode the file (PIL would, for its EXIF), yet a PNG with EXIF is turned
-    from hoitg.core.preprocess import image_header
+    from hoitg.core.decode.image import image_header
 
     im = Image.fromarray(a)
     exif = im.getexif()

@@ -37,8 +37,8 @@ def fake_checkpoint(path, drop=None, reshape=None, extra=None):
 
 
 def fake_base_data(root, rng):
-    from hoitg.core.catalog import load_catalog
-    from hoitg.core.catalog import Catalog
+    from hoitg.core.bundle.catalog import load_catalog
+    from hoitg.core.bundle.catalog import Catalog
 
     hm = root / "human_models"
     hm.mkdir(parents=True)
@@ -106,7 +106,7 @@ def reference_hand_box(centre, size, extension=2.0):
 
 
 def test_import_serves_and_matches_torch(user_files):
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
 
     root, sd = user_files
     res = import_official(root / "hoitg_behave.pth.tar", root / "smplh", root / "base_data", root / "bundle")
@@ -135,7 +135,7 @@ def test_the_rigid_fit_is_the_same_in_onnx(tmp_path):
     import onnxruntime as ort
     from scipy.spatial.transform import Rotation
 
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.network.geometry import procrustes
 
     class Fit(torch.nn.Module):
@@ -221,11 +221,11 @@ def test_metro_downsampling_file_reads_as_a_hierarchy(user_files):
 def test_paper_hand_boxes_follow_the_reference_rule_in_torch_and_onnx(user_files, tmp_path):
     """Negative BoxNet sizes: torch and the exported ONNX restore the boxes exactly as the
     reference does (x2 < x1 where the reference's rule gives it), not from magnitudes."""
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.export.import_official import load_base_data
     from hoitg.model.network.hoi_tg import HOITG, example_inputs, get_config
-    from hoitg.core.runtime import Runtime
+    from hoitg.core.runtime.runtime import Runtime
 
     root, _ = user_files
     hier, _ = load_base_data(root / "base_data")

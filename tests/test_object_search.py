@@ -1,11 +1,11 @@
-"""The global object search (hoitg.core.object_search): scenes rendered from known poses, searched from a
+"""The global object search (hoitg.core.fit.object_search): scenes rendered from known poses, searched from a
 wrong start, must come back to the rendered pose; the search is deterministic and stable."""
 import numpy as np
 import pytest
 
-from hoitg.core.object_search import infer_contact, parse_contact, search_object
-from hoitg.core.work_grid import rotation_from_vector
-from hoitg.core.scoring import contact_cm, project_silhouette
+from hoitg.core.fit.object_search import infer_contact, parse_contact, search_object
+from hoitg.core.common.work_grid import rotation_from_vector
+from hoitg.core.fit.scoring import contact_cm, project_silhouette
 
 W, H = 640, 480
 FOCAL = np.array([600.0, 600.0])
@@ -31,8 +31,8 @@ def diameter(v):
 
 def make_person():
     """The shipped body at rest (arms out), 2.6 m in front of the camera, facing it."""
-    from hoitg.core.body import body_for_bundle
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.common.body import body_for_bundle
+    from hoitg.core.bundle.bundle import Bundle
 
     bundle = Bundle.load("exports/default")
     body, why = body_for_bundle(bundle)
@@ -85,7 +85,7 @@ def test_a_chair_turned_90_degrees_from_the_network_is_found(person):
 
 def test_a_ball_held_out_in_the_hand_ends_in_the_hand(person):
     human_v, joints, faces, catalog = person
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.common.joints import JOINT_NAMES
 
     tip = joints[JOINT_NAMES.index("right_middle_tip")]
     ball = catalog["basketball"]
@@ -130,7 +130,7 @@ def test_contact_parts_from_the_photo_and_the_request(person):
     hm = render(human_v, faces)
     # an object mask under the right hand's fingers -> the right hand; far from the body -> nothing
     uv = joints[:, :2] / joints[:, 2:3] * FOCAL + PRINCIPAL
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.common.joints import JOINT_NAMES
 
     x, y = uv[JOINT_NAMES.index("right_middle_tip")].astype(int)
     om = np.zeros((H, W), bool)
@@ -153,7 +153,7 @@ def test_a_mask_cut_from_a_box_finds_the_hand_that_holds_the_object(person):
     inside it may be the object's), the holding hand does, and only that one."""
     human_v, joints, faces, catalog = person
     hm = render(human_v, faces)
-    from hoitg.core.object_search import HAND_JOINTS
+    from hoitg.core.fit.object_search import HAND_JOINTS
 
     uv = joints[:, :2] / joints[:, 2:3] * FOCAL + PRINCIPAL
     hand = uv[HAND_JOINTS["right"]]
@@ -178,7 +178,7 @@ def test_grabcut_from_a_box_is_the_same_every_time():
 
     import cv2
 
-    from hoitg.core.segment import grabcut_object
+    from hoitg.core.masks.segment import grabcut_object
 
     rng = np.random.default_rng(5)
     img = cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (0, 0), 3)
@@ -199,9 +199,9 @@ def test_grabcut_from_a_box_is_the_same_every_time():
 def test_the_search_mesh_keeps_the_outline_with_fewer_triangles():
     from scipy.spatial.transform import Rotation
 
-    from hoitg.core.catalog import load_catalog
-    from hoitg.core.object_search import coarse_mesh
-    from hoitg.core.work_grid import View, silhouette
+    from hoitg.core.bundle.catalog import load_catalog
+    from hoitg.core.fit.object_search import coarse_mesh
+    from hoitg.core.common.work_grid import View, silhouette
 
     chair = load_catalog()["chairwood"]
     v, f = coarse_mesh(chair.vertices, chair.faces)
@@ -217,8 +217,8 @@ def test_the_person_moves_out_of_an_object_that_sinks_into_it(person):
     """The joint step: a box pressed 3 cm into the belly; where moving the person costs no mask agreement it
     moves out (penetration under the tolerance, by at most 5 cm, against the body's normal there), where it
     would cost agreement it stays."""
-    from hoitg.core.object_search import ObjectFit, PENETRATION_TOL_M, Scene, separate
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.fit.object_search import ObjectFit, PENETRATION_TOL_M, Scene, separate
+    from hoitg.core.common.joints import JOINT_NAMES
 
     human_v, joints, faces, catalog = person
     tmpl = catalog["boxmedium"]
@@ -246,8 +246,8 @@ def test_an_object_sunk_into_the_body_is_fitted_out_against_it(person):
     dense samples out (penetration under the tolerance) and raises its score; the whole settling step (the push
     out, then the wall fit) moves it toward the camera by about that much with its outline kept; a pose that
     does not sink in comes back as it is."""
-    from hoitg.core.object_search import ObjectFit, PENETRATION_TOL_M, Scene, _wall_fit, score_pose, settle
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.fit.object_search import ObjectFit, PENETRATION_TOL_M, Scene, _wall_fit, score_pose, settle
+    from hoitg.core.common.joints import JOINT_NAMES
 
     human_v, joints, faces, catalog = person
     tmpl = catalog["boxmedium"]

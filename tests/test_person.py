@@ -24,8 +24,8 @@ def astronaut():
 
 @pytest.fixture(scope="module")
 def person_model():
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.person import PersonModel
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.masks.person import PersonModel
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(default_export_dir())
@@ -47,7 +47,7 @@ def mediapipe_answer(tmp_path, photo="astronaut"):
 
 
 def test_ssd_anchor_layout():
-    from hoitg.core.person import ssd_anchors
+    from hoitg.core.masks.person import ssd_anchors
 
     a = ssd_anchors()
     # 28x28 cells x 2 (stride 8) + 14x14 x 2 (16) + 7x7 x 6 (three stride-32 layers)
@@ -62,7 +62,7 @@ def test_ssd_anchor_layout():
 def test_region_turns_the_body_upright():
     """Keypoint 1 straight above keypoint 0 (an upright person): no rotation, side 2.5x the distance;
     lying to the right: a quarter turn."""
-    from hoitg.core.person import PersonModel
+    from hoitg.core.masks.person import PersonModel
 
     r = PersonModel.region_from_keypoints(np.array([[0.5, 0.6], [0.5, 0.4]]), 200, 100)
     assert r.cx == pytest.approx(100) and r.cy == pytest.approx(60) and r.rotation == pytest.approx(0, abs=1e-6)
@@ -142,7 +142,7 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_url):
         "landmark_error_px"]["network"]
     assert stage["largest_shape_change"] > 0  # it took her proportions
     # independently: project the answer's joints with its camera onto the person model's landmarks
-    from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
+    from hoitg.core.common.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 
     j = np.array(a["human"]["joints"])
     f, c = np.array(a["camera"]["focal_px"]), np.array(a["camera"]["principal_px"])
@@ -204,8 +204,8 @@ def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
     object with IoU >= 0.8 on synthetic scenes."""
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.preprocess import mask_box
-    from hoitg.core.segment import grabcut_object
+    from hoitg.core.common.work_grid import mask_box
+    from hoitg.core.masks.segment import grabcut_object
 
     ds = SynthDataset(tiny_data)
     ious = []
@@ -224,8 +224,8 @@ def test_object_box_cuts_the_object_out_with_grabcut(tiny_data):
 def test_a_box_grabcut_cannot_cut_is_the_box_less_the_person_and_says_so():
     """Where GrabCut finds no object (an object of the background's colours), the box less the person's
     pixels is the mask (all of the box where the person covers it): never nothing, never another rung."""
-    from hoitg.core.preprocess import prepare_inputs
-    from hoitg.core.segment import BOX_CONFIDENCE, MaskChain, grabcut_object
+    from hoitg.core.prepare import prepare_inputs
+    from hoitg.core.masks.segment import BOX_CONFIDENCE, MaskChain, grabcut_object
 
     img = np.full((200, 300, 3), 128, np.uint8)  # one colour: nothing to cut
     hm = np.zeros((200, 300), bool)
@@ -245,10 +245,10 @@ def test_a_box_grabcut_cannot_cut_is_the_box_less_the_person_and_says_so():
 
 def test_object_box_in_a_request(default_url, tiny_data):
     """The service takes object_box: the object mask then comes from GrabCut in it."""
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.preprocess import mask_box
+    from hoitg.core.common.work_grid import mask_box
     import base64
 
     ds = SynthDataset(tiny_data)
@@ -263,7 +263,7 @@ def test_object_box_in_a_request(default_url, tiny_data):
     name = load_catalog().names[int(meta["object_id"])]
     a = httpx.post(default_url + "/v1/reconstruct", files=files, params={"return_masks": "1"}, timeout=120,
                    data={"object": name, "object_box": json.dumps(box)}).json()
-    from hoitg.core.segment import GRABCUT_CONFIDENCE
+    from hoitg.core.masks.segment import GRABCUT_CONFIDENCE
 
     assert a["masks"]["object"] == "object_box" and a["masks"]["confidence"]["object"] == GRABCUT_CONFIDENCE
     got = cv2.imdecode(np.frombuffer(base64.b64decode(a["masks"]["object_png"]), np.uint8), 0) > 127
@@ -274,7 +274,7 @@ def test_object_box_in_a_request(default_url, tiny_data):
 
 
 def test_warnings_for_tiny_and_distant_masks():
-    from hoitg.core.preprocess import mask_warnings
+    from hoitg.core.masks.checks import mask_warnings
 
     shape = (400, 600, 3)
     hm = np.zeros(shape[:2], bool)
@@ -297,11 +297,11 @@ def test_warnings_for_tiny_and_distant_masks():
 def test_unet_person_counts_only_when_sure(tiny_data):
     """Where the person model sees no one, the U-Net's person is used only above the bar (with a
     warning), and a photo-only noise image is still refused."""
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.model.data.dataset import SynthDataset
-    from hoitg.core.errors import InputError
-    from hoitg.core.preprocess import prepare_inputs
-    from hoitg.core.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
+    from hoitg.core.common.errors import InputError
+    from hoitg.core.prepare import prepare_inputs
+    from hoitg.core.masks.segment import UNET_PERSON_FALLBACK, BundledSegmenter, MaskChain, PersonSegmenter
     from hoitg.service.settings import default_export_dir
 
     class SeesNoOne(PersonSegmenter):  # the real class's interface, a person model that finds nobody
@@ -331,7 +331,7 @@ def test_unet_person_counts_only_when_sure(tiny_data):
 
 
 def test_unet_masks_drop_specks_but_keep_split_objects():
-    from hoitg.core.segment import _main_parts
+    from hoitg.core.masks.segment import _main_parts
 
     m = np.zeros((100, 100), bool)
     m[20:60, 10:40] = True  # the object's left half (1200 px)
@@ -347,10 +347,10 @@ def test_landmarks_of_a_reduced_decode_are_in_the_photos_pixels():
     """PersonResult.scaled maps a result found on a photo decoded at 1/r back to the photo: the landmarks found
     on the half-size astronaut, scaled, land within a few pixels of those found on the full photo."""
     pytest.importorskip("skimage")
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.person import PersonModel
-    from hoitg.core.probe import person_photo
-    from hoitg.core.preprocess import decode_image
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.masks.person import PersonModel
+    from hoitg.core.bundle.probe import person_photo
+    from hoitg.core.decode.image import decode_image
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(default_export_dir())
@@ -406,7 +406,7 @@ def _two_astronauts(person_model):
 def test_the_landmarks_are_the_masked_persons_where_two_people_are_in_the_photo(person_model):
     """Where the detector's most confident person is not the one the request's mask shows, the detection
     that overlaps the mask is used (before: no landmarks, and a warning)."""
-    from hoitg.core.preprocess import find_landmarks, landmarks_on_mask
+    from hoitg.core.masks.checks import find_landmarks, landmarks_on_mask
 
     a, two, left, right = _two_astronauts(person_model)
     w = a.shape[1]
@@ -426,7 +426,7 @@ def test_a_person_the_detector_cannot_see_gets_landmarks_from_the_masks_box(pers
     the detector sees only the right one; the left one's mask still gets landmarks (the landmark model on
     the mask's box), on her side and on her mask. (How
     well they fit: the real photo of a man seen from behind, docs/SERVICE.md.)"""
-    from hoitg.core.preprocess import LANDMARKS_ON_MASK, find_landmarks, landmarks_on_mask
+    from hoitg.core.masks.checks import LANDMARKS_ON_MASK, find_landmarks, landmarks_on_mask
 
     a, two, left, _ = _two_astronauts(person_model)
     x0, y0, x1, y1 = (int(v) for v in person_model.run(a).box_xyxy)  # the detection box: her face and hair

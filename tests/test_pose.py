@@ -6,10 +6,10 @@ answer is the same body with some joints turned away; the fit must bring it back
 import numpy as np
 import pytest
 
-from hoitg.core.body import SHIPPED, BodyLBS
-from hoitg.core.geometry import axis_angle_to_matrix
-from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
-from hoitg.core.pose import BONES, deform, fit_pose, pa_mpjpe
+from hoitg.core.common.body import SHIPPED, BodyLBS
+from hoitg.core.common.geometry import axis_angle_to_matrix
+from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
+from hoitg.core.fit.pose import BONES, deform, fit_pose, pa_mpjpe
 
 F, C = np.array([900.0, 900.0]), np.array([320.0, 240.0])
 PERTURBED = ["left_hip", "right_hip", "left_knee", "right_knee", "left_shoulder", "right_shoulder", "left_elbow",
@@ -60,7 +60,7 @@ def test_numpy_skinning_equals_the_torch_body_model(body):
     rng = np.random.default_rng(1)
     betas, p6 = rng.normal(size=10), rng.normal(size=(52, 6))
     out = m(torch.tensor(betas[None], dtype=torch.float32), torch.tensor(p6[None], dtype=torch.float32))
-    from hoitg.core.geometry import rot6d_to_matrix
+    from hoitg.core.common.geometry import rot6d_to_matrix
 
     v, j = body.forward(betas, rot6d_to_matrix(p6))
     assert np.abs(v - out["vertices"][0].numpy()).max() < 1e-5
@@ -108,7 +108,7 @@ def test_the_deformation_keeps_the_networks_detail(body):
     # turning the left elbow moves the left hand, not the right one nor the head
     x = x0.copy()
     k = 16 * 0  # index of left_elbow among FIT_JOINTS
-    from hoitg.core.pose import FIT_JOINTS
+    from hoitg.core.fit.pose import FIT_JOINTS
 
     k = FIT_JOINTS.index(JOINT_NAMES.index("left_elbow"))
     x[3 * k:3 * k + 3] = [0.0, 0.0, 0.8]
@@ -138,7 +138,7 @@ def test_a_shape_off_from_the_persons_is_refitted(body):
     by 1.2): with the joints, the shape is refitted, the landmarks agree better than with the pose
     alone, and the fitted coefficients move toward the person's. The deformation with a shape change
     is exact where a vertex follows one bone: it equals the body posed with the fitted pose and shape."""
-    import hoitg.core.pose as P
+    import hoitg.core.fit.pose as P
 
     rng = np.random.default_rng(11)
     gains, toward = [], []
@@ -166,7 +166,7 @@ def test_a_shape_off_from_the_persons_is_refitted(body):
 def test_the_shape_deformation_is_exact_where_a_vertex_follows_one_bone(body):
     rng = np.random.default_rng(5)
     betas, rot_net, v, j, _, _, _ = scene(body, rng, perturb=False)
-    from hoitg.core.pose import FIT_JOINTS
+    from hoitg.core.fit.pose import FIT_JOINTS
 
     x = np.zeros(16 * 3 + 3 + 10)
     x[3 * FIT_JOINTS.index(JOINT_NAMES.index("left_elbow")) + 2] = 0.6
@@ -185,7 +185,7 @@ def test_the_shape_deformation_is_exact_where_a_vertex_follows_one_bone(body):
 def test_landmarks_with_left_and_right_exchanged_are_put_back_on_their_sides(body):
     """A person model that takes a back view for a front view labels the left wrist 'right_wrist': the
     landmarks keep their places and take their sides from the network's joints; correct labels stay."""
-    from hoitg.core.pose import MIRROR, resolve_left_right
+    from hoitg.core.fit.pose import MIRROR, resolve_left_right
 
     rng = np.random.default_rng(3)
     betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
@@ -201,8 +201,8 @@ def test_landmarks_with_left_and_right_exchanged_are_put_back_on_their_sides(bod
 
 
 def test_a_landmark_off_the_persons_mask_loses_its_weight():
-    from hoitg.core.refine import landmarks_on_person
-    from hoitg.core.work_grid import View
+    from hoitg.core.fit.refine import landmarks_on_person
+    from hoitg.core.common.work_grid import View
 
     view = View.from_answer((0.0, 0.0, 400.0), (500.0, 500.0), (200.0, 200.0), size=200)
     hm = np.zeros((400, 400), bool)
@@ -219,8 +219,8 @@ def test_the_persons_mask_brings_back_a_limb_no_landmark_sees(body):
     """An arm turned away in the network's pose, its elbow and wrist landmarks missing: the landmarks alone
     leave it where it is; with the person's mask (rendered from the true pose) in the objective it comes
     back, and the answer reports both terms before and after."""
-    from hoitg.core.pose import SilhouetteTarget
-    from hoitg.core.work_grid import View, silhouette
+    from hoitg.core.fit.pose import SilhouetteTarget
+    from hoitg.core.common.work_grid import View, silhouette
 
     rng = np.random.default_rng(11)
     betas = rng.normal(size=10) * 0.3
@@ -260,7 +260,7 @@ def test_the_pose_solver_recovers_known_parameters_despite_outliers_and_keeps_it
     """soft_l1_lm, the pose fit's solver, on a problem with a known answer: a 2D rotation, scale and shift
     of 40 points, 4 of them moved 50 px away (the soft-L1 weights must not follow them); a held parameter
     stays at its start, a bound holds."""
-    from hoitg.core.pose import soft_l1_lm
+    from hoitg.core.fit.pose import soft_l1_lm
 
     rng = np.random.default_rng(3)
     src = rng.uniform(-50, 50, (40, 2))

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hoitg.core.refine import MODES
+from hoitg.core.fit.refine import MODES
 
 EXAMPLES = 300
 
@@ -19,7 +19,7 @@ EXAMPLES = 300
 def client(lite_bundle):
     from fastapi.testclient import TestClient
 
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.service.app import create_app
     from hoitg.service.settings import Settings
 

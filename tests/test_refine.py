@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from hoitg.core.refine import fit_human, fit_object
-from hoitg.core.work_grid import View, masked_iou, rotation_from_vector, silhouette
+from hoitg.core.fit.refine import fit_human, fit_object
+from hoitg.core.common.work_grid import View, masked_iou, rotation_from_vector, silhouette
 
 W, H = 640, 480
 FOCAL = 600.0
@@ -23,7 +23,7 @@ def photo_view():
 
 @pytest.fixture(scope="module")
 def box():
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     return load_catalog()["suitcase"]  # a box of three different sides: its rotation shows in the silhouette
 
@@ -70,7 +70,7 @@ def test_occlusion_by_the_person_does_not_pull_the_object(box):
 def test_the_human_translation_is_recovered(anny):
     import torch
 
-    from hoitg.core.joints import JOINT_NAMES
+    from hoitg.core.common.joints import JOINT_NAMES
 
     view = photo_view()
     with torch.no_grad():
@@ -93,12 +93,12 @@ def test_the_human_translation_is_recovered(anny):
 
 
 def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.service.batch import LocalRunner, Row
-    from hoitg.core.preprocess import prepare
-    from hoitg.core.results import build_result
-    from hoitg.core.runtime import Runtime
+    from hoitg.core.crop.crop import prepare
+    from hoitg.core.answer.results import build_result
+    from hoitg.core.runtime.runtime import Runtime
     import cv2
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
@@ -134,7 +134,7 @@ def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     ("[[1, 2]", "JSON"),
 ])
 def test_bad_keypoints_are_refused(kps, message):
-    from hoitg.core.preprocess import parse_keypoints
+    from hoitg.core.request.fields import parse_keypoints
 
     with pytest.raises(ValueError, match=message):
         parse_keypoints(kps if isinstance(kps, str) else json.dumps(kps).replace("NaN", "NaN"), (480, 640))
@@ -171,8 +171,9 @@ def test_full_frame_masks_with_short_focal_lengths_never_fail(lite_bundle, focal
     the answer comes back, refined or, where a fit cannot run, the network's with a warning."""
     import cv2
 
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
 
     rng = np.random.default_rng(3)
     photo = cv2.imencode(".jpg", rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))[1].tobytes()
@@ -191,9 +192,10 @@ def test_full_frame_masks_with_short_focal_lengths_never_fail(lite_bundle, focal
 
 
 def test_a_failing_fit_answers_with_the_networks_pose_and_a_warning(lite_bundle, tiny_data, monkeypatch):
-    from hoitg.core import object_search
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.fit import object_search
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
 
     def broken(*a, **k):
         raise FloatingPointError("made to fail")
@@ -230,8 +232,9 @@ def test_the_reconstructor_owns_its_decoding_threads(lite_bundle, tiny_data):
     """The photo and a mask decode on the Reconstructor's own pool (not a module's); close() lets it go."""
     import cv2
 
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
     from hoitg.model.data.dataset import SynthDataset
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)

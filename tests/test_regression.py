@@ -60,8 +60,9 @@ def summary(answer: dict) -> dict:
 
 
 def answers() -> dict:
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
     from hoitg.service.settings import default_export_dir
 
     rec = Reconstructor.open(Bundle.load(default_export_dir()), threads=2)
@@ -109,7 +110,7 @@ if __name__ == "__main__":
     if sys.argv[1:] != ["--record"]:
         sys.exit("usage: python tests/test_regression.py --record   (writes tests/data/recorded_answers.json)")
     sys.path.insert(0, str(ROOT))
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     RECORD.parent.mkdir(parents=True, exist_ok=True)
     RECORD.write_text(json.dumps({"recorded_on": cpu_info(), "answers": answers()}, indent=1) + "\n")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from hoitg.core.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, _main_parts, letterbox,
+from hoitg.core.masks.segment import (ExternalConfig, ExternalSegmenter, SegmenterError, _main_parts, letterbox,
                                    paste_box_mask, unletterbox)
 from test_service import png, post, start_server
 
@@ -122,9 +122,9 @@ def test_external_config_errors(tmp_path):
 
 
 def test_segmenter_trains_and_exports_with_parity(tiny_data, lite_bundle, tmp_path):
-    from hoitg.core.bundle import Bundle, BundleError
+    from hoitg.core.bundle.bundle import Bundle, BundleError
     from hoitg.model.training.segmenter import export_segmenter, load_segmenter, train_segmenter
-    from hoitg.core.segment import BundledSegmenter
+    from hoitg.core.masks.segment import BundledSegmenter
 
     s = train_segmenter(tiny_data, tmp_path / "run", max_steps=40, batch_size=4, lr=3e-3, progress=False)
     losses = np.loadtxt(tmp_path / "run" / "log.csv", delimiter=",", skiprows=1, usecols=2)
@@ -272,10 +272,10 @@ def test_the_bundled_default_segments_unseen_scenes(tiny_data):
     """The shipped segmenter on appearance-randomised scenes of a seed it was not trained on (seed 5;
     training used 101): the person alone, and the object given the true person mask (its fourth
     input, as the person model gives it in the service)."""
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.segment import BundledSegmenter
+    from hoitg.core.masks.segment import BundledSegmenter
     from hoitg.service.settings import default_export_dir
 
     bundle = Bundle.load(default_export_dir())

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from hoitg.service.bench import spawn_server
-from hoitg.core.instances import rle_counts_to_string, rle_decode, rle_encode
+from hoitg.core.masks.instances import rle_counts_to_string, rle_decode, rle_encode
 
 W, H = 1920, 1080
 
@@ -85,7 +85,7 @@ def test_json_answer_for_a_photo_with_masks(server, photo):
     assert set(scene.geometry) == {"human", "object"}
     obj = scene.geometry["object"].vertices
     # the GLB object is the template placed by R, T
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     tmpl = load_catalog()["chairblack"].vertices
     # (in glTF's frame: the camera frame turned 180 degrees about X)
@@ -219,7 +219,7 @@ def test_catalog_health_and_docs(server):
 
 
 def test_the_service_side_never_imports_torch():
-    code = ("import sys, hoitg.service.app, hoitg.service.batch, hoitg.service.bench, hoitg.core.render, hoitg.cli; "
+    code = ("import sys, hoitg.service.app, hoitg.service.batch, hoitg.service.bench, hoitg.core.common.render, hoitg.cli; "
             "assert 'torch' not in sys.modules, 'torch was imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -229,7 +229,7 @@ def test_the_crop_follows_the_bundles_preprocessing(lite_bundle, photo, tmp_path
     manifest's preprocessing, not a constant of its own."""
     import shutil
 
-    from hoitg.core.bundle import write_manifest
+    from hoitg.core.bundle.bundle import write_manifest
 
     b = tmp_path / "wide"
     shutil.copytree(lite_bundle[0], b)
@@ -253,7 +253,7 @@ def test_routes_take_the_state_as_an_overridable_dependency(lite_bundle):
     replaces it with ``dependency_overrides``: here a state still starting up and one that failed."""
     from fastapi.testclient import TestClient
 
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.service.app import create_app
     from hoitg.service.settings import Settings
     from hoitg.service.state import State, get_state

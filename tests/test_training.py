@@ -69,7 +69,7 @@ def test_training_lowers_the_loss_and_resumes_to_the_same_state(tiny_data, tmp_p
     info = json.loads(capsys.readouterr().out)
     assert info["train_config"]["data"] == str(tiny_data) and info["step"] == 6
     # the checkpoint records the body arrays and the catalog it was trained with
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
     from hoitg.model.body.lbs import body_arrays_sha256
 
@@ -110,7 +110,7 @@ def test_init_from_an_absolute_output_checkpoint_restarts_the_encoder_head(tiny_
 
 
 def test_pa_vertex_error_ignores_similarity_and_measures_the_rest():
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.common.geometry import axis_angle_to_matrix
     from hoitg.model.training.train import pa_vertex_error
 
     g = torch.Generator().manual_seed(0)
@@ -147,7 +147,7 @@ def test_checkpoint_of_other_body_arrays_is_refused(lite_net, tmp_path):
 
 
 def test_appearance_changes_the_look_not_the_geometry(anny, tmp_path):
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.synth import make_sample, synthesize
 
     cat = load_catalog()

@@ -84,7 +84,7 @@ def test_upload_and_see_the_reconstruction(default_url, tiny_data, tmp_path):
     import httpx
     from playwright.sync_api import sync_playwright
 
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.dataset import SynthDataset
 
     img, hm, om, gt = SynthDataset(tiny_data).load_raw(0)
@@ -199,10 +199,10 @@ def test_photo_only_shows_the_segmenter_masks(default_url, tiny_data):
     need_chromium()
     from playwright.sync_api import sync_playwright
 
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.data.dataset import SynthDataset
-    from hoitg.core.person import PersonModel
+    from hoitg.core.masks.person import PersonModel
     from hoitg.service.settings import default_export_dir
 
     b = Bundle.load(default_export_dir())

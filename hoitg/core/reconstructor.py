@@ -8,37 +8,13 @@ the two, and ``__call__`` runs all three for one request. Torch-free.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from hoitg.core.refine import MODES, RefineMode, landmarks_for_fit, refine_result
-from hoitg.core.results import Result, build_result
-
-
-class FieldError(ValueError):
-    """A request field that cannot be used, with the field's name (``service/`` answers it with a 422)."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
-
-
-@dataclass
-class Request:
-    """What a user sends: the photo's bytes, the object (name or id) and the optional fields."""
-
-    image: bytes
-    object: str
-    human_mask: bytes | None = None
-    object_mask: bytes | None = None
-    instances: str | None = None
-    bbox: object = None
-    object_box: object = None
-    keypoints: object = None
-    refine: str | None = None
-    camera: dict = field(default_factory=dict)
-    contact: object = None
+from hoitg.core.answer.results import Result, build_result
+from hoitg.core.fit.refine import MODES, RefineMode, landmarks_for_fit, refine_result
+from hoitg.core.request.request import FieldError, Request
 
 
 @dataclass
@@ -46,7 +22,7 @@ class Prepared:
     request: Request
     object_id: int
     mode: str
-    prep: object  # hoitg.core.preprocess.Prepared
+    prep: object  # hoitg.core.crop.crop.Prepared
     masks: list
     info: dict
     started: float
@@ -75,17 +51,17 @@ class Reconstructor:
 
     @classmethod
     def open(cls, bundle, threads: int = 0, runtime: str = "ort", refine: str = "all", seg: dict | None = None):
-        from hoitg.core.runtime import Runtime
-        from hoitg.core.segment import build_chain
+        from hoitg.core.masks.segment import build_chain
+        from hoitg.core.runtime.runtime import Runtime
 
         return cls(bundle, Runtime(bundle, threads, runtime=runtime), build_chain(bundle, threads=threads, **(seg or {})),
                    refine)
 
     def prepare(self, req: Request) -> Prepared:
         """Everything before the network. Raises UnknownObjectError (the object), FieldError (refine,
-        contact) and hoitg.core.errors.InputError (the files and the other fields)."""
-        from hoitg.core.object_search import parse_contact
-        from hoitg.core.preprocess import prepare_inputs
+        contact) and hoitg.core.common.errors.InputError (the files and the other fields)."""
+        from hoitg.core.fit.object_search import parse_contact
+        from hoitg.core.prepare import prepare_inputs
 
         t0 = time.perf_counter()
         oid = self.bundle.catalog.index(req.object)
@@ -110,7 +86,7 @@ class Reconstructor:
         """``prepare`` for a photo already decoded (RGB) with its bool masks (or None): ``hoitg evaluate
         --data`` feeds a scene's own arrays. ``info`` as ``prepare`` makes it: ``person`` (the person model's
         summary, whose landmarks the fits use), ``keypoints``, ``camera`` (real intrinsics), ``source``."""
-        from hoitg.core.preprocess import prepare
+        from hoitg.core.crop.crop import prepare
 
         t0 = time.perf_counter()
         mode = RefineMode(mode).value

@@ -169,7 +169,7 @@ def build(out: Path, n_fit: int = 600, n_test: int = 40, seed: int = 0) -> dict:
 
     # 4. Fidelity against Anny itself on held-out phenotypes and random poses.
     from hoitg.model.body.lbs import LBSBodyModel
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.common.geometry import axis_angle_to_matrix
 
     body = LBSBodyModel.from_npz(out, name="anny").double()
     test_ph = torch.rand(n_test, 6, generator=gen, dtype=dtype)

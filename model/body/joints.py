@@ -3,7 +3,7 @@
 Torch-free; shared by every body model. Camera frame (OpenCV): x right, y down,
 z forward, metres, relative to the pelvis (joint 0).
 """
-from hoitg.core.joints import JOINT_NAMES, KEYPOINT_NAMES, SMPLH_JOINT_NAMES, SMPLH_PARENTS  # noqa: F401
+from hoitg.core.common.joints import JOINT_NAMES, KEYPOINT_NAMES, SMPLH_JOINT_NAMES, SMPLH_PARENTS  # noqa: F401
 
 NUM_BODY_JOINTS = 52
 NUM_JOINTS = 73

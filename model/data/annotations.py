@@ -76,7 +76,7 @@ def read_annotations(path: Path) -> list[tuple[dict, dict]]:
 
 def convert_pair(root: Path, im: dict, ann: dict, dataset: str, body, catalog, image_long_side: int | None = 640):
     """One annotation -> a sample dict for ``synth.write_sample``."""
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.common.geometry import axis_angle_to_matrix
 
     photo = Path(root) / im["file_name"]
     where = f"{photo} (annotation {ann.get('id')})"
@@ -113,7 +113,7 @@ def convert_annotations(root: Path, annotations: Path, out: Path, smplh_dir: Pat
                         image_long_side: int | None = 640) -> dict:
     from tqdm import tqdm
 
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
     from hoitg.model.data.synth import write_sample
 

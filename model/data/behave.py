@@ -101,7 +101,7 @@ def list_frames(root: Path, split: str | None = None, kinects=(1,), every: int =
 
 def convert_frame(root: Path, seq: Path, frame: Path, k: int, body, catalog, image_long_side: int | None = 640):
     """One BEHAVE frame seen by camera k -> a sample dict for ``synth.write_sample``."""
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.common.geometry import axis_angle_to_matrix
 
     info = _json(seq / "info.json")
     cat = info.get("cat") or seq.name.split("_")[2]
@@ -142,7 +142,7 @@ def sample_from_fits(img, hm, om, kk, body, catalog, oid, pose, betas, trans, r_
     (SMPL rotates about the pelvis, so the posed pelvis is the rest pelvis + trans, moved to the camera)."""
     import torch
 
-    from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_axis_angle
+    from hoitg.core.common.geometry import axis_angle_to_matrix, matrix_to_axis_angle
     from hoitg.model.data.synth import contacts_and_hands
 
     h, w = img.shape[:2]
@@ -191,7 +191,7 @@ def convert(root: Path, out: Path, smplh_dir: Path, split: str | None = None, ki
             sequences=None) -> dict:
     from tqdm import tqdm
 
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
     from hoitg.model.data.synth import write_sample
 

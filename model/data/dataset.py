@@ -1,5 +1,5 @@
 """Training samples from a synthetic folder (``hoitg synth``), through the service's own
-preprocessing (``hoitg.core.preprocess``), with the reference's augmentations.
+preprocessing (``hoitg.core.prepare``), with the reference's augmentations.
 
 A sample gives the network input (the 5-channel 512 crop), the object id/keypoints/graph,
 and the targets of ``losses.HOITGLoss`` except the meshes, which ``targets_from_batch``
@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from hoitg.core.bundle import Preprocessing
-from hoitg.core.catalog import load_catalog
-from hoitg.core.geometry import axis_angle_to_matrix, matrix_to_rot6d
-from hoitg.core.preprocess import crop_warp, interaction_box, square_crop_box, warp_to_crop
+from hoitg.core.bundle.bundle import Preprocessing
+from hoitg.core.bundle.catalog import load_catalog
+from hoitg.core.common.geometry import axis_angle_to_matrix, matrix_to_rot6d
+from hoitg.core.crop.crop import crop_warp, interaction_box, square_crop_box, warp_to_crop
 
 PRE = Preprocessing()  # training prepares crops as the bundle will record them
 INPUT_PX = PRE.body_input_px

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from hoitg.core.catalog import (
+from hoitg.core.bundle.catalog import (
     BEHAVE_OBJECTS, NUM_KEYPOINTS, Catalog, ObjectTemplate, default_catalog_dir,
     farthest_point_sampling, keypoint_adjacency,
 )

@@ -22,9 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.core.catalog import load_catalog
-from hoitg.core.geometry import axis_angle_to_matrix
-from hoitg.core.render import Rasteriser
+from hoitg.core.bundle.catalog import load_catalog
+from hoitg.core.common.geometry import axis_angle_to_matrix
+from hoitg.core.common.render import Rasteriser
 from hoitg.model.body.joints import JOINT_NAMES, SMPLH_JOINT_NAMES
 
 log = logging.getLogger("hoitg.synth")
@@ -85,7 +85,7 @@ def _arms_forward(pose, rng, shoulder=(30, 75), elbow=(20, 80), spread=(-10, 20)
 
 
 def _rotvec(r):
-    from hoitg.core.geometry import matrix_to_axis_angle
+    from hoitg.core.common.geometry import matrix_to_axis_angle
 
     return matrix_to_axis_angle(r)
 
@@ -242,7 +242,7 @@ def make_sample(i: int, seed: int, body, catalog, objects=None, appearance: bool
     to_cam = lambda p: (p - centre_body) @ r_view.T + offset  # noqa: E731
     hv, jv, ov = to_cam(verts), to_cam(joints), to_cam(obj_v_body)
     # root pose in the camera frame: the view rotation composes with the body's root
-    from hoitg.core.geometry import matrix_to_axis_angle
+    from hoitg.core.common.geometry import matrix_to_axis_angle
 
     pose_cam = pose.copy()
     pose_cam[0] = matrix_to_axis_angle(r_view @ axis_angle_to_matrix(pose[0]))

@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hoitg.core.bundle import INPUTS
-from hoitg.core.runtime import RUNTIMES
+from hoitg.core.bundle.bundle import INPUTS
+from hoitg.core.runtime.runtime import RUNTIMES
 
 ALL_RUNTIMES = ["torch-fp32", "torch-bf16", "ort-fp32", "ort-fp16w", "ort-fp16", "ort-int8", "ort-openvino", "openvino"]
 
 
 def machine_info() -> dict:
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     info = cpu_info()
     return {"cpu": info["cpu"], "isa": info["isa"], "threads": torch.get_num_threads(), "torch": torch.__version__,
@@ -56,7 +56,7 @@ def _timed(fn, runs: int) -> tuple[float, object]:
 
 
 def _ort(path: Path, threads: int, providers=None):
-    from hoitg.core.onnx_session import open_session
+    from hoitg.core.runtime.onnx_session import open_session
 
     return open_session(path, threads, providers=providers)
 
@@ -171,15 +171,15 @@ def bench_bundle(export: Path, batches=(1,), runs: int = 7, threads: int = 0, sc
     ``scenes`` synthetic scenes made on the fly (their ground-truth masks, the service's
     preprocessing) the mean vertex / object-keypoint deviation from onnxruntime fp32 of the same
     file and the Chamfer distances (human, object) against the scenes' ground truth."""
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.common.geometry import axis_angle_to_matrix
     from hoitg.model.body import load_body_model
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.training.evaluate import score_one
     from hoitg.model.data.synth import synthesize
-    from hoitg.core.preprocess import prepare
-    from hoitg.core.results import build_result
-    from hoitg.core.runtime import make_engine, network_feeds
+    from hoitg.core.crop.crop import prepare
+    from hoitg.core.answer.results import build_result
+    from hoitg.core.runtime.runtime import make_engine, network_feeds
 
     bundle = Bundle.load(export)
     tmp = Path(tempfile.mkdtemp(prefix="hoitg-bench-scenes-"))
@@ -248,7 +248,7 @@ def format_bundle_table(report: dict) -> str:
 
 def bench_arguments(p) -> None:
     """``hoitg bench``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.cli_args import model_args
+    from hoitg.core.common.cli_args import model_args
 
     model_args(p)
     g = p.add_mutually_exclusive_group()

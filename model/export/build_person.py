@@ -63,7 +63,7 @@ def find_mediapipe(python: str | None) -> Path:
 def litert_check(tflite: Path, onnx_path: Path, python: str | None) -> float | None:
     """Largest |ONNX - TFLite| over the outputs on a random input (None without ai-edge-litert)."""
     import numpy as np
-    from hoitg.core.onnx_session import open_session
+    from hoitg.core.runtime.onnx_session import open_session
 
     sess = open_session(onnx_path)
     shape = sess.get_inputs()[0].shape
@@ -91,7 +91,7 @@ def litert_check(tflite: Path, onnx_path: Path, python: str | None) -> float | N
 
 
 def build(export: Path, tflite_dir: Path | None = None, python: str | None = None) -> dict:
-    from hoitg.core.bundle import Bundle, sha256_file, write_manifest
+    from hoitg.core.bundle.bundle import Bundle, sha256_file, write_manifest
     from hoitg.model.export.tflite_onnx import convert
 
     export = Path(export)

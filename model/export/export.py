@@ -1,6 +1,6 @@
 """Export a network to an ONNX bundle (``hoitg export``) and check runtime parity.
 
-The bundle layout and its checks are in ``hoitg.core.bundle`` (torch-free); this
+The bundle layout and its checks are in ``hoitg.core.bundle.bundle`` (torch-free); this
 module writes it: ``model.onnx`` (dynamic batch), the body faces, the object
 catalog, and ``manifest.json`` with preprocessing, camera convention, precision,
 provenance and the SHA-256 of every file.
@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from hoitg.core.bundle import INPUTS, BodySpec, BundleSpec, Preprocessing, write_manifest
-from hoitg.core.catalog import load_catalog
-from hoitg.core.onnx_session import open_session
+from hoitg.core.bundle.bundle import INPUTS, BodySpec, BundleSpec, Preprocessing, write_manifest
+from hoitg.core.bundle.catalog import load_catalog
+from hoitg.core.runtime.onnx_session import open_session
 
 log = logging.getLogger("hoitg.export")
 OUTPUTS = ["human_vertices", "human_joints", "object_keypoints_refined", "object_rotation", "object_translation",
@@ -230,7 +230,7 @@ def _output_spec(net) -> dict:
 
 def export_arguments(p) -> None:
     """``hoitg export``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.cli_args import model_args
+    from hoitg.core.common.cli_args import model_args
 
     model_args(p)
     g = p.add_mutually_exclusive_group(required=True)
@@ -256,7 +256,7 @@ def export_cli(args) -> int:
     net = build_network(args.config, args.body, args.smplh_dir)
     provenance = {"trained": False, "init": f"random, seed {args.seed}"}
     if args.checkpoint:
-        from hoitg.core.bundle import sha256_file
+        from hoitg.core.bundle.bundle import sha256_file
 
         ckpt = load_checkpoint_into(net, Path(args.checkpoint))
         provenance = dict(ckpt.get("provenance", {}), trained=True, checkpoint=Path(args.checkpoint).name,

@@ -149,8 +149,8 @@ def load_base_data(base: Path):
 
 def import_official(checkpoint: Path, smplh_dir: Path, base_data: Path, out: Path, precision: str = "fp32",
                     check_parity: bool = True) -> dict:
-    from hoitg.core.bundle import sha256_file
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.bundle import sha256_file
+    from hoitg.core.bundle.catalog import load_catalog
     from hoitg.model.body import load_body_model
     from hoitg.model.export.export import write_bundle
     from hoitg.model.network.hoi_tg import HOITG, get_config

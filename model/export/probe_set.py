@@ -1,7 +1,7 @@
 """A bundle's probe set: a few real network inputs stored in the bundle (``probe/``).
 
 The service measures every candidate runtime at start-up against onnxruntime fp32 and keeps the
-fastest within the tolerance (``hoitg.core.runtime``). Blurred-noise photos, the fallback, are
+fastest within the tolerance (``hoitg.core.runtime.runtime``). Blurred-noise photos, the fallback, are
 no test of precision: on them the first mixed-precision split deviated 0.74 mm, on crops of
 synthetic scenes 2.9 mm. So a bundle carries crops of ``hoitg synth`` scenes made through the
 service's own preprocessing (the bundle's crop size and box expansion), with procedural backdrops
@@ -29,8 +29,8 @@ def write_probe_set(export: Path, scenes: int = PROBE_SCENES, seed: int = PROBE_
     (replacing any probe set it had) and re-seal its manifest. -> the manifest's ``probe`` entry."""
     import shutil
 
-    from hoitg.core.bundle import Bundle, write_manifest
-    from hoitg.core.preprocess import prepare
+    from hoitg.core.bundle.bundle import Bundle, write_manifest
+    from hoitg.core.crop.crop import prepare
     from hoitg.model.data.appearance import procedural_backdrops
     from hoitg.model.data.dataset import SynthDataset
     from hoitg.model.data.synth import synthesize

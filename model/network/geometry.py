@@ -1,6 +1,6 @@
 """Rotation conversions and Procrustes in torch (the network's side).
 
-Same conventions as ``hoitg.core.geometry`` (the numpy twin used by the service).
+Same conventions as ``hoitg.core.common.geometry`` (the numpy twin used by the service).
 Everything here exports to ONNX: the Procrustes avoids SVD (not an ONNX op) by
 Horn's quaternion method, whose 4x4 eigenproblem is solved by repeated squaring
 (power iteration with 2^k steps); the result is always a proper rotation, the same

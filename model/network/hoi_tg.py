@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hoitg.core.bundle import Preprocessing
+from hoitg.core.bundle.bundle import Preprocessing
 from hoitg.model.body.joints import (
     HAND_MCP_INDICES, NUM_JOINTS,
 )
@@ -27,7 +27,7 @@ from hoitg.model.network.geometry import procrustes, rot6d_to_matrix
 from hoitg.model.network.resnet import ResNet
 
 FOCAL_PX256 = 1000.0  # focal length of the virtual camera at the 256 body input
-INPUT_PX = Preprocessing.body_input_px  # the paper's input sizes, written down once (hoitg.core.bundle)
+INPUT_PX = Preprocessing.body_input_px  # the paper's input sizes, written down once (hoitg.core.bundle.bundle)
 CROP_PX = Preprocessing.crop_px
 CAMERA_DEPTH_SCALE = math.sqrt(FOCAL_PX256 * FOCAL_PX256 * 2 * 2 / (INPUT_PX * INPUT_PX))  # 7.8125
 
@@ -529,7 +529,7 @@ def per_module_params(net: HOITG) -> dict:
 
 
 def example_inputs(net: HOITG, batch: int = 1, seed: int = 0, catalog=None):
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     g = torch.Generator().manual_seed(seed)
     cat = catalog or load_catalog()

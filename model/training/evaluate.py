@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hoitg.core.geometry import apply_similarity, procrustes
+from hoitg.core.common.geometry import apply_similarity, procrustes
 from hoitg.model.training.baseline import gt_meshes
 
 N_SAMPLES = 6000
@@ -98,7 +98,7 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
              batch_size: int = 8, threads: int = 0, seg_options: dict | None = None, smplh_dir: Path | None = None,
              contact_on: str = "vertices", refine: str = "none", landmarks: str = "auto",
              camera: str = "virtual", start: str = "network") -> dict:
-    from hoitg.core.bundle import Bundle
+    from hoitg.core.bundle.bundle import Bundle
     from hoitg.model.body import load_body_model
     from hoitg.model.data.dataset import SynthDataset, list_samples
     from hoitg.model.export.export import check_body_matches
@@ -124,7 +124,7 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
                                  "the mean baseline needs the training data's means")
             base = dict(np.load(p))
         else:
-            from hoitg.core.runtime import Runtime
+            from hoitg.core.runtime.runtime import Runtime
 
             runtime = Runtime(bundle, threads)
         faces_h = bundle.faces
@@ -211,7 +211,7 @@ def simulated_person(gt: dict, seed: int) -> dict:
     ``person_summary``: the 33 BlazePose landmarks that map to a body joint, at the joint's 2D
     position with 2 px noise and its 3D position about the hips' midpoint with 2 cm noise; 20%
     of them dropped (visibility 0), the unmapped ones invisible."""
-    from hoitg.core.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
+    from hoitg.core.common.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 
     rng = np.random.default_rng([seed, 33])
     j3 = np.asarray(gt["joints_cam"], np.float64)
@@ -236,12 +236,13 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from tqdm import tqdm
 
     from hoitg.model.training.segmenter import iou
-    from hoitg.core.preprocess import find_landmarks, parse_camera, person_summary
+    from hoitg.core.masks.checks import find_landmarks, person_summary
+    from hoitg.core.request.fields import parse_camera
     from hoitg.core.reconstructor import Reconstructor
-    from hoitg.core.refine import landmarks_for_fit
-    from hoitg.core.segment import MaskState
+    from hoitg.core.fit.refine import landmarks_for_fit
+    from hoitg.core.masks.segment import MaskState
 
-    from hoitg.core.pose import landmark_error_px, pa_mpjpe
+    from hoitg.core.fit.pose import landmark_error_px, pa_mpjpe
 
     landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
@@ -338,8 +339,8 @@ def _landmarks_and_chain(bundle, masks: str, landmarks: str, refine: str, thread
     """-> (the landmarks' source, the person model or None, the mask chain) of an evaluation: ``auto`` is the
     person model's landmarks wherever the refinement uses them, as the service does; ``--masks predicted``
     runs the bundle's mask chain."""
-    from hoitg.core.refine import needs_landmarks
-    from hoitg.core.segment import MaskChain, build_chain
+    from hoitg.core.fit.refine import needs_landmarks
+    from hoitg.core.masks.segment import MaskChain, build_chain
 
     if landmarks not in LANDMARKS:
         raise ValueError(f"landmarks must be one of {'|'.join(LANDMARKS)}, not {landmarks!r}")
@@ -366,7 +367,7 @@ def _truth(body, bundle, gt: dict):
     per-vertex contacts."""
     import torch
 
-    from hoitg.core.geometry import axis_angle_to_matrix
+    from hoitg.core.common.geometry import axis_angle_to_matrix
 
     with torch.no_grad():
         gv = body(torch.from_numpy(gt["betas"][None].astype(np.float32)),
@@ -433,8 +434,8 @@ def score_files(pred: Path, gt: Path, contact_on: str = "vertices") -> dict:
 
 def evaluate_arguments(p) -> None:
     """``hoitg evaluate``'s flags (hoitg/cli.py lists the command)."""
-    from hoitg.core.refine import MODES as REFINE_MODES
-    from hoitg.core.cli_args import seg_args
+    from hoitg.core.fit.refine import MODES as REFINE_MODES
+    from hoitg.core.common.cli_args import seg_args
 
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--export", help="a bundle, run with onnxruntime")
@@ -476,7 +477,7 @@ def evaluate_arguments(p) -> None:
 
 
 def evaluate_cli(args) -> int:
-    from hoitg.core.segment import seg_options
+    from hoitg.core.masks.segment import seg_options
 
     if args.photos:
         from hoitg.model.training.photos import evaluate_photos, print_table

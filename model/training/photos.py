@@ -7,7 +7,7 @@ that touch the object: ``pelvis``, ``back``, ``any_hand``, ``both_hands``, ``lef
 ``right_hand``, ``feet``).
 
 Every number comes from the answer alone (R, T, the meshes, the joints and the camera), as a user would
-compute it (``hoitg.core.scoring``): the meshes projected with the answer's camera at the photo's full
+compute it (``hoitg.core.fit.scoring``): the meshes projected with the answer's camera at the photo's full
 resolution, each mesh's IoU with its mask leaving out the other mask's pixels; each touching part's
 distance to the object's surface from the answer's joints; the penetration (the deepest object surface
 point inside the body). A second request per case sends the ``object_box`` instead of the object's
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hoitg.core.scoring import iou_without, score_answer
+from hoitg.core.fit.scoring import iou_without, score_answer
 
 CASE_FILES = ("photo.jpg", "human_mask.png", "object_mask.png", "case.json")
 
@@ -60,7 +60,7 @@ def torso_lean_deg(joints, person: dict | None) -> float | None:
     person model says otherwise. None without world landmarks."""
     if not person or "world_landmarks_m" not in person:
         return None
-    from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES
+    from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES
 
     w = np.asarray(person["world_landmarks_m"], np.float64)
     i = {n: BLAZEPOSE_NAMES.index(n) for n in ("left_hip", "right_hip", "left_shoulder", "right_shoulder")}
@@ -90,8 +90,9 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     import cv2
     from tqdm import tqdm
 
-    from hoitg.core.bundle import Bundle
-    from hoitg.core.reconstructor import Reconstructor, Request
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
 
     bundle = Bundle.load(export)
     rec = Reconstructor.open(bundle, threads=threads, runtime=runtime, refine=refine)
@@ -135,7 +136,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             row["mask_confidence_gap"] = float(np.mean([abs(c - i) for _, c, i in gaps]))
         rows.append(row)
         if pictures is not None:
-            from hoitg.core.scoring import case_picture
+            from hoitg.core.fit.scoring import case_picture
 
             Path(pictures).mkdir(parents=True, exist_ok=True)
             pic = case_picture(img, res, hm, om)

@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hoitg.core.segment import letterbox
-from hoitg.core.onnx_session import open_session
+from hoitg.core.masks.segment import letterbox
+from hoitg.core.runtime.onnx_session import open_session
 from hoitg.model.checkpoint import read_torch_file
 
 log = logging.getLogger("hoitg.segmenter")
@@ -196,7 +196,7 @@ def train_segmenter(data: Path, out: Path, minutes: float = 20.0, batch_size: in
     this segmenter checkpoint's weights (a fine-tune) instead of from scratch."""
     from tqdm import tqdm
 
-    from hoitg.core.catalog import load_catalog
+    from hoitg.core.bundle.catalog import load_catalog
 
     if threads:
         torch.set_num_threads(threads)
@@ -276,7 +276,7 @@ def load_segmenter(path: Path) -> Segmenter:
 def export_segmenter(checkpoint: Path, bundle_dir: Path) -> dict:
     """Write ``segmenter.onnx`` into an export bundle and re-write its manifest (checked against
     torch: max logit difference recorded)."""
-    from hoitg.core.bundle import Bundle, write_manifest
+    from hoitg.core.bundle.bundle import Bundle, write_manifest
 
     bundle_dir = Path(bundle_dir)
     bundle = Bundle.load(bundle_dir)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from hoitg.core.catalog import load_catalog
+from hoitg.core.bundle.catalog import load_catalog
 from hoitg.model.body.lbs import body_arrays_sha256, load_body_model
 from hoitg.model.data.dataset import SynthDataset, list_samples, targets_from_batch
 from hoitg.model.training.losses import HOITGLoss

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from hoitg.core.results import model_info
+from hoitg.core.answer.results import model_info
 from hoitg.service import schemas as S
 from hoitg.service.http import error, error_responses, get_and_head, not_ready
 from hoitg.service.state import StateDep

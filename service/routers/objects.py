@@ -6,7 +6,7 @@ import numpy as np
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from hoitg.core.catalog import UnknownObjectError
+from hoitg.core.bundle.catalog import UnknownObjectError
 from hoitg.service import schemas as S
 from hoitg.service.http import error, error_responses, not_ready
 from hoitg.service.state import StateDep

@@ -16,12 +16,12 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BeforeValidator
 from starlette.exceptions import HTTPException
 
-from hoitg.core.catalog import UnknownObjectError
-from hoitg.core.errors import InputError
-from hoitg.core.reconstructor import FieldError
-from hoitg.core.reconstructor import Request as ReconstructRequest
-from hoitg.core.refine import RefineMode
-from hoitg.core.results import b64, mask_png
+from hoitg.core.bundle.catalog import UnknownObjectError
+from hoitg.core.common.errors import InputError
+from hoitg.core.request.request import FieldError
+from hoitg.core.request.request import Request as ReconstructRequest
+from hoitg.core.fit.refine import RefineMode
+from hoitg.core.answer.results import b64, mask_png
 from hoitg.service.batcher import QueueFull
 from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
 from hoitg.service.schemas import Answer
@@ -138,7 +138,7 @@ class Outcome:
 
     answer: dict
     glb: bytes | None
-    result: object  # hoitg.core.results.Result
+    result: object  # hoitg.core.answer.results.Result
 
 
 def _v1_answer(out: Outcome, want_glb: bool, includes: set) -> Response:

@@ -22,7 +22,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
 from hoitg import __version__
-from hoitg.core.refine import RefineMode
+from hoitg.core.fit.refine import RefineMode
 from hoitg.service import schemas as S
 from hoitg.service.http import error, error_responses, get_and_head
 from hoitg.service.routers.reconstruct import ReconstructForm, run

@@ -9,7 +9,7 @@ An external segmenter is any ONNX instance segmentation model with Detectron2-st
 outputs: boxes [N,4] (x0, y0, x1, y1 in input pixels), classes [N], scores [N] and masks,
 either full-image [N,(1,)H,W] or per-box [N,(1,)M,M] (Mask R-CNN's 28x28, pasted into
 their boxes). Its instances go through the same picker as the ``instances`` form field
-(``hoitg.core.instances.pick_masks``). A JSON file describes its input and outputs
+(``hoitg.core.masks.instances.pick_masks``). A JSON file describes its input and outputs
 (docs/SERVICE.md, "Masks").
 """
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.core.errors import SegmenterError
-from hoitg.core.work_grid import box_pixels
+from hoitg.core.common.errors import SegmenterError
+from hoitg.core.common.work_grid import box_pixels
 
 # COCO's 80 thing classes in Detectron2's contiguous order (class 0 = person)
 COCO_CLASSES = (
@@ -55,7 +55,7 @@ def unletterbox(logits: np.ndarray, inner: tuple, shape: tuple) -> np.ndarray:
 
 
 def _session(path: Path, threads: int):
-    from hoitg.core.onnx_session import open_session
+    from hoitg.core.runtime.onnx_session import open_session
 
     return open_session(path, threads, SegmenterError, spin=False)
 
@@ -115,13 +115,13 @@ class BundledSegmenter:
 
 
 class PersonSegmenter:
-    """The bundle's person model (MediaPipe BlazePose on ONNX, ``hoitg.core.person``): the
+    """The bundle's person model (MediaPipe BlazePose on ONNX, ``hoitg.core.masks.person``): the
     person's mask, its 33 landmarks and the detector's score."""
 
     source = "person_model"
 
     def __init__(self, detector: Path, landmarks: Path, threads: int = 0):
-        from hoitg.core.person import PersonModel
+        from hoitg.core.masks.person import PersonModel
 
         self.model = PersonModel(detector, landmarks, threads)
 
@@ -250,7 +250,7 @@ class ExternalSegmenter:
         return insts
 
     def __call__(self, image: np.ndarray, object_id: int, object_name: str = ""):
-        from hoitg.core.instances import pick_masks
+        from hoitg.core.masks.instances import pick_masks
 
         insts = self.instances(image)
         aliases = self.cfg.object_labels.get(object_name, [])
@@ -269,7 +269,7 @@ class MaskState:
     masks: list = field(default_factory=lambda: [None, None])
     sources: list = field(default_factory=lambda: ["none", "none"])
     confidence: list = field(default_factory=lambda: [None, None])
-    person: object = None  # hoitg.core.person.PersonResult
+    person: object = None  # hoitg.core.masks.person.PersonResult
     person_model_ran: bool = False
     person_fallback: bool = False  # the person model saw no one; the U-Net's person mask was used
     notes: list = field(default_factory=list)  # warnings for the answer about how a mask was made

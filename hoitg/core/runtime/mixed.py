@@ -274,7 +274,7 @@ class MixedEngine:
         import onnx
         import openvino as ov
 
-        from hoitg.core.openvino_settings import openvino_config, openvino_output_names
+        from hoitg.core.runtime.openvino_settings import openvino_config, openvino_output_names
 
         model, self.rewrites = load_rewritten(bundle.onnx_path)
         model = onnx.shape_inference.infer_shapes(model)

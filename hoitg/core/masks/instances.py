@@ -22,8 +22,8 @@ import math
 import cv2
 import numpy as np
 
-from hoitg.core.errors import InputError
-from hoitg.core.work_grid import mask_box
+from hoitg.core.common.errors import InputError
+from hoitg.core.common.work_grid import mask_box
 
 MIN_SCORE = 0.05
 

@@ -12,14 +12,14 @@ import time
 
 import numpy as np
 
-from hoitg.core.bundle import Bundle
-from hoitg.core.openvino_settings import openvino_config, openvino_output_names
+from hoitg.core.bundle.bundle import Bundle
+from hoitg.core.runtime.openvino_settings import openvino_config, openvino_output_names
 
 log = logging.getLogger("hoitg.runtime")
 
 
 # openvino-mixed: bf16 for the backbones and the encoder's layers, f32 where the numbers are metres
-# (hoitg.core.mixed); bf16 candidates are tried only on CPUs with bf16 units
+# (hoitg.core.runtime.mixed); bf16 candidates are tried only on CPUs with bf16 units
 # cuda: onnxruntime's CUDA provider, offered where the installed onnxruntime has it (onnxruntime-gpu
 # in place of onnxruntime, and a CUDA GPU): configured as the provider's documentation says, not
 # tested here (no GPU on the machines this was built on)
@@ -35,7 +35,7 @@ class _OrtEngine:
     name = "ort"
 
     def __init__(self, bundle: Bundle, threads: int, providers=None):
-        from hoitg.core.onnx_session import open_session
+        from hoitg.core.runtime.onnx_session import open_session
 
         self.session = open_session(bundle.onnx_path, threads, RuntimeError, providers)
         self.output_names = [o.name for o in self.session.get_outputs()]
@@ -53,8 +53,8 @@ class _OpenVinoEngine:
 
         self.name = "openvino" if precision == "f32" else f"openvino-{precision}"
         core = ov.Core()
-        try:  # the RoIAlign's bin sums rewritten as two contiguous sums (hoitg.core.mixed): ~6 ms less
-            from hoitg.core.mixed import load_rewritten
+        try:  # the RoIAlign's bin sums rewritten as two contiguous sums (hoitg.core.runtime.mixed): ~6 ms less
+            from hoitg.core.runtime.mixed import load_rewritten
 
             model = core.read_model(load_rewritten(bundle.onnx_path)[0].SerializeToString())
         except ImportError:  # no onnx package: the file as it is
@@ -76,7 +76,7 @@ class _OpenVinoEngine:
 
 
 def bf16_cpu() -> bool:
-    from hoitg.core.machine import cpu_info
+    from hoitg.core.runtime.machine import cpu_info
 
     isa = set(cpu_info()["isa"])
     return bool(isa & {"avx512_bf16", "amx_bf16"})
@@ -111,7 +111,7 @@ def make_engine(name: str, bundle: Bundle, threads: int = 0, providers=None):
             except ImportError:
                 raise RuntimeError("openvino-mixed splits the ONNX graph with the onnx package: "
                                    "pip install -e '.[openvino]'") from None
-            from hoitg.core.mixed import MixedEngine
+            from hoitg.core.runtime.mixed import MixedEngine
 
             return MixedEngine(bundle, threads)
         return _OpenVinoEngine(bundle, threads, "f32" if name == "openvino" else "bf16")
@@ -124,8 +124,8 @@ def probe_feeds(bundle: Bundle) -> list:
     masks through the service's own preprocessing (a weak test of precision: see
     hoitg.model.export.probe_set). -> [(crop [1,5,S,S], object ids [1])]; the deviation of a
     runtime is measured on these."""
-    from hoitg.core.preprocess import prepare_inputs
-    from hoitg.core.probe import bundle_probe_crops, masked_photo
+    from hoitg.core.prepare import prepare_inputs
+    from hoitg.core.bundle.probe import bundle_probe_crops, masked_photo
 
     stored = bundle_probe_crops(bundle)
     if stored:

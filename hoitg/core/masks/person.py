@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoitg.core.joints import BLAZEPOSE_NAMES as LANDMARK_NAMES  # BlazePose's 33, in its order
+from hoitg.core.common.joints import BLAZEPOSE_NAMES as LANDMARK_NAMES  # BlazePose's 33, in its order
 
 DETECTOR_PX = 224
 PREFER_MIN_IOU = 0.3  # a detection is the preferred person's where its box overlaps theirs this much
@@ -130,8 +130,8 @@ class PersonModel:
     """The two BlazePose ONNX networks and MediaPipe's pipeline around them."""
 
     def __init__(self, detector: Path, landmarks: Path, threads: int = 1):
-        from hoitg.core.onnx_session import open_session
-        from hoitg.core.errors import SegmenterError
+        from hoitg.core.runtime.onnx_session import open_session
+        from hoitg.core.common.errors import SegmenterError
 
         self.detector_path, self.landmarks_path = Path(detector), Path(landmarks)
         self.detector = open_session(self.detector_path, threads, SegmenterError, spin=False)

@@ -7,7 +7,7 @@ person model or the request) are the evidence:
    so scales its silhouette) that brings the projected silhouette's contour onto the person mask's
    (chamfer on distance transforms, both ways) and, with landmarks, the projected joints onto them;
    the pose stays the network's;
-2. object, 6 DoF: a global search (``hoitg.core.object_search``) over every rotation, placed against
+2. object, 6 DoF: a global search (``hoitg.core.fit.object_search``) over every rotation, placed against
    the body parts that touch the object, with the network's pose fitted locally (``fit_object``:
    every projected surface point in the object mask or where the person hides it, the mask's outline
    on the projected outline, a prior toward the network's rotation, bounded changes, the network's
@@ -31,7 +31,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
-from hoitg.core.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, mask_boundary,
+from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, mask_boundary,
                                   masked_iou, rotation_from_vector, rotation_vector, sample_bilinear, silhouette,
                                   surface_samples, vertex_normals)
 
@@ -252,8 +252,8 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
            object_box=None) -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px: [(joint index, x, y,
     weight)] in photo px. The human's translation carries the object with it; the object's own fit starts from
-    there. ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.pose``). ``contact``:
-    the touching parts (a request's), else found from the photo (``hoitg.core.object_search``, with ``object_box``
+    there. ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.fit.pose``). ``contact``:
+    the touching parts (a request's), else found from the photo (``hoitg.core.fit.object_search``, with ``object_box``
     where the object's mask was cut from it)."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
@@ -289,7 +289,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     object_report = None
     if "object" in FITS[mode] and ow is not None and ow.any():
-        from hoitg.core.object_search import search_object
+        from hoitg.core.fit.object_search import search_object
 
         hv = human_v + d if new_v is None else new_v
         jv = joints + d if new_j is None else new_j
@@ -368,7 +368,7 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now,
                 image_hw=None):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.pose import GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, resolve_left_right
+    from hoitg.core.fit.pose import GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, resolve_left_right
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -422,7 +422,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
 
 def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
     """[(joint index, x, y, weight)] from the request's keypoints, else the person model's landmarks."""
-    from hoitg.core.joints import BLAZEPOSE_NAMES, COCO17_NAMES, landmark_joint_pairs
+    from hoitg.core.common.joints import BLAZEPOSE_NAMES, COCO17_NAMES, landmark_joint_pairs
 
     if keypoints is not None:
         rows, kind = keypoints
@@ -436,7 +436,7 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
 
 def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None, contact=None,
                   object_box=None):
-    """Refine a ``hoitg.core.results.Result`` in place: meshes, R, T, joints; the answer gains
+    """Refine a ``hoitg.core.answer.results.Result`` in place: meshes, R, T, joints; the answer gains
     ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
     (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
     a = result.answer
@@ -447,7 +447,7 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     w, h = prep.image_size
     ctx = None
     if "pose" in FITS[mode]:
-        from hoitg.core.pose import world_bones
+        from hoitg.core.fit.pose import world_bones
 
         ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
     try:

@@ -37,7 +37,7 @@ def person_photo(w=1920, h=1080):
 def bundle_probe_crops(bundle) -> list | None:
     """The bundle's probe set (``probe/``, written by ``hoitg export`` or ``hoitg export-probe``):
     [(crop [1, 5, S, S] float32, object ids [1])], or None where the bundle has none."""
-    from hoitg.core.bundle import BundleError
+    from hoitg.core.bundle.bundle import BundleError
 
     entry = bundle.manifest.get("probe")
     if not entry:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hoitg.core.catalog import Catalog, CatalogError
+from hoitg.core.bundle.catalog import Catalog, CatalogError
 
 FORMAT_VERSION = 1
 INPUTS = {
@@ -177,8 +177,8 @@ class Bundle:
     @cached_property
     def pose_body(self):
         """(BodyLBS or None, why not): the body's skinning data for the pose stage, read once per Bundle
-        object (``hoitg.core.body.body_for_bundle``)."""
-        from hoitg.core.body import body_for_bundle
+        object (``hoitg.core.common.body.body_for_bundle``)."""
+        from hoitg.core.common.body import body_for_bundle
 
         return body_for_bundle(self)
 

@@ -18,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hoitg.core.geometry import rot6d_to_matrix
+from hoitg import DATA_DIR
+from hoitg.core.common.geometry import rot6d_to_matrix
 
 ARRAYS = ("v_template", "shapedirs", "j_template", "j_shapedirs", "lbs_weights", "keypoint_regressor", "faces",
           "posedirs", "pose_mean")
-SHIPPED = {"anny": Path(__file__).resolve().parent.parent / "data" / "body" / "anny_lbs.npz"}
+SHIPPED = {"anny": DATA_DIR / "body" / "anny_lbs.npz"}
 
 
 class BodyLBS:
@@ -119,7 +120,7 @@ class BodyLBS:
 
 def body_for_bundle(bundle) -> tuple[BodyLBS | None, str]:
     """The bundle's body model for the pose stage, or (None, why not)."""
-    from hoitg.core.joints import SMPLH_PARENTS
+    from hoitg.core.common.joints import SMPLH_PARENTS
 
     body = bundle.manifest.get("body", {})
     name = body.get("model", "")

@@ -1,5 +1,5 @@
-"""OpenVINO's CPU plugin settings and output names, shared by the one-model engine (hoitg.core.runtime) and
-the mixed-precision segments (hoitg.core.mixed). Torch-free; imports nothing of the project."""
+"""OpenVINO's CPU plugin settings and output names, shared by the one-model engine (hoitg.core.runtime.runtime) and
+the mixed-precision segments (hoitg.core.runtime.mixed). Torch-free; imports nothing of the project."""
 from __future__ import annotations
 
 

@@ -27,7 +27,7 @@ photo agrees with it.
    person hides it, the mask's outline on the projected outline), contact, no point inside the body,
    depth order.
 4. **Selection, not gates**: the network's candidate is its answer fitted locally (bounded changes, the
-   contact it predicted kept: ``hoitg.core.refine.fit_object``); it scores its IoU plus
+   contact it predicted kept: ``hoitg.core.fit.refine.fit_object``); it scores its IoU plus
    ``W_NETWORK * trust``, where the trust (0..1) grows with that IoU from TRUST_FROM to TRUST_FULL (in its
    own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
    agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
@@ -50,9 +50,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from hoitg.core.joints import JOINT_NAMES
-from hoitg.core.scoring import HAND_JOINTS, contact_points
-from hoitg.core.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, rotation_from_vector,
+from hoitg.core.common.joints import JOINT_NAMES
+from hoitg.core.fit.scoring import HAND_JOINTS, contact_points
+from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, rotation_from_vector,
                                   rotation_vector, sample_bilinear, silhouette, surface_samples, vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
@@ -629,7 +629,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     pre = [ious[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t)) for (r, t), h in zip(cands, order)]
     first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
     cands_scored = sorted(((score_pose(scene, *cands[k])[0], k) for k in first), reverse=True)[: budget.refine_top]
-    # the network's candidate: its answer fitted locally (``local``, see hoitg.core.refine.fit_object), else as
+    # the network's candidate: its answer fitted locally (``local``, see hoitg.core.fit.refine.fit_object), else as
     # it is. How well it agrees with the mask sets the trust in it.
     r_nl, t_nl = local if local is not None else (r_net, t_net)
     iou_nl = _fine_iou(scene, r_nl, t_nl)

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hoitg.core.joints import JOINT_NAMES
-from hoitg.core.work_grid import surface_samples
+from hoitg.core.common.joints import JOINT_NAMES
+from hoitg.core.common.work_grid import surface_samples
 
 PARTS = ("left_hand", "right_hand", "any_hand", "both_hands", "hands", "pelvis", "back", "feet")
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -101,7 +101,7 @@ def penetration_cm(human_v, human_f, obj_v, obj_f, n: int = 3000) -> float:
 
 def project_silhouette(verts, faces, focal, principal, hw) -> np.ndarray:
     """Bool [h, w]: the mesh's projection with the answer's camera at the photo's resolution."""
-    from hoitg.core.render import Rasteriser
+    from hoitg.core.common.render import Rasteriser
 
     h, w = hw
     k = np.array([[focal[0], 0, principal[0]], [0, focal[1], principal[1]], [0, 0, 1.0]])
@@ -117,7 +117,7 @@ def iou_without(sil: np.ndarray, mask: np.ndarray, other: np.ndarray | None) -> 
 
 
 def score_answer(res, hm: np.ndarray, om: np.ndarray, parts=()) -> dict:
-    """A ``hoitg.core.results.Result`` against the photo's masks and touching parts."""
+    """A ``hoitg.core.answer.results.Result`` against the photo's masks and touching parts."""
     cam = res.answer["camera"]
     hw = hm.shape
     joints = np.asarray(res.answer["human"]["joints"], np.float64)

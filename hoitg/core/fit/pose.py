@@ -49,10 +49,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hoitg.core.body import BodyLBS
-from hoitg.core.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
-from hoitg.core.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
-from hoitg.core.work_grid import dist_transform_to, mask_boundary, sample_bilinear
+from hoitg.core.common.body import BodyLBS
+from hoitg.core.common.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
+from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
+from hoitg.core.common.work_grid import dist_transform_to, mask_boundary, sample_bilinear
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
