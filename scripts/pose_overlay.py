@@ -41,10 +41,9 @@ def main() -> int:
         out = rec.runtime.run(p.prep.crop[None], np.array([p.object_id]))
         res = rec.finish(p, {k: v[0] for k, v in out.items()})
         info = p.info
-        ans = res.answer
-        f, c = ans["camera"]["focal_px"], ans["camera"]["principal_px"]
+        f, c = res.camera.focal_px, res.camera.principal_px
         img = overlay(rgb, [(res.human_vertices, res.human_faces, (90, 140, 230))], f, c, alpha=0.5)
-        j = np.asarray(ans["human"]["joints"])
+        j = np.asarray(res.joints)
         uv = project_points(j, f, c)
         lm = np.asarray(info["person"]["landmarks_px"])
         errs = []
@@ -58,7 +57,7 @@ def main() -> int:
             errs.append(np.linalg.norm(uv[jj] - lm[i, :2]))
         label = f"refine={mode}: {np.mean(errs):.1f} px"
         cv2.putText(img, label, (10, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
-        print(label, "pose_source:", ans["human"]["pose_source"])
+        print(label, "pose_source:", res.human_fit["pose_source"])
         panels.append(img)
     cv2.imwrite(a.out, cv2.cvtColor(np.concatenate(panels, 1), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
     print("wrote", a.out)

@@ -122,6 +122,45 @@ def declare_api_key(app: FastAPI) -> None:
     app.openapi = openapi
 
 
+async def _start_up(state: State, settings: Settings, bundle, segmenter, runtime) -> None:
+    """Load, build and warm up in the background: the port is open from the start and /readyz answers 503
+    until this ends (or says why it failed). ``bundle``, ``segmenter``, ``runtime``: given ones are used."""
+    loop = asyncio.get_running_loop()
+    try:
+        state.phase = "loading the bundle"
+        state.bundle = bundle or await loop.run_in_executor(None, Bundle.load, settings.export_dir)
+        state.phase = "choosing the runtime" if settings.runtime == "auto" else "opening the inference session"
+        state.runtime = runtime or await loop.run_in_executor(
+            None, functools.partial(Runtime, state.bundle, settings.threads, runtime=settings.runtime,
+                                    tolerance_mm=settings.runtime_tolerance_mm,
+                                    allow_deviation=settings.allow_deviation))
+        state.phase = "opening the segmenters"
+        state.segmenter = segmenter if segmenter is not None else await loop.run_in_executor(
+            None, build_chain, state.bundle, settings.segmenter, settings.segmenter_config,
+            settings.bundled_segmenter, settings.threads, settings.person_model)
+        state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
+                                     lambda n, dt: state.metrics.batch.observe(n), lambda: state.before_inference)
+        state.batcher.start()
+        if settings.warmup:
+            state.phase = "warming up"
+            for _ in range(max(1, settings.warmup_runs)):
+                dt = await state.batcher.warmup()
+            log.info("warm-up inference: %.0f ms", dt * 1000)
+        state.metrics.model.info({
+            "model": state.bundle.name, "version": str(state.bundle.manifest.get("version", __version__)),
+            "runtime": str(getattr(state.runtime, "report", {}).get("chosen", settings.runtime)),
+            "precision": str(state.bundle.spec.precision), "config": str(state.bundle.spec.config),
+            "body": str(state.bundle.spec.body.model), "server": __version__})
+        state.ready = True
+        state.phase = "ready"
+        log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
+                 len(state.bundle.catalog), state.bundle.root)
+    except Exception as e:  # the process stays up and /readyz says why
+        state.error = f"{type(e).__name__}: {e}"
+        state.phase = "failed"
+        log.exception("start-up failed")
+
+
 def create_app(settings: Settings | None = None, bundle: Bundle | None = None, segmenter=None,
                runtime=None) -> FastAPI:
     """The app; ``bundle`` (already loaded and verified) and ``segmenter`` (its MaskChain, already
@@ -129,47 +168,9 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     settings = settings or Settings()
     state = State(settings)
 
-    async def start_up():
-        """Load, build and warm up in the background: the port is open from the start and
-        /readyz answers 503 until this ends (or says why it failed)."""
-        loop = asyncio.get_running_loop()
-        try:
-            state.phase = "loading the bundle"
-            state.bundle = bundle or await loop.run_in_executor(None, Bundle.load, settings.export_dir)
-            state.phase = "choosing the runtime" if settings.runtime == "auto" else "opening the inference session"
-            state.runtime = runtime or await loop.run_in_executor(
-                None, functools.partial(Runtime, state.bundle, settings.threads, runtime=settings.runtime,
-                                        tolerance_mm=settings.runtime_tolerance_mm,
-                                        allow_deviation=settings.allow_deviation))
-            state.phase = "opening the segmenters"
-            state.segmenter = segmenter if segmenter is not None else await loop.run_in_executor(
-                None, build_chain, state.bundle, settings.segmenter, settings.segmenter_config,
-                settings.bundled_segmenter, settings.threads, settings.person_model)
-            state.batcher = MicroBatcher(state.runtime, settings.max_batch, settings.max_wait_ms, settings.queue_size,
-                                         lambda n, dt: state.metrics.batch.observe(n), lambda: state.before_inference)
-            state.batcher.start()
-            if settings.warmup:
-                state.phase = "warming up"
-                for _ in range(max(1, settings.warmup_runs)):
-                    dt = await state.batcher.warmup()
-                log.info("warm-up inference: %.0f ms", dt * 1000)
-            state.metrics.model.info({
-                "model": state.bundle.name, "version": str(state.bundle.manifest.get("version", __version__)),
-                "runtime": str(getattr(state.runtime, "report", {}).get("chosen", settings.runtime)),
-                "precision": str(state.bundle.spec.precision), "config": str(state.bundle.spec.config),
-                "body": str(state.bundle.spec.body.model), "server": __version__})
-            state.ready = True
-            state.phase = "ready"
-            log.info("serving %s (%s, %d objects) from %s", state.bundle.name, state.bundle.manifest["config"],
-                     len(state.bundle.catalog), state.bundle.root)
-        except Exception as e:  # the process stays up and /readyz says why
-            state.error = f"{type(e).__name__}: {e}"
-            state.phase = "failed"
-            log.exception("start-up failed")
-
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        task = asyncio.get_running_loop().create_task(start_up())
+        task = asyncio.get_running_loop().create_task(_start_up(state, settings, bundle, segmenter, runtime))
         yield
         state.ready = False
         task.cancel()
@@ -184,6 +185,24 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     app.state.hoitg = state  # read by hoitg.service.state.get_state
     for r in (health.router, metrics.router, objects.router, reconstruct.router, v2.router):
         app.include_router(r)
+    _add_middleware(app, state, settings)
+    _add_error_handlers(app)
+
+    @app.get("/", include_in_schema=False)
+    async def index():
+        return FileResponse(STATIC / "index.html")
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    async def favicon():
+        return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml")
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")  # the page's scripts (vendor/)
+    return app
+
+
+def _add_middleware(app: FastAPI, state: State, settings: Settings) -> None:
+    """The Guard (request id, API key, body limit, admission, the request metrics by route template) and,
+    where origins are set, CORS outside it; the API key's OpenAPI declaration."""
 
     @functools.lru_cache(maxsize=1)
     def templates():
@@ -225,8 +244,12 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     if settings.api_key:
         declare_api_key(app)
 
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error as JSON in its path's shape: ``{"error"}`` on /v2 (the Open Inference Protocol's), else
+    ``{"detail"}``; an unexpected one logged with the request id, which the 500 names."""
+
     def answer_error(request, status: int, message: str, headers=None):
-        """The JSON error, ``{"error"}`` on /v2 (the Open Inference Protocol's shape), else ``{"detail"}``."""
         return error(status, message, headers, error_key(request.url.path))
 
     @app.exception_handler(Exception)
@@ -252,18 +275,6 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request, exc: StarletteHTTPException):
         return answer_error(request, exc.status_code, str(exc.detail), exc.headers)
-
-    @app.get("/", include_in_schema=False)
-    async def index():
-        return FileResponse(STATIC / "index.html")
-
-    @app.get("/favicon.ico", include_in_schema=False)
-    async def favicon():
-        return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml")
-
-    app.mount("/static", StaticFiles(directory=STATIC), name="static")  # the page's scripts (vendor/)
-
-    return app
 
 
 class JsonFormatter(logging.Formatter):

@@ -357,7 +357,7 @@ class LocalRunner:
                 except Exception as e:  # noqa: BLE001
                     yield r, None, None, _unexpected(e), dt + time.perf_counter() - t1
                     continue
-                yield r, res.answer, glb, None, dt + time.perf_counter() - t1
+                yield r, res.to_answer(), glb, None, dt + time.perf_counter() - t1
 
 
 class ServerRunner:

@@ -268,8 +268,8 @@ def answer_moves(a, b) -> dict:
     do = np.linalg.norm(a.object_vertices - b.object_vertices, axis=1) * 1000
     from hoitg.core.fit.object_search import _angle
 
-    ra, rb = (np.asarray(x.answer["object"]["rotation"]) for x in (a, b))
-    dt = np.linalg.norm(np.subtract(a.answer["object"]["translation"], b.answer["object"]["translation"])) * 1000
+    ra, rb = np.asarray(a.rotation), np.asarray(b.rotation)
+    dt = np.linalg.norm(np.subtract(a.translation, b.translation)) * 1000
     return {"human_mean_mm": float(dh.mean()), "human_max_mm": float(dh.max()), "object_mean_mm": float(do.mean()),
             "object_t_mm": float(dt), "object_r_deg": float(np.degrees(_angle(ra, rb)))}
 

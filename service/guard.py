@@ -113,122 +113,47 @@ class Guard:
         if self.on_start is not None:
             self.on_start()
         scope["hoitg.request_id"] = rid  # for the 500 handler, which runs outside this layer
-        path = scope.get("path", "")
-        status = {"code": 500, "started": False}
-        extra = [(b"x-request-id", rid.encode()), (b"x-content-type-options", b"nosniff")]
-
-        received = {"n": 0, "done": False, "over": False, "why": None}
-
-        async def send_out(message):
-            if received["over"]:  # the app's answer to a body cut short (400, 500): the 413 replaces it
-                return
-            if message["type"] == "http.response.start":
-                status["code"], status["started"] = message["status"], True
-                message = dict(message)
-                took = f"app;dur={(time.perf_counter() - t0) * 1000:.1f}".encode()
-                message["headers"] = list(message.get("headers", [])) + extra + [(b"server-timing", took)]
-            await send(message)
-
-        async def answer(code, detail, hdrs=None):
-            start, body = _json_response(code, detail, hdrs, path)
-            await send_out(start)
-            await send(body)
-
-        async def drain():
-            """Read and drop the rest of the body (so that a client that sends it all before reading sees the
-            answer), up to ``drain_bytes``, and only while it keeps coming (a second without data ends it)."""
-            while not received["done"] and received["n"] <= self.max_body + self.drain:
-                try:
-                    m = await asyncio.wait_for(receive(), 1.0)
-                except asyncio.TimeoutError:
-                    break
-                if m["type"] != "http.request":
-                    break
-                received["n"] += len(m.get("body", b""))
-                received["done"] = not m.get("more_body", False)
-
-        limited = any(path.startswith(p) for p in self.limited)
-        boundary = multipart_boundary(headers.get("content-type", "")) if limited else None
-        tail = {"b": b""}
-
-        def refuse(status_code: int, detail: str):
-            received["over"], received["why"] = True, (status_code, detail)
-            return _Refused(detail)
-
-        async def counted_receive():
-            if received["done"]:  # the body is in: what follows is the wait for a disconnect, with no limit
-                return await receive()
-            try:
-                m = await asyncio.wait_for(receive(), self.body_timeout)
-            except asyncio.TimeoutError:
-                raise refuse(408, f"the upload stalled: no data for {self.body_timeout:g} s; send it again "
-                                  "(HOITG_BODY_TIMEOUT_S sets the limit)") from None
-            if m["type"] == "http.disconnect" and not received["done"]:
-                received["over"], received["why"] = True, "gone"
-                raise ClientGone
-            if m["type"] == "http.request":
-                chunk = m.get("body", b"")
-                received["n"] += len(chunk)
-                received["done"] = not m.get("more_body", False)
-                if limited and received["n"] > self.max_body and not status["started"]:
-                    received["over"] = True
-                    raise _TooLarge
-                if boundary is not None:
-                    tail["b"] = (tail["b"] + chunk)[-(len(boundary) + 4096):]
-                    # a multipart body ends with its closing delimiter (an epilogue may follow): without it the
-                    # upload was cut short, and a part read from it would be a truncated file
-                    if received["done"] and b"--" + boundary + b"--" not in tail["b"]:
-                        raise refuse(400, "the multipart body ends before its closing boundary (--"
-                                     + boundary.decode("latin-1")[:70] + "--): the upload was cut short; send it "
-                                     "again")
-            return m
-
-        too_large = (f"the upload is larger than the limit of {self.max_body / 2**20:.1f} MB: send a smaller "
-                     "image or masks (HOITG_MAX_UPLOAD_MB sets the limit)")
+        ex = _Exchange(self, scope, headers, receive, send, rid, t0)
         try:
-            if self.api_key and not is_open(path) and not self._authorised(headers):
-                await answer(401, "this server needs an API key: send it as 'X-API-Key: <key>' or "
-                                  "'Authorization: Bearer <key>'", {"WWW-Authenticate": "Bearer"})
-                return
-            cl = headers.get("content-length", "")
-            async def answer_unread(code, detail, hdrs=None):
-                """Answered without reading the body: a client that waits for "100 Continue" gets none (the body
-                is never asked for); others have what they sent read for at most a second without data, so they
-                see the answer instead of a broken pipe."""
-                if headers.get("expect", "").lower() != "100-continue":
-                    await drain()
-                await answer(code, detail, {**(hdrs or {}), "Connection": "close"})
-
-            if limited and cl.isascii() and cl.isdigit() and int(cl) > self.max_body:  # declared too large
-                await answer_unread(413, too_large)
-                return
-            why_busy = self.busy() if (self.busy is not None and limited and scope.get("method") == "POST") else None
-            if why_busy:  # before the body is parsed: a busy server spends nothing on the upload
-                await answer_unread(503, why_busy, {"Retry-After": "1"})
-                return
-            try:
-                await self.app(scope, counted_receive, send_out)
-            except Exception:  # the app's own handling may also have turned ours into a 400 (suppressed)
-                if not received["over"]:
-                    raise
-            why = received["why"]
-            if why == "gone":
-                status["code"] = 499  # nginx's code for it: counted apart, not as the client's error
-                if self.on_disconnect is not None:
-                    self.on_disconnect(path)
-            elif why is not None:
-                received["over"] = False
-                await answer(why[0], why[1], {"Connection": "close"})
-            elif received["over"]:
-                received["over"] = False
-                await drain()
-                await answer(413, too_large)
+            await self._serve(scope, ex)
         finally:
             dt = time.perf_counter() - t0
             if self.on_answer is not None:
-                self.on_answer(path, status["code"], dt)
-            log.info("%s %s -> %d in %.1f ms", scope.get("method", ""), path, status["code"], dt * 1000)
+                self.on_answer(ex.path, ex.code, dt)
+            log.info("%s %s -> %d in %.1f ms", scope.get("method", ""), ex.path, ex.code, dt * 1000)
             request_id.reset(token)
+
+    async def _serve(self, scope, ex: "_Exchange") -> None:
+        """The checks before the body is read (API key, declared size, a busy server), the app with its body
+        counted, then the answer to a body refused mid-way (too large, stalled, cut short) or a client gone."""
+        if self.api_key and not is_open(ex.path) and not self._authorised(ex.headers):
+            await ex.answer(401, "this server needs an API key: send it as 'X-API-Key: <key>' or "
+                                 "'Authorization: Bearer <key>'", {"WWW-Authenticate": "Bearer"})
+            return
+        cl = ex.headers.get("content-length", "")
+        if ex.limited and cl.isascii() and cl.isdigit() and int(cl) > self.max_body:  # declared too large
+            await ex.answer_unread(413, ex.too_large)
+            return
+        why_busy = self.busy() if (self.busy is not None and ex.limited and scope.get("method") == "POST") else None
+        if why_busy:  # before the body is parsed: a busy server spends nothing on the upload
+            await ex.answer_unread(503, why_busy, {"Retry-After": "1"})
+            return
+        try:
+            await self.app(scope, ex.counted_receive, ex.send_out)
+        except Exception:  # the app's own handling may also have turned ours into a 400 (suppressed)
+            if not ex.over:
+                raise
+        if ex.why == "gone":
+            ex.code = 499  # nginx's code for it: counted apart, not as the client's error
+            if self.on_disconnect is not None:
+                self.on_disconnect(ex.path)
+        elif ex.why is not None:
+            ex.over = False
+            await ex.answer(ex.why[0], ex.why[1], {"Connection": "close"})
+        elif ex.over:
+            ex.over = False
+            await ex.drain()
+            await ex.answer(413, ex.too_large)
 
     def _authorised(self, headers: dict) -> bool:
         given = headers.get("x-api-key")
@@ -236,3 +161,88 @@ class Guard:
         if given is None and auth.lower().startswith("bearer "):
             given = auth[7:].strip()
         return given is not None and hmac.compare_digest(given.encode(), self.api_key.encode())
+
+
+class _Exchange:
+    """One HTTP request through the Guard: how much of its body came, whether it was refused (``over``, with
+    ``why``), the answer's status, and the ways of answering it."""
+
+    def __init__(self, guard: Guard, scope, headers: dict, receive, send, rid: str, t0: float):
+        self.guard, self.headers, self.receive, self.send, self.t0 = guard, headers, receive, send, t0
+        self.path = scope.get("path", "")
+        self.code, self.started = 500, False
+        self.extra = [(b"x-request-id", rid.encode()), (b"x-content-type-options", b"nosniff")]
+        self.n, self.done, self.over, self.why = 0, False, False, None
+        self.limited = any(self.path.startswith(p) for p in guard.limited)
+        self.boundary = multipart_boundary(headers.get("content-type", "")) if self.limited else None
+        self.tail = b""
+        self.too_large = (f"the upload is larger than the limit of {guard.max_body / 2**20:.1f} MB: send a smaller "
+                          "image or masks (HOITG_MAX_UPLOAD_MB sets the limit)")
+
+    async def send_out(self, message):
+        if self.over:  # the app's answer to a body cut short (400, 500): the 413 replaces it
+            return
+        if message["type"] == "http.response.start":
+            self.code, self.started = message["status"], True
+            message = dict(message)
+            took = f"app;dur={(time.perf_counter() - self.t0) * 1000:.1f}".encode()
+            message["headers"] = list(message.get("headers", [])) + self.extra + [(b"server-timing", took)]
+        await self.send(message)
+
+    async def answer(self, code, detail, hdrs=None):
+        start, body = _json_response(code, detail, hdrs, self.path)
+        await self.send_out(start)
+        await self.send(body)
+
+    async def answer_unread(self, code, detail, hdrs=None):
+        """Answered without reading the body: a client that waits for "100 Continue" gets none (the body
+        is never asked for); others have what they sent read for at most a second without data, so they
+        see the answer instead of a broken pipe."""
+        if self.headers.get("expect", "").lower() != "100-continue":
+            await self.drain()
+        await self.answer(code, detail, {**(hdrs or {}), "Connection": "close"})
+
+    async def drain(self):
+        """Read and drop the rest of the body (so that a client that sends it all before reading sees the
+        answer), up to ``drain_bytes``, and only while it keeps coming (a second without data ends it)."""
+        while not self.done and self.n <= self.guard.max_body + self.guard.drain:
+            try:
+                m = await asyncio.wait_for(self.receive(), 1.0)
+            except asyncio.TimeoutError:
+                break
+            if m["type"] != "http.request":
+                break
+            self.n += len(m.get("body", b""))
+            self.done = not m.get("more_body", False)
+
+    def refuse(self, status_code: int, detail: str):
+        self.over, self.why = True, (status_code, detail)
+        return _Refused(detail)
+
+    async def counted_receive(self):
+        if self.done:  # the body is in: what follows is the wait for a disconnect, with no limit
+            return await self.receive()
+        try:
+            m = await asyncio.wait_for(self.receive(), self.guard.body_timeout)
+        except asyncio.TimeoutError:
+            raise self.refuse(408, f"the upload stalled: no data for {self.guard.body_timeout:g} s; send it again "
+                                   "(HOITG_BODY_TIMEOUT_S sets the limit)") from None
+        if m["type"] == "http.disconnect" and not self.done:
+            self.over, self.why = True, "gone"
+            raise ClientGone
+        if m["type"] == "http.request":
+            chunk = m.get("body", b"")
+            self.n += len(chunk)
+            self.done = not m.get("more_body", False)
+            if self.limited and self.n > self.guard.max_body and not self.started:
+                self.over = True
+                raise _TooLarge
+            if self.boundary is not None:
+                self.tail = (self.tail + chunk)[-(len(self.boundary) + 4096):]
+                # a multipart body ends with its closing delimiter (an epilogue may follow): without it the
+                # upload was cut short, and a part read from it would be a truncated file
+                if self.done and b"--" + self.boundary + b"--" not in self.tail:
+                    raise self.refuse(400, "the multipart body ends before its closing boundary (--"
+                                      + self.boundary.decode("latin-1")[:70] + "--): the upload was cut short; "
+                                      "send it again")
+        return m

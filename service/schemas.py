@@ -1,6 +1,7 @@
 """The JSON answer of /v1/reconstruct as pydantic models: its OpenAPI schema (a generated client
 can trust it; schemathesis checks real answers against it in the test suite). The answer itself
-is built as a dict (hoitg/core/answer/results.py) and is not re-validated per request."""
+is built once, by ``Result.to_answer`` (hoitg/core/answer/results.py); /v1 and /v2 send it through
+``Answer`` (tests/test_regression.py checks that every key it writes is declared here)."""
 from __future__ import annotations
 
 from typing import Optional

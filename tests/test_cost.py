@@ -47,7 +47,7 @@ def test_reduced_decoding_moves_the_answers_by_millimetres(tiny_data, monkeypatc
         reduced += info["decoded_at"] != "1/1"
         dv = np.linalg.norm(fast.human_vertices - full.human_vertices, axis=1).mean()
         do = np.linalg.norm(fast.object_vertices - full.object_vertices, axis=1).mean()
-        r1, r2 = np.asarray(fast.answer["object"]["rotation"]), np.asarray(full.answer["object"]["rotation"])
+        r1, r2 = np.asarray(fast.rotation), np.asarray(full.rotation)
         angle = np.degrees(np.arccos(np.clip((np.trace(r1.T @ r2) - 1) / 2, -1, 1)))
         # measured: 1.7-7.3 mm and 0.04-0.13 degrees at 1/2-1/4
         assert dv < 0.015 and do < 0.015 and angle < 0.5, (info["decoded_at"], dv, do, angle)

@@ -169,7 +169,7 @@ def test_the_cycle_check_finds_a_cycle():
 # Functions still over 80 lines (issue #28 asks for none; prepare_inputs, fit_object and run_batch were split
 # in session 11):
 # each may only shrink, and no other may join them.
-LONG_FUNCTIONS = {"hoitg/core/fit/pose.py:fit_pose": 180, "service/app.py:create_app": 142,
+LONG_FUNCTIONS = {"service/app.py:create_app": 142,
                   "service/bench.py:bench_service": 118,
                   "service/guard.py:__call__": 127, "model/body/build_anny.py:build": 107,
                   "model/training/evaluate.py:_evaluate_chain": 107, "model/training/train.py:train": 125}

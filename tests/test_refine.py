@@ -113,7 +113,7 @@ def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     photo = cv2.cvtColor(cv2.imread(str(path) + ".jpg"), cv2.COLOR_BGR2RGB)
     prep = prepare(photo, hm, om)
     out = Runtime(b, 1).run(prep.crop[None], np.array([b.catalog.index("backpack")]))
-    bare = build_result(b, prep, {k: v[0] for k, v in out.items()}, b.catalog.index("backpack"), {}).answer
+    bare = build_result(b, prep, {k: v[0] for k, v in out.items()}, b.catalog.index("backpack"), {}).to_answer()
     n = answers["none"]
     assert n["object"]["rotation"] == bare["object"]["rotation"] and n["object"]["translation"] == bare["object"]["translation"]
     assert n["human"]["joints"] == bare["human"]["joints"] and n["human"]["refine_translation_m"] == [0, 0, 0]
@@ -184,7 +184,7 @@ def test_full_frame_masks_with_short_focal_lengths_never_fail(lite_bundle, focal
     rec = Reconstructor.open(Bundle.load(lite_bundle[0]), threads=1)
     res = rec(Request(image=photo, object="chairblack", human_mask=cv2.imencode(".png", hm)[1].tobytes(),
                       object_mask=cv2.imencode(".png", om)[1].tobytes(), camera={"focal_px": focal}))
-    a = res.answer
+    a = res.to_answer()
     assert a["camera"]["focal_px"] == [float(focal)] * 2
     assert np.isfinite(np.asarray(a["object"]["translation"])).all()
     if "error" in a["refine"]:
@@ -207,13 +207,13 @@ def test_a_failing_fit_answers_with_the_networks_pose_and_a_warning(lite_bundle,
                   object_mask=(path.parent / "000000_object.png").read_bytes(), refine="object")
     rec = Reconstructor.open(Bundle.load(lite_bundle[0]), threads=1)
     res = rec(req)
-    a = res.answer
+    a = res.to_answer()
     assert a["refine"]["error"] == "FloatingPointError: made to fail"
     assert a["object"]["rotation"] == a["object"]["network"]["rotation"]
     assert any("refinement failed" in w for w in a["warnings"])
     # and with the fit working again, the same request is refined
     monkeypatch.undo()
-    assert "error" not in rec(req).answer["refine"]
+    assert "error" not in rec(req).refine
 
 
 def test_a_bad_refine_setting_stops_the_server_at_start():

@@ -59,7 +59,8 @@ def summary(answer: dict) -> dict:
             "object_vertices": np.asarray(answer["object"]["vertices"])[::20].tolist()}
 
 
-def answers() -> dict:
+def answers(full: dict | None = None) -> dict:
+    """name -> the summary of its answer; ``full``, where given, gets each whole answer (``to_answer``)."""
     from hoitg.core.bundle.bundle import Bundle
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
@@ -70,18 +71,23 @@ def answers() -> dict:
     try:
         for name, (fields, mode) in cases().items():
             res = rec(Request(**fields, refine=mode))
-            a = dict(res.answer)
-            a["human"] = dict(a["human"], vertices=res.human_vertices.tolist())
-            a["object"] = dict(a["object"], vertices=res.object_vertices.tolist())
+            a = res.to_answer()
+            # the meshes unrounded (the answer's include=vertices rounds them to 0.01 mm)
+            a["human"]["vertices"], a["object"]["vertices"] = res.human_vertices.tolist(), res.object_vertices.tolist()
             out[name] = summary(a)
+            if full is not None:
+                full[name] = res.to_answer(vertices=True)
     finally:
         rec.close()
     return out
 
 
+FULL: dict = {}
+
+
 @pytest.fixture(scope="module")
 def now():
-    return answers()
+    return answers(FULL)
 
 
 @pytest.mark.parametrize("name", list(cases()))
@@ -96,6 +102,21 @@ def test_the_served_path_gives_the_recorded_answer(now, name):
         scale = np.maximum(np.abs(ref), 1.0) if key in ("focal_px", "principal_px") else 1.0
         worst = float(np.max(np.abs(got - ref) / scale))
         assert worst <= tol, f"{name}: {key} moved by {worst:.2e} (allowed {tol:.0e}): re-record only if meant"
+
+
+def test_the_answer_is_built_once_as_the_services_model(now):
+    """Result.to_answer is the JSON the service sends: every key it writes is one the pydantic model
+    (hoitg.service.schemas.Answer, the OpenAPI schema) declares, and the model reads it back unchanged."""
+    from hoitg.service.schemas import Answer, CameraAnswer, HumanAnswer, ObjectAnswer
+
+    for name, a in FULL.items():
+        assert set(a) <= set(Answer.model_fields), (name, set(a) - set(Answer.model_fields))
+        for part, model in (("object", ObjectAnswer), ("human", HumanAnswer), ("camera", CameraAnswer)):
+            assert set(a[part]) <= set(model.model_fields), (name, part, set(a[part]) - set(model.model_fields))
+        back = Answer.model_validate(a).model_dump(mode="json", exclude_unset=True)
+        assert back["object"]["rotation"] == a["object"]["rotation"] and back["human"]["joints"] == a["human"]["joints"]
+        assert back["camera"] == a["camera"] and back["refine"] == a["refine"] and back["timings_ms"] == a["timings_ms"]
+    assert "network" in FULL["sample_all"]["object"] and FULL["sample_all"]["refine"]["mode"] == "all"
 
 
 def test_the_recording_would_catch_a_real_change(now):

@@ -104,7 +104,7 @@ class Reconstructor:
         t = time.perf_counter()
         refine_result(res, p.prep, p.masks, p.mode, landmarks_for_fit(p.info.get("keypoints"), p.info.get("person")),
                       p.info.get("person"), contact=p.request.contact, object_box=p.info.get("object_box"))
-        res.answer.setdefault("timings_ms", {})["refine"] = round((time.perf_counter() - t) * 1000, 2)
+        res.timings_ms["refine"] = round((time.perf_counter() - t) * 1000, 2)
         return res
 
     def __call__(self, req: Request, return_masks: bool = False):

@@ -281,20 +281,19 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         def start_from(res, i=i):  # the network's answer, before the fits: kept for the errors below
             if start == "random":
                 wrong_start(res, i)
-            seen["camera"], seen["joints"] = res.answer["camera"], np.asarray(res.answer["human"]["joints"], np.float64)
+            seen["camera"], seen["joints"] = res.camera, np.asarray(res.joints, np.float64)
 
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
-        t_ref.append(res.answer["timings_ms"]["refine"] / 1000)
+        t_ref.append(res.timings_ms["refine"] / 1000)
         cam, joints_network = seen["camera"], seen["joints"]
-        ans = res.answer
-        joints_final = np.asarray(ans["human"]["joints"], np.float64)
-        pr, pt = np.asarray(ans["object"]["rotation"]), np.asarray(ans["object"]["translation"])
+        joints_final = np.asarray(res.joints, np.float64)
+        pr, pt = np.asarray(res.rotation, np.float64), np.asarray(res.translation, np.float64)
         r_err = rotation_error_deg(pr, gt["object_rotation"])
         # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
         # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
         # (the network's own pelvis-relative translation is T minus its camera translation)
         # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
-        moved = np.asarray(ans["camera"].get("moved_from_virtual_m", [0.0, 0.0, 0.0]), np.float64)  # real intrinsics
+        moved = np.asarray(res.camera.moved_from_virtual_m or [0.0, 0.0, 0.0], np.float64)  # real intrinsics
         rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
         # its parts: along the camera's z axis (depth: what an outline tells least) and across it
         t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
@@ -312,15 +311,15 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                         object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
                         object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
                         object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
-                        silhouette_iou_human=ans["agreement"]["human_mask_iou"],
-                        silhouette_iou_object=ans["agreement"]["object_mask_iou"],
-                        silhouette_iou_human_network=ans["agreement_network"]["human_mask_iou"],
-                        silhouette_iou_object_network=ans["agreement_network"]["object_mask_iou"],
+                        silhouette_iou_human=res.agreement["human_mask_iou"],
+                        silhouette_iou_object=res.agreement["object_mask_iou"],
+                        silhouette_iou_human_network=res.agreement_network["human_mask_iou"],
+                        silhouette_iou_object_network=res.agreement_network["object_mask_iou"],
                         pa_mpjpe_mm=1000 * pa_mpjpe(joints_final[:22], np.asarray(gt["joints_cam"], np.float64)[:22]),
-                        landmark_error_px=landmark_error_px(joints_final, lms, cam["focal_px"], cam["principal_px"]),
-                        landmark_error_px_network=landmark_error_px(joints_network, lms, cam["focal_px"],
-                                                                    cam["principal_px"]),
-                        pose_fitted=float(ans["human"].get("pose_source") == "landmarks"))
+                        landmark_error_px=landmark_error_px(joints_final, lms, cam.focal_px, cam.principal_px),
+                        landmark_error_px_network=landmark_error_px(joints_network, lms, cam.focal_px,
+                                                                    cam.principal_px),
+                        pose_fitted=float(res.human_fit.get("pose_source") == "landmarks"))
         if camera == "scene":  # placement in the photo's camera, absolute
             rows[-1].update(
                 pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
@@ -386,8 +385,8 @@ def wrong_start(res, seed: int, shift_m: float = 0.30) -> None:
     rng = np.random.default_rng([seed, 29])
     r = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
     d = rng.normal(size=3)
-    t = np.asarray(res.answer["object"]["translation"], np.float64) + shift_m * d / np.linalg.norm(d)
-    res.answer["object"]["rotation"], res.answer["object"]["translation"] = r.tolist(), t.tolist()
+    t = np.asarray(res.translation, np.float64) + shift_m * d / np.linalg.norm(d)
+    res.rotation, res.translation = r, t
     res.object_vertices = res.object_template_vertices @ r.T + t
 
 

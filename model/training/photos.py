@@ -73,11 +73,11 @@ def torso_lean_deg(joints, person: dict | None) -> float | None:
     return round(float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))), 2)
 
 
-def _confidence_gaps(answer: dict, used, truth) -> list:
+def _confidence_gaps(masks: dict, used, truth) -> list:
     """[(source, confidence, IoU with the case's mask)] for each mask the service made (not given)."""
     out = []
     for k, who in enumerate(("human", "object")):
-        src, conf = answer["masks"].get(who), answer["masks"]["confidence"].get(who)
+        src, conf = masks.get(who), masks["confidence"].get(who)
         if src in (None, "given", "none") or conf is None or used[k] is None:
             continue
         out.append((src, round(float(conf), 4), round(iou_without(used[k], truth[k], None), 4)))
@@ -108,9 +108,9 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         dt = time.perf_counter() - t
         img = cv2.cvtColor(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
-               "seconds": round(dt, 3), "refine_ms": res.answer.get("timings_ms", {}).get("refine")}
+               "seconds": round(dt, 3), "refine_ms": res.timings_ms.get("refine")}
         row.update(score_answer(res, hm, om, spec.get("contact", [])))
-        lean = torso_lean_deg(res.answer["human"]["joints"], res.answer.get("person"))
+        lean = torso_lean_deg(res.joints, res.person)
         if lean is not None:
             row["torso_lean_deg"] = lean
         gaps = []
@@ -121,7 +121,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             got = used[1] if used[1] is not None else np.zeros_like(om)
             row["box_object_mask_iou"] = iou_without(got, om, None)
             row["box_object_mesh_iou"] = score_answer(res_box, hm, om, [])["object_mesh_iou"]
-            gaps += _confidence_gaps(res_box.answer, used, (hm, om))
+            gaps += _confidence_gaps(res_box.masks, used, (hm, om))
             # the photo alone, and the photo with the box only: every mask the service makes
             for alone in (Request(image=photo, object=spec["object"]),
                           Request(image=photo, object=spec["object"], object_box=spec["object_box"])):
@@ -130,7 +130,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
                 except Exception as e:  # noqa: BLE001 - e.g. no person found: recorded, not fatal
                     row.setdefault("photo_only_errors", []).append(str(e)[:200])
                     continue
-                gaps += _confidence_gaps(res_alone.answer, used, (hm, om))
+                gaps += _confidence_gaps(res_alone.masks, used, (hm, om))
         row["mask_confidence"] = gaps  # [(made by, confidence, IoU)] for every mask the service made
         if gaps:
             row["mask_confidence_gap"] = float(np.mean([abs(c - i) for _, c, i in gaps]))

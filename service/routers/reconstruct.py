@@ -10,7 +10,6 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Literal, Optional, Union
 
-import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 from pydantic import BeforeValidator
@@ -113,7 +112,7 @@ async def reconstruct(
                            f"{JSON} or {GLB} (or send format=json|glb)")
     includes = set(include or ())
     out = await run(s, form, refine, answer_type == GLB or "glb" in includes, includes, return_masks)
-    return _v1_answer(out, answer_type == GLB, includes)
+    return _v1_answer(out, answer_type == GLB)
 
 
 @router.post("/v1/reconstruct/glb", summary="reconstruct the human and the object from one image (GLB)",
@@ -141,14 +140,12 @@ class Outcome:
     result: object  # hoitg.core.answer.results.Result
 
 
-def _v1_answer(out: Outcome, want_glb: bool, includes: set) -> Response:
+def _v1_answer(out: Outcome, want_glb: bool) -> Response:
     answer = out.answer
     if want_glb:
         return Response(out.glb, media_type=GLB,
                         headers={"X-HOITG-Rotation": json.dumps(answer["object"]["rotation"]),
                                  "X-HOITG-Translation": json.dumps(answer["object"]["translation"])})
-    if "glb" in includes:
-        answer["glb_base64"] = b64(out.glb)
     # the answer as its typed model (the OpenAPI schema), sent with exactly the fields it was given
     return JSONResponse(Answer.model_validate(answer).model_dump(mode="json", exclude_unset=True))
 
@@ -215,14 +212,9 @@ async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: b
     t_inf = time.perf_counter()
     result = await s.off_loop(left(), rc.finish, p, out)
     t_ref = time.perf_counter()
-    answer = result.answer
     glb = await s.off_loop(left(), result.glb) if want_glb else None
-    if "vertices" in includes:
-        answer["human"]["vertices"] = np.round(result.human_vertices, 5).tolist()
-        answer["object"]["vertices"] = np.round(result.object_vertices, 5).tolist()
-    if return_masks:
-        answer["masks"].update({k: (b64(mask_png(m)) if m is not None else None)
-                                for k, m in zip(("human_png", "object_png"), p.masks)})
+    pngs = {k: (b64(mask_png(m)) if m is not None else None)
+            for k, m in zip(("human_png", "object_png"), p.masks)} if return_masks else None
     t_post = time.perf_counter()
     t_ort = min(batch.inference_s, t_inf - t_pre)
     timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,
@@ -231,8 +223,10 @@ async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: b
                "refine": t_ref - t_inf, "postprocess": t_post - t_ref, "total": t_post - t0}
     for k, v in timings.items():
         s.metrics.stage.labels(k).observe(v)
-    answer["timings_ms"] = {k: round(v * 1000, 2) for k, v in timings.items()}
-    answer["timings_ms"]["ort_batch"] = batch.size
+    ms = {k: round(v * 1000, 2) for k, v in timings.items()}
+    ms["ort_batch"] = batch.size
+    answer = result.to_answer(vertices="vertices" in includes, masks_png=pngs, timings_ms=ms,
+                              glb_base64=b64(glb) if "glb" in includes else None)
     return Outcome(answer, glb, result)
 
 

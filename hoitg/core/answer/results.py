@@ -1,10 +1,10 @@
-"""Network outputs -> the answer: meshes and R, T in the original image's camera frame,
-the JSON body and the GLB (two named meshes, ``human`` and ``object``)."""
+"""Network outputs -> the typed answer (:class:`Result`): meshes, R, T and joints in the photo's camera frame,
+the camera, the mask facts, what the fits did; its JSON (``Result.to_answer``, the one place the answer's
+dict is assembled) and its GLB (two named meshes, ``human`` and ``object``)."""
 from __future__ import annotations
 
 import base64
-import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -24,23 +24,104 @@ def to_camera_frame(out: dict, template_vertices: np.ndarray):
     return human, joints, obj, rot, trans
 
 
+VIRTUAL_WHY = ("no intrinsics were given and the photo has no EXIF focal length: the crop's virtual camera "
+               "(focal 1000 px at the network's 256 px input), in which depths are not the photo camera's")
+
+
+@dataclass
+class Camera:
+    """The answer's pinhole camera (photo px): the crop's virtual one, or the photo's real one."""
+
+    focal_px: list
+    principal_px: list
+    image_size: list  # [w, h], upright
+    source: str = "virtual"  # virtual | request | exif
+    why: str = VIRTUAL_WHY
+    moved_from_virtual_m: list | None = None  # where a real camera moved the answer from the virtual one
+
+    def to_json(self) -> dict:
+        out = {"focal_px": [float(v) for v in self.focal_px], "principal_px": [float(v) for v in self.principal_px],
+               "image_size": list(self.image_size), "source": self.source, "why": self.why}
+        if self.moved_from_virtual_m is not None:
+            out["moved_from_virtual_m"] = [round(float(v), 5) for v in self.moved_from_virtual_m]
+        return out
+
+
+@dataclass
+class NetworkPose:
+    """The network's body parameters, which the refinement's pose stage starts from; ``body`` is the bundle's
+    numpy body (None with ``why`` where it cannot be posed)."""
+
+    body: object
+    why: str | None
+    betas: np.ndarray
+    pose6d: np.ndarray
+
+
 @dataclass
 class Result:
-    """One reconstruction in the photo's camera frame, and its JSON answer."""
+    """One reconstruction in the photo's camera frame: typed fields, which the fits read and write; the JSON
+    answer is built from them once, by :meth:`to_answer`."""
 
-    answer: dict
+    object_name: str
+    object_id: int
+    rotation: np.ndarray  # R, 3x3: v_camera = R v_template + T
+    translation: np.ndarray  # T, m
+    joints: np.ndarray  # [73, 3], m
     human_vertices: np.ndarray
     human_faces: np.ndarray
     object_vertices: np.ndarray
     object_faces: np.ndarray
-    object_template_vertices: np.ndarray | None = None
-    pose_ctx: dict | None = None  # the network's body parameters, for the refinement's pose stage
+    object_template_vertices: np.ndarray
+    camera: Camera
+    masks: dict  # the mask facts: source, per-mask source, confidence, segment_ms
+    crop_box: np.ndarray  # [x0, y0, side], photo px
+    model: dict
+    warnings: list = field(default_factory=list)
+    person: dict | None = None  # the person model's landmarks
+    network_pose: NetworkPose | None = None
+    # what the refinement adds (hoitg.core.fit.refine.refine_result)
+    network_object: tuple | None = None  # the network's (R, T) before the fits
+    refine: dict | None = None  # the refinement's report
+    agreement: dict | None = None
+    agreement_network: dict | None = None
+    human_fit: dict = field(default_factory=dict)  # refine_translation_m, pose_source, landmark_error_px
+    timings_ms: dict = field(default_factory=dict)
+
+    def to_answer(self, vertices: bool = False, masks_png: dict | None = None, timings_ms: dict | None = None,
+                  glb_base64: str | None = None) -> dict:
+        """The JSON answer (docs/SERVICE.md, "The JSON answer"; its pydantic model is
+        hoitg.service.schemas.Answer). ``vertices``: both meshes' vertices too; ``masks_png``: the masks as
+        base64 PNGs (``human_png``, ``object_png``); ``timings_ms``: the request's stage times, which replace
+        the Result's own."""
+        obj = {"name": self.object_name, "id": int(self.object_id), "rotation": np.asarray(self.rotation).tolist(),
+               "translation": np.asarray(self.translation).tolist()}
+        if self.network_object is not None:
+            obj["network"] = {"rotation": np.asarray(self.network_object[0]).tolist(),
+                              "translation": np.asarray(self.network_object[1]).tolist()}
+        human = {"vertex_count": int(self.human_vertices.shape[0]), "joints": np.asarray(self.joints).tolist(),
+                 **self.human_fit}
+        if vertices:
+            human["vertices"] = np.round(self.human_vertices, 5).tolist()
+            obj["vertices"] = np.round(self.object_vertices, 5).tolist()
+        answer = {"object": obj, "human": human, "camera": self.camera.to_json(),
+                  "masks": dict(self.masks, **(masks_png or {})), "crop_box_px": [float(v) for v in self.crop_box],
+                  "model": self.model, "warnings": list(self.warnings)}
+        if self.person is not None:
+            answer["person"] = self.person
+        for key in ("refine", "agreement", "agreement_network"):
+            if getattr(self, key) is not None:
+                answer[key] = getattr(self, key)
+        answer["timings_ms"] = dict(self.timings_ms if timings_ms is None else timings_ms)
+        if glb_base64 is not None:
+            answer["glb_base64"] = glb_base64
+        return answer
 
     def glb(self) -> bytes:
-        a = self.answer
         return make_glb(self.human_vertices, self.human_faces, self.object_vertices, self.object_faces,
-                        {"object_rotation": a["object"]["rotation"], "object_translation": a["object"]["translation"],
-                         "camera": a["camera"], "object": a["object"]["name"]})
+                        {"object_rotation": np.asarray(self.rotation).tolist(),
+                         "object_translation": np.asarray(self.translation).tolist(),
+                         "camera": self.camera.to_json(), "object": self.object_name})
 
 
 def model_info(bundle) -> dict:
@@ -64,41 +145,31 @@ def into_camera(pelvis, focal_v, principal_v, focal_r, principal_r) -> np.ndarra
     return np.array([(u[0] - cr[0]) * z / fr[0], (u[1] - cr[1]) * z / fr[1], z]) - p
 
 
+# the mask-info keys that are not the answer's ``masks`` facts (they have their own places, or none)
+NOT_MASK_FACTS = ("warnings", "person", "keypoints", "camera", "decoded_at", "object_box")
+
+
 def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Result:
-    """Network outputs of one image + its crop -> the answer (the service's and the batch CLI's)."""
+    """Network outputs of one image + its crop -> the typed answer (the service's and the batch CLI's)."""
     template = bundle.catalog.objects[object_id]
     human_v, joints, obj_v, rot, trans = to_camera_frame(out, template.vertices)
     cam = bundle.spec.camera
     focal, principal = prep.intrinsics(cam["focal_px_at_body_input"], cam["body_input_px"])
-    camera = {"focal_px": [float(f) for f in focal], "principal_px": [float(c) for c in principal],
-              "image_size": list(prep.image_size), "source": "virtual",
-              "why": "no intrinsics were given and the photo has no EXIF focal length: the crop's virtual camera "
-                     "(focal 1000 px at the network's 256 px input), in which depths are not the photo camera's"}
+    camera = Camera([float(f) for f in focal], [float(c) for c in principal], list(prep.image_size))
     real = mask_info.get("camera")
     if real is not None:
         delta = into_camera(joints[0], focal, principal, real["focal_px"], real["principal_px"])
         human_v, joints, obj_v, trans = human_v + delta, joints + delta, obj_v + delta, trans + delta
-        camera = {"focal_px": [float(v) for v in real["focal_px"]], "principal_px": [float(v) for v in real["principal_px"]],
-                  "image_size": list(prep.image_size), "source": real["source"], "why": real["why"],
-                  "moved_from_virtual_m": [round(float(v), 5) for v in delta]}
-    answer = {
-        "object": {"name": template.name, "id": int(object_id), "rotation": rot.tolist(), "translation": trans.tolist()},
-        "human": {"vertex_count": int(human_v.shape[0]), "joints": joints.tolist()},
-        "camera": camera,
-        "masks": {k: v for k, v in mask_info.items() if k not in ("warnings", "person", "keypoints", "camera", "decoded_at",
-                                                                  "object_box")},
-        "crop_box_px": [float(v) for v in prep.crop_box],
-        "model": model_info(bundle),
-        "warnings": list(mask_info.get("warnings", [])),
-    }
-    if mask_info.get("person") is not None:
-        answer["person"] = mask_info["person"]
-    pose_ctx = None
+        camera = Camera([float(v) for v in real["focal_px"]], [float(v) for v in real["principal_px"]],
+                        list(prep.image_size), real["source"], real["why"], [float(v) for v in delta])
+    network_pose = None
     if "betas" in out and "pose6d" in out:
         body, why = bundle.pose_body
-        pose_ctx = {"body": body, "why": why, "betas": np.asarray(out["betas"], np.float64),
-                    "pose6d": np.asarray(out["pose6d"], np.float64)}
-    return Result(answer, human_v, bundle.faces, obj_v, template.faces, template.vertices, pose_ctx)
+        network_pose = NetworkPose(body, why, np.asarray(out["betas"], np.float64), np.asarray(out["pose6d"], np.float64))
+    return Result(template.name, int(object_id), rot, trans, joints, human_v, bundle.faces, obj_v, template.faces,
+                  template.vertices, camera, {k: v for k, v in mask_info.items() if k not in NOT_MASK_FACTS},
+                  np.asarray(prep.crop_box, np.float64), model_info(bundle), list(mask_info.get("warnings", [])),
+                  mask_info.get("person"), network_pose)
 
 
 # glTF's frame: +Y up, +Z toward the viewer, a camera looking down -Z. The answer's OpenCV camera frame
@@ -171,4 +242,4 @@ def mask_png(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-__all__ = ["to_camera_frame", "make_glb", "b64", "mask_png", "io"]
+__all__ = ["Camera", "NetworkPose", "Result", "build_result", "to_camera_frame", "make_glb", "b64", "mask_png"]

@@ -282,6 +282,133 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
     return out
 
 
+class _PoseProblem:
+    """The pose fit's unknowns and residuals (the module's docstring): the tracked points (landmark joints,
+    bone ends and, with the person's mask, body vertices) carried rigidly by their joints, x = [a rotation
+    change per fitted joint (axis-angle), a placement change, shape coefficients]."""
+
+    def __init__(self, body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette):
+        self.f, self.c = np.asarray(focal, np.float64), np.asarray(principal, np.float64)
+        self.pelvis = np.asarray(joints_cam[0], np.float64)
+        self.body, self.silhouette = body, silhouette
+        self.rot_net = rot6d_to_matrix(pose6d)
+        _, self.j_rest = body.rest(betas)
+        self.j0 = self.j_rest[0]
+        g_rot_net, g_t_net = body.global_transforms(self.rot_net[:BODY_JOINTS], self.j_rest)
+        a_net = g_t_net - np.einsum("jab,jb->ja", g_rot_net, self.j_rest[:BODY_JOINTS])
+        li = np.array([j for j, _, _, _ in lm])
+        self.obs = np.array([[x, y] for _, x, y, _ in lm])
+        self.wts = np.array([w for _, _, _, w in lm])
+        depth_bones = [(JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b])) for a, b in BONES]
+        bi = list({j for a, b, _, _ in bones for j in (a, b)}) + [j for ab in depth_bones for j in ab]
+        pts = np.unique(np.concatenate([li, np.array(bi, int)])).astype(int)
+        slot = {int(j): k for k, j in enumerate(pts)}
+        p_rel = np.asarray(joints_cam, np.float64)[pts] - self.pelvis
+        self.att = attachments(body)
+        self.b_of = within_fit(body, self.att)[pts]
+        self.n_joint_pts = len(pts)
+        # how each tracked point and joint moves in the rest pose with the shape coefficients: skeleton
+        # joints by the joint regressor, vertex keypoints by the keypoint regressor over the vertices
+        nb = body.j_shapedirs.shape[-1]
+        pt_dirs = body.joint_shapedirs[pts]  # [K, 3, nb]
+        if silhouette is not None:  # body vertices, each carried rigidly by the joint that skins it most
+            self.verts_cam = np.asarray(verts_cam, np.float64)
+            self.vidx = np.linspace(0, len(self.verts_cam) - 1, SIL_VERTICES).astype(int)
+            p_rel = np.concatenate([p_rel, self.verts_cam[self.vidx] - self.pelvis])
+            self.b_of = np.concatenate([self.b_of, within_fit(body, np.argmax(body.lbs_weights[self.vidx], 1))])
+            pt_dirs = np.concatenate([pt_dirs, body.shapedirs[self.vidx]])
+        # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
+        self.q = np.einsum("kba,kb->ka", g_rot_net[self.b_of], p_rel + self.j0 - a_net[self.b_of])
+        self.pt_dirs_t = pt_dirs.reshape(-1, nb).T  # [nb, K*3]: a shape change's move of every point at once
+        self.j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
+        self.height = float(np.ptp(self.obs[:, 1])) or 1.0
+        self.nf = nf = len(FIT_JOINTS)
+        self.prior = np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD) for j in FIT_JOINTS])
+        self.sw = np.sqrt(self.wts)[:, None]
+        self.lm_slots = np.array([slot[int(j)] for j in li])
+        self.bones = [np.array([slot[a] for a, _, _, _ in bones], int), np.array([slot[b] for _, b, _, _ in bones], int),
+                      np.array([d for _, _, d, _ in bones]).reshape(-1, 3),
+                      np.sqrt(np.array([w for _, _, _, w in bones]))[:, None] if len(bones) else np.zeros((0, 1))]
+        self.z0 = float(np.median(np.asarray(verts_cam)[:, 2]))
+        self.dep_a = np.array([slot[a] for a, _ in depth_bones], int)
+        self.dep_b = np.array([slot[b] for _, b in depth_bones], int)
+        jn = np.asarray(joints_cam, np.float64)
+        self.dep_net = np.array([(jn[b] - jn[a])[2] / max(np.linalg.norm(jn[b] - jn[a]), 1e-9) for a, b in depth_bones])
+        self.n = 3 * nf + 3 + nb
+        self.lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5), np.full(nb, SHAPE_LIMIT)])
+        if silhouette is not None:
+            from scipy.spatial import cKDTree
+
+            uv0 = project_points(self.verts_cam[self.vidx], self.f, self.c)
+            self.spacing = float(np.median(cKDTree(uv0).query(uv0, k=2)[0][:, 1]))  # the tracked vertices' spacing, px
+            self.sil_w_in = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(self.wts)) / SIL_VERTICES)
+            self.sil_w_cov = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(self.wts)) / len(silhouette.outline))
+
+    def points(self, X):
+        """X [P, n] -> the tracked points, camera frame [P, K, 3]."""
+        P, nf, b_of = X.shape[0], self.nf, self.b_of
+        rot = np.broadcast_to(self.rot_net[:BODY_JOINTS], (P, BODY_JOINTS, 3, 3)).copy()
+        rot[:, FIT_JOINTS] = axis_angle_to_matrix(X[:, :3 * nf].reshape(P, nf, 3)) @ self.rot_net[FIT_JOINTS]
+        db = X[:, 3 * nf + 3:]
+        if np.any(db):  # the rest joints and tracked points of each shape
+            jr = self.j_rest[:BODY_JOINTS] + (db @ self.j_dirs_t).reshape(P, BODY_JOINTS, 3)
+            qs = self.q + (db @ self.pt_dirs_t).reshape(P, -1, 3)
+            root = jr[:, None, 0]
+        else:  # the network's shape: one for all
+            jr, qs, root = self.j_rest[:BODY_JOINTS], self.q, self.j0
+        g_rot, g_t = self.body.global_transforms(rot, jr)
+        a_fit = g_t - (g_rot @ jr[..., None])[..., 0]
+        p = (g_rot[:, b_of] @ qs[..., None])[..., 0] + a_fit[:, b_of] - root
+        return p + X[:, None, 3 * nf:3 * nf + 3] + self.pelvis
+
+    def residuals(self, X):
+        p, nf = self.points(X), self.nf
+        z = np.maximum(p[..., 2:3], 1e-3)
+        uv = p[..., :2] / z * self.f + self.c
+        r = [((uv[:, self.lm_slots] - self.obs) * self.sw).reshape(len(X), -1)]
+        bone_a, bone_b, bone_d, bone_w = self.bones
+        if len(bone_a):
+            d = p[:, bone_b] - p[:, bone_a]
+            d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+            r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
+        if DEPTH_PRIOR_PX:  # the bones' depth components stay the network's unless the evidence moves them
+            d = p[:, self.dep_b] - p[:, self.dep_a]
+            d = d[..., 2] / np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+            r.append((d - self.dep_net) * DEPTH_PRIOR_PX)
+        r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * self.prior[:, None]).reshape(len(X), -1))
+        r.append(X[:, 3 * nf:3 * nf + 3] * (0.05 * self.f[0] / self.z0))  # a weak pull on the placement
+        r.append(X[:, 3 * nf + 3:] * SHAPE_PX_PER_UNIT)
+        if self.silhouette is not None:
+            r += self.sil_terms(uv[:, self.n_joint_pts:])
+        return np.concatenate(r, 1)
+
+    def sil_terms(self, uv_v):
+        """[P, N, 2] projected body vertices -> the silhouette's residuals (photo px): vertices outside the
+        person's (or the object's) pixels; outline points farther than the vertices' spacing from the body."""
+        out = self.silhouette.sample_outside(uv_v) * self.sil_w_in
+        # each outline point's nearest vertex, found for the first row (the Jacobian's rows are small steps
+        # from it: the same pairs, as in ICP), then its distance on every row
+        o = self.silhouette.outline
+        near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
+        d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
+        return [out, np.maximum(0.0, d - self.spacing) * self.sil_w_cov]
+
+    def sil_error(self, x) -> float | None:
+        """The silhouette's mean error (px): vertices outside, and outline points away from the body."""
+        if self.silhouette is None:
+            return None
+        uv_v = project_points(self.points(x[None])[0][self.n_joint_pts:], self.f, self.c)
+        a, b = self.sil_terms(uv_v[None])
+        return float(a.mean() / self.sil_w_in + b.mean() / self.sil_w_cov) / 2
+
+    def landmark_error(self, x) -> float | None:
+        uv = project_points(self.points(x[None])[0][self.lm_slots], self.f, self.c)
+        return mean_landmark_error(uv, self.obs, self.wts)
+
+    def solve(self, active, x_start, iters):
+        return soft_l1_lm(self.residuals, x_start, active, -self.lim[active], self.lim[active], iters)
+
+
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
              silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None):
     """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring. ``silhouette``:
@@ -290,141 +417,18 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     lm = [(j, x, y, w) for j, x, y, w in landmarks if w > 0.3]
     if len(lm) < 6:
         return PoseFit(False, f"too few landmarks ({len(lm)} with score > 0.3; 6 needed)", None, None)
-    f = np.asarray(focal, np.float64)
-    c = np.asarray(principal, np.float64)
-    pelvis = np.asarray(joints_cam[0], np.float64)
-    rot_net = rot6d_to_matrix(pose6d)
-    _, j_rest = body.rest(betas)
-    j0 = j_rest[0]
-    att = attachments(body)
-    att_fit = within_fit(body, att)
-    g_rot_net, g_t_net = body.global_transforms(rot_net[:BODY_JOINTS], j_rest)
-    a_net = g_t_net - np.einsum("jab,jb->ja", g_rot_net, j_rest[:BODY_JOINTS])
-
-    li = np.array([j for j, _, _, _ in lm])
-    obs = np.array([[x, y] for _, x, y, _ in lm])
-    wts = np.array([w for _, _, _, w in lm])
-    bi = list({j for a, b, _, _ in bones for j in (a, b)})
-    depth_bones = [(JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b])) for a, b in BONES]
-    bi += [j for ab in depth_bones for j in ab]
-    pts = np.unique(np.concatenate([li, np.array(bi, int)])).astype(int)
-    slot = {int(j): k for k, j in enumerate(pts)}
-    p_rel = np.asarray(joints_cam, np.float64)[pts] - pelvis
-    b_of = att_fit[pts]
-    n_joint_pts = len(pts)
-    if silhouette is not None:  # body vertices, each carried rigidly by the joint that skins it most
-        verts_cam = np.asarray(verts_cam, np.float64)
-        vidx = np.linspace(0, len(verts_cam) - 1, SIL_VERTICES).astype(int)
-        v_att = within_fit(body, np.argmax(body.lbs_weights[vidx], 1))
-        p_rel = np.concatenate([p_rel, verts_cam[vidx] - pelvis])
-        b_of = np.concatenate([b_of, v_att])
-    # q = R_net^T (p + j0 - a_net): each point in its joint's rest frame
-    q = np.einsum("kba,kb->ka", g_rot_net[b_of], p_rel + j0 - a_net[b_of])
-    # how each tracked point and joint moves in the rest pose with the shape coefficients: skeleton
-    # joints by the joint regressor, vertex keypoints by the keypoint regressor over the vertices
-    nb = body.j_shapedirs.shape[-1]
-    pt_dirs = body.joint_shapedirs[pts]  # [K, 3, nb]
-    if silhouette is not None:
-        pt_dirs = np.concatenate([pt_dirs, body.shapedirs[vidx]])
-    pt_dirs_t = pt_dirs.reshape(-1, nb).T  # [nb, K*3]: a shape change's move of every point at once
-    j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
-    height = float(np.ptp(obs[:, 1])) or 1.0
-    nf = len(FIT_JOINTS)
-    prior = np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD) for j in FIT_JOINTS])
-    sw = np.sqrt(wts)[:, None]
-    lm_slots = np.array([slot[int(j)] for j in li])
-    bone_a = np.array([slot[a] for a, _, _, _ in bones], int)
-    bone_b = np.array([slot[b] for _, b, _, _ in bones], int)
-    bone_d = np.array([d for _, _, d, _ in bones]).reshape(-1, 3)
-    bone_w = np.sqrt(np.array([w for _, _, _, w in bones]))[:, None] if len(bones) else np.zeros((0, 1))
-    z0 = float(np.median(np.asarray(verts_cam)[:, 2]))
-    dep_a = np.array([slot[a] for a, _ in depth_bones], int)
-    dep_b = np.array([slot[b] for _, b in depth_bones], int)
-    jn = np.asarray(joints_cam, np.float64)
-    dep_net = np.array([(jn[b] - jn[a])[2] / max(np.linalg.norm(jn[b] - jn[a]), 1e-9) for a, b in depth_bones])
-
-    def points(X):
-        """X [P, 3*nf+3+nb] -> the tracked points, camera frame [P, K, 3]."""
-        P = X.shape[0]
-        rot = np.broadcast_to(rot_net[:BODY_JOINTS], (P, BODY_JOINTS, 3, 3)).copy()
-        rot[:, FIT_JOINTS] = axis_angle_to_matrix(X[:, :3 * nf].reshape(P, nf, 3)) @ rot_net[FIT_JOINTS]
-        db = X[:, 3 * nf + 3:]
-        if np.any(db):  # the rest joints and tracked points of each shape
-            jr = j_rest[:BODY_JOINTS] + (db @ j_dirs_t).reshape(P, BODY_JOINTS, 3)
-            qs = q + (db @ pt_dirs_t).reshape(P, -1, 3)
-            root = jr[:, None, 0]
-        else:  # the network's shape: one for all
-            jr, qs, root = j_rest[:BODY_JOINTS], q, j0
-        g_rot, g_t = body.global_transforms(rot, jr)
-        a_fit = g_t - (g_rot @ jr[..., None])[..., 0]
-        p = (g_rot[:, b_of] @ qs[..., None])[..., 0] + a_fit[:, b_of] - root
-        return p + X[:, None, 3 * nf:3 * nf + 3] + pelvis
-
-    def residuals(X):
-        p = points(X)
-        z = np.maximum(p[..., 2:3], 1e-3)
-        uv = p[..., :2] / z * f + c
-        r = [((uv[:, lm_slots] - obs) * sw).reshape(len(X), -1)]
-        if len(bones):
-            d = p[:, bone_b] - p[:, bone_a]
-            d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-            r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
-        if DEPTH_PRIOR_PX:  # the bones' depth components stay the network's unless the evidence moves them
-            d = p[:, dep_b] - p[:, dep_a]
-            d = d[..., 2] / np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
-            r.append((d - dep_net) * DEPTH_PRIOR_PX)
-        r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * prior[:, None]).reshape(len(X), -1))
-        r.append(X[:, 3 * nf:3 * nf + 3] * (0.05 * f[0] / z0))  # a weak pull on the placement
-        r.append(X[:, 3 * nf + 3:] * SHAPE_PX_PER_UNIT)
-        if silhouette is not None:
-            r += sil_terms(uv[:, n_joint_pts:])
-        return np.concatenate(r, 1)
-
-    def sil_terms(uv_v):
-        """[P, N, 2] projected body vertices -> the silhouette's residuals (photo px): vertices outside the
-        person's (or the object's) pixels; outline points farther than the vertices' spacing from the body."""
-        out = silhouette.sample_outside(uv_v) * sil_w_in
-        # each outline point's nearest vertex, found for the first row (the Jacobian's rows are small steps
-        # from it: the same pairs, as in ICP), then its distance on every row
-        o = silhouette.outline
-        near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
-        d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
-        cover = np.maximum(0.0, d - spacing) * sil_w_cov
-        return [out, cover]
-
-    if silhouette is not None:
-        uv0 = project_points(verts_cam[vidx], f, c)
-        from scipy.spatial import cKDTree
-
-        spacing = float(np.median(cKDTree(uv0).query(uv0, k=2)[0][:, 1]))  # the tracked vertices' spacing, px
-        sil_w_in = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(wts)) / SIL_VERTICES)
-        sil_w_cov = math.sqrt(SIL_AS_LANDMARKS * float(np.mean(wts)) / len(silhouette.outline))
-
-    def sil_error(X) -> float | None:
-        """The silhouette's mean error (px): vertices outside, and outline points away from the body."""
-        if silhouette is None:
-            return None
-        uv_v = project_points(points(X[None])[0][n_joint_pts:], f, c)
-        a, b = sil_terms(uv_v[None])
-        return float(a.mean() / sil_w_in + b.mean() / sil_w_cov) / 2
-
-    n = 3 * nf + 3 + nb
-    lim = np.concatenate([np.full(3 * nf, 1.2), np.full(3, 0.5), np.full(nb, SHAPE_LIMIT)])
-
-    def solve(active, x_start, iters):
-        return soft_l1_lm(residuals, x_start, active, -lim[active], lim[active], iters)
-
+    pb = _PoseProblem(body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette)
+    nf, n, height, err = pb.nf, pb.n, pb.height, pb.landmark_error
     x0 = np.zeros(n)
     # first the body as a whole (pelvis rotation and placement: where the network's camera and the
     # photo's disagree), then every joint from there, so that limbs do not bend to fix a misplacement
     rigid = np.r_[0:3, 3 * nf:3 * nf + 3]
-    x_rigid = solve(rigid, x0, 15)
-    x = solve(np.arange(3 * nf + 3), x_rigid if start is None else np.asarray(start, float), max_nfev)
-    err = lambda y: mean_landmark_error(project_points(points(y[None])[0][lm_slots], f, c), obs, wts)  # noqa: E731
+    x_rigid = pb.solve(rigid, x0, 15)
+    x = pb.solve(np.arange(3 * nf + 3), x_rigid if start is None else np.asarray(start, float), max_nfev)
     e_net, e_rigid, e_fit = err(x0), err(x_rigid), err(x)
     if e_net is None or e_fit is None:
         return PoseFit(False, "no landmark with score >= 0.5", e_net, e_fit)
-    s_net, s_rigid, s_fit = sil_error(x0), sil_error(x_rigid), sil_error(x)
+    s_net, s_rigid, s_fit = pb.sil_error(x0), pb.sil_error(x_rigid), pb.sil_error(x)
     # with the mask: the landmarks' and the silhouette's errors together (px), the landmarks not worse
     # than their noise; without it: the landmarks' alone
     total = lambda e, s_: e if s_ is None else e + s_  # noqa: E731
@@ -445,22 +449,22 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     if kind == "articulated" and e_fit > GATE_HEIGHT_FRACTION * height:
         # then the shape with the pose (proportions: limb lengths, shoulder width, the face), where
         # the error is still above the landmarks' noise, kept only where it lowers it by a further 10%
-        x_shape = solve(np.arange(n), x, 10)  # with the joints and the placement
-        e_shape, s_shape = err(x_shape), sil_error(x_shape)
+        x_shape = pb.solve(np.arange(n), x, 10)  # with the joints and the placement
+        e_shape, s_shape = err(x_shape), pb.sil_error(x_shape)
         if e_shape is not None and e_shape <= SHAPE_GATE_RATIO * e_fit and (
                 s_shape is None or s_shape <= s_fit / SHAPE_GATE_RATIO):
             x, e_fit, s_fit = x_shape, e_shape, s_shape
             shape_change = float(np.abs(x[3 * nf + 3:]).max())
     terms["landmarks_px"][1] = round(e_fit, 2)
     terms["silhouette_px"][1] = None if s_fit is None else round(s_fit, 2)
-    verts, joints = deform(body, betas, rot_net, x, verts_cam, joints_cam, att)
+    verts, joints = deform(body, betas, pb.rot_net, x, verts_cam, joints_cam, pb.att)
     if silhouette_iou is not None and silhouette is None:
         before, after = silhouette_iou(verts_cam), silhouette_iou(verts)  # the fitted one last
         if before is not None and after is not None and after < before - GATE_IOU_DROP:
             return PoseFit(False, f"the fitted pose would lower the person mask's IoU ({before:.3f} -> {after:.3f})",
                            e_net, e_fit, pose_change_deg=change, terms=terms)
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
-    return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pelvis,
+    return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pb.pelvis,
                    x[3 * nf:3 * nf + 3].copy(), kind, shape_change, terms, x.copy())
 
 

@@ -436,61 +436,64 @@ def landmarks_for_fit(keypoints=None, person: dict | None = None) -> list:
 
 def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict | None = None, contact=None,
                   object_box=None):
-    """Refine a ``hoitg.core.answer.results.Result`` in place: meshes, R, T, joints; the answer gains
-    ``object.network`` (the network's R, T), ``human.refine_translation_m``, ``agreement``
-    (final) and ``agreement_network``. ``mode == "none"`` only adds the agreement."""
-    a = result.answer
+    """Refine a ``hoitg.core.answer.results.Result`` in place: its meshes, R, T and joints; it gains
+    ``network_object`` (the network's R, T), ``human_fit`` (``refine_translation_m``, ``pose_source``,
+    ``landmark_error_px``), ``refine`` (the report), ``agreement`` (final) and ``agreement_network``.
+    ``mode == "none"`` only adds the agreement."""
     tmpl_v = result.object_template_vertices
-    r0 = np.asarray(a["object"]["rotation"], np.float64)
-    t0 = np.asarray(a["object"]["translation"], np.float64)
-    joints = np.asarray(a["human"]["joints"], np.float64)
+    r0, t0 = np.asarray(result.rotation, np.float64), np.asarray(result.translation, np.float64)
+    joints = np.asarray(result.joints, np.float64)
+    result.network_object = (r0, t0)
     w, h = prep.image_size
     ctx = None
-    if "pose" in FITS[mode]:
+    if "pose" in FITS[mode] and result.network_pose is not None:
         from hoitg.core.fit.pose import world_bones
 
-        ctx = dict(getattr(result, "pose_ctx", None) or {}, bones=world_bones(person))
+        ctx = dict(vars(result.network_pose), bones=world_bones(person))
     try:
         ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
-                     masks[0], masks[1], prep.crop_box, a["camera"]["focal_px"], a["camera"]["principal_px"], (h, w),
-                     landmarks if needs_landmarks(mode) else None, ctx, contact, a["object"]["name"], object_box)
+                     masks[0], masks[1], prep.crop_box, result.camera.focal_px, result.camera.principal_px, (h, w),
+                     landmarks if needs_landmarks(mode) else None, ctx, contact, result.object_name, object_box)
     except Exception as e:  # noqa: BLE001 - a fit must never fail a request that passed validation
         log.warning("refinement failed (%s: %s); answering with the network's pose", type(e).__name__, e,
                     exc_info=True)
-        a["refine"] = {"mode": mode, "human": False, "object": False, "pose": False,
-                       "error": f"{type(e).__name__}: {str(e)[:200]}"}
-        a.setdefault("warnings", []).append(
+        result.refine = {"mode": mode, "human": False, "object": False, "pose": False,
+                         "error": f"{type(e).__name__}: {str(e)[:200]}"}
+        result.warnings.append(
             f"the refinement failed on this input ({type(e).__name__}); the answer is the network's own pose. "
             "Please report it with the photo and masks if you can")
-        a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
         return None
-    a["refine"] = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
+    _record(result, ref, mode)
+    if ref.used["pose"]:
+        result.human_vertices, result.joints = ref.human_vertices, np.asarray(ref.human_joints, np.float64)
+    elif ref.used["human"]:
+        result.human_vertices = result.human_vertices + ref.human_translation
+        result.joints = joints + ref.human_translation
+    if ref.used["object"] or ref.used["human"] or ref.used["pose"]:  # the object moves with the human, then by its own fit
+        result.rotation, result.translation = ref.rotation, ref.translation
+        result.object_vertices = tmpl_v @ ref.rotation.T + ref.translation
+    return ref
+
+
+def _record(result, ref, mode: str) -> None:
+    """What the refinement did, in the Result's report fields (and the warning of a low object agreement)."""
+    result.refine = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
     articulated = ref.used["pose"] and (ref.pose or {}).get("kind") == "articulated"
-    a["human"]["pose_source"] = "landmarks" if articulated else "network"
+    fit = result.human_fit
+    fit["pose_source"] = "landmarks" if articulated else "network"
     if ref.pose is not None:
-        a["refine"]["pose_stage"] = ref.pose
+        result.refine["pose_stage"] = ref.pose
         err = ref.pose.get("landmark_error_px")
         if err:
-            a["human"]["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]
+            fit["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]
     if ref.object_fit is not None:
-        a["refine"]["object_fit"] = ref.object_fit
-    a["object"]["network"] = {"rotation": r0.tolist(), "translation": t0.tolist()}
-    a["human"]["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
+        result.refine["object_fit"] = ref.object_fit
+    fit["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
-    a["agreement"], a["agreement_network"] = rnd(ref.agreement), rnd(ref.agreement_network)
+    result.agreement, result.agreement_network = rnd(ref.agreement), rnd(ref.agreement_network)
     obj_iou = ref.agreement.get("object_mask_iou")
     if mode != "none" and obj_iou is not None and obj_iou < LOW_OBJECT_AGREEMENT:
-        a.setdefault("warnings", []).append(
+        result.warnings.append(
             f"the object's pose is uncertain: its mesh overlaps the object's mask with IoU {obj_iou:.2f} only (the "
             "template may differ from the real object, or the mask be wrong); check the object's name and mask, "
             "send 'contact', or try refine=thorough")
-    if ref.used["pose"]:
-        result.human_vertices = ref.human_vertices
-        a["human"]["joints"] = ref.human_joints.tolist()
-    elif ref.used["human"]:
-        result.human_vertices = result.human_vertices + ref.human_translation
-        a["human"]["joints"] = (joints + ref.human_translation).tolist()
-    if ref.used["object"] or ref.used["human"] or ref.used["pose"]:  # the object moves with the human, then by its own fit
-        a["object"]["rotation"], a["object"]["translation"] = ref.rotation.tolist(), ref.translation.tolist()
-        result.object_vertices = tmpl_v @ ref.rotation.T + ref.translation
-    return ref

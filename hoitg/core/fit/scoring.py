@@ -118,16 +118,16 @@ def iou_without(sil: np.ndarray, mask: np.ndarray, other: np.ndarray | None) -> 
 
 def score_answer(res, hm: np.ndarray, om: np.ndarray, parts=()) -> dict:
     """A ``hoitg.core.answer.results.Result`` against the photo's masks and touching parts."""
-    cam = res.answer["camera"]
+    cam = res.camera
     hw = hm.shape
-    joints = np.asarray(res.answer["human"]["joints"], np.float64)
-    sil_h = project_silhouette(res.human_vertices, res.human_faces, cam["focal_px"], cam["principal_px"], hw)
-    sil_o = project_silhouette(res.object_vertices, res.object_faces, cam["focal_px"], cam["principal_px"], hw)
+    joints = np.asarray(res.joints, np.float64)
+    sil_h = project_silhouette(res.human_vertices, res.human_faces, cam.focal_px, cam.principal_px, hw)
+    sil_o = project_silhouette(res.object_vertices, res.object_faces, cam.focal_px, cam.principal_px, hw)
     out = {"object_mesh_iou": iou_without(sil_o, om, hm), "human_mesh_iou": iou_without(sil_h, hm, om),
            "penetration_cm": penetration_cm(res.human_vertices, res.human_faces, res.object_vertices,
                                             res.object_faces)}
     out.update(contact_cm(joints, res.object_vertices, res.object_faces, parts))
-    fit = (res.answer.get("refine") or {}).get("object_fit") or {}
+    fit = (res.refine or {}).get("object_fit") or {}
     if fit.get("contact_parts") is not None:
         out["contact_parts_found"] = fit["contact_parts"]
     return out
@@ -138,14 +138,14 @@ def case_picture(img: np.ndarray, res, hm: np.ndarray, om: np.ndarray, side_px: 
     side view of both meshes (the camera's depth axis to the right, y down) beside it."""
     import cv2
 
-    cam = res.answer["camera"]
+    cam = res.camera
     out = img.copy()
     for m, col in ((hm, (255, 255, 255)), (om, (255, 255, 255))):
         cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, cs, -1, col, 1)
     for v, f, col in ((res.human_vertices, res.human_faces, (90, 140, 230)),
                       (res.object_vertices, res.object_faces, (230, 140, 60))):
-        sil = project_silhouette(v, f, cam["focal_px"], cam["principal_px"], hm.shape)
+        sil = project_silhouette(v, f, cam.focal_px, cam.principal_px, hm.shape)
         cs, _ = cv2.findContours(sil.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, cs, -1, col, 2)
     scale = side_px / out.shape[0]
