@@ -75,41 +75,13 @@ def spawn_server(export: Path, env: dict | None = None, threads: int = 0, timeou
 def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int = 0, max_batch: int = 4,
                   max_wait_ms: float = 5.0) -> dict:
     from hoitg.core.bundle.bundle import Bundle
-    from hoitg.core.crop.crop import prepare
-    from hoitg.core.decode.image import binarise_mask, decode_image
-    from hoitg.core.runtime.runtime import Runtime
 
     jpg, hm, om = masked_photo()
     bundle = Bundle.load(export)
-    rt = Runtime(bundle, threads)
-    img = decode_image(jpg)
-    prep = prepare(img, binarise_mask(decode_image(hm, grayscale=True), img.shape, "h"),
-                   binarise_mask(decode_image(om, grayscale=True), img.shape, "o"), pre=bundle.preprocessing)
-    crop = prep.crop[None]
-    rt.run(crop, np.array([7]))
-    bare = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        rt.run(crop, np.array([7]))
-        bare.append(time.perf_counter() - t)
-    del rt
+    bare = _bare_call_s(bundle, jpg, hm, om, runs, threads)
     person_jpg = person_photo()
-    person_ms = None
     pm_entry = bundle.manifest.get("person_model")
-    if pm_entry and person_jpg is not None:
-        from hoitg.core.masks.person import PersonModel
-
-        pm = PersonModel(bundle.root / pm_entry["files"]["detector"], bundle.root / pm_entry["files"]["landmarks"],
-                         threads)
-        pimg = decode_image(person_jpg)
-        pm.run(pimg)
-        times = []
-        for _ in range(runs):
-            t = time.perf_counter()
-            pm.run(pimg)
-            times.append(time.perf_counter() - t)
-        person_ms = {"p50": round(_pct(times, 50), 1), "p95": round(_pct(times, 95), 1)}
-        del pm
+    person_ms = _person_model_ms(bundle, person_jpg, runs, threads) if pm_entry and person_jpg is not None else None
 
     # onnxruntime, as the bare call it is compared with
     proc, url = spawn_server(export, {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": 64,
@@ -159,19 +131,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                      "end_to_end_p50": round(_pct([x[0] for x in refined], 50), 1),
                      "thorough_p50": round(_pct([x[1]["refine"] / 1000 for x in thorough], 50), 1),
                      "thorough_p95": round(_pct([x[1]["refine"] / 1000 for x in thorough], 95), 1)}
-        tput = []
-        for n in clients:
-            total = max(n * 3, 12)
-            t = time.perf_counter()
-            with ThreadPoolExecutor(n) as ex:
-                def job(_):
-                    with httpx.Client() as c:
-                        return one(c)
-                res = list(ex.map(job, range(total)))
-            dt = time.perf_counter() - t
-            tput.append({"clients": n, "requests": total, "images_per_s": round(total / dt, 2),
-                         "p50_ms": round(_pct([r[0] for r in res], 50), 1), "p95_ms": round(_pct([r[0] for r in res], 95), 1),
-                         "mean_ort_batch": round(float(np.mean([r[1]["ort_batch"] for r in res])), 2)})
+        tput = _throughput(one, clients)
     finally:
         proc.terminate()
         proc.wait(10)
@@ -180,16 +140,70 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     else:
         segmenter = _image_only_summary(seg, person_jpg, person_ms)
     res = _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
-    p50_1080 = _pct(lat, 50)
     res["glb_e2e_p50_ms"] = round(_pct(glb_1080, 50), 1)
     for key, ((w, h), js, glbs) in big.items():
         p50 = _pct([x[0] for x in js], 50)
         res[key] = {"image": f"{w}x{h} JPEG + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
                     "glb_e2e_p50_ms": round(_pct(glbs, 50), 1),
-                    "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / p50_1080, 3),
+                    "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / _pct(lat, 50), 3),
                     "glb_vs_1080p": round(_pct(glbs, 50) / _pct(glb_1080, 50), 3),
                     "stage_median_ms": {k: round(statistics.median(x[1][k] for x in js), 1) for k in STAGES}}
     return res
+
+
+def _bare_call_s(bundle, jpg: bytes, hm: bytes, om: bytes, runs: int, threads: int) -> list:
+    """The bare network call on the photo's crop (batch 1, onnxruntime, in this process): ``runs`` times, s."""
+    from hoitg.core.crop.crop import prepare
+    from hoitg.core.decode.image import binarise_mask, decode_image
+    from hoitg.core.runtime.runtime import Runtime
+
+    rt = Runtime(bundle, threads)
+    img = decode_image(jpg)
+    prep = prepare(img, binarise_mask(decode_image(hm, grayscale=True), img.shape, "h"),
+                   binarise_mask(decode_image(om, grayscale=True), img.shape, "o"), pre=bundle.preprocessing)
+    crop = prep.crop[None]
+    rt.run(crop, np.array([7]))
+    bare = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        rt.run(crop, np.array([7]))
+        bare.append(time.perf_counter() - t)
+    return bare
+
+
+def _person_model_ms(bundle, person_jpg: bytes, runs: int, threads: int) -> dict:
+    """The bundle's person model (detector and landmarks) on the person photo: p50 and p95, ms."""
+    from hoitg.core.decode.image import decode_image
+    from hoitg.core.masks.person import PersonModel
+
+    files = bundle.manifest["person_model"]["files"]
+    pm = PersonModel(bundle.root / files["detector"], bundle.root / files["landmarks"], threads)
+    pimg = decode_image(person_jpg)
+    pm.run(pimg)
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        pm.run(pimg)
+        times.append(time.perf_counter() - t)
+    return {"p50": round(_pct(times, 50), 1), "p95": round(_pct(times, 95), 1)}
+
+
+def _throughput(one, clients) -> list:
+    """For each number of concurrent clients: images/s, latency p50/p95 and the mean network batch."""
+    tput = []
+    for n in clients:
+        total = max(n * 3, 12)
+        t = time.perf_counter()
+        with ThreadPoolExecutor(n) as ex:
+            def job(_):
+                with httpx.Client() as c:
+                    return one(c)
+            res = list(ex.map(job, range(total)))
+        dt = time.perf_counter() - t
+        tput.append({"clients": n, "requests": total, "images_per_s": round(total / dt, 2),
+                     "p50_ms": round(_pct([r[0] for r in res], 50), 1), "p95_ms": round(_pct([r[0] for r in res], 95), 1),
+                     "mean_ort_batch": round(float(np.mean([r[1]["ort_batch"] for r in res])), 2)})
+    return tput
 
 
 def _image_only_summary(seg, person_jpg, person_ms) -> dict:

@@ -69,6 +69,16 @@ class Settings(BaseSettings):
             raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {v[:40]!r}")
         return v
 
+    @field_validator("runtime")
+    @classmethod
+    def _runtime(cls, v: str) -> str:
+        from hoitg.core.runtime.runtime import RUNTIMES
+
+        v = v.strip().lower()
+        if v not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {'|'.join(RUNTIMES)}, not {v[:40]!r}")
+        return v
+
     @field_validator("log_format")
     @classmethod
     def _log_format(cls, v: str) -> str:

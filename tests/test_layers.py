@@ -166,13 +166,8 @@ def test_the_cycle_check_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": set()}) == []
 
 
-# Functions still over 80 lines (issue #28 asks for none; prepare_inputs, fit_object and run_batch were split
-# in session 11):
-# each may only shrink, and no other may join them.
-LONG_FUNCTIONS = {"service/app.py:create_app": 142,
-                  "service/bench.py:bench_service": 118,
-                  "service/guard.py:__call__": 127, "model/body/build_anny.py:build": 107,
-                  "model/training/evaluate.py:_evaluate_chain": 107, "model/training/train.py:train": 125}
+# No function over 80 lines (issue #28; the last seven were split in session 13).
+LONG_FUNCTIONS: dict = {}
 
 
 def test_no_new_function_over_80_lines():

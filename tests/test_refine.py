@@ -216,16 +216,20 @@ def test_a_failing_fit_answers_with_the_networks_pose_and_a_warning(lite_bundle,
     assert "error" not in rec(req).refine
 
 
-def test_a_bad_refine_setting_stops_the_server_at_start():
+@pytest.mark.parametrize("var, value, message", [
+    ("HOITG_REFINE", "bogus", "refine must be one of none|object|human|pose|all|thorough, not 'bogus'"),
+    ("HOITG_RUNTIME", "tpu", "runtime must be one of auto|ort|openvino|openvino-mixed|openvino-bf16|cuda, not 'tpu'"),
+    ("HOITG_LOG_FORMAT", "xml", "log_format must be text or json, not 'xml'")])
+def test_a_bad_setting_stops_the_server_at_start(var, value, message):
     import os
     import subprocess
     import sys
 
-    env = dict(os.environ, HOITG_REFINE="bogus")
+    env = dict(os.environ, **{var: value})
     r = subprocess.run([sys.executable, "-m", "hoitg.cli", "serve"], env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2
-    assert "refine must be one of none|object|human|pose|all|thorough, not 'bogus'" in r.stderr
+    assert message in r.stderr
 
 
 def test_the_reconstructor_owns_its_decoding_threads(lite_bundle, tiny_data):

@@ -120,27 +120,9 @@ def build(out: Path, n_fit: int = 600, n_test: int = 40, seed: int = 0) -> dict:
              model.template_vertices.shape[0], model.bone_count)
     labels = list(model.bone_labels)
     gen = torch.Generator().manual_seed(seed)
-    dtype = model.dtype
-
     # 1. PCA shape basis over vertices and joint heads together (so joints stay linear in betas).
-    verts, joints = [], []
-    for chunk in torch.rand(n_fit, 6, generator=gen, dtype=dtype).split(50):
-        with torch.no_grad():
-            v, h = _rest(model, chunk)
-        verts.append(v)
-        joints.append(_joint_heads(h, labels))
-    verts, joints = torch.cat(verts).numpy(), torch.cat(joints).numpy()
-    n_v = verts.shape[1]
-    x = np.concatenate([verts.reshape(n_fit, -1), joints.reshape(n_fit, -1)], 1)
-    mean = x.mean(0)
-    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
-    std = s[:10] / np.sqrt(n_fit - 1)
-    basis = vt[:10] * std[:, None]  # betas ~ N(0, 1)
-    explained = float((s[:10] ** 2).sum() / (s ** 2).sum())
-    v_template = mean[: n_v * 3].reshape(n_v, 3)
-    j_template = mean[n_v * 3:].reshape(52, 3)
-    shapedirs = basis[:, : n_v * 3].reshape(10, n_v, 3).transpose(1, 2, 0)
-    j_shapedirs = basis[:, n_v * 3:].reshape(10, 52, 3).transpose(1, 2, 0)
+    v_template, j_template, shapedirs, j_shapedirs, explained = _shape_basis(model, labels, gen, n_fit)
+    n_v = v_template.shape[0]
 
     # 2. Skinning weights merged onto the 52 joints.
     b2j = _bone_to_joint(model)
@@ -168,11 +150,55 @@ def build(out: Path, n_fit: int = 600, n_test: int = 40, seed: int = 0) -> dict:
     np.savez_compressed(out, **data)
 
     # 4. Fidelity against Anny itself on held-out phenotypes and random poses.
+    rest_err_mm, pose_err_mm = _fidelity(model, out, labels, gen, shapedirs, v_template, n_test, seed)
+    report = {
+        "anny_version": __import__("anny").__version__,
+        "vertices": int(n_v), "faces": int(data["faces"].shape[0]), "joints": 52,
+        "shape_coefficients": 10, "fit_phenotypes": n_fit, "test_phenotypes": n_test,
+        "pca_variance_explained": explained,
+        "rest_mean_vertex_error_mm": float(np.mean(rest_err_mm)),
+        "posed_mean_vertex_error_mm": float(np.mean(pose_err_mm)),
+        "posed_max_mean_vertex_error_mm": float(np.max(pose_err_mm)),
+        "pose_sampling": "axis-angle N(0, 0.35 rad) per joint on 49 joints (root and feet at zero)",
+        "seed": seed, "build_seconds": time.time() - t0,
+    }
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    log.info("report: %s", report)
+    return report
+
+
+def _shape_basis(model, labels, gen, n_fit: int):
+    """Anny's rest shapes of ``n_fit`` random phenotypes -> (v_template, j_template, shapedirs [V, 3, 10],
+    j_shapedirs [52, 3, 10], the variance the 10 components explain), Anny's axes: a PCA over the vertices and
+    the joint heads together, so the joints stay linear in the betas (betas ~ N(0, 1))."""
+    verts, joints = [], []
+    for chunk in torch.rand(n_fit, 6, generator=gen, dtype=model.dtype).split(50):
+        with torch.no_grad():
+            v, h = _rest(model, chunk)
+        verts.append(v)
+        joints.append(_joint_heads(h, labels))
+    verts, joints = torch.cat(verts).numpy(), torch.cat(joints).numpy()
+    n_v = verts.shape[1]
+    x = np.concatenate([verts.reshape(n_fit, -1), joints.reshape(n_fit, -1)], 1)
+    mean = x.mean(0)
+    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
+    std = s[:10] / np.sqrt(n_fit - 1)
+    basis = vt[:10] * std[:, None]  # betas ~ N(0, 1)
+    explained = float((s[:10] ** 2).sum() / (s ** 2).sum())
+    return (mean[: n_v * 3].reshape(n_v, 3), mean[n_v * 3:].reshape(52, 3),
+            basis[:, : n_v * 3].reshape(10, n_v, 3).transpose(1, 2, 0),
+            basis[:, n_v * 3:].reshape(10, 52, 3).transpose(1, 2, 0), explained)
+
+
+def _fidelity(model, out: Path, labels, gen, shapedirs, v_template, n_test: int, seed: int):
+    """The written body against Anny itself on ``n_test`` held-out phenotypes, each in a random pose ->
+    (rest mean vertex errors, posed mean vertex errors), mm."""
     from hoitg.model.body.lbs import LBSBodyModel
     from hoitg.core.common.geometry import axis_angle_to_matrix
 
+    c = ANNY_TO_CAMERA
     body = LBSBodyModel.from_npz(out, name="anny").double()
-    test_ph = torch.rand(n_test, 6, generator=gen, dtype=dtype)
+    test_ph = torch.rand(n_test, 6, generator=gen, dtype=model.dtype)
     with torch.no_grad():
         rest_v, rest_h = _rest(model, test_ph)
     rest_v_cam = rest_v.numpy() @ c.T
@@ -206,20 +232,7 @@ def build(out: Path, n_fit: int = 600, n_test: int = 40, seed: int = 0) -> dict:
         # Anny's root carries a translation of its own; compare up to it
         off = (ref_v - ours_v).mean(0)
         pose_err_mm.append(np.linalg.norm(ref_v - ours_v - off, axis=1).mean() * 1000)
-    report = {
-        "anny_version": __import__("anny").__version__,
-        "vertices": int(n_v), "faces": int(data["faces"].shape[0]), "joints": 52,
-        "shape_coefficients": 10, "fit_phenotypes": n_fit, "test_phenotypes": n_test,
-        "pca_variance_explained": explained,
-        "rest_mean_vertex_error_mm": float(np.mean(rest_err_mm)),
-        "posed_mean_vertex_error_mm": float(np.mean(pose_err_mm)),
-        "posed_max_mean_vertex_error_mm": float(np.max(pose_err_mm)),
-        "pose_sampling": "axis-angle N(0, 0.35 rad) per joint on 49 joints (root and feet at zero)",
-        "seed": seed, "build_seconds": time.time() - t0,
-    }
-    out.with_suffix(".json").write_text(json.dumps(report, indent=2))
-    log.info("report: %s", report)
-    return report
+    return rest_err_mm, pose_err_mm
 
 
 def main(argv=None):

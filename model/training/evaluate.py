@@ -242,7 +242,6 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.core.fit.refine import landmarks_for_fit
     from hoitg.core.masks.segment import MaskState
 
-    from hoitg.core.fit.pose import landmark_error_px, pa_mpjpe
 
     landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
@@ -285,45 +284,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
         t_ref.append(res.timings_ms["refine"] / 1000)
-        cam, joints_network = seen["camera"], seen["joints"]
-        joints_final = np.asarray(res.joints, np.float64)
-        pr, pt = np.asarray(res.rotation, np.float64), np.asarray(res.translation, np.float64)
-        r_err = rotation_error_deg(pr, gt["object_rotation"])
-        # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
-        # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
-        # (the network's own pelvis-relative translation is T minus its camera translation)
-        # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
-        moved = np.asarray(res.camera.moved_from_virtual_m or [0.0, 0.0, 0.0], np.float64)  # real intrinsics
-        rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
-        # its parts: along the camera's z axis (depth: what an outline tells least) and across it
-        t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
-        t_err = float(np.linalg.norm(t_vec) * 100)
-        gv, go, tmpl, contacts = _truth(body, bundle, gt)
-        rows.append(score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
-                              res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
-                              contact_on=contact_on))
-        tv = tmpl.vertices
-        pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
-        adds = adds_m(tv @ pr.T + rel, tv @ np.asarray(gt["object_rotation"], np.float64).T
-                      + np.asarray(gt["object_translation"], np.float64) - pelvis_gt)
-        diameter = object_diameter(tv)
-        rows[-1].update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
-                        object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
-                        object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
-                        object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
-                        silhouette_iou_human=res.agreement["human_mask_iou"],
-                        silhouette_iou_object=res.agreement["object_mask_iou"],
-                        silhouette_iou_human_network=res.agreement_network["human_mask_iou"],
-                        silhouette_iou_object_network=res.agreement_network["object_mask_iou"],
-                        pa_mpjpe_mm=1000 * pa_mpjpe(joints_final[:22], np.asarray(gt["joints_cam"], np.float64)[:22]),
-                        landmark_error_px=landmark_error_px(joints_final, lms, cam.focal_px, cam.principal_px),
-                        landmark_error_px_network=landmark_error_px(joints_network, lms, cam.focal_px,
-                                                                    cam.principal_px),
-                        pose_fitted=float(res.human_fit.get("pose_source") == "landmarks"))
-        if camera == "scene":  # placement in the photo's camera, absolute
-            rows[-1].update(
-                pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
-                object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100))
+        rows.append(_score_scene(res, gt, out, seen, body, bundle, lms, i, contact_on, camera))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
     if masks == "predicted":
@@ -332,6 +293,54 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
                       "mask_iou_object": float(np.mean(ious["object"])) if ious["object"] else None})
     rec.close()
     return rows, extra
+
+
+def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on: str, camera: str) -> dict:
+    """One scene's answer against its ground truth: Chamfer and contact (``score_one``), the object's ADD-S,
+    rotation and translation errors (pelvis-relative: the answer's depth is its camera's), the agreement
+    before and after the fits, PA-MPJPE and the landmark errors. ``seen``: the network's camera and joints."""
+    from hoitg.core.fit.pose import landmark_error_px, pa_mpjpe
+
+    cam, joints_network = seen["camera"], seen["joints"]
+    joints_final = np.asarray(res.joints, np.float64)
+    pr, pt = np.asarray(res.rotation, np.float64), np.asarray(res.translation, np.float64)
+    r_err = rotation_error_deg(pr, gt["object_rotation"])
+    # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
+    # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
+    # (the network's own pelvis-relative translation is T minus its camera translation)
+    # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
+    moved = np.asarray(res.camera.moved_from_virtual_m or [0.0, 0.0, 0.0], np.float64)  # real intrinsics
+    rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
+    # its parts: along the camera's z axis (depth: what an outline tells least) and across it
+    t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
+    t_err = float(np.linalg.norm(t_vec) * 100)
+    gv, go, tmpl, contacts = _truth(body, bundle, gt)
+    row = score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
+                    res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
+                    contact_on=contact_on)
+    tv = tmpl.vertices
+    pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
+    adds = adds_m(tv @ pr.T + rel, tv @ np.asarray(gt["object_rotation"], np.float64).T
+                  + np.asarray(gt["object_translation"], np.float64) - pelvis_gt)
+    diameter = object_diameter(tv)
+    row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
+               object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
+               object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
+               object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
+               silhouette_iou_human=res.agreement["human_mask_iou"],
+               silhouette_iou_object=res.agreement["object_mask_iou"],
+               silhouette_iou_human_network=res.agreement_network["human_mask_iou"],
+               silhouette_iou_object_network=res.agreement_network["object_mask_iou"],
+               pa_mpjpe_mm=1000 * pa_mpjpe(joints_final[:22], np.asarray(gt["joints_cam"], np.float64)[:22]),
+               landmark_error_px=landmark_error_px(joints_final, lms, cam.focal_px, cam.principal_px),
+               landmark_error_px_network=landmark_error_px(joints_network, lms, cam.focal_px,
+                                                           cam.principal_px),
+               pose_fitted=float(res.human_fit.get("pose_source") == "landmarks"))
+    if camera == "scene":  # placement in the photo's camera, absolute
+        row.update(
+            pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
+            object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100))
+    return row
 
 
 def _landmarks_and_chain(bundle, masks: str, landmarks: str, refine: str, threads: int, seg_options):

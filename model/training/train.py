@@ -162,6 +162,66 @@ def train(cfg: TrainConfig) -> dict:
              "body_sha256": body_arrays_sha256(net.body), "catalog_sha256": catalog.sha256(),
              "provenance": {"data": str(data), "train_samples": len(train_ds), "val_samples": len(val_ds),
                             "batch_size": batch_size, "lr": lr, "epochs": epochs}}
+    state = _init_or_resume(net, opt, sched, state, init, resume)
+    state["train_config"] = cfg.to_json()  # the run's flags, in every checkpoint it writes
+    use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
+    log.info("training %s/%s on %d samples (%d val), %d steps/epoch, %s", config, body, len(train_ds), len(val_ds),
+             steps_per_epoch, "bf16 autocast" if use_bf16 else "fp32")
+    val_loader = DataLoader(val_ds, batch_size=batch_size, num_workers=0)
+    csv_log = _CsvLog(out / "log.csv")
+    t_start = time.time()
+    bar = tqdm(total=total, initial=state["step"], desc="train", unit="step", disable=not cfg.progress)
+    done = state["step"] >= total
+    while not done:
+        train_ds.epoch = state["epoch"]
+        g = torch.Generator().manual_seed(seed * 1000 + state["epoch"])
+        loader = DataLoader(train_ds, batch_size=batch_size, shuffle=True, drop_last=True, num_workers=workers,
+                            generator=g, persistent_workers=False)
+        skip = state["step"] - state["epoch"] * steps_per_epoch  # resuming mid-epoch
+        for k, batch in enumerate(loader):
+            if k < skip:
+                continue
+            terms = _step(net, loss_fn, opt, sched, batch, use_bf16)
+            state["step"] += 1
+            row = {"step": state["step"], "epoch": state["epoch"], "lr": opt.param_groups[0]["lr"],
+                   "seconds": round(time.time() - t_start, 1), **{k2: round(float(v), 5) for k2, v in terms.items()}}
+            if (state["step"] % val_every == 0 or state["step"] == total) and len(val_ds):
+                row.update(_validate_and_keep_best(net, val_loader, state, out, opt, sched))
+            csv_log.write(row)
+            bar.update(1)
+            bar.set_postfix(loss=f"{row['total']:.3f}")
+            if state["step"] % ckpt_every == 0:
+                save_checkpoint(out / "last.pt", net, opt, sched, state)
+            out_of_time = max_minutes is not None and (time.time() - t_start) / 60 > max_minutes
+            if state["step"] >= total or out_of_time:
+                done = True
+                break
+        else:
+            state["epoch"] += 1
+    bar.close()
+    save_checkpoint(out / "last.pt", net, opt, sched, state)
+    csv_log.close()
+    summary = {"steps": state["step"], "epochs": state["epoch"], "best_val_mpvpe_mm": state["best_val_mpvpe_mm"],
+               "minutes": round((time.time() - t_start) / 60, 1), "precision": "bf16" if use_bf16 else "fp32"}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _validate_and_keep_best(net, val_loader, state: dict, out: Path, opt, sched) -> dict:
+    """The validation's columns; best.pt written where its MPVPE is the run's best so far."""
+    row = validate(net, val_loader, net.body)
+    if row["val_mpvpe_mm"] < state["best_val_mpvpe_mm"]:
+        state["best_val_mpvpe_mm"] = row["val_mpvpe_mm"]
+        save_checkpoint(out / "best.pt", net, opt, sched, state)
+    log.info("step %d: val MPVPE %.1f mm, object keypoints %.1f mm, PA-MPVPE %.1f mm (init stage %.1f mm)",
+             state["step"], row["val_mpvpe_mm"], row["val_object_kp_mm"], row["val_pa_mpvpe_mm"],
+             row["val_init_pa_mpvpe_mm"])
+    return row
+
+
+def _init_or_resume(net, opt, sched, state: dict, init, resume) -> dict:
+    """``--init``: another run's weights (a new optimizer and schedule; its provenance kept); ``--resume``: a
+    run's own checkpoint, optimizer, schedule, state and random generator -> the state to go on with."""
     if init and not resume:
         ck = read_torch_file(init, "--init checkpoint")
         net.load_state_dict(ck["model"], strict=False)
@@ -183,77 +243,48 @@ def train(cfg: TrainConfig) -> dict:
         state = ck["state"]
         torch.set_rng_state(ck["rng"])
         log.info("resumed from %s at step %d", resume, state["step"])
-    state["train_config"] = cfg.to_json()  # the run's flags, in every checkpoint it writes
-    use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
-    log.info("training %s/%s on %d samples (%d val), %d steps/epoch, %s", config, body, len(train_ds), len(val_ds),
-             steps_per_epoch, "bf16 autocast" if use_bf16 else "fp32")
-    val_loader = DataLoader(val_ds, batch_size=batch_size, num_workers=0)
-    csv_path = out / "log.csv"
-    fields = None
-    t_start = time.time()
-    bar = tqdm(total=total, initial=state["step"], desc="train", unit="step", disable=not cfg.progress)
-    done = state["step"] >= total
-    while not done:
-        train_ds.epoch = state["epoch"]
-        g = torch.Generator().manual_seed(seed * 1000 + state["epoch"])
-        loader = DataLoader(train_ds, batch_size=batch_size, shuffle=True, drop_last=True, num_workers=workers,
-                            generator=g, persistent_workers=False)
-        skip = state["step"] - state["epoch"] * steps_per_epoch  # resuming mid-epoch
-        for k, batch in enumerate(loader):
-            if k < skip:
-                continue
-            t = targets_from_batch(net.body, batch)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-                res = net(batch["image"], batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
-            res = {k2: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k2, v in res.items()}
-            terms = loss_fn(res, t)
-            opt.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            state["step"] += 1
-            row = {"step": state["step"], "epoch": state["epoch"], "lr": opt.param_groups[0]["lr"],
-                   "seconds": round(time.time() - t_start, 1), **{k2: round(float(v), 5) for k2, v in terms.items()}}
-            if fields is None:
-                fields = list(row) + list(VAL_COLUMNS)
-                new = not csv_path.exists()
-                if not new:  # resuming: keep the columns the log already has
-                    with open(csv_path, newline="") as old_fh:
-                        fields = next(csv.reader(old_fh), fields)
-                fh = open(csv_path, "a", newline="")
-                writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
-                if new:
-                    writer.writeheader()
-            if state["step"] % val_every == 0 or state["step"] == total:
-                if len(val_ds):
-                    row.update(validate(net, val_loader, net.body))
-                    if row["val_mpvpe_mm"] < state["best_val_mpvpe_mm"]:
-                        state["best_val_mpvpe_mm"] = row["val_mpvpe_mm"]
-                        save_checkpoint(out / "best.pt", net, opt, sched, state)
-                    log.info("step %d: val MPVPE %.1f mm, object keypoints %.1f mm, PA-MPVPE %.1f mm "
-                             "(init stage %.1f mm)", state["step"], row["val_mpvpe_mm"], row["val_object_kp_mm"],
-                             row["val_pa_mpvpe_mm"], row["val_init_pa_mpvpe_mm"])
-            writer.writerow(row)
-            fh.flush()
-            bar.update(1)
-            bar.set_postfix(loss=f"{row['total']:.3f}")
-            if state["step"] % ckpt_every == 0:
-                save_checkpoint(out / "last.pt", net, opt, sched, state)
-            out_of_time = max_minutes is not None and (time.time() - t_start) / 60 > max_minutes
-            if state["step"] >= total or out_of_time:
-                done = True
-                break
-        else:
-            state["epoch"] += 1
-    bar.close()
-    save_checkpoint(out / "last.pt", net, opt, sched, state)
-    if fields is not None:
-        fh.close()
-    summary = {"steps": state["step"], "epochs": state["epoch"], "best_val_mpvpe_mm": state["best_val_mpvpe_mm"],
-               "minutes": round((time.time() - t_start) / 60, 1), "precision": "bf16" if use_bf16 else "fp32"}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return state
+
+
+def _step(net, loss_fn, opt, sched, batch, use_bf16: bool) -> dict:
+    """One optimisation step on ``batch`` (bf16 autocast where asked; gradients clipped at 5) -> the loss terms."""
+    t = targets_from_batch(net.body, batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+        res = net(batch["image"], batch["object_id"], batch["object_keypoints"], batch["object_adjacency"])
+    res = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in res.items()}
+    terms = loss_fn(res, t)
+    opt.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    opt.step()
+    sched.step()
+    return terms
+
+
+class _CsvLog:
+    """log.csv, a row a step: the columns of the first row and the validation's (a resumed run keeps the
+    columns its log already has), flushed after every row."""
+
+    def __init__(self, path: Path):
+        self.path, self.fh, self.writer = path, None, None
+
+    def write(self, row: dict) -> None:
+        if self.writer is None:
+            fields = [k for k in row if k not in VAL_COLUMNS] + list(VAL_COLUMNS)
+            new = not self.path.exists()
+            if not new:  # resuming: keep the columns the log already has
+                with open(self.path, newline="") as old_fh:
+                    fields = next(csv.reader(old_fh), fields)
+            self.fh = open(self.path, "a", newline="")
+            self.writer = csv.DictWriter(self.fh, fieldnames=fields, extrasaction="ignore")
+            if new:
+                self.writer.writeheader()
+        self.writer.writerow(row)
+        self.fh.flush()
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
 
 
 def train_arguments(p) -> None:

@@ -53,6 +53,13 @@ class ReconstructForm:
     contact: str | None = None
     camera: dict | None = None
 
+    def to_request(self, image: bytes, human_mask: bytes | None, object_mask: bytes | None,
+                   refine: str | None) -> ReconstructRequest:
+        """The form as core's Request: the files' bytes (read under the upload limit) and the fields as sent
+        (core parses and checks them); ``refine``: the query's mode, else the form's."""
+        return ReconstructRequest(image, self.object, human_mask, object_mask, self.instances, self.bbox,
+                                  self.object_box, self.keypoints, refine, self.camera or {}, self.contact)
+
 
 def reconstruct_form(
     image: Annotated[Union[UploadFile, str], File(description="JPEG or PNG photo (a file part; a plain form part "
@@ -123,7 +130,7 @@ async def reconstruct(
                                              "its extras); R and T also in the X-HOITG-Rotation / "
                                              "X-HOITG-Translation headers"}, **ERRORS})
 async def reconstruct_glb(request: Request, s: StateDep, form: FormDep, refine: RefineQuery = None):
-    out = _v1_answer(await run(s, form, refine, True, set(), False), True, set())
+    out = _v1_answer(await run(s, form, refine, True, set(), False), True)
     accept = (request.headers.get("accept") or "").lower()
     if out.status_code == 200 and OCTETS in accept and GLB not in accept:
         # the same bytes, labelled for clients (and generators) that know only octet streams
@@ -193,8 +200,7 @@ async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: b
     hm = (await _read(form.human_mask, "human_mask", limit) or None) if form.human_mask is not None else None
     om = (await _read(form.object_mask, "object_mask", limit) or None) if form.object_mask is not None else None
     rc = s.reconstructor
-    req = ReconstructRequest(data, form.object, hm, om, form.instances, form.bbox, form.object_box, form.keypoints,
-                             refine, form.camera or {}, form.contact)
+    req = form.to_request(data, hm, om, refine)
     try:  # decoding and warping take tens of ms on a photo: off the event loop
         p = await s.off_loop(left(), rc.prepare, req)
     except UnknownObjectError as e:
