@@ -59,24 +59,17 @@ class Settings(BaseSettings):
     # refinement after the network (docs/SERVICE.md, "Refinement"): none|object|human|pose|all|thorough
     refine: str = "all"
 
-    @field_validator("refine")
+    @field_validator("refine", "runtime")
     @classmethod
-    def _refine_mode(cls, v: str) -> str:
+    def _one_of(cls, v: str, info) -> str:
+        """A mode the server knows (a bad one stops ``hoitg serve`` at start-up, exit 2, naming them)."""
         from hoitg.core.fit.refine import MODES
-
-        v = v.strip().lower()
-        if v not in MODES:
-            raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {v[:40]!r}")
-        return v
-
-    @field_validator("runtime")
-    @classmethod
-    def _runtime(cls, v: str) -> str:
         from hoitg.core.runtime.runtime import RUNTIMES
 
+        allowed = {"refine": MODES, "runtime": RUNTIMES}[info.field_name]
         v = v.strip().lower()
-        if v not in RUNTIMES:
-            raise ValueError(f"runtime must be one of {'|'.join(RUNTIMES)}, not {v[:40]!r}")
+        if v not in allowed:
+            raise ValueError(f"{info.field_name} must be one of {'|'.join(allowed)}, not {v[:40]!r}")
         return v
 
     @field_validator("log_format")

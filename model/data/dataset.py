@@ -1,5 +1,5 @@
 """Training samples from a synthetic folder (``hoitg synth``), through the service's own
-preprocessing (``hoitg.core.prepare``), with the reference's augmentations.
+preprocessing (``hoitg.core.crop.crop``), with the reference's augmentations.
 
 A sample gives the network input (the 5-channel 512 crop), the object id/keypoints/graph,
 and the targets of ``losses.HOITGLoss`` except the meshes, which ``targets_from_batch``

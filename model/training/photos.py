@@ -14,7 +14,8 @@ point inside the body). A second request per case sends the ``object_box`` inste
 mask: the IoU of the mask the service cut from it; two more send the photo alone and the photo with the
 box only, so that every mask the service can make is compared with the case's own: ``mask_confidence_gap``
 is the mean |masks.confidence - IoU| over all of them. ``torso_lean_deg``: the answer's torso against the
-person model's world landmarks, seen from the side. With ``--pictures DIR`` each case gets a picture:
+person model's world landmarks, seen from the side; ``landmark_error_px``: the answer's joints projected with its
+camera against the person model's landmarks of visibility >= 0.9. With ``--pictures DIR`` each case gets a picture:
 the meshes' outlines over the photo and a side view of both meshes (depth visible).
 
 Nothing here needs torch: the bundle runs on onnxruntime through the service's own path
@@ -51,6 +52,20 @@ def _mask(path: Path) -> np.ndarray:
     if m is None:
         raise ValueError(f"{path} is not a readable image")
     return m > 127
+
+
+LANDMARK_MIN_VISIBILITY = 0.9  # issue #30's landmark error: the person model's surest landmarks only
+
+
+def landmark_agreement_px(joints, person: dict | None, focal, principal,
+                          min_visibility: float = LANDMARK_MIN_VISIBILITY) -> float | None:
+    """The answer's joints, projected with its camera, against the person model's landmarks of visibility
+    >= ``min_visibility`` (the answer's ``person``): the mean distance, px. None without landmarks."""
+    from hoitg.core.fit.pose import landmark_error_px
+    from hoitg.core.fit.refine import landmarks_for_fit
+
+    lms = [lm for lm in landmarks_for_fit(None, person) if lm[3] >= min_visibility] if person else []
+    return landmark_error_px(joints, lms, focal, principal) if lms else None
 
 
 def torso_lean_deg(joints, person: dict | None) -> float | None:
@@ -113,6 +128,9 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         lean = torso_lean_deg(res.joints, res.person)
         if lean is not None:
             row["torso_lean_deg"] = lean
+        lm_err = landmark_agreement_px(res.joints, res.person, res.camera.focal_px, res.camera.principal_px)
+        if lm_err is not None:
+            row["landmark_error_px"] = round(lm_err, 2)
         gaps = []
         if box_only and spec.get("object_box"):
             req_box = Request(image=photo, object=spec["object"], human_mask=req.human_mask,
@@ -141,7 +159,10 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             Path(pictures).mkdir(parents=True, exist_ok=True)
             pic = case_picture(img, res, hm, om)
             cv2.imwrite(str(Path(pictures) / f"{case.name}.png"), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
-    keys = [k for k in rows[0] if isinstance(rows[0][k], (int, float)) and not isinstance(rows[0][k], bool)]
+    # every number any case has (a case without landmarks has no landmark_error_px, one without world
+    # landmarks no torso_lean_deg)
+    keys = list(dict.fromkeys(k for r in rows for k, v in r.items()
+                              if isinstance(v, (int, float)) and not isinstance(v, bool)))
 
     def stat(fn):
         out = {}
@@ -167,7 +188,7 @@ def print_table(res: dict) -> None:
     cols = [("case", "case", "{}"), ("object", "object", "{}"), ("object_mesh_iou", "obj IoU", "{:.3f}"),
             ("human_mesh_iou", "hum IoU", "{:.3f}"), ("contact_cm", "contact cm", "{:.1f}"),
             ("penetration_cm", "penetr cm", "{:.1f}"), ("box_object_mask_iou", "box mask IoU", "{:.3f}"),
-            ("torso_lean_deg", "lean deg", "{:.0f}"),
+            ("torso_lean_deg", "lean deg", "{:.0f}"), ("landmark_error_px", "landmarks px", "{:.1f}"),
             ("seconds", "s", "{:.2f}")]
     fmt = lambda v, f: "-" if v is None else f.format(v)  # noqa: E731
     print(" | ".join(h for _, h, _ in cols))

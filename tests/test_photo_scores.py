@@ -1,0 +1,55 @@
+"""The numbers ``hoitg evaluate --photos`` reports from an answer alone (model/training/photos.py), on made-up
+answers whose values are known: the landmark error over the person model's surest landmarks, the torso's
+lean in depth."""
+import numpy as np
+
+from hoitg.core.common.geometry import project_points
+from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
+from hoitg.model.training.photos import landmark_agreement_px, torso_lean_deg
+
+FOCAL, PRINCIPAL = [1200.0, 1200.0], [640.0, 480.0]
+
+
+def _joints(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-0.4, 0.4, len(JOINT_NAMES)), rng.uniform(-0.8, 0.8, len(JOINT_NAMES)),
+                            rng.uniform(2.8, 3.2, len(JOINT_NAMES))])
+
+
+def test_the_landmark_error_counts_only_the_surest_landmarks():
+    joints = _joints()
+    pairs = landmark_joint_pairs(BLAZEPOSE_NAMES)
+    uv = project_points(joints[[j for _, j in pairs]], FOCAL, PRINCIPAL)
+    rows = [[0.0, 0.0, 0.0] for _ in BLAZEPOSE_NAMES]
+    sure = 0
+    for k, (i, _) in enumerate(pairs):
+        if k % 3:  # two in three are sure and 5 px off (a 3-4-5 triangle) ...
+            rows[i] = [uv[k, 0] + 3.0, uv[k, 1] - 4.0, 0.95]
+            sure += 1
+        else:  # ... the rest far off but below the visibility that counts
+            rows[i] = [uv[k, 0] + 80.0, uv[k, 1], 0.85]
+    person = {"landmarks_px": rows}
+    assert sure >= 6
+    assert abs(landmark_agreement_px(joints, person, FOCAL, PRINCIPAL) - 5.0) < 1e-9
+    # every landmark counted: the far ones pull the mean up
+    assert landmark_agreement_px(joints, person, FOCAL, PRINCIPAL, min_visibility=0.5) > 20
+    assert landmark_agreement_px(joints, None, FOCAL, PRINCIPAL) is None
+    assert landmark_agreement_px(joints, {"landmarks_px": [[0, 0, 0.2]] * 33}, FOCAL, PRINCIPAL) is None
+
+
+def test_the_torso_lean_is_the_angle_seen_from_the_side():
+    joints = np.zeros((len(JOINT_NAMES), 3))
+    joints[:, 2] = 3.0
+    joints[JOINT_NAMES.index("neck")] = [0.0, -0.5, 3.0]  # upright: the neck straight above the pelvis (y down)
+    world = np.zeros((33, 3))
+    lean = np.radians(25.0)
+    for name, x in (("left_shoulder", 0.2), ("right_shoulder", -0.2)):  # shoulders 0.5 m up, leaning 25 degrees
+        world[BLAZEPOSE_NAMES.index(name)] = [x, -0.5 * np.cos(lean), 0.5 * np.sin(lean)]
+    for name, x in (("left_hip", 0.1), ("right_hip", -0.1)):
+        world[BLAZEPOSE_NAMES.index(name)] = [x, 0.0, 0.0]
+    assert abs(torso_lean_deg(joints, {"world_landmarks_m": world.tolist()}) - 25.0) < 0.01
+    # a sideways tilt (x) is not a lean in depth
+    world[BLAZEPOSE_NAMES.index("left_shoulder"), 0] += 0.3
+    world[BLAZEPOSE_NAMES.index("right_shoulder"), 0] += 0.3
+    assert abs(torso_lean_deg(joints, {"world_landmarks_m": world.tolist()}) - 25.0) < 0.01
+    assert torso_lean_deg(joints, {"landmarks_px": []}) is None
