@@ -163,3 +163,20 @@ def test_appearance_changes_the_look_not_the_geometry(anny, tmp_path):
     synthesize(1, tmp_path / "s", seed=3, workers=1, appearance=False)
     with pytest.raises(ValueError, match="appearance"):
         synthesize(2, tmp_path / "s", seed=3, workers=1, appearance=True)
+
+
+def test_adds_in_the_photos_camera_differs_from_the_pelvis_relative_one_by_the_pelvis(tiny_data):
+    """``hoitg evaluate --camera scene`` also scores ADD-S in the photo's camera: the answer put in the scene's own
+    camera moves rigidly (the pelvis keeps its pixel), so the pelvis-relative ADD-S is the virtual camera's, and the
+    camera-frame one differs from it by at most the pelvis' own error (the closest-point distances of two point sets
+    each moved by a vector change by at most the vectors' difference)."""
+    from hoitg.model.training.evaluate import evaluate
+    from hoitg.service.settings import default_export_dir
+
+    virtual = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2)
+    scene = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, camera="scene")
+    assert "object_adds_abs_cm" not in virtual and "object_adds_abs_recall" not in virtual
+    assert abs(scene["object_adds_cm"] - virtual["object_adds_cm"]) < 1e-3
+    assert 0 < scene["object_adds_abs_cm"] <= scene["object_adds_cm"] + scene["pelvis_error_cm"] + 1e-6
+    assert abs(scene["object_adds_abs_cm"] - scene["object_adds_cm"]) > 0.1  # it is another measure
+    assert 0.0 <= scene["object_adds_abs_recall"] <= 1.0

@@ -80,7 +80,7 @@ def aggregate(rows: list[dict]) -> dict:
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
               "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
               "object_translation_error_abs_cm", "object_translation_error_depth_cm",
-              "object_translation_error_lateral_cm", "object_adds_cm"):
+              "object_translation_error_lateral_cm", "object_adds_cm", "object_adds_abs_cm"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_")):
             continue
@@ -147,6 +147,8 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     res = aggregate(rows)
     if rows and "object_adds_correct" in rows[0]:
         res["object_adds_recall"] = float(np.mean([r["object_adds_correct"] for r in rows]))
+    if rows and "object_adds_abs_correct" in rows[0]:  # --camera scene: the same in the photo's camera
+        res["object_adds_abs_recall"] = float(np.mean([r["object_adds_abs_correct"] for r in rows]))
     res.update(extra, start=start)
     res["object_errors"] = "rotation: geodesic angle; translation: of the object relative to the pelvis"
     res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
@@ -337,9 +339,12 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
                                                            cam.principal_px),
                pose_fitted=float(res.human_fit.get("pose_source") == "landmarks"))
     if camera == "scene":  # placement in the photo's camera, absolute
+        adds_abs = adds_m(tv @ pr.T + pt, tv @ np.asarray(gt["object_rotation"], np.float64).T
+                          + np.asarray(gt["object_translation"], np.float64))
         row.update(
             pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
-            object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100))
+            object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100),
+            object_adds_abs_cm=adds_abs * 100, object_adds_abs_correct=float(adds_abs < 0.1 * diameter))
     return row
 
 
@@ -464,7 +469,8 @@ def evaluate_arguments(p) -> None:
                         "the network's answer); silhouette_iou_* report the agreement either way")
     p.add_argument("--camera", default="virtual", choices=["virtual", "scene"],
                    help="the answer's camera: the crop's virtual one, or the scene's own intrinsics (K), which "
-                        "adds pelvis_error_cm and object_translation_error_abs_cm in the photo's camera")
+                        "adds pelvis_error_cm, object_translation_error_abs_cm and object_adds_abs_cm / "
+                        "object_adds_abs_recall (ADD-S in the photo's camera, not relative to the pelvis)")
     p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
                    help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
                         "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "
