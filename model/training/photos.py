@@ -131,24 +131,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         lm_err = landmark_agreement_px(res.joints, res.person, res.camera.focal_px, res.camera.principal_px)
         if lm_err is not None:
             row["landmark_error_px"] = round(lm_err, 2)
-        gaps = []
-        if box_only and spec.get("object_box"):
-            req_box = Request(image=photo, object=spec["object"], human_mask=req.human_mask,
-                              object_box=spec["object_box"])
-            res_box, used = rec(req_box, return_masks=True)
-            got = used[1] if used[1] is not None else np.zeros_like(om)
-            row["box_object_mask_iou"] = iou_without(got, om, None)
-            row["box_object_mesh_iou"] = score_answer(res_box, hm, om, [])["object_mesh_iou"]
-            gaps += _confidence_gaps(res_box.masks, used, (hm, om))
-            # the photo alone, and the photo with the box only: every mask the service makes
-            for alone in (Request(image=photo, object=spec["object"]),
-                          Request(image=photo, object=spec["object"], object_box=spec["object_box"])):
-                try:
-                    res_alone, used = rec(alone, return_masks=True)
-                except Exception as e:  # noqa: BLE001 - e.g. no person found: recorded, not fatal
-                    row.setdefault("photo_only_errors", []).append(str(e)[:200])
-                    continue
-                gaps += _confidence_gaps(res_alone.masks, used, (hm, om))
+        gaps = _made_masks(rec, row, spec, photo, req.human_mask, hm, om) if box_only and spec.get("object_box") else []
         row["mask_confidence"] = gaps  # [(made by, confidence, IoU)] for every mask the service made
         if gaps:
             row["mask_confidence_gap"] = float(np.mean([abs(c - i) for _, c, i in gaps]))
@@ -182,6 +165,29 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             "mask_confidence_gap": round(float(np.mean([abs(c - i) for _, c, i in made])), 4) if made else None,
             "mask_confidence_gap_by_source": {k: round(float(np.mean(v)), 4) for k, v in by_source.items()},
             "masks_made": len(made)}
+
+
+def _made_masks(rec, row: dict, spec: dict, photo: bytes, hm_bytes: bytes, hm, om) -> list:
+    """The box-only request (the person's mask and ``object_box``: the IoU of the mask cut from the box, and of the
+    mesh fitted to it, into ``row``), then the photo alone and the photo with the box only: every mask the service
+    makes -> their [(made by, confidence, IoU with the case's mask)]."""
+    from hoitg.core.request.request import Request
+
+    req_box = Request(image=photo, object=spec["object"], human_mask=hm_bytes, object_box=spec["object_box"])
+    res_box, used = rec(req_box, return_masks=True)
+    got = used[1] if used[1] is not None else np.zeros_like(om)
+    row["box_object_mask_iou"] = iou_without(got, om, None)
+    row["box_object_mesh_iou"] = score_answer(res_box, hm, om, [])["object_mesh_iou"]
+    gaps = _confidence_gaps(res_box.masks, used, (hm, om))
+    for alone in (Request(image=photo, object=spec["object"]),
+                  Request(image=photo, object=spec["object"], object_box=spec["object_box"])):
+        try:
+            res_alone, used = rec(alone, return_masks=True)
+        except Exception as e:  # noqa: BLE001 - e.g. no person found: recorded, not fatal
+            row.setdefault("photo_only_errors", []).append(str(e)[:200])
+            continue
+        gaps += _confidence_gaps(res_alone.masks, used, (hm, om))
+    return gaps
 
 
 def print_table(res: dict) -> None:
