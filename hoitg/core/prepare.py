@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from hoitg.core.bundle.bundle import Preprocessing
+from hoitg.core.bundle.bundle import PAPER_PREPROCESSING
 from hoitg.core.common.errors import InputError
 from hoitg.core.common.work_grid import mask_boxes
 from hoitg.core.crop.crop import interaction_box, prepare, square_crop_box
@@ -65,7 +65,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     """
     from hoitg.core.masks.segment import MaskChain, MaskState
 
-    pre = pre or Preprocessing()
+    pre = pre or PAPER_PREPROCESSING
     header = image_header(data, "image")
     kind, (sw, sh), orient, exif_f35 = header
     check_pixels(sw, sh, "image", max_megapixels)

@@ -322,8 +322,7 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
                     contact_on=contact_on)
     tv = tmpl.vertices
     pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
-    adds = adds_m(tv @ pr.T + rel, tv @ np.asarray(gt["object_rotation"], np.float64).T
-                  + np.asarray(gt["object_translation"], np.float64) - pelvis_gt)
+    adds = adds_m(tv @ pr.T + rel, go - pelvis_gt)  # go: the true object in the camera
     diameter = object_diameter(tv)
     row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
                object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
@@ -339,8 +338,7 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
                                                            cam.principal_px),
                pose_fitted=float(res.human_fit.get("pose_source") == "landmarks"))
     if camera == "scene":  # placement in the photo's camera, absolute
-        adds_abs = adds_m(tv @ pr.T + pt, tv @ np.asarray(gt["object_rotation"], np.float64).T
-                          + np.asarray(gt["object_translation"], np.float64))
+        adds_abs = adds_m(tv @ pr.T + pt, go)
         row.update(
             pelvis_error_cm=float(np.linalg.norm(joints_final[0] - gt["pelvis_cam"]) * 100),
             object_translation_error_abs_cm=float(np.linalg.norm(pt - gt["object_translation"]) * 100),

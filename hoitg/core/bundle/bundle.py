@@ -55,6 +55,9 @@ class Preprocessing:
                 "box_default": f"union of the two masks' boxes (or the whole image without masks), squared, expanded {e}x"}
 
 
+PAPER_PREPROCESSING = Preprocessing()  # the paper's values (the defaults); a bundle's own come from Bundle.preprocessing
+
+
 @dataclass(frozen=True)
 class BodySpec:
     model: str  # anny | smplh

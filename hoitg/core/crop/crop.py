@@ -11,11 +11,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from hoitg.core.bundle.bundle import Preprocessing
+from hoitg.core.bundle.bundle import PAPER_PREPROCESSING as DEFAULT
 from hoitg.core.common.work_grid import mask_boxes
 from hoitg.core.request.fields import validate_bbox
 
-DEFAULT = Preprocessing()  # the paper's values; a bundle's own come from Bundle.preprocessing
 
 
 def union_box(boxes) -> np.ndarray:
@@ -105,7 +104,7 @@ def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.nd
     image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's.
     ``pre``: the bundle's preprocessing (``Bundle.preprocessing``; default: the reference's)."""
 
-    pre = pre or Preprocessing()
+    pre = pre or DEFAULT
     h, w = shape[:2] if shape is not None else image.shape[:2]
     crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox, boxes), pre.box_expansion)
     warp = crop_warp(crop_box, crop_px=pre.crop_px)

@@ -9,10 +9,9 @@ import warnings
 import cv2
 import numpy as np
 
-from hoitg.core.bundle.bundle import Preprocessing
+from hoitg.core.bundle.bundle import PAPER_PREPROCESSING as DEFAULT
 from hoitg.core.common.errors import InputError
 
-DEFAULT = Preprocessing()  # the paper's values; a bundle's own come from Bundle.preprocessing
 
 
 def sniff_image_type(data: bytes) -> str | None:

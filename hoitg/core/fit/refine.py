@@ -25,6 +25,7 @@ import logging
 import math
 from dataclasses import dataclass
 from enum import Enum
+from functools import partial
 
 import cv2
 import numpy as np
@@ -384,8 +385,9 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
     target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw)
-    fit = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal, principal, bones,
-                   iou)
+    fit_from = partial(fit_pose, ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
+                       principal, bones, iou)  # the three fits below differ in the silhouette and the start
+    fit = fit_from()
     if target is not None:
         # with the person's mask too; kept where the landmarks still agree with it (within their noise): a mask
         # may hold what the body is not (a bulky suit, hair, a bag), the landmarks are the joints
@@ -395,14 +397,12 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
         def agrees(f):  # accepted, and the landmarks still agree with it within their noise
             return f.accepted and (not fit.accepted or f.error_fit_px <= fit.error_fit_px + noise)
 
-        with_mask = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                             principal, bones, iou, silhouette=target)
+        with_mask = fit_from(silhouette=target)
         if not agrees(with_mask) and fit.accepted:
             # the silhouette led the fit from the network's pose into another basin than the landmarks':
             # started where the landmarks put the body (a few steps), kept only where the landmarks agree with
             # it at least as well: the mask refines their pose, it does not move it
-            warm = fit_pose(ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                            principal, bones, iou, max_nfev=WARM_STEPS, silhouette=target, start=fit.x)
+            warm = fit_from(max_nfev=WARM_STEPS, silhouette=target, start=fit.x)
             if warm.accepted and warm.error_fit_px <= fit.error_fit_px:
                 with_mask = warm
         if agrees(with_mask):
