@@ -301,3 +301,34 @@ def test_a_fit_can_start_where_another_ended(body):
     assert again.accepted and again.error_network_px == fit.error_network_px
     assert again.error_fit_px <= fit.error_fit_px + 0.05
     assert np.linalg.norm(again.joints[:22] - fit.joints[:22], axis=1).max() < 0.005
+
+
+def test_the_object_moves_with_the_pelvis_and_keeps_its_rotation(body):
+    """A body turned and moved away from its landmarks is brought back as a whole; the network's object (placed
+    in the camera's axes, not the body's) moves as the pelvis moved and keeps its rotation, and the rotation
+    turned with the body is what the object search gets as one more hypothesis."""
+    from hoitg.core.fit.object_search import Budget, rotation_hypotheses
+
+    rng = np.random.default_rng(5)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
+    turn = axis_angle_to_matrix(np.array([0.0, 0.35, 0.0]))  # the whole body turned 20 degrees about its pelvis
+    rot_off = rot_net.copy()
+    rot_off[0] = turn @ rot_net[0]
+    v0, j0 = body.forward(betas, rot_off)
+    move = np.array([0.06, -0.04, 0.0])
+    pelvis = j[0] - j0[0] + move
+    fit = fit_pose(body, betas, to6d(rot_off), v0 + pelvis, j0 + pelvis, lms, F, C, bones)
+    assert fit.accepted, fit.reason
+    r_obj = axis_angle_to_matrix(np.array([0.3, -0.5, 0.2]))
+    t_obj = j0[0] + pelvis + np.array([0.1, 0.2, -0.35])  # held in front of the hips
+    r_new, t_new = fit.move_object(r_obj, t_obj)
+    assert np.array_equal(r_new, r_obj)
+    assert np.allclose(t_new - fit.joints[0], t_obj - (j0[0] + pelvis), atol=1e-9)  # the same offset from the pelvis
+    assert np.linalg.norm(fit.joints[0] - j[0]) < 0.03  # the pelvis came back (to its landmarks)
+    turned = fit.turned_rotation(r_obj)
+    assert np.allclose(turned, fit.root_rotation @ r_obj)
+    # the fit undid most of the turn: the turned rotation is about 20 degrees from the network's
+    angle = np.degrees(np.arccos(np.clip((np.trace(turned @ r_obj.T) - 1) / 2, -1, 1)))
+    assert 12 < angle < 28, angle
+    rots = rotation_hypotheses("boxlarge", r_obj, [np.array([0.0, -1.0, 0.0])], Budget(), extra=(turned,))
+    assert np.array_equal(rots[0], r_obj) and np.array_equal(rots[1], turned)

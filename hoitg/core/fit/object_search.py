@@ -209,12 +209,12 @@ def _contact_sets(joints, parts) -> list[np.ndarray]:
 
 
 # ------------------------------------------------------------------ hypotheses
-def rotation_hypotheses(name: str, r_net, up_dirs, budget: Budget, seed: int = 0) -> np.ndarray:
-    """[N, 3, 3]: the network's rotation first, then the upright turns about each of ``up_dirs`` and a
-    seeded uniform cover of SO(3)."""
+def rotation_hypotheses(name: str, r_net, up_dirs, budget: Budget, seed: int = 0, extra=()) -> np.ndarray:
+    """[N, 3, 3]: the network's rotation first, then ``extra`` (the network's turned as the pose stage turned
+    the body), the upright turns about each of ``up_dirs`` and a seeded uniform cover of SO(3)."""
     from scipy.spatial.transform import Rotation
 
-    rots = [np.asarray(r_net, np.float64)]
+    rots = [np.asarray(r_net, np.float64)] + [np.asarray(r, np.float64) for r in extra]
     if name in SPHERES:
         return np.stack(rots)
     for up in up_dirs:  # the object's up (-y in its frame) along ``up``
@@ -588,7 +588,7 @@ def rescore(scene: Scene, fit: ObjectFit, r, t):
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
                   joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
-                  human_shift_cost=None, object_box=None) -> ObjectFit | None:
+                  human_shift_cost=None, object_box=None, extra_rotations=()) -> ObjectFit | None:
     """The object's R, T from a global search (module docstring); None without an object mask.
     ``human_shift_cost(d) -> how much the person's mask agreement falls with the person moved by d``: where
     the chosen pose still sinks into the body, the person may move a little out of it (``separate``)."""
@@ -607,7 +607,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     up_person = j[_J["neck"]] - j[_J["pelvis"]]
     up_dirs = [np.array([0.0, -1.0, 0.0]), -up_person * np.sign(up_person[1]) if abs(up_person[1]) > 1e-6 else
                np.array([0.0, -1.0, 0.0])]
-    rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed)
+    rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations)
     g = scene.grids["coarse"]
     # every hypothesis on the mask's ray at the reference depth
     ys, xs = np.nonzero(g["om"])

@@ -155,7 +155,7 @@ class PoseFit:
     joints: np.ndarray | None = None
     pose_change_deg: float = 0.0
     # the body's change as a whole: x -> root_rotation (x - pivot) + pivot + shift; the object,
-    # placed by the network relative to the body, moves with it
+    # placed by the network relative to the body, moves with the pelvis (``move_object``)
     root_rotation: np.ndarray | None = None
     pivot: np.ndarray | None = None
     shift: np.ndarray | None = None
@@ -164,9 +164,17 @@ class PoseFit:
     terms: dict | None = None  # each term's error (px) [before, after]: landmarks_px, silhouette_px
     x: np.ndarray | None = None  # the fitted change (fit_pose's unknowns), when accepted: another fit may start there
 
-    def move_rigidly(self, r: np.ndarray, t: np.ndarray):
-        """An object's R, T carried along with the body's rigid change."""
-        return self.root_rotation @ r, self.root_rotation @ (t - self.pivot) + self.pivot + self.shift
+    def move_object(self, r: np.ndarray, t: np.ndarray):
+        """An object's R, T carried along with the body: moved as the pelvis moved, not turned as the body
+        turned. The turn is fitted to the person model's landmarks, and the network's object is placed in the
+        camera's axes, not the body's: on 100 synthetic scenes the object turned with the body lost 6 of
+        the network's 30 correct ones (ADD-S), moved only it kept them (docs/SERVICE.md). The turned
+        rotation stays one of the object search's hypotheses (``turned_rotation``)."""
+        return np.asarray(r, np.float64), np.asarray(t, np.float64) + self.shift
+
+    def turned_rotation(self, r: np.ndarray) -> np.ndarray:
+        """An object's R turned as the body turned (a hypothesis for the object search)."""
+        return self.root_rotation @ np.asarray(r, np.float64)
 
 
 SIL_VERTICES = 180  # body vertices tracked for the silhouette terms

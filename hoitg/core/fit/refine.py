@@ -271,7 +271,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     d, r, t = np.zeros(3), obj_r, obj_t
     used = {"human": False, "object": False, "pose": False}
     h_sil, o_sil = h_sil0, o_sil0
-    new_v, new_j, pose_report = None, None, None
+    new_v, new_j, pose_report, turned = None, None, None, ()
     if "human" in FITS[mode]:
         lm = [(j, (x - view.x0) * view.k, (y - view.y0) * view.k, w) for j, x, y, w in (landmarks_px or [])]
         d, h_sil = fit_human(human_v, human_f, joints, hw, ow, valid, view, lm, s0=h_sil0)
@@ -286,7 +286,8 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             new_v, new_j = fit.vertices, fit.joints
             used["pose"] = True
             h_sil = fit_sil if fit_sil is not None else silhouette(new_v, human_f, view)
-            r, t = fit.move_rigidly(r, t)
+            turned = (fit.turned_rotation(r),)
+            r, t = fit.move_object(r, t)
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     object_report = None
     if "object" in FITS[mode] and ow is not None and ow.any():
@@ -309,7 +310,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
-                            human_shift_cost=human_shift_cost, object_box=object_box)
+                            human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned)
         if fit is not None and fit.human_shift is not None:  # the joint step moved the person out of the object
             d = d + fit.human_shift
             used["human"] = True
