@@ -278,3 +278,37 @@ def test_an_object_sunk_into_the_body_is_fitted_out_against_it(person):
     assert out.iou >= sunk.iou - 0.02 and out.score > walled.score
     free = fit_at(t_true - np.array([0.0, 0.0, 0.02]))
     assert _wall_fit(scene, free) is free and settle(scene, free) is free
+
+
+def test_of_two_look_alike_poses_the_upright_one_is_chosen(person):
+    """A box standing beside the person, turned 20 degrees: upside down its outline is nearly the same; the upright
+    prior (the catalog's objects stand and are held with their up along a vertical) picks the pose standing up,
+    which is also the nearer one (ADD-S). Without the prior (W_UPRIGHT 0) this scene ends upside down (171
+    degrees, ADD-S 17% of the diameter)."""
+    human_v, joints, faces, catalog = person
+    r_true = rotation_from_vector(np.array([0.0, np.radians(20), 0.0]))
+    t_true = np.array([0.75, 0.4, 2.8])
+    r_net = rotation_from_vector(np.array([2.0, 0.5, 1.0]))  # the network's: far off
+    fit, tmpl, obj_v, om, hm = search(catalog, "boxmedium", r_true, t_true, r_net, t_true + [0.1, 0.0, 0.2],
+                                      human_v, faces, joints, contact=[])
+    up = fit.rotation @ np.array([0.0, -1.0, 0.0])  # the object's up in the camera (y down)
+    tilt = np.degrees(np.arccos(np.clip(-up[1], -1, 1)))
+    assert tilt < 10, tilt
+    assert adds(tmpl.vertices @ fit.rotation.T + fit.translation, obj_v) < 0.15 * diameter(tmpl.vertices)
+    assert fit.iou > 0.85
+
+
+def test_the_upright_penalty_grows_with_the_tilt_from_the_nearer_vertical():
+    from hoitg.core.fit.object_search import UPRIGHT_TOL_DEG, W_UPRIGHT, Scene
+
+    scene = Scene.__new__(Scene)  # only the verticals matter here
+    scene.up_dirs, scene.sphere = [np.array([0.0, -1.0, 0.0]), np.array([np.sin(0.5), -np.cos(0.5), 0.0])], False
+    tilts = np.radians([0.0, UPRIGHT_TOL_DEG, 60.0, 90.0, 180.0])
+    rots = np.stack([rotation_from_vector(np.array([0.0, 0.0, -a])) for a in tilts])  # turned away from both
+    pen = scene.upright_penalty(rots)
+    # tilted from the camera's vertical by a; from the person's (0.5 rad the other way) by a + 28.6 degrees
+    assert pen[0] == 0 and abs(pen[1]) < 1e-12
+    assert np.isclose(pen[2], W_UPRIGHT * (60 - UPRIGHT_TOL_DEG) / (90 - UPRIGHT_TOL_DEG))
+    assert np.isclose(pen[3], W_UPRIGHT) and np.isclose(pen[4], W_UPRIGHT)
+    scene.sphere = True
+    assert not scene.upright_penalty(rots).any()

@@ -32,7 +32,12 @@ photo agrees with it.
    own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
    agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
    min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)`` (the
-   penetration on 2,000 surface samples, ``Scene.sunk_m``: as densely as a user's check). The best score is
+   penetration on 2,000 surface samples, ``Scene.sunk_m``: as densely as a user's check). Every candidate,
+   the network's too, also pays the upright prior, ``W_UPRIGHT * min(1, tilt over 25 degrees / 65 degrees)``,
+   the tilt being its up axis' angle from the nearer of the camera's and the person's vertical (spheres
+   excepted): of two poses whose outlines look alike (a box or a backpack upside down, a stool on its side)
+   the one standing wins; it is small (0.05), so the photo still decides where the outlines differ. The
+   coarse ranking of the hypotheses pays it too, so that upright ones reach the refinement. The best score is
    the answer; where it sinks into the body it is pushed out (along the body's normals, or
    along its viewing ray, which keeps its outline) if that does not lower its score, and what still sinks in
    is fitted once more against the body as a wall (``_wall_fit``: silhouette, contact, depth order, every
@@ -66,6 +71,10 @@ PENETRATION_TOL_M = 0.01
 NETWORK_PENETRATION_TOL_M = 0.02  # the network's own contacts sink in by a cm or two where it is right
 ORDER_TOL_M = 0.02
 TRUST_FROM, TRUST_FULL = 0.5, 0.8
+# the upright prior (the module's docstring, point 4): a catalog object (its up: -y in its frame) standing or held
+# further than UPRIGHT_TOL_DEG from both the camera's and the person's vertical costs W_UPRIGHT * (the excess / the
+# rest of the way to 90 degrees, capped at 1)
+W_UPRIGHT, UPRIGHT_TOL_DEG = 0.05, 25.0
 CONTACT_TOL_M = 0.02
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
@@ -300,7 +309,7 @@ class Scene:
     (depth map and nearby vertices), the touching parts' points."""
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
-                 seed: int = 0, contact_all: bool = True):
+                 seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False):
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
@@ -312,6 +321,8 @@ class Scene:
         # which of the point sets is a hand (both_hands/hands give one set per hand)
         self.hand_set = [h for p in parts for h in ([True, True] if p == "hands" else [p.endswith("_hand")])]
         self.contact_all = contact_all
+        self.up_dirs = [np.asarray(u, np.float64) / np.linalg.norm(u) for u in up_dirs]
+        self.sphere = sphere
         self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
         self.grids = {}
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
@@ -335,6 +346,17 @@ class Scene:
         near = np.nonzero(np.linalg.norm(self.hv - c3, axis=1) < self.radius + 0.3)[0]
         if len(near):  # 32 points a leaf: the same pairs as the default 16, a quarter faster (2,000 samples a query)
             self.near, self.tree_h = near, cKDTree(self.hv[near], leafsize=32)
+
+    def upright_penalty(self, rots: np.ndarray) -> np.ndarray:
+        """[N] the score's cost of each rotation [N, 3, 3] tilting the object's up (-y) away from both verticals
+        (``up_dirs``: unit vectors, camera frame); none for a sphere or without verticals."""
+        rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
+        if not self.up_dirs or self.sphere:
+            return np.zeros(len(rots))
+        up = -rots[:, :, 1]  # R @ (0, -1, 0)
+        cos = np.max([up @ u for u in self.up_dirs], axis=0)
+        tilt = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        return W_UPRIGHT * np.clip((tilt - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG), 0.0, 1.0)
 
     def _zbuf(self, g: View) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
@@ -565,10 +587,11 @@ def penetration_penalty(pen: float, tol: float = PENETRATION_TOL_M) -> float:
     return W_PENETRATION * min(1.0, max(0.0, pen - tol) / 0.10)
 
 
-def network_score(iou: float, trust: float, pen: float) -> float:
-    """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in;
-    the contact the photo suggests is not held against it (it carries the interaction it predicted)."""
-    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M)
+def network_score(iou: float, trust: float, pen: float, upright: float = 0.0) -> float:
+    """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in and
+    upright (``upright``: ``Scene.upright_penalty``); the contact the photo suggests is not held against it (it
+    carries the interaction it predicted)."""
+    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - upright
 
 
 def score_pose(scene: Scene, r, t):
@@ -577,13 +600,14 @@ def score_pose(scene: Scene, r, t):
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
     pen = scene.sunk_m(r, t)
-    return iou - contact_penalty(c) - penetration_penalty(pen), iou, c, pen
+    return iou - contact_penalty(c) - penetration_penalty(pen) - float(scene.upright_penalty(r)[0]), iou, c, pen
 
 
 def rescore(scene: Scene, fit: ObjectFit, r, t):
     """``score_pose`` of ``fit`` moved to (r, t), scored as its kind is (the network's candidate as the network's)."""
     s, iou, c, pen = score_pose(scene, r, t)
-    return (network_score(iou, fit.trust, pen) if fit.source == "network" else s), iou, c, pen
+    return (network_score(iou, fit.trust, pen, float(scene.upright_penalty(r)[0])) if fit.source == "network"
+            else s), iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
@@ -600,13 +624,13 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px, object_box), "photo"
     else:
         parts, source = list(contact), "request"
-    scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
-                  contact_all=source == "request")
-    r_net = np.asarray(r_net, np.float64)
-    t_net = np.asarray(t_net, np.float64)
     up_person = j[_J["neck"]] - j[_J["pelvis"]]
     up_dirs = [np.array([0.0, -1.0, 0.0]), -up_person * np.sign(up_person[1]) if abs(up_person[1]) > 1e-6 else
                np.array([0.0, -1.0, 0.0])]
+    scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
+                  contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES)
+    r_net = np.asarray(r_net, np.float64)
+    t_net = np.asarray(t_net, np.float64)
     rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations)
     g = scene.grids["coarse"]
     # every hypothesis on the mask's ray at the reference depth
@@ -617,7 +641,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     uv = scene.coarse.project(p3)
     sil = _splat(uv, scene.coarse.size)
     shifts, ious = _best_shifts(sil, g["om"], g["region"], scene.coarse.size // 3)
-    order = np.argsort(-ious, kind="stable")[: budget.depth_candidates]
+    upright = scene.upright_penalty(rots)
+    order = np.argsort(-(ious - upright), kind="stable")[: budget.depth_candidates]
     cands = []
     steps = np.linspace(-0.8, 0.8, 41)
     for h in order:
@@ -626,7 +651,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         t = _place_depth(scene, rots[h], t, steps)
         cands.append((rots[h], t))
     # ranked by the coarse IoU less the contact's excess (the fine score is for the few refined ones)
-    pre = [ious[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t)) for (r, t), h in zip(cands, order)]
+    pre = [ious[h] - upright[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t))
+           for (r, t), h in zip(cands, order)]
     first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
     cands_scored = sorted(((score_pose(scene, *cands[k])[0], k) for k in first), reverse=True)[: budget.refine_top]
     # the network's candidate: its answer fitted locally (``local``, see hoitg.core.fit.refine.fit_object), else as
@@ -636,7 +662,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     trust = trust_in_network(iou_nl)
     p3 = scene.pts @ r_nl.T + t_nl
     pen_nl = scene.sunk_m(r_nl, t_nl)
-    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl), iou_nl, scene.contact_m(p3), pen_nl,
+    score_nl = network_score(iou_nl, trust, pen_nl, float(scene.upright_penalty(r_nl)[0]))
+    best = ObjectFit(r_nl, t_nl, score_nl, iou_nl, scene.contact_m(p3), pen_nl,
                      "network", parts, source, len(rots), trust)
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
