@@ -53,3 +53,24 @@ def test_the_torso_lean_is_the_angle_seen_from_the_side():
     world[BLAZEPOSE_NAMES.index("right_shoulder"), 0] += 0.3
     assert abs(torso_lean_deg(joints, {"world_landmarks_m": world.tolist()}) - 25.0) < 0.01
     assert torso_lean_deg(joints, {"landmarks_px": []}) is None
+
+
+def test_the_object_tilt_is_its_up_axis_from_the_nearer_vertical():
+    from hoitg.core.common.work_grid import rotation_from_vector
+    from hoitg.model.training.photos import object_tilt_deg
+
+    joints = np.zeros((len(JOINT_NAMES), 3))
+    joints[:, 2] = 3.0
+    joints[JOINT_NAMES.index("neck")] = [0.0, -0.5, 3.0]  # the person upright (y down)
+    assert object_tilt_deg("chairblack", np.eye(3), joints) == 0.0
+    turned = rotation_from_vector(np.array([0.0, 0.0, np.radians(40.0)]))  # rolled 40 degrees in the image
+    assert abs(object_tilt_deg("chairblack", turned, joints) - 40.0) < 0.05
+    upside_down = rotation_from_vector(np.array([np.pi, 0.0, 0.0]))
+    assert abs(object_tilt_deg("boxmedium", upside_down, joints) - 180.0) < 0.05
+    # a person leaning 30 degrees the same way: the object along the person's vertical is upright
+    joints[JOINT_NAMES.index("neck")] = [0.5 * np.sin(np.radians(-30.0)), -0.5 * np.cos(np.radians(30.0)), 3.0]
+    along = rotation_from_vector(np.array([0.0, 0.0, np.radians(-30.0)]))  # its up: (sin -30, -cos 30, 0)
+    assert object_tilt_deg("chairblack", along, joints) < 0.05
+    assert abs(object_tilt_deg("chairblack", np.eye(3), joints) - 0.0) < 0.05  # and the camera's still counts
+    assert abs(object_tilt_deg("chairblack", turned, joints) - 40.0) < 0.05  # 40 from the camera's, 70 from his
+    assert object_tilt_deg("basketball", upside_down, joints) is None  # a sphere has no up

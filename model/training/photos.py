@@ -14,7 +14,8 @@ point inside the body). A second request per case sends the ``object_box`` inste
 mask: the IoU of the mask the service cut from it; two more send the photo alone and the photo with the
 box only, so that every mask the service can make is compared with the case's own: ``mask_confidence_gap``
 is the mean |masks.confidence - IoU| over all of them. ``torso_lean_deg``: the answer's torso against the
-person model's world landmarks, seen from the side; ``landmark_error_px``: the answer's joints projected with its
+person model's world landmarks, seen from the side; ``object_tilt_deg``: the object's up axis against the nearer
+vertical (the camera's, the person's); ``landmark_error_px``: the answer's joints projected with its
 camera against the person model's landmarks of visibility >= 0.9. With ``--pictures DIR`` each case gets a picture:
 the meshes' outlines over the photo and a side view of both meshes (depth visible).
 
@@ -88,6 +89,26 @@ def torso_lean_deg(joints, person: dict | None) -> float | None:
     return round(float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))), 2)
 
 
+def object_tilt_deg(object_name: str, rotation, joints) -> float | None:
+    """The angle (degrees) of the answer's object's up axis (its template's -y) from the nearer of the camera's
+    and the answer's person's vertical: the photos' objects stand or are held upright, so tens of degrees mean an
+    object on its side or upside down. None for a sphere."""
+    from hoitg.core.fit.object_search import SPHERES, tilt_deg, vertical_dirs
+
+    if object_name in SPHERES:
+        return None
+    return round(float(tilt_deg(rotation, vertical_dirs(joints))[0]), 1)
+
+
+def _pose_scores(res) -> dict:
+    """The answer's torso lean, landmark agreement and object tilt, where they can be had."""
+    out = {"torso_lean_deg": torso_lean_deg(res.joints, res.person),
+           "object_tilt_deg": object_tilt_deg(res.object_name, res.rotation, res.joints)}
+    lm_err = landmark_agreement_px(res.joints, res.person, res.camera.focal_px, res.camera.principal_px)
+    out["landmark_error_px"] = None if lm_err is None else round(lm_err, 2)
+    return {k: v for k, v in out.items() if v is not None}
+
+
 def _confidence_gaps(masks: dict, used, truth) -> list:
     """[(source, confidence, IoU with the case's mask)] for each mask the service made (not given)."""
     out = []
@@ -125,12 +146,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
                "seconds": round(dt, 3), "refine_ms": res.timings_ms.get("refine")}
         row.update(score_answer(res, hm, om, spec.get("contact", [])))
-        lean = torso_lean_deg(res.joints, res.person)
-        if lean is not None:
-            row["torso_lean_deg"] = lean
-        lm_err = landmark_agreement_px(res.joints, res.person, res.camera.focal_px, res.camera.principal_px)
-        if lm_err is not None:
-            row["landmark_error_px"] = round(lm_err, 2)
+        row.update(_pose_scores(res))
         gaps = _made_masks(rec, row, spec, photo, req.human_mask, hm, om) if box_only and spec.get("object_box") else []
         row["mask_confidence"] = gaps  # [(made by, confidence, IoU)] for every mask the service made
         if gaps:
@@ -194,7 +210,8 @@ def print_table(res: dict) -> None:
     cols = [("case", "case", "{}"), ("object", "object", "{}"), ("object_mesh_iou", "obj IoU", "{:.3f}"),
             ("human_mesh_iou", "hum IoU", "{:.3f}"), ("contact_cm", "contact cm", "{:.1f}"),
             ("penetration_cm", "penetr cm", "{:.1f}"), ("box_object_mask_iou", "box mask IoU", "{:.3f}"),
-            ("torso_lean_deg", "lean deg", "{:.0f}"), ("landmark_error_px", "landmarks px", "{:.1f}"),
+            ("torso_lean_deg", "lean deg", "{:.0f}"), ("object_tilt_deg", "obj tilt deg", "{:.0f}"),
+            ("landmark_error_px", "landmarks px", "{:.1f}"),
             ("seconds", "s", "{:.2f}")]
     fmt = lambda v, f: "-" if v is None else f.format(v)  # noqa: E731
     print(" | ".join(h for _, h, _ in cols))

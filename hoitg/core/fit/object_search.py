@@ -353,10 +353,8 @@ class Scene:
         rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
         if not self.up_dirs or self.sphere:
             return np.zeros(len(rots))
-        up = -rots[:, :, 1]  # R @ (0, -1, 0)
-        cos = np.max([up @ u for u in self.up_dirs], axis=0)
-        tilt = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        return W_UPRIGHT * np.clip((tilt - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG), 0.0, 1.0)
+        excess = (tilt_deg(rots, self.up_dirs) - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
+        return W_UPRIGHT * np.clip(excess, 0.0, 1.0)
 
     def _zbuf(self, g: View) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
@@ -431,6 +429,26 @@ class Scene:
         ij = np.clip(np.round(g.project(p3)).astype(int), 0, g.size - 1)
         zb = self.grids[grid]["z_behind"][ij[:, 1], ij[:, 0]]
         return np.where(np.isfinite(zb), np.maximum(0.0, zb - ORDER_TOL_M - p3[:, 2]), 0.0)
+
+
+def vertical_dirs(joints) -> list:
+    """The two verticals an object stands or is held along (unit, camera frame, y down): the camera's and the
+    person's (pelvis to neck)."""
+    j = np.asarray(joints, np.float64)
+    up_person = j[_J["neck"]] - j[_J["pelvis"]]
+    camera = np.array([0.0, -1.0, 0.0])
+    if abs(up_person[1]) <= 1e-6:
+        return [camera, camera]
+    up_person = -up_person * np.sign(up_person[1])
+    return [camera, up_person / np.linalg.norm(up_person)]
+
+
+def tilt_deg(rots, up_dirs) -> np.ndarray:
+    """[N] the angle (degrees) of each rotation's [N, 3, 3] up axis (the template's -y) from the nearer of
+    ``up_dirs`` (unit vectors)."""
+    up = -np.asarray(rots, np.float64).reshape(-1, 3, 3)[:, :, 1]  # R @ (0, -1, 0)
+    cos = np.max([up @ u for u in up_dirs], axis=0)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def _hull_edge(om, hm, valid) -> np.ndarray:
@@ -624,9 +642,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         parts, source = infer_contact(j, om, hm, focal, principal, landmarks_px, object_box), "photo"
     else:
         parts, source = list(contact), "request"
-    up_person = j[_J["neck"]] - j[_J["pelvis"]]
-    up_dirs = [np.array([0.0, -1.0, 0.0]), -up_person * np.sign(up_person[1]) if abs(up_person[1]) > 1e-6 else
-               np.array([0.0, -1.0, 0.0])]
+    up_dirs = vertical_dirs(j)
     scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
                   contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES)
     r_net = np.asarray(r_net, np.float64)

@@ -286,8 +286,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             new_v, new_j = fit.vertices, fit.joints
             used["pose"] = True
             h_sil = fit_sil if fit_sil is not None else silhouette(new_v, human_f, view)
-            turned = (fit.turned_rotation(r),)
-            r, t = fit.move_object(r, t)
+            turned, (r, t) = (fit.turned_rotation(r),), fit.move_object(r, t)  # the turned R: a hypothesis
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
     object_report = None
     if "object" in FITS[mode] and ow is not None and ow.any():
