@@ -85,7 +85,9 @@ class Budget:
     yaw_steps: int = 24
     depth_candidates: int = 16
     fine_candidates: int = 8
-    refine_top: int = 2
+    # the candidates refined in 6 DoF: 3 since session 14 (2 left the black office chair of the real photos
+    # to a coin flip between a chair lying on its side and one standing off its mask; one more local fit, ~35 ms)
+    refine_top: int = 3
     max_nfev: int = 10
 
     @classmethod
