@@ -358,6 +358,10 @@ class Scene:
         excess = (tilt_deg(rots, self.up_dirs) - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
         return W_UPRIGHT * np.clip(excess, 0.0, 1.0)
 
+    def upright(self, r) -> float:
+        """``upright_penalty`` of one rotation."""
+        return float(self.upright_penalty(r)[0])
+
     def _zbuf(self, g: View) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
         uv = g.project(self.hv)
@@ -620,14 +624,13 @@ def score_pose(scene: Scene, r, t):
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(p3)
     pen = scene.sunk_m(r, t)
-    return iou - contact_penalty(c) - penetration_penalty(pen) - float(scene.upright_penalty(r)[0]), iou, c, pen
+    return iou - contact_penalty(c) - penetration_penalty(pen) - scene.upright(r), iou, c, pen
 
 
 def rescore(scene: Scene, fit: ObjectFit, r, t):
     """``score_pose`` of ``fit`` moved to (r, t), scored as its kind is (the network's candidate as the network's)."""
     s, iou, c, pen = score_pose(scene, r, t)
-    return (network_score(iou, fit.trust, pen, float(scene.upright_penalty(r)[0])) if fit.source == "network"
-            else s), iou, c, pen
+    return (network_score(iou, fit.trust, pen, scene.upright(r)) if fit.source == "network" else s), iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
@@ -680,9 +683,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     trust = trust_in_network(iou_nl)
     p3 = scene.pts @ r_nl.T + t_nl
     pen_nl = scene.sunk_m(r_nl, t_nl)
-    score_nl = network_score(iou_nl, trust, pen_nl, float(scene.upright_penalty(r_nl)[0]))
-    best = ObjectFit(r_nl, t_nl, score_nl, iou_nl, scene.contact_m(p3), pen_nl,
-                     "network", parts, source, len(rots), trust)
+    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl, scene.upright(r_nl)), iou_nl,
+                     scene.contact_m(p3), pen_nl, "network", parts, source, len(rots), trust)
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
