@@ -291,9 +291,12 @@ def answer_moves(a, b) -> dict:
 def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12.0, refine: str = "none",
                  threads: int = 0) -> dict:
     """Reduced JPEG decoding against the noise floor. Each scene (a render with its masks) is upscaled to
-    ``megapixels`` (bicubic; masks nearest) and sent as a JPEG of quality 95 with its PNG masks: the answer
-    with the full decode is the reference; the floor is the answer to the same photo decoded and re-encoded
-    at quality 95 once more; the reduced answer decodes the first JPEG at 1/2-1/8 as the service does."""
+    ``megapixels`` (bicubic; masks nearest) and sent as a JPEG of quality 95 with its PNG masks. Such a photo
+    is worked at 1/2-1/8 of its size (hoitg.core.decode.work_scale): the answer with the photo decoded in full
+    and averaged down is the reference; the floor is the answer to the same photo decoded and re-encoded at
+    quality 95 once more; the reduced answer decodes the first JPEG at 1/k in the DCT domain, as the service
+    does. ``native``: the answer to the scene's own photo at its own size (how far the size of a photo moves
+    an answer)."""
     from hoitg.core.bundle.bundle import Bundle
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
@@ -329,12 +332,15 @@ def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12
         ref, _ = answer(full, req(photo))
         floor, _ = answer(full, req(again))
         red, at = answer(reduced, req(photo))
+        native, _ = answer(full, Request((Path(str(stem) + ".jpg")).read_bytes(), oid,
+                                         human_mask=Path(f"{stem}_human.png").read_bytes(),
+                                         object_mask=Path(f"{stem}_object.png").read_bytes()))
         rows.append({"scene": k, "size": list(size), "decoded_at": at, "floor": answer_moves(ref, floor),
-                     "reduced": answer_moves(ref, red)})
+                     "reduced": answer_moves(ref, red), "native": answer_moves(ref, native)})
     keys = list(rows[0]["floor"])
     summary = {which: {key: {"mean": round(float(np.mean([r[which][key] for r in rows])), 3),
                              "max": round(float(np.max([r[which][key] for r in rows])), 3)} for key in keys}
-               for which in ("floor", "reduced")}
+               for which in ("floor", "reduced", "native")}
     from hoitg.core.runtime.machine import cpu_info
 
     return {"scenes": str(scenes), "n": n, "megapixels": megapixels, "refine": refine, "cpu": cpu_info(),
@@ -351,12 +357,13 @@ def bench_service_cli(args) -> int:
         if args.json:
             print(json.dumps(res, indent=2))
         else:
-            print(f"{res['n']} scenes at {res['megapixels']:g} MP, decoded at {res['decoded_at']}; "
-                  "mean / max over the scenes, against the full decode:")
+            print(f"{res['n']} scenes at {res['megapixels']:g} MP, worked at {res['decoded_at']}; "
+                  "mean / max over the scenes, against the photo decoded in full (CPU: "
+                  f"{res['cpu'].get('cpu', '?')}):")
             for key in res["summary"]["floor"]:
-                f, r = res["summary"]["floor"][key], res["summary"]["reduced"][key]
+                f, r, n = (res["summary"][w][key] for w in ("floor", "reduced", "native"))
                 print(f"  {key:<16} re-encoded q95 {f['mean']:8.3f} / {f['max']:8.3f}   reduced {r['mean']:8.3f} / "
-                      f"{r['max']:8.3f}")
+                      f"{r['max']:8.3f}   its own size {n['mean']:8.3f} / {n['max']:8.3f}")
         return 0
 
     res = bench_service(Path(args.export or default_export_dir()), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from hoitg.core.bundle.bundle import PAPER_PREPROCESSING
 from hoitg.core.common.errors import InputError
-from hoitg.core.common.work_grid import mask_boxes
+from hoitg.core.common.work_grid import mask_box, mask_boxes
 from hoitg.core.crop.crop import interaction_box, prepare, square_crop_box
 from hoitg.core.decode.image import (
     binarise_mask,
     check_pixels,
     decode_image,
+    decode_reduced,
     image_header,
-    jpeg_reduction,
 )
+from hoitg.core.decode.png_rows import PngRows
+from hoitg.core.decode.work_scale import FIRST_LOOK, WorkScale, choose_scale, reduce_image, sample_indices, sample_mask
 from hoitg.core.masks.checks import (
     combine_sources,
     find_landmarks,
@@ -23,7 +27,8 @@ from hoitg.core.masks.checks import (
 )
 from hoitg.core.request.fields import parse_box, parse_camera, parse_keypoints
 
-EARLY_DECODE_MAX_SIDE = 2048
+EARLY_DECODE_MAX_SIDE = 2048  # a JPEG larger than this may be decoded reduced (below, it would save little)
+SPECULATED_CROP = 0.5  # of the photo's shorter side: the crop box the reduced decoding starts from
 
 
 class _Inline:
@@ -44,7 +49,7 @@ class _Inline:
 
 def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, instances: str | None, bbox,
                    object_name: str, max_megapixels: float = 20.0, object_id: int = 0, segmenter=None,
-                   object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = False,
+                   object_box=None, keypoints=None, want_landmarks: bool = False, reduced_decode: bool = True,
                    camera: dict | None = None, pre=None, pool=None):
     """Request bytes -> (Prepared, [human_mask, object_mask], mask info, time after decoding).
 
@@ -78,38 +83,54 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     except ValueError as e:
         raise InputError(422, str(e)) from None
     st = MaskState()
-    # the photo decodes at once, beside the masks, unless a reduced decode may apply (it needs the
-    # masks' box first; below 2048 px it would save at most a 1/2 reduction)
     pool = pool or _Inline  # the caller's (a Reconstructor's), else one after the other here
-    early = pool.submit(decode_image, data, "image", max_megapixels, False, header) \
-        if max(sw, sh) <= EARLY_DECODE_MAX_SIDE or not reduced_decode else None
-    _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+    both_files = hm_bytes is not None and om_bytes is not None
+    # the photo decodes at once, beside the masks: a large JPEG whose masks come as files in the DCT domain at
+    # the scale a crop box half the photo's shorter side would allow (the masks choose the scale,
+    # hoitg.core.decode.work_scale; where they choose a larger one, the decoded photo is averaged down further,
+    # a smaller one decodes it again)
+    guess = WorkScale(1, shape)
+    if both_files and reduced_decode and kind == "jpeg" and max(sw, sh) > EARLY_DECODE_MAX_SIDE:
+        guess = WorkScale(choose_scale(SPECULATED_CROP * min(shape), None, pre.crop_px, 0), shape)
+    decoding = pool.submit(decode_reduced, data, header, guess, max_megapixels)
+    ws = WorkScale(1, shape)
+    if both_files:
+        ws, masks = given_mask_files(pool, hm_bytes, om_bytes, shape, orient, max_megapixels, pre, box)
+        st.set(0, masks[0], "given", 1.0)
+        st.set(1, masks[1], "given", 1.0)
+    else:
+        _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+    img = decoding.result()
+    if ws.k % guess.k == 0:
+        img = reduce_image(img, ws.k // guess.k)
+    else:
+        img = decode_reduced(data, header, ws, max_megapixels)
+    if ws.k > 1:  # from here on the reduced photo is the photo; the answer is put back in the photo's pixels
+        shape, box = ws.hw, ws.box_to_work(box)
+        kps = _keypoints_to_work(kps, ws)
+        real_camera = _camera_to_work(real_camera, ws)
+    t_decode = time.perf_counter()
     pm = getattr(segmenter, "person_model", None)
     wants_person = want_landmarks and kps is None and pm is not None
-    if early is not None:
-        img, reduce, boxes = early.result(), 1, None
-    else:
-        img, reduce, boxes = _late_decode(data, header, st, box, shape, max_megapixels, pre,
-                                          reduced_decode and kind == "jpeg", wants_person)
-    t_decode = time.perf_counter()
     seg_s = 0.0
     if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
         seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
     landmark_warning = None
     if wants_person and st.person is None and not st.person_model_ran:
         t = time.perf_counter()
-        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0], reduce)
+        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0])
         seg_s += time.perf_counter() - t
-    if boxes is None:  # the masks are final now (where the reduction found both, they were then)
-        boxes = mask_boxes(st.masks)
+    boxes = mask_boxes(st.masks)
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
-    info = _mask_info(st, shape, boxes, seg_s, landmark_warning)
-    info.update(keypoints=kps, decoded_at=f"1/{reduce}", camera=real_camera)
+    info = _mask_info(st, shape, boxes, seg_s, landmark_warning, ws.k)
+    info.update(keypoints=kps, decoded_at=f"1/{ws.k}", camera=real_camera)
     if st.sources[1] == "object_box":  # the box the object's mask was cut from: evidence for the object fit too
         info["object_box"] = [float(v) for v in obox]
-    return prepare(img, st.masks[0], st.masks[1], box, reduce, shape, pre, boxes), st.masks, info, t_decode
+    prep = prepare(img, st.masks[0], st.masks[1], box, 1, shape, pre, boxes)
+    prep.scale = ws
+    return prep, st.masks, info, t_decode
 
 
 def _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre) -> None:
@@ -137,32 +158,87 @@ def _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, or
                 st.set(k, found[k], "instances", 1.0)
 
 
-def _late_decode(data, header, st, box, shape, max_megapixels, pre, may_reduce: bool, wants_person: bool):
-    """The photo decoded after the masks -> (RGB, reduction, the masks' boxes or None). With ``reduced_decode``
-    (off by default), where both masks are known and so the crop box is, a JPEG larger than 2048 px is decoded
-    in the DCT domain at 1/2, 1/4 or 1/8 of its size while the network's input still gets REDUCTION_MARGIN x its
-    size from it, and the person model (when it runs, for the landmarks) as much as its own input of the person.
-    It saves little beside the exact decode, and moves the answers about 4x what re-encoding the photo does
-    (docs/SERVICE.md, "Large photos")."""
-    reduce, boxes = 1, None
-    if may_reduce and all(m is not None for m in st.masks):
-        boxes = mask_boxes(st.masks)
-        side = square_crop_box(interaction_box(shape, *st.masks, box, boxes), pre.box_expansion)[2]
-        reduce = jpeg_reduction(side, pre.crop_px)
-        if wants_person:  # BlazePose's landmark crop: the person's box, squared and expanded 1.25x
-            _, _, pw, ph = boxes[0]
-            from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
+class _MaskFile:
+    """A mask sent as a file, read as little as its use needs: its header at once (the size, the kind: 400,
+    413, 415 as for any file), then the whole of it (``full``) or only each k x k block's middle pixel
+    (``sampled``: the rows those pixels lie on, where ``PngRows`` can read them alone)."""
 
-            reduce = min(reduce, jpeg_reduction(ROI_SCALE * max(pw, ph), LANDMARK_PX))
-    return decode_image(data, "image", max_megapixels, header=header, reduce=reduce), reduce, boxes
+    def __init__(self, raw: bytes, what: str, shape, orient: int, max_megapixels: float, threshold: int):
+        self.header = image_header(raw, what)
+        check_pixels(*self.header[1], what, max_megapixels)
+        self.raw, self.what, self.shape, self.orient = raw, what, shape, orient
+        self.max_megapixels, self.threshold = max_megapixels, threshold
+        # drawn on the upright photo (a mask of the stored size is turned like the photo: in full)
+        self._rows = self.header[0] == "png" and tuple(self.header[1]) == (shape[1], shape[0])
+        self._full = None
+
+    def full(self) -> np.ndarray:
+        """bool [H, W]; 422 where it is empty or of another size than the photo."""
+        if self._full is None:
+            self._full = binarise_mask(decode_image(self.raw, self.what, self.max_megapixels, grayscale=True,
+                                                    header=self.header), self.shape, self.what, self.orient,
+                                       self.threshold)
+        return self._full
+
+    def sampled(self, k: int) -> np.ndarray | None:
+        """bool, the photo's size reduced by ``k``: each block's middle pixel; None where that leaves nothing."""
+        if self._rows is True:
+            self._rows = PngRows.open(self.raw)
+        got = self._rows.sampled(sample_indices(self.shape[0], k), k) if self._rows else None
+        m = got >= self.threshold if got is not None else sample_mask(self.full(), k)
+        return m if m.any() else None
 
 
-def _mask_info(st, shape, boxes, seg_s: float, landmark_warning) -> dict:
-    """The answer's ``masks`` facts from the final mask state: sources, confidence, time, warnings, person."""
+def given_mask_files(pool, hm_bytes: bytes, om_bytes: bytes, shape, orient: int, max_megapixels: float, pre,
+                     bbox=None):
+    """Both masks sent as files -> (WorkScale, [human, object] bool masks at its size). The scale is chosen from
+    the masks read at every 8th pixel (``hoitg.core.decode.work_scale``); where they leave nothing there (a
+    mask smaller than that), the photo is worked at its own size. Each mask is read on its own thread."""
+    files = [_MaskFile(raw, what, shape, orient, max_megapixels, pre.mask_threshold)
+             for raw, what in ((hm_bytes, "human_mask"), (om_bytes, "object_mask"))]
+
+    def both(read):  # the first on the pool, the second here
+        first = pool.submit(read, files[0])
+        second = read(files[1])
+        return [first.result(), second]
+
+    looks = both(lambda f: f.sampled(FIRST_LOOK))
+    k = 1
+    if all(m is not None for m in looks):
+        boxes = [mask_box(m) * FIRST_LOOK for m in looks]  # photo px, to a block
+        side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
+        from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
+
+        k = choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
+    if k > 1:
+        masks = looks if k == FIRST_LOOK else both(lambda f: f.sampled(k))
+        if all(m is not None for m in masks):
+            return WorkScale(k, tuple(shape[:2])), masks
+        # (one look may find a mask a few pixels wide that another misses): the photo's own size
+    return WorkScale(1, tuple(shape[:2])), both(lambda f: f.full())
+
+
+def _keypoints_to_work(kps, ws: WorkScale):
+    if kps is None:
+        return None
+    rows, kind = kps
+    return [(*(float(v) for v in ws.to_work((x, y))), sc) for x, y, sc in rows], kind
+
+
+def _camera_to_work(cam: dict | None, ws: WorkScale):
+    if cam is None:
+        return None
+    return dict(cam, focal_px=[float(f) / ws.k for f in cam["focal_px"]],
+                principal_px=[float(v) for v in ws.to_work(cam["principal_px"])])
+
+
+def _mask_info(st, shape, boxes, seg_s: float, landmark_warning, k: int = 1) -> dict:
+    """The answer's ``masks`` facts from the final mask state: sources, confidence, time, warnings, person.
+    ``k``: the photo is worked at 1/k (its warnings count the photo's pixels)."""
     info = {"source": combine_sources(st.sources), "human": st.sources[0], "object": st.sources[1],
             "confidence": {"human": st.confidence[0], "object": st.confidence[1]},
             "segment_ms": round(seg_s * 1000, 2),
-            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape, boxes)}
+            "warnings": mask_warnings(st.masks, st.sources, st.confidence, shape, boxes, k)}
     info["warnings"].extend(st.notes)
     if landmark_warning:
         info["warnings"].append(landmark_warning)

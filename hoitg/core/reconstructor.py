@@ -33,7 +33,7 @@ class Reconstructor:
     """A bundle, its runtime and its mask chain, and the default refinement mode."""
 
     def __init__(self, bundle, runtime, chain, refine: str = "all", max_megapixels: float = 50.0,
-                 reduced_decode: bool = False):
+                 reduced_decode: bool = True):
         """``runtime``: what ``__call__`` runs the network with (a caller that batches, like the service's
         micro-batcher, runs it itself between ``prepare`` and ``finish``; it may be None there)."""
         if refine not in MODES:
@@ -105,10 +105,21 @@ class Reconstructor:
         refine_result(res, p.prep, p.masks, p.mode, landmarks_for_fit(p.info.get("keypoints"), p.info.get("person")),
                       p.info.get("person"), contact=p.request.contact, object_box=p.info.get("object_box"))
         res.timings_ms["refine"] = round((time.perf_counter() - t) * 1000, 2)
+        res.to_photo_pixels(p.prep.scale)
         return res
 
     def __call__(self, req: Request, return_masks: bool = False):
         p = self.prepare(req)
         out = self.runtime.run(p.prep.crop[None], np.array([p.object_id]))
         res = self.finish(p, {k: v[0] for k, v in out.items()})
-        return (res, p.masks) if return_masks else res
+        return (res, photo_masks(p)) if return_masks else res
+
+
+def photo_masks(p: Prepared) -> list:
+    """The masks a request was worked with, at the photo's size (a photo worked reduced by k: each mask pixel
+    stands for its k x k block)."""
+    ws = p.prep.scale
+    if ws is None or ws.k == 1:
+        return list(p.masks)
+    h, w = ws.photo_hw
+    return [None if m is None else np.repeat(np.repeat(m, ws.k, 0), ws.k, 1)[:h, :w] for m in p.masks]

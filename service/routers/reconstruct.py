@@ -21,6 +21,7 @@ from hoitg.core.request.request import FieldError
 from hoitg.core.request.request import Request as ReconstructRequest
 from hoitg.core.fit.refine import RefineMode
 from hoitg.core.answer.results import b64, mask_png
+from hoitg.core.reconstructor import photo_masks
 from hoitg.service.batcher import QueueFull
 from hoitg.service.http import GLB, JSON, error, error_responses, negotiate
 from hoitg.service.schemas import Answer
@@ -220,7 +221,7 @@ async def _reconstruct(s, form: ReconstructForm, refine: str | None, want_glb: b
     t_ref = time.perf_counter()
     glb = await s.off_loop(left(), result.glb) if want_glb else None
     pngs = {k: (b64(mask_png(m)) if m is not None else None)
-            for k, m in zip(("human_png", "object_png"), p.masks)} if return_masks else None
+            for k, m in zip(("human_png", "object_png"), photo_masks(p))} if return_masks else None
     t_post = time.perf_counter()
     t_ort = min(batch.inference_s, t_inf - t_pre)
     timings = {"decode": t_decode - t0, "segment": mask_info["segment_ms"] / 1000,

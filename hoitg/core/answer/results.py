@@ -117,6 +117,32 @@ class Result:
             answer["glb_base64"] = glb_base64
         return answer
 
+    def to_photo_pixels(self, ws) -> None:
+        """An answer worked on the photo reduced by ``ws.k`` (``hoitg.core.decode.work_scale``) -> the photo's
+        pixels, in place: the camera, the crop box, the person's landmarks and box, the landmark and silhouette
+        errors. The 3D answer is the same in either: the camera's focal length scales with the pixels."""
+        if ws is None or ws.k == 1:
+            return
+        k, pt = ws.k, (lambda xy: [float(v) for v in ws.to_photo(xy)])  # noqa: E731
+        cam = self.camera
+        cam.focal_px, cam.principal_px = [float(f) * k for f in cam.focal_px], pt(cam.principal_px)
+        cam.image_size = [int(ws.photo_hw[1]), int(ws.photo_hw[0])]
+        self.crop_box = np.concatenate([ws.to_photo(self.crop_box[:2]), [self.crop_box[2] * k]])
+        if self.person is not None:
+            lm = self.person["landmarks_px"]
+            self.person = dict(self.person, box_xyxy=pt(self.person["box_xyxy"][:2]) + pt(self.person["box_xyxy"][2:]),
+                               landmarks_px=[[*(round(v, 2) for v in pt((x, y))), vis] for x, y, vis in lm])
+        times = lambda v: None if v is None else round(float(v) * k, 2)  # noqa: E731
+        if self.human_fit.get("landmark_error_px") is not None:
+            self.human_fit["landmark_error_px"] = times(self.human_fit["landmark_error_px"])
+        stage = (self.refine or {}).get("pose_stage")
+        if stage:
+            stage = self.refine["pose_stage"] = dict(stage)
+            if stage.get("landmark_error_px"):
+                stage["landmark_error_px"] = {n: times(v) for n, v in stage["landmark_error_px"].items()}
+            if stage.get("terms"):
+                stage["terms"] = {n: [times(v) for v in pair] for n, pair in stage["terms"].items()}
+
     def glb(self) -> bytes:
         return make_glb(self.human_vertices, self.human_faces, self.object_vertices, self.object_faces,
                         {"object_rotation": np.asarray(self.rotation).tolist(),

@@ -37,6 +37,7 @@ class Prepared:
     crop: np.ndarray  # [5, 512, 512] float32
     crop_box: np.ndarray  # [x0, y0, side] in original pixels
     image_size: tuple  # (w, h)
+    scale: object = None  # hoitg.core.decode.work_scale.WorkScale where the photo is worked reduced
 
     def intrinsics(self, focal_px256: float, input_px: int):
         x0, y0, side = self.crop_box

@@ -91,17 +91,20 @@ def check_pixels(w: int, h: int, what: str, max_megapixels: float) -> None:
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-REDUCTION_MARGIN = 2.0
+def decode_reduced(data: bytes, header, ws, max_megapixels: float) -> np.ndarray:
+    """The photo at its work scale ``ws`` (``hoitg.core.decode.work_scale.WorkScale``): a JPEG decoded at 1/k
+    in the DCT domain by libjpeg-turbo where its blocks lie as the upright photo's (no EXIF flip, or sides
+    that are multiples of k), else decoded in full and averaged down."""
+    from hoitg.core.decode.work_scale import reduce_image
 
-
-def jpeg_reduction(crop_side_px: float, crop_px: int = 0) -> int:
-    """The largest of 8, 4, 2 (else 1) by which a JPEG may be decoded smaller while the crop of
-    ``crop_side_px`` photo pixels still has at least REDUCTION_MARGIN x ``crop_px`` (the network's input) of them."""
-    crop_px = crop_px or DEFAULT.crop_px
-    for r in (8, 4, 2):
-        if crop_side_px / r >= REDUCTION_MARGIN * crop_px:
-            return r
-    return 1
+    kind, (w, h), orient = header[:3]
+    k = ws.k
+    if k > 1 and kind == "jpeg" and (orient == 1 or (w % k == 0 and h % k == 0)):
+        check_pixels(w, h, "image", max_megapixels)
+        img = _turbo_jpeg(data, w, h, k, orient)
+        if img is not None and img.shape[:2] == tuple(ws.hw):
+            return img
+    return reduce_image(decode_image(data, "image", max_megapixels, header=header), k)
 
 
 def _turbo_jpeg(data: bytes, w: int, h: int, reduce: int, orientation: int):

@@ -23,8 +23,11 @@ APART_FRACTION = 0.03  # of the photo's diagonal: masks farther apart "barely to
 LOW_PERSON_CONFIDENCE = 0.7  # the person model's calibrated confidence (its score 0.6)
 
 
-def mask_warnings(masks, sources, confidence, image_shape, boxes=None) -> list[str]:
+def mask_warnings(masks, sources, confidence, image_shape, boxes=None, k: int = 1) -> list[str]:
+    """``k``: the masks are the photo's reduced by k (hoitg.core.decode.work_scale): the pixels the warnings
+    count are the photo's."""
     h, w = image_shape[:2]
+    scale = k
     boxes = boxes or mask_boxes(masks)
     out = []
     names = ("human", "object")
@@ -42,14 +45,14 @@ def mask_warnings(masks, sources, confidence, image_shape, boxes=None) -> list[s
         area = cv2.countNonZero(m[by:by + bh, bx:bx + bw].view(np.uint8))
         frac = area / (h * w)
         if frac < TINY_MASK_FRACTION:
-            out.append(f"the {names[k]} mask is tiny ({area} px, {100 * frac:.2f}% of the photo): "
+            out.append(f"the {names[k]} mask is tiny ({area * scale * scale} px, {100 * frac:.2f}% of the photo): "
                        "the crop and the answer may be unreliable")
     if sources[0] == "person_model" and confidence[0] is not None and confidence[0] < LOW_PERSON_CONFIDENCE:
         out.append(f"the person model is unsure of the person (confidence {confidence[0]:.2f})")
     if masks[0] is not None and masks[1] is not None:
         d = int(max(3, APART_FRACTION * np.hypot(h, w)))
         if not _within(masks[0], masks[1], d, boxes):
-            out.append(f"the human and object masks barely touch (more than {d} px apart): is this the object "
+            out.append(f"the human and object masks barely touch (more than {d * scale} px apart): is this the object "
                        "the person is using?")
     return out
 

@@ -1,0 +1,215 @@
+"""Large photos worked at 1/2-1/8 of their size (hoitg.core.decode.work_scale): the masks read only at the rows
+the reduction keeps, the photo averaged down (or decoded reduced), and the answer put back in the photo's
+pixels. The reference for each: OpenCV's full decode, numpy's block mean, and the same request at the size
+the reduction makes."""
+import io
+
+import cv2
+import numpy as np
+import pytest
+
+from hoitg.core.decode.image import brightest_channel
+from hoitg.core.decode.png_rows import PngRows
+from hoitg.core.decode.work_scale import WorkScale, choose_scale, reduce_image, sample_indices, sample_mask
+
+
+def _png(a, writer="cv2"):
+    if writer == "cv2":
+        return cv2.imencode(".png", a)[1].tobytes()
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(a).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def _masks(rng):
+    """Binary, soft-edged, colour and alpha masks of odd sizes, as clients write them."""
+    h, w = int(rng.integers(40, 300)), int(rng.integers(40, 300))
+    m = np.zeros((h, w), np.uint8)
+    cv2.ellipse(m, (w // 2, h // 2), (w // 3, h // 4), float(rng.uniform(0, 180)), 0, 360, 255, -1)
+    soft = cv2.GaussianBlur(m, (0, 0), 3)
+    colour = np.zeros((h, w, 3), np.uint8)
+    colour[..., int(rng.integers(0, 3))] = m
+    rgba = np.dstack([colour, rng.integers(0, 256, (h, w), dtype=np.uint8)])
+    return [m, soft, colour, rgba]
+
+
+def test_png_rows_give_opencvs_pixels_at_the_rows_they_read():
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(8):
+        for a in _masks(rng):
+            for writer in ("cv2", "pil"):
+                data = _png(a if writer == "cv2" or a.ndim == 2 else a[..., ::-1].copy() if a.shape[2] == 3
+                            else a[..., [2, 1, 0, 3]].copy(), writer)
+                want = brightest_channel(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
+                rows = PngRows.open(data)
+                assert rows is not None and (rows.height, rows.width) == want.shape
+                for k in (2, 4, 8):
+                    got = rows.sampled(sample_indices(want.shape[0], k), k)
+                    if got is None:  # PIL filters rows with Up and Paeth too: those files are decoded in full
+                        assert writer == "pil"
+                        continue
+                    assert np.array_equal(got, sample_mask(want, k)), (writer, a.shape, k)
+                    checked += 1
+    assert checked >= 72  # every OpenCV-written file at every scale (what OpenCV writes is Sub on every row)
+
+
+def test_png_rows_refuse_what_they_cannot_read():
+    m = np.zeros((30, 40), np.uint8)
+    m[5:20, 5:30] = 255
+    good = _png(m)
+    assert PngRows.open(good) is not None
+    assert PngRows.open(_png(m.astype(np.uint16) * 257)) is None  # 16-bit samples
+    broken = bytearray(good)
+    broken[40] ^= 0xFF  # a byte of the compressed rows: the chunk's CRC no longer holds
+    assert PngRows.open(bytes(broken)) is None
+    assert PngRows.open(good[:60]) is None  # truncated
+    assert PngRows.open(b"not a png") is None
+
+
+def test_a_reduced_photo_is_its_block_means():
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    for k in (2, 4, 8):
+        got = reduce_image(img, k)
+        ph, pw = -(-37 // k) * k, -(-53 // k) * k
+        padded = np.pad(img.astype(np.float64), ((0, ph - 37), (0, pw - 53), (0, 0)), mode="edge")
+        want = padded.reshape(ph // k, k, pw // k, k, 3).mean((1, 3))
+        assert got.shape == want.shape and np.abs(got - want).max() <= 0.5 + 1e-9, k
+
+
+def test_the_scale_keeps_the_crop_and_the_persons_view():
+    assert choose_scale(2200, 1500, 512, 256) == 4  # 550 px of crop at 1/4, 275 of the person's view
+    assert choose_scale(2200, 900, 512, 256) == 2  # the person's view decides: 225 px at 1/4
+    assert choose_scale(4200, None, 512, 256) == 8
+    assert choose_scale(1000, None, 512, 256) == 1
+    ws = WorkScale(4, (3001, 4000))
+    assert ws.hw == (751, 1000)
+    assert np.allclose(ws.to_photo(ws.to_work([123.4, 2000.0])), [123.4, 2000.0])
+    assert np.allclose(ws.to_photo([0, 0]), [1.5, 1.5])  # reduced pixel 0 is the block of photo pixels 0..3
+
+
+@pytest.fixture(scope="module")
+def reconstructor():
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.service.settings import default_export_dir
+
+    rc = Reconstructor.open(Bundle.load(default_export_dir()), threads=2)
+    yield rc
+    rc.close()
+
+
+def _repeat(a, m):
+    return np.repeat(np.repeat(a, m, 0), m, 1)
+
+
+def test_a_photo_at_twice_the_size_gives_the_same_answer_in_its_pixels(reconstructor):
+    """The sample photo with its masks at m and 2m times its size (each pixel repeated, PNG): the larger is worked
+    at 1/2, which is exactly the smaller, so the 3D answer is the same to the bit, and the answer's pixel
+    quantities are the smaller's put in the larger photo's pixels (x -> 2 x + 0.5)."""
+    from pathlib import Path
+
+    from hoitg.core.crop.crop import square_crop_box, union_box
+    from hoitg.core.common.work_grid import mask_box
+    from hoitg.core.request.request import Request
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    img, hm, om = (cv2.imread(str(sample / f), flag) for f, flag in
+                   (("photo.jpg", cv2.IMREAD_COLOR), ("human_mask.png", 0), ("object_mask.png", 0)))
+    side = square_crop_box(union_box([mask_box(hm > 127), mask_box(om > 127)]))[2]
+    m = 1 if side >= 512 else 2  # the smaller request's crop box must be at least 512 px: then it is worked at 1/1
+    # the request's pixel fields name the same points in both photos (x -> 2 x + 0.5 from the smaller's)
+    box = np.array(union_box([mask_box(hm > 127), mask_box(om > 127)])) * m + [-20, -10, 40, 20]
+    intrinsics = np.array([1500.0 * m, 1500.0 * m, 300.0 * m, 250.0 * m])
+    answers = []
+    for size in (m, 2 * m):
+        r = size // m
+        req = Request(_png(_repeat(img, size)), "stool", human_mask=_png(_repeat(hm, size)),
+                      object_mask=_png(_repeat(om, size)), refine="all",
+                      bbox=[float(v) for v in np.concatenate([box[:2] * r + (r - 1) / 2, box[2:] * r])],
+                      camera={"intrinsics": [float(v) for v in np.concatenate(
+                          [intrinsics[:2] * r, intrinsics[2:] * r + (r - 1) / 2])]})
+        res, masks = reconstructor(req, return_masks=True)
+        assert masks[0].shape == (hm.shape[0] * size, hm.shape[1] * size)
+        assert np.array_equal(masks[1], _repeat(om, size) > 127)
+        answers.append(res)
+    a, b = answers
+    assert np.array_equal(a.rotation, b.rotation) and np.array_equal(a.translation, b.translation)
+    assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.joints, b.joints)
+    ja, jb = a.to_answer(), b.to_answer()
+    assert np.allclose(jb["camera"]["focal_px"], np.multiply(ja["camera"]["focal_px"], 2))
+    assert np.allclose(jb["camera"]["principal_px"], np.multiply(ja["camera"]["principal_px"], 2) + 0.5)
+    assert jb["camera"]["image_size"] == [2 * v for v in ja["camera"]["image_size"]]
+    assert np.allclose(jb["crop_box_px"][:2], np.multiply(ja["crop_box_px"][:2], 2) + 0.5)
+    assert np.isclose(jb["crop_box_px"][2], 2 * ja["crop_box_px"][2])
+    la, lb = np.array(ja["person"]["landmarks_px"]), np.array(jb["person"]["landmarks_px"])
+    assert np.allclose(lb[:, :2], 2 * la[:, :2] + 0.5, atol=0.03) and np.array_equal(la[:, 2], lb[:, 2])
+    assert np.isclose(jb["human"]["landmark_error_px"], 2 * ja["human"]["landmark_error_px"], atol=0.03)
+    for term, pair in ja["refine"]["pose_stage"]["terms"].items():
+        assert np.allclose(jb["refine"]["pose_stage"]["terms"][term], np.multiply(pair, 2), atol=0.03), term
+    assert ja["agreement"] == jb["agreement"] and ja["refine"]["object_fit"] == jb["refine"]["object_fit"]
+    drop = lambda d: {k: v for k, v in d.items() if k != "segment_ms"}  # noqa: E731 - a time
+    assert drop(ja["masks"]) == drop(jb["masks"]) and ja["warnings"] == jb["warnings"]
+
+
+def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pixels(tiny_data, reconstructor):
+    """A scene upscaled to 12 MP is worked at 1/2-1/4: its JPEG decoded at that scale in the DCT domain against
+    decoded in full and averaged down. The gap is measured against the floor the issue sets (the same photo
+    re-encoded at quality 95) and against the 8-bit rounding of the reduced photo itself; docs/SERVICE.md
+    ("Large photos") has the 20-scene numbers (floor 0.19 mm, reduced 0.41 mm, rounding 0.53 mm)."""
+    from hoitg.core.request.request import Request
+    from hoitg.model.data.dataset import SynthDataset
+
+    full = replace_reconstructor(reconstructor, reduced_decode=False)
+    ds = SynthDataset(tiny_data)
+    enc = lambda a: cv2.imencode(".jpg", a, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()  # noqa: E731
+    floor, reduced, scales = [], [], []
+    for i in range(4):
+        img, hm, om, gt = ds.load_raw(i)
+        size = (4000, 3000)
+        photo = enc(cv2.cvtColor(cv2.resize(img, size, interpolation=cv2.INTER_CUBIC), cv2.COLOR_RGB2BGR))
+        again = enc(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR))
+        masks = [_png(cv2.resize(m.astype(np.uint8) * 255, size, interpolation=cv2.INTER_NEAREST)) for m in (hm, om)]
+        req = lambda data: Request(data, str(int(gt["object_id"])), human_mask=masks[0], object_mask=masks[1],  # noqa: E731
+                                   refine="none")
+
+        def answer(rc, data):
+            p = rc.prepare(req(data))
+            out = rc.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+            return rc.finish(p, {k: v[0] for k, v in out.items()}), p.info["decoded_at"]
+
+        ref, at = answer(full, photo)
+        moved = lambda r: float(np.linalg.norm(r.human_vertices - ref.human_vertices, axis=1).mean() * 1000)  # noqa: E731
+        floor.append(moved(answer(full, again)[0]))
+        fast, at_fast = answer(reconstructor, photo)
+        assert at_fast == at
+        reduced.append(moved(fast))
+        scales.append(at)
+    assert sum(s != "1/1" for s in scales) >= 3, scales  # the reduction ran
+    # measured on these four: floor 0.04-0.23 mm, reduced 0.12-0.58 mm (the old reduction beside a bilinear crop
+    # of the full photo: 1.7-7.3 mm)
+    assert np.mean(reduced) < 4 * np.mean(floor) + 0.3 and max(reduced) < 2.0, (floor, reduced, scales)
+
+
+def replace_reconstructor(rc, **changes):
+    """The same bundle, runtime and chain with other settings (the threads are its own)."""
+    from hoitg.core.reconstructor import Reconstructor
+
+    kw = dict(refine=rc.refine, max_megapixels=rc.max_megapixels, reduced_decode=rc.reduced_decode)
+    kw.update(changes)
+    return Reconstructor(rc.bundle, rc.runtime, rc.chain, **kw)
+
+
+def test_mask_warnings_of_a_reduced_photo_count_the_photos_pixels():
+    from hoitg.core.masks.checks import mask_warnings
+
+    hm, om = np.zeros((300, 400), bool), np.zeros((300, 400), bool)
+    hm[100:200, 50:100] = True
+    om[10:12, 300:303] = True  # 6 px, far from the person
+    w1 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape)
+    w4 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape, k=4)
+    assert any("tiny (6 px" in w for w in w1) and any("tiny (96 px" in w for w in w4)
+    assert any("more than 15 px apart" in w for w in w1) and any("more than 60 px apart" in w for w in w4)
