@@ -167,6 +167,7 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
     built from the settings) save loading them again at start-up."""
     settings = settings or Settings()
     state = State(settings)
+    keep_uploads_in_memory(settings.max_upload_mb)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -198,6 +199,16 @@ def create_app(settings: Settings | None = None, bundle: Bundle | None = None, s
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")  # the page's scripts (vendor/)
     return app
+
+
+def keep_uploads_in_memory(max_upload_mb: float) -> None:
+    """Starlette spools an uploaded file over 1 MB to a temporary file on disk, and the handler reads it back
+    whole: a 12 MP JPEG cost 8 ms more to parse that way, a 48 MP one 42 ms (docs/BENCHMARKS.md, session 15).
+    The Guard refuses a body over the upload limit before it is parsed, so files up to that limit stay in
+    memory (the handler holds their bytes anyway)."""
+    from starlette.formparsers import MultiPartParser
+
+    MultiPartParser.spool_max_size = max(MultiPartParser.spool_max_size, int(max_upload_mb * 2**20))
 
 
 def _add_middleware(app: FastAPI, state: State, settings: Settings) -> None:

@@ -312,7 +312,7 @@ def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12
     def answer(rc, req):
         p = rc.prepare(req)
         out = rc.runtime.run(p.prep.crop[None], np.array([p.object_id]))
-        return rc.finish(p, {k: v[0] for k, v in out.items()}), p.info["decoded_at"]
+        return rc.finish(p, {k: v[0] for k, v in out.items()}), f"1/{p.info['work_scale']}"
 
     enc = lambda a, ext, *o: cv2.imencode(ext, a, list(o))[1].tobytes()  # noqa: E731
     rows = []

@@ -151,7 +151,8 @@ def test_a_photo_at_twice_the_size_gives_the_same_answer_in_its_pixels(reconstru
     for term, pair in ja["refine"]["pose_stage"]["terms"].items():
         assert np.allclose(jb["refine"]["pose_stage"]["terms"][term], np.multiply(pair, 2), atol=0.03), term
     assert ja["agreement"] == jb["agreement"] and ja["refine"]["object_fit"] == jb["refine"]["object_fit"]
-    drop = lambda d: {k: v for k, v in d.items() if k != "segment_ms"}  # noqa: E731 - a time
+    assert (ja["masks"]["work_scale"], jb["masks"]["work_scale"]) == (1, 2)
+    drop = lambda d: {k: v for k, v in d.items() if k not in ("segment_ms", "work_scale")}  # noqa: E731 (a time)
     assert drop(ja["masks"]) == drop(jb["masks"]) and ja["warnings"] == jb["warnings"]
 
 
@@ -179,7 +180,7 @@ def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pi
         def answer(rc, data):
             p = rc.prepare(req(data))
             out = rc.runtime.run(p.prep.crop[None], np.array([p.object_id]))
-            return rc.finish(p, {k: v[0] for k, v in out.items()}), p.info["decoded_at"]
+            return rc.finish(p, {k: v[0] for k, v in out.items()}), p.info["work_scale"]
 
         ref, at = answer(full, photo)
         moved = lambda r: float(np.linalg.norm(r.human_vertices - ref.human_vertices, axis=1).mean() * 1000)  # noqa: E731
@@ -188,7 +189,7 @@ def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pi
         assert at_fast == at
         reduced.append(moved(fast))
         scales.append(at)
-    assert sum(s != "1/1" for s in scales) >= 3, scales  # the reduction ran
+    assert sum(s > 1 for s in scales) >= 3, scales  # the reduction ran
     # measured on these four: floor 0.04-0.23 mm, reduced 0.12-0.58 mm (the old reduction beside a bilinear crop
     # of the full photo: 1.7-7.3 mm)
     assert np.mean(reduced) < 4 * np.mean(floor) + 0.3 and max(reduced) < 2.0, (floor, reduced, scales)

@@ -18,7 +18,7 @@ from hoitg.core.decode.image import (
     image_header,
 )
 from hoitg.core.decode.png_rows import PngRows
-from hoitg.core.decode.work_scale import FIRST_LOOK, WorkScale, choose_scale, reduce_image, sample_indices, sample_mask
+from hoitg.core.decode.work_scale import WorkScale, choose_scale, reduce_image, sample_indices, sample_mask
 from hoitg.core.masks.checks import (
     combine_sources,
     find_landmarks,
@@ -83,28 +83,8 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     except ValueError as e:
         raise InputError(422, str(e)) from None
     st = MaskState()
-    pool = pool or _Inline  # the caller's (a Reconstructor's), else one after the other here
-    both_files = hm_bytes is not None and om_bytes is not None
-    # the photo decodes at once, beside the masks: a large JPEG whose masks come as files in the DCT domain at
-    # the scale a crop box half the photo's shorter side would allow (the masks choose the scale,
-    # hoitg.core.decode.work_scale; where they choose a larger one, the decoded photo is averaged down further,
-    # a smaller one decodes it again)
-    guess = WorkScale(1, shape)
-    if both_files and reduced_decode and kind == "jpeg" and max(sw, sh) > EARLY_DECODE_MAX_SIDE:
-        guess = WorkScale(choose_scale(SPECULATED_CROP * min(shape), None, pre.crop_px, 0), shape)
-    decoding = pool.submit(decode_reduced, data, header, guess, max_megapixels)
-    ws = WorkScale(1, shape)
-    if both_files:
-        ws, masks = given_mask_files(pool, hm_bytes, om_bytes, shape, orient, max_megapixels, pre, box)
-        st.set(0, masks[0], "given", 1.0)
-        st.set(1, masks[1], "given", 1.0)
-    else:
-        _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
-    img = decoding.result()
-    if ws.k % guess.k == 0:
-        img = reduce_image(img, ws.k // guess.k)
-    else:
-        img = decode_reduced(data, header, ws, max_megapixels)
+    img, ws = _photo_and_masks(st, pool or _Inline, data, header, hm_bytes, om_bytes, instances, object_name,
+                               shape, box, max_megapixels, pre, reduced_decode)
     if ws.k > 1:  # from here on the reduced photo is the photo; the answer is put back in the photo's pixels
         shape, box = ws.hw, ws.box_to_work(box)
         kps = _keypoints_to_work(kps, ws)
@@ -125,12 +105,41 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
                               "(human_mask) or instances with a person, or a photo in which the person is visible")
     info = _mask_info(st, shape, boxes, seg_s, landmark_warning, ws.k)
-    info.update(keypoints=kps, decoded_at=f"1/{ws.k}", camera=real_camera)
+    info.update(keypoints=kps, work_scale=ws.k, camera=real_camera)
     if st.sources[1] == "object_box":  # the box the object's mask was cut from: evidence for the object fit too
         info["object_box"] = [float(v) for v in obox]
     prep = prepare(img, st.masks[0], st.masks[1], box, 1, shape, pre, boxes)
     prep.scale = ws
     return prep, st.masks, info, t_decode
+
+
+def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, object_name, shape, box,
+                     max_megapixels, pre, reduced_decode: bool):
+    """The photo decoded and the given masks read into ``st`` -> (the photo at its work scale, the WorkScale).
+
+    The photo decodes at once, beside the masks (``pool``: the caller's, a Reconstructor's). Where both masks come
+    as files they choose the scale (hoitg.core.decode.work_scale), first read at twice the scale a crop box of
+    half the photo's shorter side would allow (at least 2, at most 8); a large JPEG then decodes in the DCT
+    domain at that guessed scale (where the masks choose a larger one, the decoded photo is averaged down
+    further; a smaller one decodes it again)."""
+    kind, (sw, sh), orient = header[:3]
+    guess = choose_scale(SPECULATED_CROP * min(shape[:2]), None, pre.crop_px, 0)
+    both_files = hm_bytes is not None and om_bytes is not None
+    dct = WorkScale(guess if both_files and reduced_decode and kind == "jpeg" and max(sw, sh) > EARLY_DECODE_MAX_SIDE
+                    else 1, tuple(shape[:2]))
+    decoding = pool.submit(decode_reduced, data, header, dct, max_megapixels)
+    ws = WorkScale(1, tuple(shape[:2]))
+    if both_files:
+        ws, masks = given_mask_files(pool, hm_bytes, om_bytes, shape, orient, max_megapixels, pre, box,
+                                     first_look=min(8, 2 * guess), beside=dct.k == 1)
+        st.set(0, masks[0], "given", 1.0)
+        st.set(1, masks[1], "given", 1.0)
+    else:
+        _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+    img = decoding.result()
+    if ws.k % dct.k == 0:
+        return reduce_image(img, ws.k // dct.k), ws
+    return decode_reduced(data, header, ws, max_megapixels), ws
 
 
 def _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre) -> None:
@@ -175,43 +184,51 @@ class _MaskFile:
     def full(self) -> np.ndarray:
         """bool [H, W]; 422 where it is empty or of another size than the photo."""
         if self._full is None:
-            self._full = binarise_mask(decode_image(self.raw, self.what, self.max_megapixels, grayscale=True,
-                                                    header=self.header), self.shape, self.what, self.orient,
-                                       self.threshold)
+            gray = self._read(1)  # (rows already inflated for a first look are not inflated again)
+            if gray is None:
+                gray = decode_image(self.raw, self.what, self.max_megapixels, grayscale=True, header=self.header)
+            self._full = binarise_mask(gray, self.shape, self.what, self.orient, self.threshold)
         return self._full
+
+    def _read(self, k: int):
+        if self._rows is True:
+            self._rows = PngRows.open(self.raw)
+        return self._rows.sampled(sample_indices(self.shape[0], k), k) if self._rows else None
 
     def sampled(self, k: int) -> np.ndarray | None:
         """bool, the photo's size reduced by ``k``: each block's middle pixel; None where that leaves nothing."""
-        if self._rows is True:
-            self._rows = PngRows.open(self.raw)
-        got = self._rows.sampled(sample_indices(self.shape[0], k), k) if self._rows else None
+        got = self._read(k)
         m = got >= self.threshold if got is not None else sample_mask(self.full(), k)
         return m if m.any() else None
 
 
 def given_mask_files(pool, hm_bytes: bytes, om_bytes: bytes, shape, orient: int, max_megapixels: float, pre,
-                     bbox=None):
+                     bbox=None, first_look: int = 8, beside: bool = True):
     """Both masks sent as files -> (WorkScale, [human, object] bool masks at its size). The scale is chosen from
-    the masks read at every 8th pixel (``hoitg.core.decode.work_scale``); where they leave nothing there (a
-    mask smaller than that), the photo is worked at its own size. Each mask is read on its own thread."""
+    the masks read at every ``first_look``-th pixel (``hoitg.core.decode.work_scale``), which are the masks
+    when that is the scale chosen; where they leave nothing there (a mask smaller than that), the photo is
+    worked at its own size. ``beside``: the masks are read side by side (one on the pool), else one after the
+    other here (where a large photo's decoding on the pool is the longer task: it keeps a core of its own)."""
     files = [_MaskFile(raw, what, shape, orient, max_megapixels, pre.mask_threshold)
              for raw, what in ((hm_bytes, "human_mask"), (om_bytes, "object_mask"))]
 
-    def both(read):  # the first on the pool, the second here
+    def both(read):
+        if not beside:
+            return [read(f) for f in files]
         first = pool.submit(read, files[0])
         second = read(files[1])
         return [first.result(), second]
 
-    looks = both(lambda f: f.sampled(FIRST_LOOK))
+    looks = both(lambda f: f.sampled(first_look))
     k = 1
     if all(m is not None for m in looks):
-        boxes = [mask_box(m) * FIRST_LOOK for m in looks]  # photo px, to a block
+        boxes = [mask_box(m) * first_look for m in looks]  # photo px, to a block
         side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
         from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
 
         k = choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
     if k > 1:
-        masks = looks if k == FIRST_LOOK else both(lambda f: f.sampled(k))
+        masks = looks if k == first_look else both(lambda f: f.sampled(k))
         if all(m is not None for m in masks):
             return WorkScale(k, tuple(shape[:2])), masks
         # (one look may find a mask a few pixels wide that another misses): the photo's own size

@@ -172,7 +172,7 @@ def into_camera(pelvis, focal_v, principal_v, focal_r, principal_r) -> np.ndarra
 
 
 # the mask-info keys that are not the answer's ``masks`` facts (they have their own places, or none)
-NOT_MASK_FACTS = ("warnings", "person", "keypoints", "camera", "decoded_at", "object_box")
+NOT_MASK_FACTS = ("warnings", "person", "keypoints", "camera", "object_box")
 
 
 def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Result:

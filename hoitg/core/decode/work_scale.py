@@ -1,11 +1,11 @@
 """Large photos worked at 1/2, 1/4 or 1/8 of their size.
 
-The network sees a 512 px crop and the person model a 256 px view of the person, so a phone photo's crop
-box (often 2000-5000 px) holds many more pixels than either uses. Where both masks come as files, a request
-is worked on the photo reduced by k, the largest of 8, 4 and 2 that leaves the crop box at least the
-network's ``crop_px`` and the person's landmark view (1.25x the person's box) at least 256 px; k is chosen
-from the masks read at every 8th pixel, so before the photo is decoded. The reduction is the same whichever
-way the photo is read:
+The network sees a square crop of ``crop_px`` (the bundle's preprocessing) and the person model a view of
+the person of ``LANDMARK_PX``, so a phone photo's crop box (often 2000-5000 px) holds many more pixels than
+either uses. Where both masks come as files, a request is worked on the photo reduced by k, the largest of
+8, 4 and 2 that leaves the crop box at least ``crop_px`` and the person's landmark view (1.25x the person's
+box) at least ``LANDMARK_PX``; k is chosen from the masks read coarsely first (every 2nd-8th pixel, by the
+photo's size), so before the photo is decoded. The reduction is the same whichever way the photo is read:
 
 - the photo: each k x k block's mean (edges replicated). A JPEG over 2048 px is decoded at 1/k in the DCT
   domain (libjpeg-turbo), which gives that mean within the noise of re-encoding the photo (docs/SERVICE.md,
@@ -31,7 +31,6 @@ import numpy as np
 from hoitg.core.decode.png_rows import sample_columns
 
 SCALES = (8, 4, 2)  # libjpeg-turbo's DCT-domain reductions
-FIRST_LOOK = 8  # the masks are first read at every 8th pixel to choose k
 
 
 @dataclass(frozen=True)
