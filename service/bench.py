@@ -335,17 +335,47 @@ def decode_check(export: Path, scenes: Path, n: int = 20, megapixels: float = 12
         native, _ = answer(full, Request((Path(str(stem) + ".jpg")).read_bytes(), oid,
                                          human_mask=Path(f"{stem}_human.png").read_bytes(),
                                          object_mask=Path(f"{stem}_object.png").read_bytes()))
-        rows.append({"scene": k, "size": list(size), "decoded_at": at, "floor": answer_moves(ref, floor),
-                     "reduced": answer_moves(ref, red), "native": answer_moves(ref, native)})
+        row = {"scene": k, "size": list(size), "decoded_at": at, "floor": answer_moves(ref, floor),
+               "reduced": answer_moves(ref, red), "native": answer_moves(ref, native)}
+        rounded = _rounding_request(photo, masks, int(at.split("/")[1]), oid, seed=k)
+        if rounded is not None:
+            again_at = answer(full, rounded)
+            if again_at[1] == "1/1":  # (a reduced photo that would be reduced again is not the same request)
+                row["rounding"] = answer_moves(ref, again_at[0])
+        rows.append(row)
     keys = list(rows[0]["floor"])
-    summary = {which: {key: {"mean": round(float(np.mean([r[which][key] for r in rows])), 3),
-                             "max": round(float(np.max([r[which][key] for r in rows])), 3)} for key in keys}
-               for which in ("floor", "reduced", "native")}
+    summary = {which: {key: {"mean": round(float(np.mean([r[which][key] for r in rows if which in r])), 3),
+                             "max": round(float(np.max([r[which][key] for r in rows if which in r])), 3)}
+                       for key in keys}
+               for which in ("floor", "reduced", "native", "rounding") if any(which in r for r in rows)}
     from hoitg.core.runtime.machine import cpu_info
 
     return {"scenes": str(scenes), "n": n, "megapixels": megapixels, "refine": refine, "cpu": cpu_info(),
             "decoded_at": {a: sum(r["decoded_at"] == a for r in rows) for a in sorted({r["decoded_at"] for r in rows})},
             "summary": summary, "rows": rows}
+
+
+def _rounding_request(photo: bytes, masks: list, k: int, oid: str, seed: int):
+    """The request worked at 1/``k`` as it is inside the service, but with the reduced photo's 8-bit rounding
+    drawn again: the photo decoded in full, its k x k block means (float) plus a uniform +-0.5, rounded; sent at
+    the reduced size with the masks reduced as the service reduces them (None for k = 1)."""
+    from hoitg.core.decode.work_scale import sample_mask
+    from hoitg.core.request.request import Request
+
+    if k == 1:
+        return None
+    img = cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR).astype(np.float64)
+    h, w = img.shape[:2]
+    img = np.pad(img, ((0, -h % k), (0, -w % k), (0, 0)), mode="edge")
+    mean = img.reshape(img.shape[0] // k, k, img.shape[1] // k, k, 3).mean((1, 3))
+    noisy = np.clip(np.round(mean + np.random.default_rng(seed).uniform(-0.5, 0.5, mean.shape)), 0, 255)
+    from hoitg.core.bundle.bundle import PAPER_PREPROCESSING as pre
+
+    small = [sample_mask(cv2.imdecode(np.frombuffer(m, np.uint8), cv2.IMREAD_GRAYSCALE) >= pre.mask_threshold, k)
+             for m in masks]
+    png = lambda a: cv2.imencode(".png", a)[1].tobytes()  # noqa: E731
+    return Request(png(noisy.astype(np.uint8)), oid, human_mask=png(small[0].astype(np.uint8) * 255),
+                   object_mask=png(small[1].astype(np.uint8) * 255))
 
 
 def bench_service_cli(args) -> int:
@@ -360,10 +390,12 @@ def bench_service_cli(args) -> int:
             print(f"{res['n']} scenes at {res['megapixels']:g} MP, worked at {res['decoded_at']}; "
                   "mean / max over the scenes, against the photo decoded in full (CPU: "
                   f"{res['cpu'].get('cpu', '?')}):")
+            cols = [("floor", "re-encoded q95"), ("reduced", "reduced"), ("rounding", "8-bit rounding"),
+                    ("native", "its own size")]
             for key in res["summary"]["floor"]:
-                f, r, n = (res["summary"][w][key] for w in ("floor", "reduced", "native"))
-                print(f"  {key:<16} re-encoded q95 {f['mean']:8.3f} / {f['max']:8.3f}   reduced {r['mean']:8.3f} / "
-                      f"{r['max']:8.3f}   its own size {n['mean']:8.3f} / {n['max']:8.3f}")
+                print(f"  {key:<16}" + "".join(f"   {name} {res['summary'][w][key]['mean']:7.3f} / "
+                                                f"{res['summary'][w][key]['max']:7.3f}"
+                                                for w, name in cols if w in res["summary"]))
         return 0
 
     res = bench_service(Path(args.export or default_export_dir()), args.runs, tuple(int(c) for c in args.clients.split(",")), args.threads,

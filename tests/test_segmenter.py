@@ -206,7 +206,7 @@ def test_service_mask_order(seg_bundle, tmp_path, scene):
         part = post(url, {**image, "human_mask": masks["human_mask"]}, {"object": "backpack"}).json()
         assert part["masks"] == {"source": "given+external_segmenter", "human": "given",
                                  "object": "external_segmenter", "segment_ms": part["masks"]["segment_ms"],
-                                 "confidence": {"human": 1.0, "object": None}}
+                                 "confidence": {"human": 1.0, "object": None}, "work_scale": 1}
     finally:
         proc.terminate()
         proc.wait(10)

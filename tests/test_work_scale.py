@@ -46,14 +46,14 @@ def test_png_rows_give_opencvs_pixels_at_the_rows_they_read():
                 want = brightest_channel(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
                 rows = PngRows.open(data)
                 assert rows is not None and (rows.height, rows.width) == want.shape
-                for k in (2, 4, 8):
+                for k in (1, 2, 4, 8):
                     got = rows.sampled(sample_indices(want.shape[0], k), k)
                     if got is None:  # PIL filters rows with Up and Paeth too: those files are decoded in full
                         assert writer == "pil"
                         continue
                     assert np.array_equal(got, sample_mask(want, k)), (writer, a.shape, k)
                     checked += 1
-    assert checked >= 72  # every OpenCV-written file at every scale (what OpenCV writes is Sub on every row)
+    assert checked >= 96  # every OpenCV-written file at every scale (what OpenCV writes is Sub on every row)
 
 
 def test_png_rows_refuse_what_they_cannot_read():
