@@ -99,7 +99,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
             r.raise_for_status()
             if glb:
                 return time.perf_counter() - t, None, None
-            return time.perf_counter() - t, r.json()["timings_ms"], r.json()["masks"]["source"]
+            return time.perf_counter() - t, r.json()["timings_ms"], r.json()["masks"]
 
         with httpx.Client() as c:
             one(c)
@@ -115,7 +115,9 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                 one(c, image_only, "all")
                 seg = [one(c, image_only, "all") for _ in range(runs)]
             glb_1080 = [one(c, files, glb=True)[0] for _ in range(runs)]
-            # phone photos (12 and 48 megapixels) with their masks, the same way, as JSON and as the GLB
+            # phone photos (12 and 48 megapixels) with their masks, the same way, as JSON and as the GLB; each
+            # request alternates with a 1080p one, which its ratio is taken against (this machine's speed drifts
+            # between minutes)
             big = {}
             for key, (w, h), n in (("photo_12mp", (4000, 3000), max(5, runs // 2)),
                                    ("photo_48mp", (8000, 6000), max(5, runs // 4))):
@@ -123,7 +125,10 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                 fb = {"image": ("p.jpg", jb, "image/jpeg"), "human_mask": ("h.png", hb, "image/png"),
                       "object_mask": ("o.png", ob, "image/png")}
                 one(c, fb)
-                big[key] = ((w, h), [one(c, fb) for _ in range(n)], [one(c, fb, glb=True)[0] for _ in range(n)])
+                pairs = [(one(c), one(c, fb)) for _ in range(n)]
+                glb_pairs = [(one(c, glb=True)[0], one(c, fb, glb=True)[0]) for _ in range(n)]
+                big[key] = ((w, h), [b for _, b in pairs], [b for _, b in glb_pairs],
+                            [a[0] for a, _ in pairs], [a for a, _ in glb_pairs])
         lat = [x[0] for x in e2e]
         stages = {k: statistics.median(x[1][k] for x in e2e) for k in STAGES}
         refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
@@ -141,12 +146,15 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         segmenter = _image_only_summary(seg, person_jpg, person_ms)
     res = _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
     res["glb_e2e_p50_ms"] = round(_pct(glb_1080, 50), 1)
-    for key, ((w, h), js, glbs) in big.items():
+    for key, ((w, h), js, glbs, base, glb_base) in big.items():
         p50 = _pct([x[0] for x in js], 50)
         res[key] = {"image": f"{w}x{h} JPEG + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
                     "glb_e2e_p50_ms": round(_pct(glbs, 50), 1),
-                    "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / _pct(lat, 50), 3),
-                    "glb_vs_1080p": round(_pct(glbs, 50) / _pct(glb_1080, 50), 3),
+                    "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / _pct(base, 50), 3),
+                    "glb_vs_1080p": round(_pct(glbs, 50) / _pct(glb_base, 50), 3),
+                    "1080p_alongside_p50_ms": round(_pct(base, 50), 1),
+                    "1080p_glb_alongside_p50_ms": round(_pct(glb_base, 50), 1),
+                    "work_scale": js[0][2].get("work_scale"),
                     "stage_median_ms": {k: round(statistics.median(x[1][k] for x in js), 1) for k in STAGES}}
     return res
 
@@ -210,7 +218,7 @@ def _image_only_summary(seg, person_jpg, person_ms) -> dict:
     seg_lat = _pct([x[0] for x in seg], 50)
     seg_stage = statistics.median(x[1]["segment"] for x in seg)
     return {"photo": "1920x1080 JPEG of a person (scikit-image's astronaut)" if person_jpg is not None
-                 else "1920x1080 noise JPEG", "mask_source": seg[0][2], "end_to_end_ms_p50": round(seg_lat, 1),
+                 else "1920x1080 noise JPEG", "mask_source": seg[0][2]["source"], "end_to_end_ms_p50": round(seg_lat, 1),
                  "segment_stage_ms_median": round(seg_stage, 1),
                  "segmenter_adds_percent": round(100 * seg_stage / max(1e-9, seg_lat - seg_stage), 1),
                  # refine=all with the person model's landmarks: the human, pose and object stages
@@ -252,7 +260,8 @@ def bench_service_arguments(p) -> None:
 
 
 def print_table(res: dict) -> None:
-    """The headline numbers: end to end against the bare runtime call, and where the time goes."""
+    """The headline numbers: end to end against the bare runtime call, and where the time goes (the large photos'
+    "vs 1080p": against 1080p requests sent alternately with them)."""
     cpu = res.get("cpu", {})
     print(f"bundle {res['bundle']} on {cpu.get('cpu')} ({cpu.get('cores')} cores; {', '.join(cpu.get('isa', []))})")
     rows = [("1080p JPEG + 2 PNG masks", dict(res, vs_1080p=1.0, glb_vs_1080p=1.0))]
