@@ -115,20 +115,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                 one(c, image_only, "all")
                 seg = [one(c, image_only, "all") for _ in range(runs)]
             glb_1080 = [one(c, files, glb=True)[0] for _ in range(runs)]
-            # phone photos (12 and 48 megapixels) with their masks, the same way, as JSON and as the GLB; each
-            # request alternates with a 1080p one, which its ratio is taken against (this machine's speed drifts
-            # between minutes)
-            big = {}
-            for key, (w, h), n in (("photo_12mp", (4000, 3000), max(5, runs // 2)),
-                                   ("photo_48mp", (8000, 6000), max(5, runs // 4))):
-                jb, hb, ob = masked_photo(w, h)
-                fb = {"image": ("p.jpg", jb, "image/jpeg"), "human_mask": ("h.png", hb, "image/png"),
-                      "object_mask": ("o.png", ob, "image/png")}
-                one(c, fb)
-                pairs = [(one(c), one(c, fb)) for _ in range(n)]
-                glb_pairs = [(one(c, glb=True)[0], one(c, fb, glb=True)[0]) for _ in range(n)]
-                big[key] = ((w, h), [b for _, b in pairs], [b for _, b in glb_pairs],
-                            [a[0] for a, _ in pairs], [a for a, _ in glb_pairs])
+            big = _phone_photos(lambda *a, **k: one(c, *a, **k), runs)
         lat = [x[0] for x in e2e]
         stages = {k: statistics.median(x[1][k] for x in e2e) for k in STAGES}
         refine_ms = {"p50": round(_pct([x[1]["refine"] / 1000 for x in refined], 50), 1),
@@ -157,6 +144,24 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                     "work_scale": js[0][2].get("work_scale"),
                     "stage_median_ms": {k: round(statistics.median(x[1][k] for x in js), 1) for k in STAGES}}
     return res
+
+
+def _phone_photos(one, runs: int) -> dict:
+    """Phone photos (12 and 48 megapixels) with their masks, as JSON and as the GLB; each request alternates with a
+    1080p one, which its ratio is taken against (this machine's speed drifts between minutes). ``one(files=...,
+    glb=...)``: one timed request (the 1080p photo without files)."""
+    big = {}
+    for key, (w, h), n in (("photo_12mp", (4000, 3000), max(5, runs // 2)),
+                           ("photo_48mp", (8000, 6000), max(5, runs // 4))):
+        jb, hb, ob = masked_photo(w, h)
+        fb = {"image": ("p.jpg", jb, "image/jpeg"), "human_mask": ("h.png", hb, "image/png"),
+              "object_mask": ("o.png", ob, "image/png")}
+        one(fb)
+        pairs = [(one(), one(fb)) for _ in range(n)]
+        glb_pairs = [(one(glb=True)[0], one(fb, glb=True)[0]) for _ in range(n)]
+        big[key] = ((w, h), [b for _, b in pairs], [b for _, b in glb_pairs], [a[0] for a, _ in pairs],
+                    [a for a, _ in glb_pairs])
+    return big
 
 
 def _bare_call_s(bundle, jpg: bytes, hm: bytes, om: bytes, runs: int, threads: int) -> list:

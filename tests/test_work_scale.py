@@ -77,7 +77,7 @@ def test_a_reduced_photo_is_its_block_means():
         ph, pw = -(-37 // k) * k, -(-53 // k) * k
         padded = np.pad(img.astype(np.float64), ((0, ph - 37), (0, pw - 53), (0, 0)), mode="edge")
         want = padded.reshape(ph // k, k, pw // k, k, 3).mean((1, 3))
-        assert got.shape == want.shape and np.abs(got - want).max() <= 0.5 + 1e-9, k
+        assert got.shape == want.shape and np.array_equal(got, np.rint(want)), k  # (numpy rounds halves to even)
 
 
 def test_the_scale_keeps_the_crop_and_the_persons_view():
@@ -160,7 +160,7 @@ def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pi
     """A scene upscaled to 12 MP is worked at 1/2-1/4: its JPEG decoded at that scale in the DCT domain against
     decoded in full and averaged down. The gap is measured against the floor the issue sets (the same photo
     re-encoded at quality 95) and against the 8-bit rounding of the reduced photo itself; docs/SERVICE.md
-    ("Large photos") has the 20-scene numbers (floor 0.19 mm, reduced 0.41 mm, rounding 0.53 mm)."""
+    ("Large photos") has the 20-scene numbers (floor 0.20 mm, reduced 0.43 mm, rounding 0.46 mm)."""
     from hoitg.core.request.request import Request
     from hoitg.model.data.dataset import SynthDataset
 
@@ -190,7 +190,7 @@ def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pi
         reduced.append(moved(fast))
         scales.append(at)
     assert sum(s > 1 for s in scales) >= 3, scales  # the reduction ran
-    # measured on these four: floor 0.04-0.23 mm, reduced 0.12-0.58 mm (the old reduction beside a bilinear crop
+    # measured on these four: floor 0.04-0.23 mm, reduced 0.17-0.57 mm (the old reduction beside a bilinear crop
     # of the full photo: 1.7-7.3 mm)
     assert np.mean(reduced) < 4 * np.mean(floor) + 0.3 and max(reduced) < 2.0, (floor, reduced, scales)
 

@@ -72,10 +72,12 @@ class PngRows:
     def sampled(self, indices, k: int) -> np.ndarray | None:
         """uint8 [len(indices), ceil(width / k)]: the brightest colour channel of those rows at columns
         min(k j + k // 2, width - 1); None where one of the rows is filtered with anything but None or Sub."""
-        sel = self.raw[np.asarray(indices, np.intp)]
-        kinds = sel[:, 0]
-        if np.any(kinds > 1):
+        idx = np.asarray(indices, np.intp)
+        kinds = self.raw[idx, 0]
+        if np.any(kinds > 1):  # (checked before any row is copied)
             return None
+        every = len(idx) == self.height and np.array_equal(idx, np.arange(self.height))
+        sel = self.raw if every else self.raw[idx]
         w, c = self.width, self.channels
         px = sel[:, 1:] if c == 1 else sel[:, 1:].reshape(len(sel), w, c)  # (2-D: numpy's sums run along rows)
         n = -(-w // k)

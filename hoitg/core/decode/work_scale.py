@@ -73,15 +73,21 @@ def sample_mask(mask: np.ndarray, k: int) -> np.ndarray:
 
 
 def reduce_image(img: np.ndarray, k: int) -> np.ndarray:
-    """An RGB photo reduced by ``k``: each k x k block's mean, the last blocks filled by replicating the edge
-    (as a JPEG encoder pads its blocks)."""
+    """An RGB photo reduced by ``k``: each k x k block's mean rounded half to even (as numpy's rint), the last
+    blocks filled by replicating the edge (as a JPEG encoder pads its blocks). OpenCV's uint8 area mean rounds
+    halves up: +0.125 of a grey level on average at 1/2, which moved the object 0.1 mm more than the DCT-domain
+    decoding's mean does; the same mean of the inverted photo rounds them down, and where the two differ (a
+    half) the even one is kept."""
     if k == 1:
         return img
     h, w = img.shape[:2]
     ph, pw = -(-h // k) * k, -(-w // k) * k
     if (ph, pw) != (h, w):
         img = cv2.copyMakeBorder(img, 0, ph - h, 0, pw - w, cv2.BORDER_REPLICATE)
-    return cv2.resize(img, (pw // k, ph // k), interpolation=cv2.INTER_AREA)
+    size = (pw // k, ph // k)
+    up = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    down = cv2.bitwise_not(cv2.resize(cv2.bitwise_not(img), size, interpolation=cv2.INTER_AREA))
+    return cv2.subtract(up, cv2.bitwise_and(cv2.subtract(up, down), up))  # a half: up - 1 where up is odd
 
 
 def choose_scale(crop_side_px: float, person_side_px: float | None, crop_px: int, person_px: int) -> int:
