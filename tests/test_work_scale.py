@@ -214,3 +214,33 @@ def test_mask_warnings_of_a_reduced_photo_count_the_photos_pixels():
     w4 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape, k=4)
     assert any("tiny (6 px" in w for w in w1) and any("tiny (96 px" in w for w in w4)
     assert any("more than 15 px apart" in w for w in w1) and any("more than 60 px apart" in w for w in w4)
+
+
+def test_a_turned_photo_worked_reduced_takes_its_masks_either_way(reconstructor):
+    """A large JPEG stored sideways with EXIF orientation 6, decoded reduced in the DCT domain: masks drawn on the
+    upright photo (read at the kept rows) and masks of the stored layout (decoded whole and turned like the photo)
+    give the same answer to the bit, in the upright photo's pixels."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    from hoitg.core.request.request import Request
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    up = _repeat(cv2.imread(str(sample / "photo.jpg"))[..., ::-1], 4)  # 2560 x 1920, upright
+    hm, om = (_repeat(cv2.imread(str(sample / f), 0), 4) for f in ("human_mask.png", "object_mask.png"))
+    im = Image.fromarray(np.ascontiguousarray(np.rot90(up, 1)))  # stored a quarter turn back
+    exif = im.getexif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    im.save(buf, "JPEG", quality=95, exif=exif.tobytes())
+    answers = []
+    for h, o in ((hm, om), (np.rot90(hm, 1), np.rot90(om, 1))):
+        p = reconstructor.prepare(Request(buf.getvalue(), "stool", human_mask=_png(np.ascontiguousarray(h)),
+                                          object_mask=_png(np.ascontiguousarray(o)), refine="none"))
+        assert p.info["work_scale"] > 1
+        out = reconstructor.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+        answers.append(reconstructor.finish(p, {k: v[0] for k, v in out.items()}))
+    a, b = answers
+    assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.translation, b.translation)
+    assert a.to_answer()["camera"]["image_size"] == [2560, 1920]
