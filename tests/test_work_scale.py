@@ -244,3 +244,28 @@ def test_a_turned_photo_worked_reduced_takes_its_masks_either_way(reconstructor)
     a, b = answers
     assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.translation, b.translation)
     assert a.to_answer()["camera"]["image_size"] == [2560, 1920]
+
+
+def test_instances_are_worked_reduced_as_mask_files_are(reconstructor):
+    """The same masks as COCO instances (RLE) and as PNG files, on a photo whose crop box allows 1/2: the same scale
+    and the same answer to the bit."""
+    import json
+    from pathlib import Path
+
+    from hoitg.core.masks.instances import rle_encode
+    from hoitg.core.request.request import Request
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    img = _repeat(cv2.imread(str(sample / "photo.jpg")), 2)
+    hm, om = (_repeat(cv2.imread(str(sample / f), 0), 2) > 127 for f in ("human_mask.png", "object_mask.png"))
+    inst = json.dumps([{"label": "person", "score": 0.9, "segmentation": rle_encode(hm)},
+                       {"label": "stool", "score": 0.8, "segmentation": rle_encode(om)}])
+    answers = []
+    for fields in ({"instances": inst}, {"human_mask": _png(hm.astype(np.uint8) * 255),
+                                         "object_mask": _png(om.astype(np.uint8) * 255)}):
+        p = reconstructor.prepare(Request(_png(img), "stool", refine="none", **fields))
+        out = reconstructor.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+        answers.append((reconstructor.finish(p, {k: v[0] for k, v in out.items()}), p.info["work_scale"]))
+    (a, ka), (b, kb) = answers
+    assert ka == kb == 2
+    assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.rotation, b.rotation)

@@ -118,9 +118,9 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
     """The photo decoded and the given masks read into ``st`` -> (the photo at its work scale, the WorkScale).
 
     The photo decodes at once, beside the masks (``pool``: the caller's, a Reconstructor's). Where both masks come
-    as files they choose the scale (hoitg.core.decode.work_scale), first read at twice the scale a crop box of
-    half the photo's shorter side would allow (at least 2, at most 8); a large JPEG then decodes in the DCT
-    domain at that guessed scale (where the masks choose a larger one, the decoded photo is averaged down
+    as files (or both from ``instances``) they choose the scale (hoitg.core.decode.work_scale), first read at
+    twice the scale a crop box of half the photo's shorter side would allow (at least 2, at most 8); with mask
+    files, a large JPEG then decodes in the DCT domain at that guessed scale (where the masks choose a larger one, the decoded photo is averaged down
     further; a smaller one decodes it again)."""
     kind, (sw, sh), orient = header[:3]
     guess = choose_scale(SPECULATED_CROP * min(shape[:2]), None, pre.crop_px, 0)
@@ -136,6 +136,8 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
         st.set(1, masks[1], "given", 1.0)
     else:
         _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+        if st.sources == ["instances", "instances"]:
+            ws = _reduce_known_masks(st, shape, box, pre, min(8, 2 * guess))
     img = decoding.result()
     if ws.k % dct.k == 0:
         return reduce_image(img, ws.k // dct.k), ws
@@ -220,19 +222,38 @@ def given_mask_files(pool, hm_bytes: bytes, om_bytes: bytes, shape, orient: int,
         return [first.result(), second]
 
     looks = both(lambda f: f.sampled(first_look))
-    k = 1
-    if all(m is not None for m in looks):
-        boxes = [mask_box(m) * first_look for m in looks]  # photo px, to a block
-        side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
-        from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
-
-        k = choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
+    k = _choose_k(looks, first_look, shape, bbox, pre)
     if k > 1:
         masks = looks if k == first_look else both(lambda f: f.sampled(k))
         if all(m is not None for m in masks):
             return WorkScale(k, tuple(shape[:2])), masks
         # (one look may find a mask a few pixels wide that another misses): the photo's own size
     return WorkScale(1, tuple(shape[:2])), both(lambda f: f.full())
+
+
+def _choose_k(looks, first_look: int, shape, bbox, pre) -> int:
+    """The work scale from both masks read at every ``first_look``-th pixel (None: a mask that left nothing):
+    the crop box from their boxes (or ``bbox``), and the person's landmark view from the human mask's box."""
+    if any(m is None for m in looks):
+        return 1
+    from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
+
+    boxes = [mask_box(m) * first_look for m in looks]  # photo px, to a block
+    side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
+    return choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
+
+
+def _reduce_known_masks(st, shape, bbox, pre, first_look: int) -> WorkScale:
+    """Both masks already at the photo's size (from ``instances``) -> the work scale, chosen and applied to them as
+    to mask files (``given_mask_files``)."""
+    some = lambda m: m if m.any() else None  # noqa: E731
+    k = _choose_k([some(sample_mask(m, first_look)) for m in st.masks], first_look, shape, bbox, pre)
+    if k > 1:
+        small = [some(sample_mask(m, k)) for m in st.masks]
+        if all(m is not None for m in small):
+            st.masks[0], st.masks[1] = small
+            return WorkScale(k, tuple(shape[:2]))
+    return WorkScale(1, tuple(shape[:2]))
 
 
 def _keypoints_to_work(kps, ws: WorkScale):
