@@ -269,3 +269,28 @@ def test_instances_are_worked_reduced_as_mask_files_are(reconstructor):
     (a, ka), (b, kb) = answers
     assert ka == kb == 2
     assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.rotation, b.rotation)
+
+
+def test_the_persons_mask_with_an_object_box_is_worked_reduced(reconstructor):
+    """The person's mask as a file and ``object_box``: the scale is chosen from the mask and the box, GrabCut cuts
+    the object from the reduced photo; at twice the size (each pixel repeated, the box mapped) the answer is the
+    same to the bit and the returned object mask is the smaller one's, each pixel repeated."""
+    from pathlib import Path
+
+    from hoitg.core.common.work_grid import mask_box
+    from hoitg.core.request.request import Request
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    img = cv2.imread(str(sample / "photo.jpg"))
+    hm, om = (cv2.imread(str(sample / f), 0) for f in ("human_mask.png", "object_mask.png"))
+    box = mask_box(om > 127) + [-6, -6, 12, 12]
+    answers = []
+    for r in (1, 2):
+        req = Request(_png(_repeat(img, r)), "stool", human_mask=_png(_repeat(hm, r)), refine="none",
+                      object_box=[float(v) for v in np.concatenate([box[:2] * r + (r - 1) / 2, box[2:] * r])])
+        res, masks = reconstructor(req, return_masks=True)
+        answers.append((res, masks))
+    (a, ma), (b, mb) = answers
+    assert a.masks["object"] == b.masks["object"] == "object_box" and (a.masks["work_scale"], b.masks["work_scale"]) == (1, 2)
+    assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.translation, b.translation)
+    assert np.array_equal(mb[1], _repeat(ma[1], 2))

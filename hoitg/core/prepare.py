@@ -84,9 +84,9 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
         raise InputError(422, str(e)) from None
     st = MaskState()
     img, ws = _photo_and_masks(st, pool or _Inline, data, header, hm_bytes, om_bytes, instances, object_name,
-                               shape, box, max_megapixels, pre, reduced_decode)
+                               shape, box, max_megapixels, pre, reduced_decode, obox)
     if ws.k > 1:  # from here on the reduced photo is the photo; the answer is put back in the photo's pixels
-        shape, box = ws.hw, ws.box_to_work(box)
+        shape, box, obox = ws.hw, ws.box_to_work(box), ws.box_to_work(obox)
         kps = _keypoints_to_work(kps, ws)
         real_camera = _camera_to_work(real_camera, ws)
     t_decode = time.perf_counter()
@@ -114,19 +114,21 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
 
 
 def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, object_name, shape, box,
-                     max_megapixels, pre, reduced_decode: bool):
+                     max_megapixels, pre, reduced_decode: bool, obox=None):
     """The photo decoded and the given masks read into ``st`` -> (the photo at its work scale, the WorkScale).
 
     The photo decodes at once, beside the masks (``pool``: the caller's, a Reconstructor's). Where both masks come
-    as files (or both from ``instances``) they choose the scale (hoitg.core.decode.work_scale), first read at
-    twice the scale a crop box of half the photo's shorter side would allow (at least 2, at most 8); with mask
-    files, a large JPEG then decodes in the DCT domain at that guessed scale (where the masks choose a larger one, the decoded photo is averaged down
-    further; a smaller one decodes it again)."""
+    as files (or both from ``instances``, or the person's as a file and the object's ``obox``) they choose the
+    scale (hoitg.core.decode.work_scale), first read at twice the scale a crop box of half the photo's shorter
+    side would allow (at least 2, at most 8); with files, a large JPEG then decodes in the DCT domain at that
+    guessed scale (where the masks choose a larger one, the decoded photo is averaged down further; a smaller
+    one decodes it again)."""
     kind, (sw, sh), orient = header[:3]
     guess = choose_scale(SPECULATED_CROP * min(shape[:2]), None, pre.crop_px, 0)
     both_files = hm_bytes is not None and om_bytes is not None
-    dct = WorkScale(guess if both_files and reduced_decode and kind == "jpeg" and max(sw, sh) > EARLY_DECODE_MAX_SIDE
-                    else 1, tuple(shape[:2]))
+    with_box = hm_bytes is not None and om_bytes is None and not instances and obox is not None
+    dct = WorkScale(guess if (both_files or with_box) and reduced_decode and kind == "jpeg"
+                    and max(sw, sh) > EARLY_DECODE_MAX_SIDE else 1, tuple(shape[:2]))
     decoding = pool.submit(decode_reduced, data, header, dct, max_megapixels)
     ws = WorkScale(1, tuple(shape[:2]))
     if both_files:
@@ -134,6 +136,10 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
                                      first_look=min(8, 2 * guess), beside=dct.k == 1)
         st.set(0, masks[0], "given", 1.0)
         st.set(1, masks[1], "given", 1.0)
+    elif with_box:
+        ws, human = _person_file_beside_box(hm_bytes, obox, shape, orient, max_megapixels, pre, box,
+                                            min(8, 2 * guess))
+        st.set(0, human, "given", 1.0)
     else:
         _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
         if st.sources == ["instances", "instances"]:
@@ -231,16 +237,34 @@ def given_mask_files(pool, hm_bytes: bytes, om_bytes: bytes, shape, orient: int,
     return WorkScale(1, tuple(shape[:2])), both(lambda f: f.full())
 
 
-def _choose_k(looks, first_look: int, shape, bbox, pre) -> int:
-    """The work scale from both masks read at every ``first_look``-th pixel (None: a mask that left nothing):
-    the crop box from their boxes (or ``bbox``), and the person's landmark view from the human mask's box."""
+def _choose_k(looks, first_look: int, shape, bbox, pre, object_box=None) -> int:
+    """The work scale from both masks read at every ``first_look``-th pixel (None: a mask that left nothing; with
+    ``object_box``, the object's box stands for its mask): the crop box from their boxes (or ``bbox``), and the
+    person's landmark view from the human mask's box."""
     if any(m is None for m in looks):
         return 1
     from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
 
     boxes = [mask_box(m) * first_look for m in looks]  # photo px, to a block
+    if object_box is not None:
+        boxes = [boxes[0], np.asarray(object_box, np.float64)]
     side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
     return choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
+
+
+def _person_file_beside_box(hm_bytes: bytes, obox, shape, orient: int, max_megapixels: float, pre, bbox,
+                            first_look: int):
+    """The person's mask as a file and the object's ``object_box`` -> (WorkScale, the person's mask at its size):
+    the scale chosen as for two mask files, the box in place of the object's mask (GrabCut then cuts it from
+    the reduced photo)."""
+    f = _MaskFile(hm_bytes, "human_mask", shape, orient, max_megapixels, pre.mask_threshold)
+    look = f.sampled(first_look)
+    k = _choose_k([look], first_look, shape, bbox, pre, obox)
+    if k > 1:
+        m = look if k == first_look else f.sampled(k)
+        if m is not None:
+            return WorkScale(k, tuple(shape[:2])), m
+    return WorkScale(1, tuple(shape[:2])), f.full()
 
 
 def _reduce_known_masks(st, shape, bbox, pre, first_look: int) -> WorkScale:
