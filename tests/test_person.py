@@ -343,30 +343,6 @@ def test_unet_masks_drop_specks_but_keep_split_objects():
     assert out.sum() == 1200 + 1000
 
 
-def test_landmarks_of_a_reduced_decode_are_in_the_photos_pixels():
-    """PersonResult.scaled maps a result found on a photo decoded at 1/r back to the photo: the landmarks found
-    on the half-size astronaut, scaled, land within a few pixels of those found on the full photo."""
-    pytest.importorskip("skimage")
-    from hoitg.core.bundle.bundle import Bundle
-    from hoitg.core.masks.person import PersonModel
-    from hoitg.core.bundle.probe import person_photo
-    from hoitg.core.decode.image import decode_image
-    from hoitg.service.settings import default_export_dir
-
-    b = Bundle.load(default_export_dir())
-    files = b.manifest["person_model"]["files"]
-    pm = PersonModel(b.root / files["detector"], b.root / files["landmarks"], threads=2)
-    jpg = person_photo(3840, 2160)
-    full = pm.run(decode_image(jpg))
-    half = pm.run(decode_image(jpg, reduce=2)).scaled(2)
-    seen = full.visibility > 0.9
-    err = np.linalg.norm(full.landmarks_px[seen, :2] - half.landmarks_px[seen, :2], axis=1)
-    # (the landmark model's own jitter between two resolutions is a few px; a wrong scale would be hundreds)
-    assert seen.sum() >= 10 and np.median(err) < 5.0 and np.percentile(err, 80) < 15, err
-    assert np.allclose(full.box_xyxy, half.box_xyxy, atol=0.03 * (full.box_xyxy[3] - full.box_xyxy[1])) and half.mask_prob is None
-    assert abs(full.region.w - half.region.w) < 0.03 * full.region.w
-
-
 def test_the_converter_rebuilds_the_shipped_person_model_exactly(tmp_path):
     """hoitg.model.export.tflite_onnx (one function per operator) converts MediaPipe's two TFLite files into the
     graphs the bundle ships: the same nodes in the same order, the same initialisers bit for bit."""

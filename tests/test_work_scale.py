@@ -211,7 +211,7 @@ def test_mask_warnings_of_a_reduced_photo_count_the_photos_pixels():
     hm[100:200, 50:100] = True
     om[10:12, 300:303] = True  # 6 px, far from the person
     w1 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape)
-    w4 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape, k=4)
+    w4 = mask_warnings([hm, om], ["given", "given"], [1.0, 1.0], hm.shape, scale=4)
     assert any("tiny (6 px" in w for w in w1) and any("tiny (96 px" in w for w in w4)
     assert any("more than 15 px apart" in w for w in w1) and any("more than 60 px apart" in w for w in w4)
 

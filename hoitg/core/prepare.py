@@ -141,7 +141,7 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
                                             min(8, 2 * guess))
         st.set(0, human, "given", 1.0)
     else:
-        _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
+        _given_masks(st, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre)
         if st.sources == ["instances", "instances"]:
             ws = _reduce_known_masks(st, shape, box, pre, min(8, 2 * guess))
     img = decoding.result()
@@ -150,22 +150,14 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
     return decode_reduced(data, header, ws, max_megapixels), ws
 
 
-def _given_masks(st, pool, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre) -> None:
-    """The masks a request sends (PNG files, else COCO instances) into the mask state ``st``."""
+def _given_masks(st, hm_bytes, om_bytes, instances, object_name, shape, orient, max_megapixels, pre) -> None:
+    """The masks a request sends (one PNG file, else COCO instances) into the mask state ``st``."""
     from hoitg.core.masks import instances as inst
 
-    if hm_bytes is not None or om_bytes is not None:
-        given = [(k, raw, what) for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask")))
-                 if raw is not None]
-        # two PNG masks decode at once (OpenCV lets go of the GIL): ~6 ms each at 1080p
-        decode = lambda g: binarise_mask(decode_image(g[1], g[2], max_megapixels, grayscale=True), shape,  # noqa: E731
-                                         g[2], orient, pre.mask_threshold)
-        # the first on the pool (beside the photo), the last here: three decodes on two cores, none waiting
-        pending = [pool.submit(decode, g) for g in given[:-1]]
-        last = decode(given[-1])
-        decoded = [f.result() for f in pending] + [last]
-        for (k, _, _), m in zip(given, decoded):
-            st.set(k, m, "given", 1.0)
+    if hm_bytes is not None or om_bytes is not None:  # one of them (two files are read by given_mask_files)
+        for k, (raw, what) in enumerate(((hm_bytes, "human_mask"), (om_bytes, "object_mask"))):
+            if raw is not None:
+                st.set(k, _MaskFile(raw, what, shape, orient, max_megapixels, pre.mask_threshold).full(), "given", 1.0)
     elif instances:
         found = list(inst.pick_masks(inst.parse_instances(instances), object_name, shape))
         if found[0] is None and found[1] is None:
@@ -192,7 +184,8 @@ class _MaskFile:
     def full(self) -> np.ndarray:
         """bool [H, W]; 422 where it is empty or of another size than the photo."""
         if self._full is None:
-            gray = self._read(1)  # (rows already inflated for a first look are not inflated again)
+            # rows already inflated for a first look are not inflated again; else OpenCV's decode (a little faster)
+            gray = self._read(1) if isinstance(self._rows, PngRows) else None
             if gray is None:
                 gray = decode_image(self.raw, self.what, self.max_megapixels, grayscale=True, header=self.header)
             self._full = binarise_mask(gray, self.shape, self.what, self.orient, self.threshold)

@@ -100,9 +100,8 @@ def decode_reduced(data: bytes, header, ws, max_megapixels: float) -> np.ndarray
     kind, (w, h), orient = header[:3]
     k = ws.k
     if k > 1 and kind == "jpeg" and (orient == 1 or (w % k == 0 and h % k == 0)):
-        check_pixels(w, h, "image", max_megapixels)
-        img = _turbo_jpeg(data, w, h, k, orient)
-        if img is not None and img.shape[:2] == tuple(ws.hw):
+        img = decode_image(data, "image", max_megapixels, header=header, reduce=k)
+        if img.shape[:2] == tuple(ws.hw):
             return img
     return reduce_image(decode_image(data, "image", max_megapixels, header=header), k)
 

@@ -23,11 +23,10 @@ APART_FRACTION = 0.03  # of the photo's diagonal: masks farther apart "barely to
 LOW_PERSON_CONFIDENCE = 0.7  # the person model's calibrated confidence (its score 0.6)
 
 
-def mask_warnings(masks, sources, confidence, image_shape, boxes=None, k: int = 1) -> list[str]:
-    """``k``: the masks are the photo's reduced by k (hoitg.core.decode.work_scale): the pixels the warnings
-    count are the photo's."""
+def mask_warnings(masks, sources, confidence, image_shape, boxes=None, scale: int = 1) -> list[str]:
+    """``scale``: the masks are the photo's reduced by that (hoitg.core.decode.work_scale): the pixels the
+    warnings count are the photo's."""
     h, w = image_shape[:2]
-    scale = k
     boxes = boxes or mask_boxes(masks)
     out = []
     names = ("human", "object")
@@ -78,7 +77,7 @@ def _within(a: np.ndarray, b: np.ndarray, d: int, boxes) -> bool:
 LANDMARKS_ON_MASK = 0.6  # share of the visible landmarks that must lie on (near) the given person mask
 
 
-def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None, reduce: int = 1):
+def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None):
     """The person model's landmarks for the person of ``person_mask`` (or anyone, without one) ->
     (PersonResult or None, a warning or None): landmarks mostly off the given mask are another
     person's (or a wrong detection) and are not used.
@@ -86,10 +85,7 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     (Tried in session 6: running the landmark model on the mask's own region where the detector
     finds nobody. On the first 50 fresh renders it fitted 48% of the people instead of 30% and made
     the 3D worse: PA-MPJPE +4.5%, Chamfer +4% / +9%, object translation +14%; not kept.)"""
-    def in_photo(p):  # ``img`` was decoded at 1/reduce: back to the photo's pixels
-        return p.scaled(reduce) if p is not None and reduce > 1 else p
-
-    person = in_photo(person_model.run(img))
+    person = person_model.run(img)
     if person is None or person_mask is None:
         return person, None
     share = landmarks_on_mask(person, person_mask)
@@ -99,9 +95,9 @@ def find_landmarks(person_model, img: np.ndarray, person_mask: np.ndarray | None
     # else (the detector keys on faces: a person seen from behind) the landmark model on the mask's box; kept
     # only where those landmarks lie on the mask
     x, y, bw, bh = mask_box(person_mask)
-    xyxy = np.array([x, y, x + bw, y + bh]) / reduce
+    xyxy = np.array([x, y, x + bw, y + bh])
     for find in (lambda: person_model.run(img, prefer_xyxy=xyxy), lambda: person_model.run_in_box(img, xyxy)):
-        other = in_photo(find())
+        other = find()
         if other is not None and landmarks_on_mask(other, person_mask) >= LANDMARKS_ON_MASK:
             return other, None
     return None, (f"the person model's landmarks lie mostly off the given human mask ({100 * share:.0f}% on it): "

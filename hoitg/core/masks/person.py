@@ -107,20 +107,6 @@ class PersonResult:
     def mask(self) -> np.ndarray:
         return self.mask_prob > PERSON_PROBABILITY
 
-    def scaled(self, r: int) -> "PersonResult":
-        """The result of a photo decoded at 1/``r``, in the full photo's pixels (reduced pixel i covers photo
-        pixels [r i, r i + r), so its centre is r i + (r - 1) / 2). For landmarks only: the mask, at the
-        reduced size, is left out (``mask_prob`` None)."""
-        from dataclasses import replace
-
-        off = (r - 1) / 2
-        lm = self.landmarks_px.copy()
-        lm[:, :2] = lm[:, :2] * r + off
-        lm[:, 2] *= r  # z is on x's scale
-        g = self.region
-        return replace(self, box_xyxy=self.box_xyxy * r + off, landmarks_px=lm, mask_prob=None,
-                       region=Region(g.cx * r + off, g.cy * r + off, g.w * r, g.h * r, g.rotation))
-
 
 def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -80, 80)))
