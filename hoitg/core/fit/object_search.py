@@ -618,13 +618,41 @@ def network_score(iou: float, trust: float, pen: float, upright: float = 0.0) ->
     return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - upright
 
 
-def score_pose(scene: Scene, r, t):
-    """-> (score, iou, contact m or None, penetration m) of a search candidate (module docstring)."""
-    p3 = scene.pts @ r.T + t
+def score_pose(scene: Scene, r, t, beat: float | None = None):
+    """-> (score, iou, contact m or None, penetration m) of a search candidate (module docstring). ``beat``: a
+    score the candidate must exceed to matter; where it cannot even without penetration, the penetration (the
+    costly term: 2,000 nearest-vertex queries) is not computed and the score and penetration are None."""
+    return _penetrated(scene, r, t, *_unsunk(scene, r, t), beat)
+
+
+def _unsunk(scene: Scene, r, t):
+    """-> (the score without its penetration term, iou, contact m or None): an upper bound of the score (the
+    penetration's cost is >= 0, and subtracting it too cannot raise the rounded result)."""
     iou = _fine_iou(scene, r, t)
-    c = scene.contact_m(p3)
+    c = scene.contact_m(scene.pts @ r.T + t)
+    return iou - contact_penalty(c) - scene.upright(r), iou, c
+
+
+def _penetrated(scene: Scene, r, t, bound, iou, c, beat=None):
+    if beat is not None and bound <= beat:
+        return None, iou, c, None
     pen = scene.sunk_m(r, t)
     return iou - contact_penalty(c) - penetration_penalty(pen) - scene.upright(r), iou, c, pen
+
+
+def _best_scored(scene: Scene, cands: list, ks, n: int):
+    """-> (the ``n`` best ``(score, k)`` of the candidates ``cands[k]``, k in ``ks``, highest first, ties by k as
+    ``sorted(..., reverse=True)`` orders them; {k: score_pose} of those scored). They are scored in the order of
+    their upper bound (``_unsunk``); once a bound cannot enter the n best, no later one can, and their
+    penetration is never computed."""
+    bounds = {k: _unsunk(scene, *cands[k]) for k in ks}
+    top, scored = [], {}
+    for b, k in sorted(((v[0], k) for k, v in bounds.items()), reverse=True):
+        if len(top) >= n and (b, k) < top[-1]:
+            break
+        scored[k] = _penetrated(scene, *cands[k], *bounds[k])
+        top = sorted(top + [(scored[k][0], k)], reverse=True)[:n]
+    return top, scored
 
 
 def rescore(scene: Scene, fit: ObjectFit, r, t):
@@ -675,7 +703,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     pre = [ious[h] - upright[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t))
            for (r, t), h in zip(cands, order)]
     first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
-    cands_scored = sorted(((score_pose(scene, *cands[k])[0], k) for k in first), reverse=True)[: budget.refine_top]
+    cands_scored, scored = _best_scored(scene, cands, first, budget.refine_top)
     # the network's candidate: its answer fitted locally (``local``, see hoitg.core.fit.refine.fit_object), else as
     # it is. How well it agrees with the mask sets the trust in it.
     r_nl, t_nl = local if local is not None else (r_net, t_net)
@@ -690,9 +718,9 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
     for _, k in cands_scored:
         r, t = cands[k]
-        for rr, tt in ((r, t), _refine_local(scene, *_rounded(r, t), budget.max_nfev)):
-            s, iou, c, pen = score_pose(scene, rr, tt)
-            if s > best.score + 1e-9:
+        rt = _refine_local(scene, *_rounded(r, t), budget.max_nfev)
+        for (rr, tt), (s, iou, c, pen) in (((r, t), scored[k]), (rt, score_pose(scene, *rt, beat=best.score + 1e-9))):
+            if s is not None and s > best.score + 1e-9:
                 best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
     best = settle(scene, best)
     if human_shift_cost is not None:
