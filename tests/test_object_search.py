@@ -312,3 +312,40 @@ def test_the_upright_penalty_grows_with_the_tilt_from_the_nearer_vertical():
     assert np.isclose(pen[3], W_UPRIGHT) and np.isclose(pen[4], W_UPRIGHT)
     scene.sphere = True
     assert not scene.upright_penalty(rots).any()
+
+
+def test_the_refined_few_are_the_best_scored_though_most_penetrations_are_never_computed(person):
+    """``_best_scored`` ranks candidates by an upper bound (the score without its penetration term) and computes
+    the penetration (2,000 nearest-vertex queries) only while a candidate can still enter the best n: on a box
+    in front of the belly placed at 24 depths and offsets, some sunk deep into the body, its best n are those of
+    scoring every candidate in full (the same scores to the bit, the same order), with fewer penetrations
+    computed; ``score_pose(beat=)`` skips only candidates whose score could not exceed ``beat``."""
+    from hoitg.core.fit.object_search import W_PENETRATION, Scene, _best_scored, score_pose
+    from hoitg.core.common.joints import JOINT_NAMES
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["boxmedium"]
+    belly = joints[JOINT_NAMES.index("spine1")]
+    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
+    t_true = np.array([belly[0], belly[1], front - float(np.ptp(tmpl.vertices[:, 2])) / 2 - 0.005])
+    om = render(tmpl.vertices + t_true, tmpl.faces)
+    hm = render(human_v, faces) & ~om
+    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+    rng = np.random.default_rng(3)
+    cands = [(rotation_from_vector(rng.normal(size=3) * 0.1), t_true + np.r_[rng.normal(size=2) * 0.03, dz])
+             for dz in np.linspace(-0.04, 0.12, 24)]
+    full = {k: score_pose(scene, *c) for k, c in enumerate(cands)}
+    assert max(v[3] for v in full.values()) > 0.05  # some sink deep: their penetration's cost reorders them
+    calls = []
+    sunk = scene.sunk_m
+    scene.sunk_m = lambda r, t: calls.append(1) or sunk(r, t)
+    for n in (1, 3, 8):
+        calls.clear()
+        top, scored = _best_scored(scene, cands, range(len(cands)), n)
+        assert top == sorted(((v[0], k) for k, v in full.items()), reverse=True)[:n]
+        assert all(scored[k] == full[k] for k in scored)
+        assert len(calls) == len(scored) < len(cands)
+    for k, (s, iou, c, pen) in full.items():
+        assert score_pose(scene, *cands[k], beat=s - 1e-6) == (s, iou, c, pen)
+        # the bound is the score plus the penetration's cost, at most W_PENETRATION
+        assert score_pose(scene, *cands[k], beat=s + W_PENETRATION + 1e-6) == (None, iou, c, None)
