@@ -79,10 +79,15 @@ BONES = [("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_
 def attachments(body: BodyLBS) -> np.ndarray:
     """For each of the 73 joints, the joint whose rigid motion moves it: a skeleton joint moves
     with its parent's bone (the pelvis with itself), a vertex keypoint with the joint that skins
-    it most (the head for the face, the feet for toes and heels)."""
-    att = np.array([max(p, 0) for p in body.parents] + [0] * (len(JOINT_NAMES) - len(body.parents)))
-    w = body.keypoint_regressor @ body.lbs_weights.astype(np.float64)  # [21, J]
-    att[len(body.parents):] = np.argmax(w, 1)  # finger tips: their last finger joint
+    it most (the head for the face, the feet for toes and heels). Computed once per body (a 21 x V x J
+    product: 13 ms a fit otherwise, and a request runs two or three fits), read-only."""
+    att = getattr(body, "_pose_attachments", None)
+    if att is None:
+        att = np.array([max(p, 0) for p in body.parents] + [0] * (len(JOINT_NAMES) - len(body.parents)))
+        w = body.keypoint_regressor @ body.lbs_weights.astype(np.float64)  # [21, J]
+        att[len(body.parents):] = np.argmax(w, 1)  # finger tips: their last finger joint
+        att.flags.writeable = False
+        body._pose_attachments = att
     return att
 
 
