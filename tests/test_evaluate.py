@@ -113,3 +113,32 @@ def test_rotation_error_of_a_known_rotation():
     turn = Rotation.from_rotvec(np.radians(30) * np.array([0.6, 0, 0.8])).as_matrix()
     assert rotation_error_deg(r, turn @ r) == pytest.approx(30, abs=1e-6)
     assert rotation_error_deg(r, r) == pytest.approx(0, abs=1e-5)
+
+
+def test_adds_splits_into_the_depth_the_offset_and_the_rotation():
+    """``adds_parts``: an answer whose offset from the pelvis is off only in depth is exact once its depth is the
+    truth's; one off sideways too is exact only with its whole offset the truth's; with a wrong rotation as well, the
+    ADD-S left with the true offset is that of the rotation alone (a cube turned 90 degrees about an axis: 0, its
+    symmetry; turned 45 degrees: the distance of its corners' turn)."""
+    from hoitg.model.training.evaluate import adds_m, adds_parts
+
+    g = np.linspace(-0.1, 0.1, 5)
+    cube = np.array([[x, y, z] for x in g for y in g for z in g])  # a 20 cm cube's grid of points
+    rel_gt = np.array([0.1, -0.2, -0.4])
+    gt = cube + rel_gt
+    for err, want in (([0.0, 0.0, 0.07], (0.0, 0.0)), ([0.03, 0.0, 0.07], (None, 0.0))):
+        err = np.array(err)
+        full, depth, offset = adds_parts(cube, np.eye(3), rel_gt + err, gt, err)
+        assert full > 0.02
+        assert offset == pytest.approx(0.0, abs=1e-12)
+        if want[0] is not None:
+            assert depth == pytest.approx(0.0, abs=1e-12)
+        else:
+            assert depth == pytest.approx(adds_m(cube + rel_gt + [0.03, 0, 0], gt), abs=1e-12) and depth > 0.005
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    r45 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    r90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    err = np.array([0.05, 0.02, 0.1])
+    assert adds_parts(cube, r90, rel_gt + err, gt, err)[2] == pytest.approx(0.0, abs=1e-12)
+    assert adds_parts(cube, r45, rel_gt + err, gt, err)[2] == pytest.approx(adds_m(cube @ r45.T + rel_gt, gt), abs=1e-12)
+    assert adds_m(cube @ r45.T + rel_gt, gt) > 0.005

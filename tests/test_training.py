@@ -180,3 +180,5 @@ def test_adds_in_the_photos_camera_differs_from_the_pelvis_relative_one_by_the_p
     assert 0 < scene["object_adds_abs_cm"] <= scene["object_adds_cm"] + scene["pelvis_error_cm"] + 1e-6
     assert abs(scene["object_adds_abs_cm"] - scene["object_adds_cm"]) > 0.1  # it is another measure
     assert 0.0 <= scene["object_adds_abs_recall"] <= 1.0
+    for k in ("object_adds_recall_true_depth", "object_adds_recall_true_offset"):  # the same in either camera
+        assert 0.0 <= virtual[k] <= 1.0 and virtual[k] == scene[k]

@@ -147,6 +147,9 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     res = aggregate(rows)
     if rows and "object_adds_correct" in rows[0]:
         res["object_adds_recall"] = float(np.mean([r["object_adds_correct"] for r in rows]))
+        # the recall were the object's depth relative to the pelvis, or its whole offset from it, the truth's
+        for k in ("true_depth", "true_offset"):
+            res[f"object_adds_recall_{k}"] = float(np.mean([r[f"object_adds_{k}_correct"] for r in rows]))
     if rows and "object_adds_abs_correct" in rows[0]:  # --camera scene: the same in the photo's camera
         res["object_adds_abs_recall"] = float(np.mean([r["object_adds_abs_correct"] for r in rows]))
     res.update(extra, start=start)
@@ -322,9 +325,11 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
                     contact_on=contact_on)
     tv = tmpl.vertices
     pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
-    adds = adds_m(tv @ pr.T + rel, go - pelvis_gt)  # go: the true object in the camera
+    adds, adds_true_depth, adds_true_offset = adds_parts(tv, pr, rel, go - pelvis_gt, t_vec)  # go: in the camera
     diameter = object_diameter(tv)
     row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
+               object_adds_true_depth_correct=float(adds_true_depth < 0.1 * diameter),
+               object_adds_true_offset_correct=float(adds_true_offset < 0.1 * diameter),
                object_rotation_error_deg=r_err, object_translation_error_cm=t_err,
                object_translation_error_depth_cm=float(abs(t_vec[2]) * 100),
                object_translation_error_lateral_cm=float(np.linalg.norm(t_vec[:2]) * 100),
@@ -402,6 +407,16 @@ def wrong_start(res, seed: int, shift_m: float = 0.30) -> None:
     res.object_vertices = res.object_template_vertices @ r.T + t
 
 
+def adds_parts(tmpl_v, r_pred, rel_pred, gt_v, rel_err):
+    """-> the ADD-S (m) of the answer (the template at ``r_pred``, ``rel_pred``: relative to the pelvis) against
+    the true object ``gt_v`` (relative to the true pelvis), and the same with the answer's offset from the pelvis
+    corrected by ``rel_err`` (answer minus truth) along the camera's z axis only (its depth made the truth's),
+    and wholly (the truth's offset: what the rotation alone leaves): where the misses come from."""
+    v = tmpl_v @ np.asarray(r_pred, np.float64).T + rel_pred
+    e = np.asarray(rel_err, np.float64)
+    return adds_m(v, gt_v), adds_m(v - [0.0, 0.0, e[2]], gt_v), adds_m(v - e, gt_v)
+
+
 def adds_m(pred: np.ndarray, gt: np.ndarray) -> float:
     """ADD-S (BOP): the mean distance of each predicted object point to the nearest ground-truth one (blind to
     the object's symmetries), in metres."""
@@ -477,7 +492,8 @@ def evaluate_arguments(p) -> None:
                    help="with --refine: start the refinement from the network's object pose, or from a wrong one "
                         "(a random rotation, the translation moved 30 cm: how well the object fit recovers; "
                         "object_adds_recall says in how many scenes the object ends correct by ADD-S < 10%% of "
-                        "its diameter)")
+                        "its diameter; object_adds_recall_true_depth and _true_offset, in how many it would with "
+                        "its depth, or its whole offset, relative to the pelvis the truth's: where misses come from)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
