@@ -294,3 +294,58 @@ def test_the_persons_mask_with_an_object_box_is_worked_reduced(reconstructor):
     assert a.masks["object"] == b.masks["object"] == "object_box" and (a.masks["work_scale"], b.masks["work_scale"]) == (1, 2)
     assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.translation, b.translation)
     assert np.array_equal(mb[1], _repeat(ma[1], 2))
+
+
+def _astronaut(w=1920, h=1080):
+    from hoitg.core.bundle.probe import person_photo
+
+    return cv2.imdecode(np.frombuffer(person_photo(w, h), np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_a_large_photo_without_masks_is_worked_at_the_guessed_scale(reconstructor):
+    """A photo only, and a photo with ``object_box`` (no mask sent): a large one is worked at the scale guessed
+    from its size before any mask exists (the person model, GrabCut and the U-Net see views smaller than either).
+    The 1080p astronaut at twice its size (each pixel repeated, PNG) is worked at 1/2, exactly the 1080p photo: the
+    masks the chain finds, the 3D answer and the fits are the 1080p request's to the bit, the pixel fields mapped
+    x -> 2 x + 0.5."""
+    from hoitg.core.request.request import Request
+
+    img = _astronaut()
+    box = np.array([560.0, 600.0, 300.0, 300.0])
+    for fields in ({}, {"object_box": box}):
+        answers = []
+        for r in (1, 2):
+            kw = {k: [float(v) for v in np.concatenate([b[:2] * r + (r - 1) / 2, b[2:] * r])] for k, b in fields.items()}
+            res, masks = reconstructor(Request(_png(_repeat(img, r)), "backpack", refine="all", **kw), return_masks=True)
+            answers.append((res, masks))
+        (a, ma), (b, mb) = answers
+        assert (a.masks["work_scale"], b.masks["work_scale"]) == (1, 2)
+        assert a.masks["source"] == b.masks["source"] and "given" not in a.masks["source"]
+        assert all(np.array_equal(y, _repeat(x, 2)) for x, y in zip(ma, mb))
+        assert np.array_equal(a.rotation, b.rotation) and np.array_equal(a.translation, b.translation)
+        assert np.array_equal(a.human_vertices, b.human_vertices) and np.array_equal(a.joints, b.joints)
+        ja, jb = a.to_answer(), b.to_answer()
+        assert np.allclose(jb["crop_box_px"][:2], np.multiply(ja["crop_box_px"][:2], 2) + 0.5)
+        assert np.isclose(jb["crop_box_px"][2], 2 * ja["crop_box_px"][2])
+        la, lb = np.array(ja["person"]["landmarks_px"]), np.array(jb["person"]["landmarks_px"])
+        assert np.allclose(lb[:, :2], 2 * la[:, :2] + 0.5, atol=0.03)
+        assert ja["agreement"] == jb["agreement"] and ja["refine"]["object_fit"] == jb["refine"]["object_fit"]
+
+
+def test_a_person_too_small_for_the_guessed_scale_is_worked_again_at_the_scale_the_masks_allow(reconstructor):
+    """A 2400x2100 photo only, the person small in it: the guessed scale (1/2, from a crop box of half the photo's
+    shorter side) would leave the person's crop box under the network's 512 px, so the photo is worked again at
+    the scale the masks found allow (here 1/1): the answer is the one of the photo decoded and worked in full, to
+    the bit."""
+    from hoitg.core.request.request import Request
+
+    canvas = np.full((2100, 2400, 3), 150, np.uint8)  # a plain wall, the person about 550 px tall on it
+    canvas[1400:1950, 1500:2050] = _astronaut(550, 550)
+    photo = _png(canvas)
+    res, masks = reconstructor(Request(photo, "backpack", refine="none"), return_masks=True)
+    full, full_masks = replace_reconstructor(reconstructor, reduced_decode=False)(
+        Request(photo, "backpack", refine="none"), return_masks=True)
+    assert res.masks["work_scale"] == full.masks["work_scale"] == 1
+    assert res.crop_box[2] / 2 < 512  # at the guessed 1/2 the crop box would be under the network's input
+    assert np.array_equal(res.human_vertices, full.human_vertices) and np.array_equal(res.translation, full.translation)
+    assert all(np.array_equal(x, y) for x, y in zip(masks, full_masks))

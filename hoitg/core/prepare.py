@@ -85,21 +85,25 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     st = MaskState()
     img, ws = _photo_and_masks(st, pool or _Inline, data, header, hm_bytes, om_bytes, instances, object_name,
                                shape, box, max_megapixels, pre, reduced_decode, obox)
-    if ws.k > 1:  # from here on the reduced photo is the photo; the answer is put back in the photo's pixels
-        shape, box, obox = ws.hw, ws.box_to_work(box), ws.box_to_work(obox)
-        kps = _keypoints_to_work(kps, ws)
-        real_camera = _camera_to_work(real_camera, ws)
+    photo = (shape, box, obox, kps, real_camera)  # in the photo's pixels
+    shape, box, obox, kps, real_camera = _to_work(ws, *photo)
     t_decode = time.perf_counter()
     pm = getattr(segmenter, "person_model", None)
     wants_person = want_landmarks and kps is None and pm is not None
-    seg_s = 0.0
-    if any(m is None for m in st.masks):  # without segmenters the chain still runs GrabCut in object_box
-        seg_s = (segmenter if segmenter is not None else MaskChain()).run(img, st, object_id, object_name, obox)
-    landmark_warning = None
-    if wants_person and st.person is None and not st.person_model_ran:
-        t = time.perf_counter()
-        st.person, landmark_warning = find_landmarks(pm, img, st.masks[0])
-        seg_s += time.perf_counter() - t
+    chain = segmenter if segmenter is not None else MaskChain()
+    seg_s, landmark_warning = _segment(chain, img, st, object_id, object_name, obox, pm if wants_person else None)
+    if ws.k > 1 and "given" not in st.sources and "instances" not in st.sources:
+        # the scale was guessed before any mask existed (a photo only, or object_box): where the masks the chain
+        # found need a larger crop of the photo than that scale keeps, the photo is worked again at the scale
+        # they allow (the models' own inputs are smaller than either: the masks come out alike)
+        k = _scale_masks_allow(st.masks, ws.k, photo[0], photo[1], pre, photo[2])
+        if k < ws.k:
+            t = time.perf_counter()
+            ws, st = WorkScale(k, tuple(photo[0][:2])), MaskState()
+            img = decode_reduced(data, header, ws, max_megapixels)
+            shape, box, obox, kps, real_camera = _to_work(ws, *photo)
+            landmark_warning = _segment(chain, img, st, object_id, object_name, obox, pm if wants_person else None)[1]
+            seg_s += time.perf_counter() - t  # the second decoding counts as the masks' work
     boxes = mask_boxes(st.masks)
     if st.masks[0] is None and st.person_model_ran:
         raise InputError(422, "no person found in the photo: the person model saw none. Send the person's mask "
@@ -111,6 +115,43 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     prep = prepare(img, st.masks[0], st.masks[1], box, 1, shape, pre, boxes)
     prep.scale = ws
     return prep, st.masks, info, t_decode
+
+
+def _to_work(ws: WorkScale, shape, box, obox, kps, camera):
+    """The request's pixel fields (photo px) in the photo reduced by ``ws.k``: from there on the reduced photo is
+    the photo; the answer is put back in the photo's pixels (``Result.to_photo_pixels``)."""
+    if ws.k == 1:
+        return shape, box, obox, kps, camera
+    return ws.hw, ws.box_to_work(box), ws.box_to_work(obox), _keypoints_to_work(kps, ws), _camera_to_work(camera, ws)
+
+
+def _segment(chain, img, st, object_id: int, object_name: str, obox, person_model=None):
+    """The masks still missing, from ``chain`` (without segmenters it still runs GrabCut in ``obox``), and the
+    person model's landmarks where ``person_model`` is given and the chain did not run it -> (seconds, the
+    landmarks' warning or None)."""
+    seg_s, warning = 0.0, None
+    if any(m is None for m in st.masks):
+        seg_s = chain.run(img, st, object_id, object_name, obox)
+    if person_model is not None and st.person is None and not st.person_model_ran:
+        t = time.perf_counter()
+        st.person, warning = find_landmarks(person_model, img, st.masks[0])
+        seg_s += time.perf_counter() - t
+    return seg_s, warning
+
+
+def _scale_masks_allow(masks, k: int, shape, bbox, pre, object_box=None) -> int:
+    """The work scale the masks found in the photo reduced by ``k`` allow (``choose_scale`` on their crop box and
+    the person's landmark view, in photo px); ``k`` where no person's mask was found (nothing to go by)."""
+    from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
+
+    found = [m if m is not None and m.any() else None for m in masks]
+    if found[0] is None:
+        return k
+    boxes = [mask_box(m) * k for m in found if m is not None]  # photo px, to a block
+    if object_box is not None:
+        boxes.append(np.asarray(object_box, np.float64))
+    side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
+    return min(k, choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX))
 
 
 def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, object_name, shape, box,
@@ -127,10 +168,13 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
     guess = choose_scale(SPECULATED_CROP * min(shape[:2]), None, pre.crop_px, 0)
     both_files = hm_bytes is not None and om_bytes is not None
     with_box = hm_bytes is not None and om_bytes is None and not instances and obox is not None
-    dct = WorkScale(guess if (both_files or with_box) and reduced_decode and kind == "jpeg"
-                    and max(sw, sh) > EARLY_DECODE_MAX_SIDE else 1, tuple(shape[:2]))
+    # no mask at all (a photo only, or object_box): the models that make them see views far smaller than the photo,
+    # so it is worked at the guessed scale from the start (prepare_inputs works it again where their masks need less)
+    unmasked = hm_bytes is None and om_bytes is None and not instances
+    large = reduced_decode and max(sw, sh) > EARLY_DECODE_MAX_SIDE
+    dct = WorkScale(guess if large and (both_files or with_box or unmasked) and kind == "jpeg" else 1, tuple(shape[:2]))
     decoding = pool.submit(decode_reduced, data, header, dct, max_megapixels)
-    ws = WorkScale(1, tuple(shape[:2]))
+    ws = WorkScale(guess if large and unmasked else 1, tuple(shape[:2]))
     if both_files:
         ws, masks = given_mask_files(pool, hm_bytes, om_bytes, shape, orient, max_megapixels, pre, box,
                                      first_look=min(8, 2 * guess), beside=dct.k == 1)
