@@ -311,14 +311,15 @@ class Scene:
     (depth map and nearby vertices), the touching parts' points."""
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
-                 seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False):
+                 seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None):
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]
         self.pts_dense = surface_samples(tmpl_v, tmpl_f, 2000, seed + 1)
-        self.hv, self.hn = np.asarray(human_v, np.float64), vertex_normals(np.asarray(human_v, np.float64), human_f)
+        self.hv = np.asarray(human_v, np.float64)
+        self.hn = vertex_normals(self.hv, human_f) if human_normals is None else np.asarray(human_normals, np.float64)
         self.contact_sets = _contact_sets(joints, parts)
         # which of the point sets is a hand (both_hands/hands give one set per hand)
         self.hand_set = [h for p in parts for h in ([True, True] if p == "hands" else [p.endswith("_hand")])]
@@ -663,10 +664,11 @@ def rescore(scene: Scene, fit: ObjectFit, r, t):
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
                   joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
-                  human_shift_cost=None, object_box=None, extra_rotations=()) -> ObjectFit | None:
+                  human_shift_cost=None, object_box=None, extra_rotations=(), human_normals=None) -> ObjectFit | None:
     """The object's R, T from a global search (module docstring); None without an object mask.
     ``human_shift_cost(d) -> how much the person's mask agreement falls with the person moved by d``: where
-    the chosen pose still sinks into the body, the person may move a little out of it (``separate``)."""
+    the chosen pose still sinks into the body, the person may move a little out of it (``separate``).
+    ``human_normals``: the body's vertex normals where the caller has them."""
     if om is None or om.sum() < 12:
         return None
     budget = Budget.for_mode(mode)
@@ -677,7 +679,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         parts, source = list(contact), "request"
     up_dirs = vertical_dirs(j)
     scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
-                  contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES)
+                  contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES, human_normals=human_normals)
     r_net = np.asarray(r_net, np.float64)
     t_net = np.asarray(t_net, np.float64)
     rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations)

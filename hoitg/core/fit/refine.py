@@ -294,8 +294,8 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         hv = human_v + d if new_v is None else new_v
         jv = joints + d if new_j is None else new_j
-        r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv,
-                                     human_f)
+        hn = vertex_normals(hv, human_f)  # the fits' body surface: the network candidate's and the search's
+        r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, hn)
         h_now = h_sil
         iou_now = masked_iou(h_now, hw, ow, valid) if hw is not None else None
         z_h = float(np.median(hv[:, 2]))
@@ -309,7 +309,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
-                            human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned)
+                            human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned, human_normals=hn)
         if fit is not None and fit.human_shift is not None:  # the joint step moved the person out of the object
             d = d + fit.human_shift
             used["human"] = True
@@ -330,7 +330,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
                    object_report)
 
 
-def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, human_f):
+def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, hn):
     """The network's object pose fitted locally (``fit_object``: bounded changes, the network's contact
     kept), kept where it raises the mask IoU: the network's candidate in the object search."""
     d0, _ = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
@@ -338,8 +338,7 @@ def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, v
     if len(contact) > 60:
         contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
     occluder = hw if hw is not None else h_sil
-    r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, vertex_normals(hv, human_f),
-                        contact, d0[contact], max_nfev=8)
+    r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, hn, contact, d0[contact], max_nfev=8)
     o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
     if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
         return r1, t1
