@@ -112,7 +112,7 @@ def prepare_inputs(data: bytes, hm_bytes: bytes | None, om_bytes: bytes | None, 
     info.update(keypoints=kps, work_scale=ws.k, camera=real_camera)
     if st.sources[1] == "object_box":  # the box the object's mask was cut from: evidence for the object fit too
         info["object_box"] = [float(v) for v in obox]
-    prep = prepare(img, st.masks[0], st.masks[1], box, 1, shape, pre, boxes)
+    prep = prepare(img, st.masks[0], st.masks[1], box, shape, pre, boxes)
     prep.scale = ws
     return prep, st.masks, info, t_decode
 
@@ -140,18 +140,14 @@ def _segment(chain, img, st, object_id: int, object_name: str, obox, person_mode
 
 
 def _scale_masks_allow(masks, k: int, shape, bbox, pre, object_box=None) -> int:
-    """The work scale the masks found in the photo reduced by ``k`` allow (``choose_scale`` on their crop box and
-    the person's landmark view, in photo px); ``k`` where no person's mask was found (nothing to go by)."""
-    from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
-
-    found = [m if m is not None and m.any() else None for m in masks]
-    if found[0] is None:
+    """The work scale (at most ``k``) the masks found in the photo reduced by ``k`` allow; ``k`` where no person's
+    mask was found (nothing to go by)."""
+    if masks[0] is None or not masks[0].any():
         return k
-    boxes = [mask_box(m) * k for m in found if m is not None]  # photo px, to a block
+    boxes = [mask_box(m) * k for m in masks if m is not None and m.any()]  # photo px, to a block
     if object_box is not None:
         boxes.append(np.asarray(object_box, np.float64))
-    side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
-    return min(k, choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX))
+    return min(k, _boxes_allow(boxes, shape, bbox, pre))
 
 
 def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, object_name, shape, box,
@@ -280,11 +276,17 @@ def _choose_k(looks, first_look: int, shape, bbox, pre, object_box=None) -> int:
     person's landmark view from the human mask's box."""
     if any(m is None for m in looks):
         return 1
-    from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
-
     boxes = [mask_box(m) * first_look for m in looks]  # photo px, to a block
     if object_box is not None:
         boxes = [boxes[0], np.asarray(object_box, np.float64)]
+    return _boxes_allow(boxes, shape, bbox, pre)
+
+
+def _boxes_allow(boxes, shape, bbox, pre) -> int:
+    """The work scale that boxes (photo px; the person's first) allow: ``choose_scale`` on the crop box they (or
+    ``bbox``) make and on the person's landmark view."""
+    from hoitg.core.masks.person import LANDMARK_PX, ROI_SCALE
+
     side = square_crop_box(interaction_box(shape, None, None, bbox, boxes), pre.box_expansion)[2]
     return choose_scale(side, ROI_SCALE * max(boxes[0][2:]), pre.crop_px, LANDMARK_PX)
 

@@ -35,7 +35,7 @@ def square_crop_box(bbox: np.ndarray, expansion: float = DEFAULT.box_expansion) 
 @dataclass
 class Prepared:
     crop: np.ndarray  # [5, 512, 512] float32
-    crop_box: np.ndarray  # [x0, y0, side] in original pixels
+    crop_box: np.ndarray  # [x0, y0, side] in the pixels of the photo as worked (``scale``)
     image_size: tuple  # (w, h)
     scale: object = None  # hoitg.core.decode.work_scale.WorkScale where the photo is worked reduced
 
@@ -57,12 +57,11 @@ def crop_warp(crop_box: np.ndarray, rotation_deg: float = 0.0, crop_px: int = DE
     return warp
 
 
-def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray, image_warp=None,
+def warp_to_crop(image: np.ndarray, human_mask, object_mask, warp: np.ndarray,
                  crop_px: int = DEFAULT.crop_px, threshold: int = DEFAULT.mask_threshold) -> np.ndarray:
-    """RGB uint8 image and bool masks (or None) -> [5, crop_px, crop_px] float32 (RGB/255, masks {0,1}).
-    ``image_warp``: the image's own map when it was decoded at another scale than the masks."""
-    rgb = cv2.warpAffine(image, warp if image_warp is None else image_warp, (crop_px, crop_px),
-                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    """RGB uint8 image and bool masks (or None) of the same size -> [5, crop_px, crop_px] float32 (RGB/255, masks
+    {0,1})."""
+    rgb = cv2.warpAffine(image, warp, (crop_px, crop_px), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     out = np.empty((5, crop_px, crop_px), np.float32)
     for k in range(3):
         np.multiply(rgb[..., k], np.float32(1 / 255.0), out=out[k], casting="unsafe")
@@ -100,19 +99,14 @@ def interaction_box(image_shape, human_mask, object_mask, bbox=None, boxes=None)
 
 
 def prepare(image: np.ndarray, human_mask: np.ndarray | None, object_mask: np.ndarray | None,
-            bbox=None, reduce: int = 1, shape=None, pre=None, boxes=None) -> Prepared:
-    """RGB image and bool masks (or None) -> the network input and the crop box. ``reduce``: the
-    image was decoded at 1/reduce of the photo's ``shape`` (h, w); masks and boxes are the photo's.
-    ``pre``: the bundle's preprocessing (``Bundle.preprocessing``; default: the reference's)."""
+            bbox=None, shape=None, pre=None, boxes=None) -> Prepared:
+    """RGB image and bool masks (or None), all of the photo's ``shape`` (h, w; a large photo's work scale: the
+    caller's) -> the network input and the crop box. ``pre``: the bundle's preprocessing (``Bundle.preprocessing``;
+    default: the reference's)."""
 
     pre = pre or DEFAULT
     h, w = shape[:2] if shape is not None else image.shape[:2]
     crop_box = square_crop_box(interaction_box((h, w), human_mask, object_mask, bbox, boxes), pre.box_expansion)
     warp = crop_warp(crop_box, crop_px=pre.crop_px)
-    image_warp = warp
-    if reduce > 1:
-        # reduced pixel i covers photo pixels [r i, r i + r): its centre is at r i + (r - 1) / 2
-        r = float(reduce)
-        image_warp = warp @ np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1]])
-    crop = warp_to_crop(image, human_mask, object_mask, warp, image_warp, pre.crop_px, pre.mask_threshold)
+    crop = warp_to_crop(image, human_mask, object_mask, warp, pre.crop_px, pre.mask_threshold)
     return Prepared(crop, crop_box, (w, h))
