@@ -373,6 +373,7 @@ def _rounding_request(photo: bytes, masks: list, k: int, oid: str, seed: int):
     """The request worked at 1/``k`` as it is inside the service, but with the reduced photo's 8-bit rounding
     drawn again: the photo decoded in full, its k x k block means (float) plus a uniform +-0.5, rounded; sent at
     the reduced size with the masks reduced as the service reduces them (None for k = 1)."""
+    from hoitg.core.bundle.bundle import PAPER_PREPROCESSING as pre
     from hoitg.core.decode.work_scale import sample_mask
     from hoitg.core.request.request import Request
 
@@ -383,8 +384,6 @@ def _rounding_request(photo: bytes, masks: list, k: int, oid: str, seed: int):
     img = np.pad(img, ((0, -h % k), (0, -w % k), (0, 0)), mode="edge")
     mean = img.reshape(img.shape[0] // k, k, img.shape[1] // k, k, 3).mean((1, 3))
     noisy = np.clip(np.round(mean + np.random.default_rng(seed).uniform(-0.5, 0.5, mean.shape)), 0, 255)
-    from hoitg.core.bundle.bundle import PAPER_PREPROCESSING as pre
-
     small = [sample_mask(cv2.imdecode(np.frombuffer(m, np.uint8), cv2.IMREAD_GRAYSCALE) >= pre.mask_threshold, k)
              for m in masks]
     png = lambda a: cv2.imencode(".png", a)[1].tobytes()  # noqa: E731

@@ -720,8 +720,9 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
     for _, k in cands_scored:
         r, t = cands[k]
-        rt = _refine_local(scene, *_rounded(r, t), budget.max_nfev)
-        for (rr, tt), (s, iou, c, pen) in (((r, t), scored[k]), (rt, score_pose(scene, *rt, beat=best.score + 1e-9))):
+        for i, (rr, tt) in enumerate(((r, t), _refine_local(scene, *_rounded(r, t), budget.max_nfev))):
+            # as placed: scored already; refined: its penetration only where it could still win
+            s, iou, c, pen = scored[k] if i == 0 else score_pose(scene, rr, tt, beat=best.score + 1e-9)
             if s is not None and s > best.score + 1e-9:
                 best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
     best = settle(scene, best)
