@@ -55,8 +55,8 @@ class MasksAnswer(_Open):
     confidence: Optional[dict[str, Optional[float]]] = None
     segment_ms: Optional[float] = None
     work_scale: Optional[int] = Field(None, description="the photo was worked at 1/work_scale of its size (a large "
-                                      "photo with both masks given: docs/SERVICE.md, 'Large photos'); the answer's "
-                                      "pixel quantities are the photo's")
+                                      "photo: docs/SERVICE.md, 'Large photos'); the answer's pixel quantities are "
+                                      "the photo's")
     human_png: Optional[str] = Field(None, description="with return_masks: base64 PNG")
     object_png: Optional[str] = None
 

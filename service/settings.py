@@ -36,7 +36,8 @@ class Settings(BaseSettings):
     drain_mb: float = 64.0  # past the limit, how much more body is read (and dropped) so the 413 reaches the client
     max_megapixels: float = 50.0  # checked from the image's header, before decoding: 413 (48 MP phone photos pass)
     reduced_decode: bool = True  # a large photo worked at 1/k: its JPEG decoded at 1/k in the DCT domain (false: in
-    # full, then averaged down; slower, the answers the same within 8-bit rounding; docs/SERVICE.md, "Large photos")
+    # full, then averaged down; slower, the answers the same within 8-bit rounding; and a photo sent without masks
+    # worked at its own size; docs/SERVICE.md, "Large photos")
     request_timeout_s: float = 60.0  # every stage of a request together; beyond it: 503
     header_timeout_s: float = 30.0  # a connection whose request headers are not complete by then is closed
     body_timeout_s: float = 30.0  # an upload with no data for this long: 408, the connection closed
