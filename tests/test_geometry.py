@@ -76,3 +76,36 @@ def test_axis_angle_near_pi_is_stable():
     r = torch.tensor(gnp.axis_angle_to_matrix(aa))
     back = gt.matrix_to_axis_angle(r).numpy()
     assert np.allclose(gnp.axis_angle_to_matrix(back), r.numpy(), atol=1e-6)
+
+
+def test_work_grid_distances_match_known_values_and_the_broadcast_forms_to_the_bit(rng):
+    """The fits' inner-loop distances (rewritten coordinate by coordinate for speed, session 17): known
+    values on a unit square and a ramp, and the same floats as the [N, M, D] broadcast forms they replace
+    (the answers must not move by a bit)."""
+    from hoitg.core.common.work_grid import dist_to_polygon, pair_sq_dist, sample_bilinear
+
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    pts = np.array([[0.5, 0.5], [2.0, 0.5], [-3.0, -4.0], [0.5, 0.0]])
+    assert np.allclose(dist_to_polygon(pts, square), [0.5, 1.0, 5.0, 0.0])
+    assert np.allclose(pair_sq_dist(pts[:2], square[:2]), [[0.5, 0.5], [4.25, 1.25]])
+    ramp = np.tile(np.arange(8.0), (8, 1))  # value = x
+    assert np.allclose(sample_bilinear(ramp, np.array([[2.25, 3.5], [10.0, 1.0]])), [2.25, 6.999 + 3.001])
+    for n, m, d in ((60, 20, 2), (200, 40, 2), (30, 500, 3)):
+        a, b = rng.normal(size=(n, d)) * 50, rng.normal(size=(m, d)) * 50
+        assert np.array_equal(pair_sq_dist(a, b), ((a[:, None, :] - b[None]) ** 2).sum(-1))
+        if d == 2:
+            b[3] = b[2]  # a zero-length edge
+            e, f = b, np.roll(b, -1, 0)
+            ab = f - e
+            t = np.clip(((a[:, None, :] - e[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0, 1)
+            ref = np.linalg.norm(a[:, None, :] - (e[None] + t[..., None] * ab[None]), axis=-1).min(1)
+            assert np.array_equal(dist_to_polygon(a, b), ref)
+    for dtype in (np.float32, np.float64):
+        dt = (rng.random((64, 64)) * 30).astype(dtype)
+        p = rng.uniform(-10, 74, (500, 2))
+        q = np.clip(p, 0, 64 - 1.001)
+        x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
+        fx, fy = q[:, 0] - x0, q[:, 1] - y0
+        ref = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
+               + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy) + np.linalg.norm(p - q, axis=1)
+        assert np.array_equal(sample_bilinear(dt, p), ref)

@@ -136,9 +136,14 @@ def sample_bilinear(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
     q = np.clip(p, 0, s - 1.001)
     x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
     fx, fy = q[:, 0] - x0, q[:, 1] - y0
-    v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
-         + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
-    return v + np.linalg.norm(p - q, axis=1)
+    # the four neighbours taken from the flat map (one index, not two per lookup); the same floats as
+    # dt[y0, x0] ... and the same sums in the same order
+    flat, i = dt.reshape(-1), y0 * dt.shape[1] + x0
+    gx, gy = 1 - fx, 1 - fy
+    v = (flat.take(i) * gx * gy + flat.take(i + 1) * fx * gy
+         + flat.take(i + dt.shape[1]) * gx * fy + flat.take(i + dt.shape[1] + 1) * fx * fy)
+    dx, dy = p[:, 0] - q[:, 0], p[:, 1] - q[:, 1]
+    return v + np.sqrt(dx * dx + dy * dy)
 
 
 def surface_samples(verts: np.ndarray, faces: np.ndarray, n: int = 400, seed: int = 0) -> np.ndarray:
@@ -167,13 +172,30 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
 
+def pair_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances [N, M] between points a [N, D] and b [M, D], summed coordinate by coordinate in
+    the order ``((a[:, None] - b[None]) ** 2).sum(-1)`` sums them (the same floats, to the bit) without
+    its [N, M, D] temporary and its short-axis reduction (a 100 x 180 x 2 one: 0.41 -> 0.06 ms)."""
+    d = a[:, None, 0] - b[None, :, 0]
+    out = d * d
+    for c in range(1, a.shape[1]):
+        d = a[:, None, c] - b[None, :, c]
+        out += d * d
+    return out
+
+
 def dist_to_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance of points [N,2] to a closed polygon's outline [M,2]."""
+    """Distance of points [N,2] to a closed polygon's outline [M,2] (per coordinate: the same floats as the
+    [N, M, 2] form, to the bit, in a fraction of its time)."""
     a, b = poly, np.roll(poly, -1, 0)
     ab = b - a
-    t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0, 1)
-    q = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(p[:, None, :] - q, axis=-1).min(1)
+    px, py = p[:, None, 0], p[:, None, 1]
+    t = (px - a[None, :, 0]) * ab[None, :, 0]
+    t += (py - a[None, :, 1]) * ab[None, :, 1]
+    t = np.clip(t / np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12)[None], 0, 1)
+    dx = px - (a[None, :, 0] + t * ab[None, :, 0])
+    dy = py - (a[None, :, 1] + t * ab[None, :, 1])
+    return np.sqrt(dx * dx + dy * dy).min(1)
 
 
 def rotation_vector(r: np.ndarray) -> np.ndarray:

@@ -57,8 +57,9 @@ from scipy.spatial import cKDTree
 
 from hoitg.core.common.joints import JOINT_NAMES
 from hoitg.core.fit.scoring import HAND_JOINTS, contact_points
-from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, rotation_from_vector,
-                                  rotation_vector, sample_bilinear, silhouette, surface_samples, vertex_normals)
+from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, pair_sq_dist,
+                                  rotation_from_vector, rotation_vector, sample_bilinear, silhouette, surface_samples,
+                                  vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
@@ -393,7 +394,7 @@ class Scene:
         object's mask may only be near it)."""
         if not self.contact_sets:
             return None
-        d = [np.sqrt(((s[:, None, :] - p3[None]) ** 2).sum(-1)).min() for s in self.contact_sets]
+        d = [np.sqrt(pair_sq_dist(s, p3)).min() for s in self.contact_sets]
         return float(self._combine(np.array(d)))
 
     def _combine(self, d: np.ndarray):

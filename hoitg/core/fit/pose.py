@@ -52,7 +52,7 @@ import numpy as np
 from hoitg.core.common.body import BodyLBS
 from hoitg.core.common.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
 from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
-from hoitg.core.common.work_grid import dist_transform_to, mask_boundary, sample_bilinear
+from hoitg.core.common.work_grid import dist_transform_to, mask_boundary, pair_sq_dist, sample_bilinear
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
@@ -402,7 +402,7 @@ class _PoseProblem:
         # each outline point's nearest vertex, found for the first row (the Jacobian's rows are small steps
         # from it: the same pairs, as in ICP), then its distance on every row
         o = self.silhouette.outline
-        near = np.argmin(((o[:, None, :] - uv_v[0][None]) ** 2).sum(-1), 1)
+        near = np.argmin(pair_sq_dist(o, uv_v[0]), 1)
         d = np.linalg.norm(uv_v[:, near] - o[None], axis=-1)
         return [out, np.maximum(0.0, d - self.spacing) * self.sil_w_cov]
 
