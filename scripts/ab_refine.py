@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r'''
-import json, sys
+import json, sys, time
 sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f)]
 sys.path.insert(0, sys.argv[1])
 from pathlib import Path
@@ -51,9 +51,10 @@ for case in sorted(d for d in Path(sys.argv[3]).iterdir() if (d / "case.json").i
 times = {name: [] for name, _, _ in items}
 for _ in range(int(sys.argv[4])):
     for name, p, o in items:
+        t = time.process_time()
         res = rec.finish(p, o)
         ms = res.timings_ms["refine"] if hasattr(res, "timings_ms") else res.answer["timings_ms"]["refine"]
-        times[name].append(ms)
+        times[name].append(1000 * (time.process_time() - t) if sys.argv[5] == "cpu" else ms)
 print(json.dumps(times))
 '''
 
@@ -78,6 +79,9 @@ def main(argv=None) -> None:
     ap.add_argument("--export", type=Path, default=ROOT / "exports" / "default", help="the bundle both sides serve")
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (A then B each)")
     ap.add_argument("--repeats", type=int, default=3, help="timed finish() calls per case and process")
+    ap.add_argument("--cpu", action="store_true",
+                    help="the process's CPU time of each finish() instead of the refine stage's wall time: steadier "
+                         "where the machine's speed drifts (a shared VM); counts every thread's time")
     args = ap.parse_args(argv)
     made: list = []
     try:
@@ -85,11 +89,13 @@ def main(argv=None) -> None:
         for r in range(args.rounds):
             for name, root in sides.items():
                 out = subprocess.run([sys.executable, "-c", CHILD, str(root), str(args.export.resolve()),
-                                      str(args.photos.resolve()), str(args.repeats)],
+                                      str(args.photos.resolve()), str(args.repeats),
+                                      "cpu" if args.cpu else "wall"],
                                      capture_output=True, text=True, check=True)
                 times = json.loads(out.stdout.strip().splitlines()[-1])
                 per_case = {k: statistics.median(v) for k, v in times.items()}
-                print(f"round {r + 1} {name} ({root}): median {statistics.median(per_case.values()):.1f} ms; "
+                print(f"round {r + 1} {name} ({root}): median {statistics.median(per_case.values()):.1f} ms"
+                      f"{' CPU' if args.cpu else ''}; "
                       + ", ".join(f"{k} {v:.0f}" for k, v in per_case.items()), flush=True)
     finally:
         for wt in made:
