@@ -332,3 +332,28 @@ def test_the_object_moves_with_the_pelvis_and_keeps_its_rotation(body):
     assert 12 < angle < 28, angle
     rots = rotation_hypotheses("boxlarge", r_obj, [np.array([0.0, -1.0, 0.0])], Budget(), extra=(turned,))
     assert np.array_equal(rots[0], r_obj) and np.array_equal(rots[1], turned)
+
+
+def test_the_sides_are_judged_from_the_bodys_shape_not_from_where_the_network_put_it(body):
+    """The network's person often sits tens of pixels off in the virtual camera: the swapped landmarks are
+    still recognised once the joints are scaled and moved onto them (the raw comparison of session 16 was
+    not: both labellings looked equally far off), and correct labels on a misplaced person stay as they are."""
+    from hoitg.core.fit.pose import MIRROR, project_points, resolve_left_right
+
+    rng = np.random.default_rng(3)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
+    uv = project_points(j, F, C)
+    centre = uv[[jj for jj, *_ in lms]].mean(0)
+    height = np.ptp(uv[[jj for jj, *_ in lms], 1])
+    # the landmarks where the network's joints would be, shrunk by 15% and 0.6 of the person's height aside
+    moved = [(jj, *(centre + 0.85 * (np.array([x, y]) - centre) + [0.6 * height, 0.1 * height]), w)
+             for jj, x, y, w in lms]
+    flipped = [(int(MIRROR[jj]), x, y, w) for jj, x, y, w in moved]
+    obs = np.array([[x, y] for _, x, y, _ in flipped])
+    idx = np.array([jj for jj, *_ in flipped])
+    raw, raw_swapped = (np.linalg.norm(uv[i] - obs, axis=1).mean() for i in (idx, MIRROR[idx]))
+    assert raw_swapped > 0.6 * raw  # the raw test would have kept the wrong sides
+    back, swapped = resolve_left_right(flipped, j, F, C)
+    assert swapped and back == moved
+    same, swapped = resolve_left_right(moved, j, F, C)
+    assert not swapped and same == moved

@@ -128,6 +128,15 @@ MIRROR = np.array([JOINT_NAMES.index(_mirror_name(n)) if _mirror_name(n) in JOIN
 SWAP_RATIO = 0.6  # the swapped labels must explain the network's joints this much better
 
 
+def _placed_error(uv: np.ndarray, obs: np.ndarray) -> float:
+    """The mean distance (px) of points ``uv`` [N, 2] to ``obs`` once ``uv`` is scaled and moved onto them
+    (least squares, scale >= 0): the sides are judged from the body's shape, not from where the network put it
+    (in the virtual camera it is often tens of pixels off, which buries the difference between the sides)."""
+    a, b = uv - uv.mean(0), obs - obs.mean(0)
+    scale = max(0.0, float((a * b).sum()) / max(float((a * a).sum()), 1e-12))
+    return float(np.linalg.norm(scale * a - b, axis=1).mean())
+
+
 def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, bool]:
     """The landmarks with their left and right exchanged where that explains the network's projected joints
     far better (error under SWAP_RATIO of the labels as given) -> (landmarks, swapped).
@@ -135,7 +144,10 @@ def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, b
     A 2D person model confuses a person seen from the back with one seen from the front now and then (on
     renders and in back views): its left wrist sits on the right wrist's pixels, and a fit to it twists every
     limb through the body. Which way the person faces is what the network sees as a whole; the landmarks'
-    places are kept, only their sides are taken from the network."""
+    places are kept, only their sides are taken from the network. Both labellings are compared after the
+    network's joints are scaled and moved onto the landmarks (``_placed_error``): on a render where the network's
+    person sat tens of pixels off, the raw errors (78.9 px as labelled, 48.4 swapped: a ratio of 0.61) hid a
+    swap that the shapes show (52.0 and 21.6 px)."""
     lm = [(j, x, y, w) for j, x, y, w in landmarks if w >= 0.5]
     sided = [k for k, (j, _, _, _) in enumerate(lm) if MIRROR[j] != j]
     if len(sided) < 4:
@@ -143,8 +155,7 @@ def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, b
     idx = np.array([j for j, _, _, _ in lm])
     obs = np.array([[x, y] for _, x, y, _ in lm])
     uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
-    e = np.linalg.norm(uv[idx] - obs, axis=1).mean()
-    e_swapped = np.linalg.norm(uv[MIRROR[idx]] - obs, axis=1).mean()
+    e, e_swapped = _placed_error(uv[idx], obs), _placed_error(uv[MIRROR[idx]], obs)
     if e_swapped >= SWAP_RATIO * e:
         return landmarks, False
     return [(int(MIRROR[j]), x, y, w) for j, x, y, w in landmarks], True
