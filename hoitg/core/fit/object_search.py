@@ -573,18 +573,25 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     def pose(x):
         return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
 
-    def fun(x):
-        r, t = pose(x)
-        p3 = pts @ r.T + t
-        res = _outline_and_contact(scene, p3, px_per_m)
-        few = p3[::3]
-        res.append(scene.penetration(few) * px_per_m / math.sqrt(len(few)) * 2)
-        res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
-        return np.concatenate(res)
+    def residuals(xs) -> list:
+        """The residuals of each pose in ``xs``; the penetration's nearest-vertex pairs and the depth order
+        of all of them at once (one tree query: per point the same floats as one pose at a time)."""
+        p3s = [pts @ r.T + t for r, t in map(pose, xs)]
+        few = [p3[::3] for p3 in p3s]
+        pen, order = scene.penetration(np.concatenate(few)), scene.order(np.concatenate(few))
+        out = []
+        for k, p3 in enumerate(p3s):
+            res = _outline_and_contact(scene, p3, px_per_m)
+            n = len(few[k])
+            res.append(pen[k * n:(k + 1) * n] * px_per_m / math.sqrt(n) * 2)
+            res.append(order[k * n:(k + 1) * n] * px_per_m / math.sqrt(n))
+            out.append(np.concatenate(res))
+        return out
 
     lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
-    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=max_nfev,
-                        bounds=(-lim, lim))
+    # scipy's finite differences (its own steps) evaluated as one batch through ``workers``
+    sol = least_squares(lambda x: residuals([x])[0], np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
+                        max_nfev=max_nfev, bounds=(-lim, lim), workers=lambda _f, xs: residuals(list(xs)))
     return pose(sol.x)
 
 
