@@ -8,7 +8,8 @@ Starts ``hoitg serve`` on a bundle (loopback only), then measures
    own time on a 1080p photo of a person;
 3b. the refinement (``refine=all``) stage's time (the other requests send ``refine=none``), with
    masks only and, on the photo-only requests, with the person model's landmarks (pose stage);
-4. throughput with 1, 4 and 16 concurrent clients (bounded request counts).
+4. throughput with 1, 4 and 16 concurrent clients (bounded request counts), and with 4 clients
+   sending ``refine=all`` (the default: refinements side by side).
 """
 from __future__ import annotations
 
@@ -124,6 +125,8 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                      "thorough_p50": round(_pct([x[1]["refine"] / 1000 for x in thorough], 50), 1),
                      "thorough_p95": round(_pct([x[1]["refine"] / 1000 for x in thorough], 95), 1)}
         tput = _throughput(one, clients)
+        # the default refinement under load: requests refining side by side on the cores the network needs
+        tput_all = _throughput(one, [max(clients)] if max(clients) <= 4 else [4], refine="all")
     finally:
         proc.terminate()
         proc.wait(10)
@@ -133,6 +136,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
         segmenter = _image_only_summary(seg, person_jpg, person_ms)
     res = _summary(export, runs, bare, lat, stages, segmenter, tput, max_batch, max_wait_ms, threads, refine_ms)
     res["glb_e2e_p50_ms"] = round(_pct(glb_1080, 50), 1)
+    res["throughput_refine_all"] = tput_all
     for key, ((w, h), js, glbs, base, glb_base) in big.items():
         p50 = _pct([x[0] for x in js], 50)
         res[key] = {"image": f"{w}x{h} JPEG + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
@@ -201,8 +205,9 @@ def _person_model_ms(bundle, person_jpg: bytes, runs: int, threads: int) -> dict
     return {"p50": round(_pct(times, 50), 1), "p95": round(_pct(times, 95), 1)}
 
 
-def _throughput(one, clients) -> list:
-    """For each number of concurrent clients: images/s, latency p50/p95 and the mean network batch."""
+def _throughput(one, clients, refine: str = "none") -> list:
+    """For each number of concurrent clients: images/s, latency p50/p95 and the mean network batch (requests
+    with ``refine``)."""
     tput = []
     for n in clients:
         total = max(n * 3, 12)
@@ -210,7 +215,7 @@ def _throughput(one, clients) -> list:
         with ThreadPoolExecutor(n) as ex:
             def job(_):
                 with httpx.Client() as c:
-                    return one(c)
+                    return one(c, refine=refine)
             res = list(ex.map(job, range(total)))
         dt = time.perf_counter() - t
         tput.append({"clients": n, "requests": total, "images_per_s": round(total / dt, 2),
@@ -287,6 +292,9 @@ def print_table(res: dict) -> None:
     for tp in res.get("throughput", []):
         print(f"{tp['clients']:>3} clients: {tp['images_per_s']:.2f} images/s, p50 {tp['p50_ms']:.0f} ms, "
               f"mean batch {tp['mean_ort_batch']}")
+    for tp in res.get("throughput_refine_all", []):
+        print(f"{tp['clients']:>3} clients, refine all: {tp['images_per_s']:.2f} images/s, p50 {tp['p50_ms']:.0f} ms, "
+              f"p95 {tp['p95_ms']:.0f} ms")
 
 
 def answer_moves(a, b) -> dict:
