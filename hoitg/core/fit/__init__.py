@@ -5,8 +5,8 @@ the fits' matrices are small (3 x 3 products, 62 x 62 solves), so a second BLAS 
 core the network or another process needs (two processes refining at once on 2 cores: 0.9-1.1 s each
 with the default threads, 0.5-0.65 s with one; one alone: the same wall time, a third less CPU time), and an
 answer no longer depends on how many cores the machine has (BLAS splits its sums by thread count: the
-floats differed by 1e-11 and, through the search's choices, 5 of 18 answers on real photos by 0.4-8.5 cm). The one
-exception where the process is not ours: ``HOITG_BLAS_THREADS`` (an integer) sets another count.
+floats differed by 1e-11 and, through the search's choices, 5 of 18 answers on real photos by 0.4-8.5 cm). ``HOITG_BLAS_THREADS``
+(an integer) sets another count, for a process whose own numpy work has large matrices.
 """
 import os
 
