@@ -252,3 +252,26 @@ def test_the_reconstructor_owns_its_decoding_threads(lite_bundle, tiny_data):
     rec.close()
     with pytest.raises(RuntimeError):
         rec.prepare(req)
+
+
+def test_the_fits_run_numpys_and_scipys_blas_on_one_thread_unless_told_otherwise():
+    """Importing the fits limits both OpenBLAS libraries (numpy's and scipy's own) to one thread, or to
+    HOITG_BLAS_THREADS; a value that is not a thread count is refused with a message naming the variable."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import hoitg.core.fit, threadpoolctl; "
+            "print(sorted({i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'}), "
+            "len([i for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']))")
+
+    def run(value):
+        env = {k: v for k, v in os.environ.items() if k != "HOITG_BLAS_THREADS"}
+        if value is not None:
+            env["HOITG_BLAS_THREADS"] = value
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+    default, two, bad = run(None), run("2"), run("many")
+    assert default.stdout.split() == ["[1]", "2"], default.stdout + default.stderr  # both libraries, one thread
+    assert two.stdout.split()[0] == "[2]", two.stdout + two.stderr
+    assert bad.returncode != 0 and "HOITG_BLAS_THREADS must be a whole number of threads" in bad.stderr

@@ -10,6 +10,21 @@ floats differed by 1e-11 and, through the search's choices, 5 of 18 answers on r
 """
 import os
 
+import numpy  # noqa: F401 - both BLAS libraries loaded before the limit is set: threadpoolctl limits only
+import scipy.linalg  # noqa: F401 - the libraries already loaded (numpy's and scipy's own OpenBLAS)
 from threadpoolctl import threadpool_limits
 
-threadpool_limits(int(os.environ.get("HOITG_BLAS_THREADS", "1")), user_api="blas")
+
+def _blas_threads() -> int:
+    raw = os.environ.get("HOITG_BLAS_THREADS", "1")
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"HOITG_BLAS_THREADS must be a whole number of threads (1 or more), not {raw!r}; "
+                         "unset it for the default (1)")
+    return n
+
+
+threadpool_limits(_blas_threads(), user_api="blas")
