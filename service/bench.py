@@ -126,7 +126,7 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
                      "thorough_p95": round(_pct([x[1]["refine"] / 1000 for x in thorough], 95), 1)}
         tput = _throughput(one, clients)
         # the default refinement under load: requests refining side by side on the cores the network needs
-        tput_all = _throughput(one, [max(clients)] if max(clients) <= 4 else [4], refine="all")
+        tput_all = _throughput(one, [min(max(clients), 4)], refine="all")
     finally:
         proc.terminate()
         proc.wait(10)

@@ -578,7 +578,8 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
         of all of them at once (one tree query: per point the same floats as one pose at a time)."""
         p3s = [pts @ r.T + t for r, t in map(pose, xs)]
         few = [p3[::3] for p3 in p3s]
-        pen, order = scene.penetration(np.concatenate(few)), scene.order(np.concatenate(few))
+        every = np.concatenate(few)
+        pen, order = scene.penetration(every), scene.order(every)
         out = []
         for k, p3 in enumerate(p3s):
             res = _outline_and_contact(scene, p3, px_per_m)
