@@ -139,7 +139,8 @@ def bench_service(export: Path, runs: int = 20, clients=(1, 4, 16), threads: int
     res["throughput_refine_all"] = tput_all
     for key, ((w, h), js, glbs, base, glb_base) in big.items():
         p50 = _pct([x[0] for x in js], 50)
-        res[key] = {"image": f"{w}x{h} JPEG + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
+        what = "JPEG with restart markers" if key.endswith("_restart") else "JPEG"
+        res[key] = {"image": f"{w}x{h} {what} + 2 PNG masks", "e2e_p50_ms": round(p50, 1),
                     "glb_e2e_p50_ms": round(_pct(glbs, 50), 1),
                     "overhead_ratio": round(p50 / _pct(bare, 50), 3), "vs_1080p": round(p50 / _pct(base, 50), 3),
                     "glb_vs_1080p": round(_pct(glbs, 50) / _pct(glb_base, 50), 3),
@@ -155,9 +156,13 @@ def _phone_photos(one, runs: int) -> dict:
     1080p one, which its ratio is taken against (this machine's speed drifts between minutes). ``one(files=...,
     glb=...)``: one timed request (the 1080p photo without files)."""
     big = {}
-    for key, (w, h), n in (("photo_12mp", (4000, 3000), max(5, runs // 2)),
-                           ("photo_48mp", (8000, 6000), max(5, runs // 4))):
-        jb, hb, ob = masked_photo(w, h)
+    for key, (w, h), n, rst in (("photo_12mp", (4000, 3000), max(5, runs // 2), 0),
+                                ("photo_48mp", (8000, 6000), max(5, runs // 4), 0),
+                                # the same with a restart marker every MCU row, as phone cameras write them: the
+                                # JPEG decodes in two bands at once (hoitg.core.decode.jpeg_bands)
+                                ("photo_12mp_restart", (4000, 3000), max(5, runs // 4), 1),
+                                ("photo_48mp_restart", (8000, 6000), max(5, runs // 4), 1)):
+        jb, hb, ob = masked_photo(w, h, restart_rows=rst)
         fb = {"image": ("p.jpg", jb, "image/jpeg"), "human_mask": ("h.png", hb, "image/png"),
               "object_mask": ("o.png", ob, "image/png")}
         one(fb)
@@ -275,7 +280,8 @@ def print_table(res: dict) -> None:
     cpu = res.get("cpu", {})
     print(f"bundle {res['bundle']} on {cpu.get('cpu')} ({cpu.get('cores')} cores; {', '.join(cpu.get('isa', []))})")
     rows = [("1080p JPEG + 2 PNG masks", dict(res, vs_1080p=1.0, glb_vs_1080p=1.0))]
-    for key, name in (("photo_12mp", "12 MP JPEG + 2 PNG masks"), ("photo_48mp", "48 MP JPEG + 2 PNG masks")):
+    for key, name in (("photo_12mp", "12 MP JPEG + 2 PNG masks"), ("photo_48mp", "48 MP JPEG + 2 PNG masks"),
+                      ("photo_12mp_restart", "12 MP, restart markers"), ("photo_48mp_restart", "48 MP, restart markers")):
         if key in res:
             rows.append((name, dict(res[key], bare_p50_ms=res["bare_p50_ms"])))
     stages = list(res["stage_median_ms"])

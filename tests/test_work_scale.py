@@ -67,6 +67,17 @@ def test_png_rows_refuse_what_they_cannot_read():
     assert PngRows.open(bytes(broken)) is None
     assert PngRows.open(good[:60]) is None  # truncated
     assert PngRows.open(b"not a png") is None
+    # chunks that hold, around a compressed stream cut short: the header reads, the rows do not
+    import struct
+    import zlib
+
+    n = struct.unpack(">I", good[33:37])[0]
+    assert good[37:41] == b"IDAT"
+    cut = good[41:41 + n][: n // 2]
+    short = good[:33] + struct.pack(">I", len(cut)) + b"IDAT" + cut + struct.pack(">I", zlib.crc32(cut, zlib.crc32(b"IDAT"))) + good[45 + n:]
+    rows = PngRows.open(short)
+    assert rows is not None and rows.sampled(sample_indices(30, 2), 2) is None
+    assert PngRows.open(good).sampled(sample_indices(30, 2), 2) is not None
 
 
 def test_a_reduced_photo_is_its_block_means():
@@ -154,6 +165,109 @@ def test_a_photo_at_twice_the_size_gives_the_same_answer_in_its_pixels(reconstru
     assert (ja["masks"]["work_scale"], jb["masks"]["work_scale"]) == (1, 2)
     drop = lambda d: {k: v for k, v in d.items() if k not in ("segment_ms", "work_scale")}  # noqa: E731 (a time)
     assert drop(ja["masks"]) == drop(jb["masks"]) and ja["warnings"] == jb["warnings"]
+
+
+def _jpeg(a, quality=90, restart_mcus=0, sampling=None, progressive=False):
+    opts = [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_RST_INTERVAL, restart_mcus,
+            cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)]
+    if sampling is not None:
+        opts += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, sampling]
+    return cv2.imencode(".jpg", a, opts)[1].tobytes()
+
+
+def _textured(h, w, seed=0):
+    """A photo-like image: blurred noise with detail, so every MCU row codes to a different length."""
+    rng = np.random.default_rng(seed)
+    a = cv2.resize(cv2.GaussianBlur(rng.integers(0, 256, (h // 6, w // 6, 3), dtype=np.uint8), (0, 0), 1.0), (w, h))
+    return (a.astype(np.int16) + rng.integers(-10, 10, a.shape)).clip(0, 255).astype(np.uint8)
+
+
+def test_jpegs_with_restart_markers_decode_in_bands_to_the_whole_decodes_pixels(monkeypatch):
+    """A JPEG with restart markers is cut at one near the middle and decoded in two bands at once
+    (hoitg.core.decode.jpeg_bands): the pixels are the whole decode's (simplejpeg's, which are OpenCV's), bit for
+    bit, for every chroma subsampling, gray, restart intervals of one or several MCU rows or of part of a row, a
+    height that ends inside an MCU row, at 1/1 to 1/8."""
+    import simplejpeg
+
+    from hoitg.core.decode import jpeg_bands
+
+    monkeypatch.setattr(jpeg_bands, "MIN_PIXELS", 0)  # the logic is the same at any size: small files, quick test
+    dec = lambda b, mw: simplejpeg.decode_jpeg(b, colorspace="RGB", min_width=mw, min_height=1)  # noqa: E731
+    h, w = 730, 1000  # 730 rows end inside an MCU row of 16 (and of 8)
+    a = _textured(h, w)
+    cases = [(cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, 16), (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422, 16),
+             (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, 8), ("gray", 8)]  # the MCU's width
+    banded = 0
+    for sampling, mcu in cases:
+        img = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY) if sampling == "gray" else a
+        per_row = -(-w // mcu)
+        part = next(d for d in (25, 21) if per_row % d == 0)  # a row in 3 or 5 intervals
+        for restart in (per_row, 3 * per_row, part):
+            data = _jpeg(img, restart_mcus=restart, sampling=None if sampling == "gray" else sampling)
+            for k in (1, 2, 4, 8):
+                want = simplejpeg.decode_jpeg(data, colorspace="RGB", min_width=-(-w // k), min_height=-(-h // k))
+                got = jpeg_bands.decode_in_bands(data, dec, k)
+                assert got is not None, (sampling, restart, k)
+                assert got.shape == want.shape and np.array_equal(got, want), (sampling, restart, k)
+                banded += 1
+    assert banded == 48
+
+
+def test_jpegs_that_cannot_be_cut_are_decoded_whole(monkeypatch):
+    """No restart markers, progressive coding, a marker out of turn (a damaged file), a file cut short: the band
+    decoder declines (None), and the service's decode gives what it gave before (OpenCV's pixels; the damaged
+    and the cut-short file as simplejpeg or OpenCV read them, not a half-decoded band)."""
+    import simplejpeg
+
+    from hoitg.core.common.errors import InputError
+    from hoitg.core.decode import jpeg_bands
+    from hoitg.core.decode.image import decode_image
+
+    monkeypatch.setattr(jpeg_bands, "MIN_PIXELS", 0)
+    dec = lambda b, mw: simplejpeg.decode_jpeg(b, colorspace="RGB", min_width=mw, min_height=1)  # noqa: E731
+    a = _textured(480, 640, seed=1)
+    plain, progressive = _jpeg(a), _jpeg(a, restart_mcus=40, progressive=True)
+    marked = bytearray(_jpeg(a, restart_mcus=40))
+    assert jpeg_bands.layout(bytes(marked)) is not None and jpeg_bands.layout(plain) is None
+    assert jpeg_bands.layout(progressive) is None
+    for data in (plain, progressive):
+        assert jpeg_bands.decode_in_bands(data, dec, 2) is None
+        want = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_2), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(decode_image(data, reduce=2), want)
+    lay = jpeg_bands.layout(bytes(marked))
+    first = bytes(marked).find(b"\xff\xd0", lay.data_start)
+    marked[first + 1] = 0xD3  # RST3 where RST0 belongs
+    assert jpeg_bands.decode_in_bands(bytes(marked), dec, 2) is None
+    short = _jpeg(a, restart_mcus=40)
+    short = short[: len(short) * 2 // 3]
+    assert jpeg_bands.decode_in_bands(short, dec, 2) is None
+    try:
+        got = decode_image(short, reduce=2)
+    except InputError as e:  # what the decoders make of a file cut short, as before
+        assert e.status == 400
+    else:
+        assert got.shape == (240, 320, 3)
+
+
+def test_a_large_turned_jpeg_with_restart_markers_is_decoded_in_bands_as_opencv_decodes_it():
+    """At the sizes the bands are for (a 12 MP phone photo, EXIF-turned), through the service's decode: OpenCV's
+    pixels, turned as OpenCV turns them, at 1/4."""
+    from PIL import Image
+
+    from hoitg.core.decode import jpeg_bands
+    from hoitg.core.decode.image import decode_image
+
+    a = _textured(3000, 4000, seed=2)
+    im = Image.fromarray(a)
+    exif = im.getexif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    im.save(buf, "JPEG", exif=exif.tobytes(), quality=90, restart_marker_rows=1)
+    data = buf.getvalue()
+    assert jpeg_bands.layout(data) is not None and jpeg_bands.layout(data).interval == 250
+    want = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_4), cv2.COLOR_BGR2RGB)
+    got = decode_image(data, reduce=4)
+    assert got.shape == want.shape == (1000, 750, 3) and np.array_equal(got, want)
 
 
 def test_large_jpegs_decoded_reduced_move_answers_below_the_rounding_of_their_pixels(tiny_data, reconstructor):

@@ -17,6 +17,7 @@ from hoitg.core.decode.image import (
     decode_reduced,
     image_header,
 )
+from hoitg.core.decode.jpeg_bands import can_cut
 from hoitg.core.decode.png_rows import PngRows
 from hoitg.core.decode.work_scale import WorkScale, choose_scale, reduce_image, sample_indices, sample_mask
 from hoitg.core.masks.checks import (
@@ -168,6 +169,14 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
     # so it is worked at the guessed scale from the start (prepare_inputs works it again where their masks need less)
     unmasked = hm_bytes is None and om_bytes is None and not instances
     large = reduced_decode and max(sw, sh) > EARLY_DECODE_MAX_SIDE
+    if large and both_files and kind == "jpeg" and can_cut(data):
+        # restart markers: the JPEG decodes on both cores (hoitg.core.decode.jpeg_bands), so the masks go first (side
+        # by side) and the photo then decodes at the scale they choose, not at a guess
+        ws, masks = given_mask_files(pool, hm_bytes, om_bytes, shape, orient, max_megapixels, pre, box,
+                                     first_look=min(8, 2 * guess))
+        st.set(0, masks[0], "given", 1.0)
+        st.set(1, masks[1], "given", 1.0)
+        return decode_reduced(data, header, ws, max_megapixels), ws
     dct = WorkScale(guess if large and (both_files or with_box or unmasked) and kind == "jpeg" else 1, tuple(shape[:2]))
     decoding = pool.submit(decode_reduced, data, header, dct, max_megapixels)
     ws = WorkScale(guess if large and unmasked else 1, tuple(shape[:2]))
@@ -224,7 +233,7 @@ class _MaskFile:
     def full(self) -> np.ndarray:
         """bool [H, W]; 422 where it is empty or of another size than the photo."""
         if self._full is None:
-            # rows already inflated for a first look are not inflated again; else OpenCV's decode (a little faster)
+            # the rows read as a first look reads them (every row here); else OpenCV's decode
             gray = self._read(1) if isinstance(self._rows, PngRows) else None
             if gray is None:
                 gray = decode_image(self.raw, self.what, self.max_megapixels, grayscale=True, header=self.header)

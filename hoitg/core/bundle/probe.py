@@ -5,9 +5,10 @@ import cv2
 import numpy as np
 
 
-def masked_photo(w=1920, h=1080, seed=0):
+def masked_photo(w=1920, h=1080, seed=0, restart_rows: int = 0):
     """A blurred-noise JPEG of ``w`` x ``h`` with a person's and an object's box masks (PNG), the
-    boxes scaled with the photo: bytes as a client would send them."""
+    boxes scaled with the photo: bytes as a client would send them. ``restart_rows``: a restart marker every
+    that many MCU rows (as phone cameras' hardware encoders write them), none by default."""
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (9, 9), 3)
     sy, sx = h / 1080, w / 1920  # the boxes scale with the photo
@@ -15,8 +16,10 @@ def masked_photo(w=1920, h=1080, seed=0):
     hm[int(300 * sy):int(900 * sy), int(800 * sx):int(1100 * sx)] = 255
     om = np.zeros((h, w), np.uint8)
     om[int(600 * sy):int(900 * sy), int(1000 * sx):int(1300 * sx)] = 255
-    enc = lambda a, ext: cv2.imencode(ext, a)[1].tobytes()  # noqa: E731
-    return enc(img, ".jpg"), enc(hm, ".png"), enc(om, ".png")
+    enc = lambda a, ext, *o: cv2.imencode(ext, a, list(o))[1].tobytes()  # noqa: E731
+    # OpenCV's default 4:2:0: an MCU is 16 px wide
+    rst = (cv2.IMWRITE_JPEG_RST_INTERVAL, restart_rows * -(-w // 16)) if restart_rows else ()
+    return enc(img, ".jpg", *rst), enc(hm, ".png"), enc(om, ".png")
 
 
 def person_photo(w=1920, h=1080):

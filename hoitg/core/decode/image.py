@@ -115,9 +115,15 @@ def _turbo_jpeg(data: bytes, w: int, h: int, reduce: int, orientation: int):
         import simplejpeg
     except ImportError:
         return None
+    from hoitg.core.decode.jpeg_bands import decode_in_bands
+
     try:
-        img = simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=-(-h // reduce) if reduce > 1 else 0,
-                                     min_width=-(-w // reduce) if reduce > 1 else 0)
+        # a large file with restart markers: two bands at once (the same pixels), else the whole stream
+        img = decode_in_bands(data, lambda band, min_w: simplejpeg.decode_jpeg(band, colorspace="RGB", min_width=min_w,
+                                                                                min_height=1), reduce)
+        if img is None:
+            img = simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=-(-h // reduce) if reduce > 1 else 0,
+                                         min_width=-(-w // reduce) if reduce > 1 else 0)
     except (ValueError, RuntimeError):
         return None
     return orient_like_photo(img, orientation) if orientation != 1 else img

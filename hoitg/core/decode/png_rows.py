@@ -1,12 +1,13 @@
 """Some rows of a PNG mask, without decoding the rest: a large photo is worked at 1/2-1/8 of its size
 (``hoitg.core.decode.work_scale``), and its masks are then read only at the rows that reduction samples.
 
-A PNG's pixels are one zlib stream of rows, each with its own filter. The stream is inflated whole (zlib-ng
-where installed: 7 ms for a 12 MP mask, against 19 ms for the standard library's zlib and 43 ms for OpenCV's
-whole decode), then only the rows asked for are unfiltered. That works for rows filtered with None or Sub,
+A PNG's pixels are one zlib stream of rows, each with its own filter. The stream is inflated a slice of rows at a
+time (zlib-ng where installed), keeping only the rows asked for, which are then unfiltered: the whole image is never
+in memory (a 48 MP mask inflates in 4 ms so, against 30 ms into one 48 MB buffer, 19 ms for a 12 MP one with the
+standard library's zlib and 43 ms for OpenCV's whole decode). That works for rows filtered with None or Sub,
 which depend on nothing above them: what OpenCV writes (Sub on every row) and the real photos' masks here.
-Anything else (Up, Average or Paeth rows, palettes, 1/2/4/16-bit samples, interlacing, a stream whose size
-or checksums do not add up) answers None, and the caller decodes the file in full as before: the same
+Anything else (Up, Average or Paeth rows, palettes, 1/2/4/16-bit samples, interlacing, chunks whose CRCs do
+not hold, a stream that ends before its rows do) answers None, and the caller decodes the file in full as before: the same
 pixels, only slower."""
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ try:  # zlib-ng: the same streams, inflated 2-3x faster
 except ImportError:  # pragma: no cover - the locks install it; the standard library's is the fallback
     _inflater = zlib
 
+ROWS_AT_ONCE_BYTES = 1 << 20  # inflated at a time: stays in the CPU's cache
 _CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples a pixel: gray, RGB, gray+alpha, RGBA
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -29,8 +31,9 @@ class PngRows:
     colour channel (alpha ignored) of those rows, as ``hoitg.core.decode.image.brightest_channel`` gives
     it of OpenCV's decode."""
 
-    def __init__(self, raw: np.ndarray, width: int, height: int, channels: int):
-        self.raw, self.width, self.height, self.channels = raw, width, height, channels
+    def __init__(self, stream: bytes, width: int, height: int, channels: int):
+        self.stream, self.width, self.height, self.channels = stream, width, height, channels
+        self.stride = 1 + width * channels
 
     @classmethod
     def open(cls, data: bytes) -> "PngRows | None":
@@ -61,23 +64,45 @@ class PngRows:
             channels = _CHANNELS.get(colour)
             if depth != 8 or channels is None or interlace != 0 or not w or not h:
                 return None
-            stride = 1 + w * channels
-            out = _inflater.decompress(b"".join(idat))
-        except (struct.error, zlib.error, ValueError, OverflowError, MemoryError):
+        except (struct.error, ValueError, OverflowError):
             return None
-        if len(out) < h * stride:
+        return cls(b"".join(idat), w, h, channels)
+
+    def rows(self, indices: np.ndarray) -> np.ndarray | None:
+        """uint8 [len(indices), 1 + width x channels]: those rows (ascending) as the stream holds them (filter
+        byte first), inflated ROWS_AT_ONCE_BYTES at a time; None where the stream is damaged or short."""
+        stride, h = self.stride, self.height
+        per = max(1, ROWS_AT_ONCE_BYTES // stride)
+        out = np.empty((len(indices), stride), np.uint8)
+        d, tail, pending, r0, j = _inflater.decompressobj(), self.stream, b"", 0, 0
+        try:
+            while r0 < h and j < len(indices):
+                got = d.decompress(tail, min(per, h - r0) * stride - len(pending))
+                tail = d.unconsumed_tail
+                block = pending + got if pending else got
+                n = len(block) // stride
+                if not got:
+                    return None  # the stream ended before the rows did
+                rows = np.frombuffer(block, np.uint8, n * stride).reshape(n, stride)
+                j1 = int(np.searchsorted(indices, r0 + n))
+                out[j:j1] = rows[indices[j:j1] - r0]
+                pending, r0, j = block[n * stride:], r0 + n, j1
+        except (zlib.error, _inflater.error, ValueError, OverflowError, MemoryError):
             return None
-        return cls(np.frombuffer(out, np.uint8, h * stride).reshape(h, stride), w, h, channels)
+        return out
 
     def sampled(self, indices, k: int) -> np.ndarray | None:
         """uint8 [len(indices), ceil(width / k)]: the brightest colour channel of those rows at columns
         min(k j + k // 2, width - 1); None where one of the rows is filtered with anything but None or Sub."""
         idx = np.asarray(indices, np.intp)
-        kinds = self.raw[idx, 0]
-        if np.any(kinds > 1):  # (checked before any row is copied)
+        if len(idx) == 0 or np.any(np.diff(idx) <= 0) or idx[0] < 0 or idx[-1] >= self.height:
+            raise ValueError("rows must be ascending, each once, inside the image")
+        sel = self.rows(idx)
+        if sel is None:
             return None
-        every = len(idx) == self.height and np.array_equal(idx, np.arange(self.height))
-        sel = self.raw if every else self.raw[idx]
+        kinds = sel[:, 0]
+        if np.any(kinds > 1):
+            return None
         w, c = self.width, self.channels
         px = sel[:, 1:] if c == 1 else sel[:, 1:].reshape(len(sel), w, c)  # (2-D: numpy's sums run along rows)
         n = -(-w // k)
