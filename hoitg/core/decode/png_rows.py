@@ -22,6 +22,7 @@ except ImportError:  # pragma: no cover - the locks install it; the standard lib
     _inflater = zlib
 
 ROWS_AT_ONCE_BYTES = 1 << 20  # inflated at a time: stays in the CPU's cache
+SPARSE_BYTES = 64  # rows with fewer than one nonzero byte in this many are summed from their nonzero bytes alone
 _CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples a pixel: gray, RGB, gray+alpha, RGBA
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -107,8 +108,12 @@ class PngRows:
         px = sel[:, 1:] if c == 1 else sel[:, 1:].reshape(len(sel), w, c)  # (2-D: numpy's sums run along rows)
         n = -(-w // k)
         cols = np.minimum(np.arange(n) * k + k // 2, w - 1)
+        nz = _nonzero_bytes(sel) if kinds.any() else None
         if not kinds.any():
             out = sample_columns(px, k)
+        elif len(nz) * SPARSE_BYTES < sel.size:  # Sub, and the rows nearly all zero (a mask's: it changes at edges)
+            out = _sparse_running_sums(sel, nz, kinds, cols, c)
+            out = out[..., 0] if c == 1 else out
         elif 3 * n > w:  # Sub, and many columns wanted: every byte's running sum (mod 256) is the pixel
             out = sample_columns(np.cumsum(px, axis=1, dtype=np.uint8), k)
         else:  # the sums between the wanted columns, then their running sum
@@ -122,6 +127,33 @@ class PngRows:
         if c == 2:
             return np.ascontiguousarray(out[..., 0])
         return out[..., :3].max(axis=2)
+
+
+def _nonzero_bytes(a: np.ndarray) -> np.ndarray:
+    """The flat indices of a contiguous uint8 array's nonzero bytes, found 8 at a time (numpy's nonzero over bytes
+    is several times slower than over 64-bit words)."""
+    flat = a.reshape(-1)
+    m = len(flat) // 8 * 8
+    words = np.flatnonzero(flat[:m].view(np.uint64))
+    cand = (words[:, None] * 8 + np.arange(8)).ravel()
+    tail = np.arange(m, len(flat))
+    cand = np.concatenate([cand, tail])
+    return cand[flat[cand] != 0]
+
+
+def _sparse_running_sums(sel: np.ndarray, nz: np.ndarray, kinds: np.ndarray, cols: np.ndarray, c: int) -> np.ndarray:
+    """Sub-filtered rows ``sel`` [R, 1 + W c] (the filter byte, then the bytes; ``nz`` their nonzero flat indices) ->
+    uint8 [R, len(cols), c]: each wanted pixel's running sum (mod 256) of its channel's bytes up to it, from the
+    nonzero bytes alone: each adds its value from the first wanted column at or after it on (rows with ``kinds``
+    0 are left to the caller)."""
+    r, q = np.divmod(nz, sel.shape[1])
+    keep = (q > 0) & (kinds[r] == 1)
+    r, q = r[keep], q[keep]
+    raw, p = sel, q - 1
+    j0 = np.searchsorted(cols, p // c)  # the first wanted column the byte's pixel reaches
+    steps = np.zeros((raw.shape[0], len(cols) + 1, c), np.uint8)
+    np.add.at(steps, (r, j0, p % c), raw[r, q])
+    return np.cumsum(steps[:, :-1], axis=1, dtype=np.uint8)
 
 
 def sample_columns(a: np.ndarray, k: int) -> np.ndarray:
