@@ -291,8 +291,12 @@ def test_of_two_look_alike_poses_the_upright_one_is_chosen(person):
     r_net = rotation_from_vector(np.array([2.0, 0.5, 1.0]))  # the network's: far off
     fit, tmpl, obj_v, om, hm = search(catalog, "boxmedium", r_true, t_true, r_net, t_true + [0.1, 0.0, 0.2],
                                       human_v, faces, joints, contact=[])
-    up = fit.rotation @ np.array([0.0, -1.0, 0.0])  # the object's up in the camera (y down)
-    tilt = np.degrees(np.arccos(np.clip(-up[1], -1, 1)))
+    from hoitg.core.bundle.symmetry import template_symmetry
+
+    # the object's up in the camera (y down), of the look-alike poses the one standing most (a box turned over
+    # stands as well: its symmetry says so)
+    ups = (fit.rotation @ template_symmetry(tmpl.vertices, tmpl.faces).rotations) @ np.array([0.0, -1.0, 0.0])
+    tilt = np.degrees(np.arccos(np.clip(-ups[:, 1], -1, 1))).min()
     assert tilt < 10, tilt
     assert adds(tmpl.vertices @ fit.rotation.T + fit.translation, obj_v) < 0.15 * diameter(tmpl.vertices)
     assert fit.iou > 0.85
@@ -349,3 +353,28 @@ def test_the_refined_few_are_the_best_scored_though_most_penetrations_are_never_
         assert score_pose(scene, *cands[k], beat=s - 1e-6) == (s, iou, c, pen)
         # the bound is the score plus the penetration's cost, at most W_PENETRATION
         assert score_pose(scene, *cands[k], beat=s + W_PENETRATION + 1e-6) == (None, iou, c, None)
+
+
+def test_of_a_symmetric_objects_look_alike_poses_the_answer_is_the_one_nearest_the_networks(person):
+    """A box turned over is the same box: the network's start is the rendered pose turned over (and 6 degrees off);
+    the search answers that turned-over pose, not the rendered one, and with fewer hypotheses than an object
+    without symmetry gets (one of each look-alike set, as densely)."""
+    from hoitg.core.bundle.symmetry import axis_rotation, template_symmetry
+    from hoitg.core.fit.object_search import Budget, rotation_hypotheses
+
+    human_v, joints, faces, catalog = person
+    r_true = rotation_from_vector(np.array([0.0, np.radians(25), 0.0]))
+    t_true = np.array([0.75, 0.4, 2.8])
+    r_net = rotation_from_vector(np.array([0.06, 0.05, 0.0])) @ r_true @ axis_rotation([1, 0, 0], 180)
+    fit, tmpl, obj_v, om, hm = search(catalog, "boxmedium", r_true, t_true, r_net, t_true + [0.05, 0.0, 0.1],
+                                      human_v, faces, joints, contact=[])
+    angle = lambda a, b: np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1)))  # noqa: E731
+    assert angle(fit.rotation, r_net) < 12 and angle(fit.rotation, r_true) > 160
+    # correct by ADD-S (BOP's: under 10% of the diameter; the start's 10 cm of depth the outline cannot tell)
+    assert adds(tmpl.vertices @ fit.rotation.T + fit.translation, obj_v) < 0.1 * diameter(tmpl.vertices)
+    sym = template_symmetry(tmpl.vertices, tmpl.faces)
+    assert sym.angle_deg(fit.rotation, r_true) < 10  # modulo the symmetry, the rendered pose
+    ups = [np.array([0.0, -1.0, 0.0])]
+    box = rotation_hypotheses("boxmedium", np.eye(3), ups, Budget(), 0, (), sym)
+    plain = rotation_hypotheses("chairblack", np.eye(3), ups, Budget(), 0, (), None)
+    assert len(plain) == 1 + 24 + 240 and len(box) == 1 + 12 + 60

@@ -153,7 +153,8 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     if rows and "object_adds_abs_correct" in rows[0]:  # --camera scene: the same in the photo's camera
         res["object_adds_abs_recall"] = float(np.mean([r["object_adds_abs_correct"] for r in rows]))
     res.update(extra, start=start)
-    res["object_errors"] = "rotation: geodesic angle; translation: of the object relative to the pelvis"
+    res["object_errors"] = ("rotation: geodesic angle, the least over the object's look-alike poses (its symmetry); "
+                            "translation: of the object relative to the pelvis")
     res.update({"data": str(data), "masks": masks, "model": str(export or checkpoint),
                 "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, "
                                     f"5 cm contact to the object's {contact_on}", "contact_on": contact_on})
@@ -197,12 +198,18 @@ def score_pelvis_relative(obj, pred_v, pred_r, pred_t, gt_v, gt_r, gt_t, faces_h
     tv = obj.vertices
     row = score_one(np.asarray(pred_v, np.float64), gt_v, faces_h, tv @ np.asarray(pred_r).T + pred_t,
                     tv @ gt_r.T + gt_t, obj.faces, gt_contacts, seed=seed, contact_on=contact_on)
-    row["object_rotation_error_deg"] = rotation_error_deg(pred_r, gt_r)
+    row["object_rotation_error_deg"] = rotation_error_deg(pred_r, gt_r, obj)
     row["object_translation_error_cm"] = float(np.linalg.norm(pred_t - gt_t) * 100)
     return row
 
 
-def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
+def rotation_error_deg(r1: np.ndarray, r2: np.ndarray, template=None) -> float:
+    """The geodesic angle between two rotations (degrees); with the object's ``template``, the least over the
+    poses that look alike by its symmetry (``hoitg.core.bundle.symmetry``: a box turned over is no error)."""
+    if template is not None:
+        from hoitg.core.bundle.symmetry import template_symmetry
+
+        return template_symmetry(template.vertices, template.faces).angle_deg(r1, r2)
     c = (np.trace(np.asarray(r1).T @ np.asarray(r2)) - 1) / 2
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
@@ -309,7 +316,6 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     cam, joints_network = seen["camera"], seen["joints"]
     joints_final = np.asarray(res.joints, np.float64)
     pr, pt = np.asarray(res.rotation, np.float64), np.asarray(res.translation, np.float64)
-    r_err = rotation_error_deg(pr, gt["object_rotation"])
     # relative to the pelvis: the camera-frame depth is the service's virtual crop camera's
     # (focal 1000 px at 256), not the photo's, so absolute T is not comparable across cameras
     # (the network's own pelvis-relative translation is T minus its camera translation)
@@ -320,6 +326,7 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
     t_err = float(np.linalg.norm(t_vec) * 100)
     gv, go, tmpl, contacts = _truth(body, bundle, gt)
+    r_err = rotation_error_deg(pr, gt["object_rotation"], tmpl)
     row = score_one(res.human_vertices.astype(np.float64), gv, bundle.faces,
                     res.object_vertices.astype(np.float64), go, tmpl.faces, contacts, seed=i,
                     contact_on=contact_on)

@@ -89,21 +89,26 @@ def torso_lean_deg(joints, person: dict | None) -> float | None:
     return round(float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))), 2)
 
 
-def object_tilt_deg(object_name: str, rotation, joints) -> float | None:
+def object_tilt_deg(object_name: str, rotation, joints, template=None) -> float | None:
     """The angle (degrees) of the answer's object's up axis (its template's -y) from the nearer of the camera's
     and the answer's person's vertical: the photos' objects stand or are held upright, so tens of degrees mean an
-    object on its side or upside down. None for a sphere."""
+    object on its side or upside down. With the ``template`` (vertices, faces), the least over its look-alike
+    poses (a box upside down stands). None for a sphere."""
+    from hoitg.core.bundle.symmetry import template_symmetry, tilt_turns
     from hoitg.core.fit.object_search import SPHERES, tilt_deg, vertical_dirs
 
-    if object_name in SPHERES:
+    sym = template_symmetry(*template) if template is not None else None
+    if object_name in SPHERES or (sym is not None and sym.sphere):
         return None
-    return round(float(tilt_deg(rotation, vertical_dirs(joints))[0]), 1)
+    turns = tilt_turns(sym) if sym is not None else np.eye(3)[None]
+    return round(float(tilt_deg(np.asarray(rotation, np.float64) @ turns, vertical_dirs(joints)).min()), 1)
 
 
 def _pose_scores(res) -> dict:
     """The answer's torso lean, landmark agreement and object tilt, where they can be had."""
     out = {"torso_lean_deg": torso_lean_deg(res.joints, res.person),
-           "object_tilt_deg": object_tilt_deg(res.object_name, res.rotation, res.joints)}
+           "object_tilt_deg": object_tilt_deg(res.object_name, res.rotation, res.joints,
+                                              (res.object_template_vertices, res.object_faces))}
     lm_err = landmark_agreement_px(res.joints, res.person, res.camera.focal_px, res.camera.principal_px)
     out["landmark_error_px"] = None if lm_err is None else round(lm_err, 2)
     return {k: v for k, v in out.items() if v is not None}

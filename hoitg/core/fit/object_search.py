@@ -55,6 +55,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
+from hoitg.core.bundle.symmetry import Symmetry, stabiliser, template_symmetry, tilt_turns
 from hoitg.core.common.joints import JOINT_NAMES
 from hoitg.core.fit.scoring import HAND_JOINTS, contact_points
 from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, pair_sq_dist,
@@ -64,6 +65,9 @@ from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
 SPHERES = ("basketball", "yogaball")
+# the cover of SO(3) modulo a symmetry (rotation_hypotheses): an axis of any turn leaves a sphere of directions
+# (2 of the 3 dimensions), so 1/AXIS_COVER_SHARE as many; never fewer than MIN_COVER
+MIN_COVER, AXIS_COVER_SHARE = 24, 8
 COARSE_PX, FINE_PX = 64, 128
 # the selection's score (the module's docstring, point 4): a search candidate's IoU - W_CONTACT * contact
 # excess / 10 cm - W_PENETRATION * penetration / 10 cm (each capped at 1); the network's IoU + W_NETWORK * trust
@@ -221,22 +225,31 @@ def _contact_sets(joints, parts) -> list[np.ndarray]:
 
 
 # ------------------------------------------------------------------ hypotheses
-def rotation_hypotheses(name: str, r_net, up_dirs, budget: Budget, seed: int = 0, extra=()) -> np.ndarray:
+def rotation_hypotheses(name: str, r_net, up_dirs, budget: Budget, seed: int = 0, extra=(),
+                        sym: Symmetry | None = None) -> np.ndarray:
     """[N, 3, 3]: the network's rotation first, then ``extra`` (the network's turned as the pose stage turned
-    the body), the upright turns about each of ``up_dirs`` and a seeded uniform cover of SO(3)."""
+    the body), the upright turns about each of ``up_dirs`` and a seeded uniform cover of SO(3). Modulo the
+    template's symmetry ``sym`` (``hoitg.core.bundle.symmetry``): one pose of each look-alike set, as densely:
+    the cover's size divided by the symmetry's order, the upright turns by those about the up axis (one where any
+    turn about it is; none but the network's for a sphere)."""
     from scipy.spatial.transform import Rotation
 
     rots = [np.asarray(r_net, np.float64)] + [np.asarray(r, np.float64) for r in extra]
-    if name in SPHERES:
+    if name in SPHERES or (sym is not None and sym.sphere):
         return np.stack(rots)
+    up_turns, cover = budget.yaw_steps, budget.rotations
+    if sym is not None and not sym.trivial:
+        y_axis = sym.axis is not None and abs(abs(sym.axis[1]) - 1) < 1e-6
+        up_turns = 1 if y_axis else max(1, budget.yaw_steps // stabiliser(sym))
+        cover = max(MIN_COVER, budget.rotations // (len(sym.rotations) * (AXIS_COVER_SHARE if sym.axis is not None else 1)))
     for up in up_dirs:  # the object's up (-y in its frame) along ``up``
         up = up / np.linalg.norm(up)
         # a rotation taking -y to up, then turns about up
         base = _align(np.array([0.0, -1.0, 0.0]), up)
-        for k in range(budget.yaw_steps):
+        for k in range(up_turns):
             a = 2 * math.pi * k / budget.yaw_steps
             rots.append(_axis_angle(up, a) @ base)
-    rots.extend(Rotation.random(budget.rotations, random_state=seed).as_matrix())
+    rots.extend(Rotation.random(cover, random_state=seed).as_matrix())
     return np.stack(rots)
 
 
@@ -312,7 +325,8 @@ class Scene:
     (depth map and nearby vertices), the touching parts' points."""
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
-                 seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None):
+                 seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None,
+                 sym: Symmetry | None = None):
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
@@ -326,7 +340,9 @@ class Scene:
         self.hand_set = [h for p in parts for h in ([True, True] if p == "hands" else [p.endswith("_hand")])]
         self.contact_all = contact_all
         self.up_dirs = [np.asarray(u, np.float64) / np.linalg.norm(u) for u in up_dirs]
-        self.sphere = sphere
+        self.sphere = sphere or (sym is not None and sym.sphere)
+        # the upright prior asks whether any look-alike pose stands (a box upside down stands as well)
+        self.tilt_turns = tilt_turns(sym) if sym is not None and not sym.trivial else None
         self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
         self.grids = {}
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
@@ -357,7 +373,12 @@ class Scene:
         rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
         if not self.up_dirs or self.sphere:
             return np.zeros(len(rots))
-        excess = (tilt_deg(rots, self.up_dirs) - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
+        if getattr(self, "tilt_turns", None) is None:
+            tilt = tilt_deg(rots, self.up_dirs)
+        else:
+            turned = np.einsum("nab,kbc->nkac", rots, self.tilt_turns).reshape(-1, 3, 3)
+            tilt = tilt_deg(turned, self.up_dirs).reshape(len(rots), -1).min(1)
+        excess = (tilt - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
         return W_UPRIGHT * np.clip(excess, 0.0, 1.0)
 
     def upright(self, r) -> float:
@@ -687,11 +708,13 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     else:
         parts, source = list(contact), "request"
     up_dirs = vertical_dirs(j)
+    sym = template_symmetry(tmpl_v, tmpl_f)
     scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
-                  contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES, human_normals=human_normals)
+                  contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES, human_normals=human_normals,
+                  sym=sym)
     r_net = np.asarray(r_net, np.float64)
     t_net = np.asarray(t_net, np.float64)
-    rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations)
+    rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations, sym)
     g = scene.grids["coarse"]
     # every hypothesis on the mask's ray at the reference depth
     ys, xs = np.nonzero(g["om"])
@@ -737,7 +760,9 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     best = settle(scene, best)
     if human_shift_cost is not None:
         best = separate(scene, best, human_shift_cost)
-    return best
+    # of the look-alike poses, the one nearest the network's rotation: near copies of a request give the same R
+    r_eq, t_eq = sym.nearest(best.rotation, best.translation, r_net)
+    return replace(best, rotation=r_eq, translation=t_eq)
 
 
 HUMAN_SHIFT_STEPS_M = (0.01, 0.02, 0.03, 0.04, 0.05)

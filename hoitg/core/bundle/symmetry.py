@@ -1,0 +1,173 @@
+"""An object template's rotational symmetries, found from its surface: the rotations about its centre that map it
+onto itself (a box turned over, a table turned a quarter, a bin turned any angle about its axis, a ball any way).
+
+Two poses that differ by such a rotation look alike from every side, so the object search tries one of them only,
+the upright prior asks whether any of them stands, the answer's rotation is the one of them nearest the network's
+(the same request and its near copies give the same R, not its turned twin), and the evaluation's rotation error
+is the least over them. Torch-free.
+
+Found, not declared by hand: a user's catalog (BEHAVE's or InterCap's templates) gets them too. A rotation counts
+where the template's surface samples, turned, lie no farther from the surface (20 times as many other samples of it) than
+unturned ones do, within SYMMETRY_TOL of the template's diameter on average and SYMMETRY_MAX_TOL at the farthest: tight enough that a keyboard's keys or a suitcase's
+handle break it. Candidates: half and quarter turns about the template's own x, y and z axes (catalog templates
+stand along y), and any turn about one of them (several odd angles must all hold) or about every axis (a sphere).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SYMMETRY_TOL = 0.005  # of the diameter: how much farther the turned samples lie from the surface, on average
+SYMMETRY_MAX_TOL = 0.015  # ... and at the farthest (a suitcase's handle turned under it: 2%)
+_ODD_ANGLES = (37.0, 101.0, 163.0, 229.0)  # degrees: a turn about an axis by all of these holds -> any turn does
+_AXES = np.eye(3)
+
+
+def axis_rotation(axis, degrees: float) -> np.ndarray:
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    t = math.radians(degrees)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(t) * k + (1 - math.cos(t)) * k @ k
+
+
+@dataclass(frozen=True)
+class Symmetry:
+    """``rotations`` [G, 3, 3]: the finite part (the identity first), each about ``centre`` (v -> S (v - c) + c);
+    ``axis``: an axis (template frame, unit) about which any turn maps the template onto itself, or None;
+    ``sphere``: any rotation does."""
+
+    centre: np.ndarray
+    rotations: np.ndarray = field(default_factory=lambda: np.eye(3)[None])
+    axis: np.ndarray | None = None
+    sphere: bool = False
+
+    @property
+    def order(self) -> int:
+        """How many distinct poses one hypothesis stands for (a continuous turn counts as 24)."""
+        return len(self.rotations) * (24 if self.axis is not None else 1)
+
+    @property
+    def trivial(self) -> bool:
+        return len(self.rotations) == 1 and self.axis is None and not self.sphere
+
+    def describe(self) -> str:
+        if self.sphere:
+            return "sphere"
+        parts = [f"any turn about {'xyz'[int(np.argmax(np.abs(self.axis)))]}"] if self.axis is not None else []
+        if len(self.rotations) > 1:
+            parts.append(f"{len(self.rotations)} rotations")
+        return ", ".join(parts) or "none"
+
+    def equivalents(self, r: np.ndarray, t: np.ndarray, turns: int = 72):
+        """The poses (R [N, 3, 3], T [N, 3]) that put the template where (r, t) puts it: r S, t + r (c - S c)."""
+        s = self.rotations
+        if self.axis is not None:
+            s = np.concatenate([s @ axis_rotation(self.axis, 360.0 * k / turns) for k in range(turns)])
+        rr = np.einsum("ab,nbc->nac", np.asarray(r, np.float64), s)
+        tt = np.asarray(t, np.float64) + (self.centre - np.einsum("nab,b->na", s, self.centre)) @ np.asarray(r).T
+        return rr, tt
+
+    def nearest(self, r: np.ndarray, t: np.ndarray, r_ref: np.ndarray):
+        """Of (r, t) and its equivalents, the one whose rotation is nearest ``r_ref`` (ties: the first); a sphere
+        keeps (r, t)."""
+        if self.trivial or self.sphere:
+            return np.asarray(r, np.float64), np.asarray(t, np.float64)
+        rr, tt = self.equivalents(r, t)
+        cos = (np.einsum("nab,ab->n", rr, np.asarray(r_ref, np.float64)) - 1) / 2
+        k = int(np.argmax(np.round(cos, 9)))
+        return rr[k], tt[k]
+
+    def angle_deg(self, r_a: np.ndarray, r_b: np.ndarray) -> float:
+        """The least rotation angle between r_a and any equivalent of r_b (degrees); 0 for a sphere."""
+        if self.sphere:
+            return 0.0
+        rr, _ = self.equivalents(r_b, np.zeros(3), turns=360)
+        cos = (np.einsum("nab,ab->n", rr, np.asarray(r_a, np.float64)) - 1) / 2
+        return float(np.degrees(np.arccos(np.clip(cos.max(), -1.0, 1.0))))
+
+
+def find_symmetry(vertices: np.ndarray, faces: np.ndarray, n: int = 1500, seed: int = 0) -> Symmetry:
+    """The template's symmetries (see the module's docstring)."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(f) == 0 or area.sum() <= 0:
+        return Symmetry(v.mean(0) if len(v) else np.zeros(3))
+    rng = np.random.default_rng(seed)
+
+    def sample(m):
+        pick = rng.choice(len(f), m, p=area / area.sum())
+        a, b = rng.random((2, m, 1))
+        flip = (a + b) > 1
+        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+        return tri[pick, 0] + a * (tri[pick, 1] - tri[pick, 0]) + b * (tri[pick, 2] - tri[pick, 0])
+
+    centre = (area[:, None] * tri.mean(1)).sum(0) / area.sum()
+    ref, q = sample(20 * n) - centre, sample(n) - centre
+    tree = cKDTree(ref)
+    diam = float(np.linalg.norm(ref, axis=1).max() * 2) or 1.0
+    # the samples' own spacing: how far unturned samples lie from the reference ones
+    base = tree.query(q)[0]
+    base_mean, base_max = float(base.mean()), float(base.max())
+
+    def holds(rot) -> bool:
+        d = tree.query(q @ np.asarray(rot).T)[0]
+        return float(d.mean()) < base_mean + SYMMETRY_TOL * diam and float(d.max()) < base_max + SYMMETRY_MAX_TOL * diam
+
+    if all(holds(axis_rotation(rng.normal(size=3), ang)) for ang in _ODD_ANGLES):
+        return Symmetry(centre, sphere=True)
+    axis = next((ax for ax in _AXES if all(holds(axis_rotation(ax, ang)) for ang in _ODD_ANGLES)), None)
+    # about an axis of any turn, only the half turns that turn it over remain to find (a cylinder's ends alike)
+    cands = [(ax, 180.0) for ax in _AXES if abs(ax @ axis) < 0.5] if axis is not None else \
+        [(ax, ang) for ax in _AXES for ang in (180.0, 90.0)]
+    found = [axis_rotation(ax, ang) for ax, ang in cands if holds(axis_rotation(ax, ang))]
+    return Symmetry(centre, _closure(found), axis)
+
+
+def _closure(gens: list) -> np.ndarray:
+    """The finite group the rotations ``gens`` generate (the identity first)."""
+    group = [np.eye(3)]
+    frontier = list(gens)
+    while frontier and len(group) < 48:
+        g = frontier.pop()
+        if any(np.allclose(g, h, atol=1e-6) for h in group):
+            continue
+        group.append(g)
+        frontier.extend(g @ h for h in group)
+        frontier.extend(h @ g for h in group)
+    return np.stack(group)
+
+
+_CACHE: dict = {}
+
+
+def template_symmetry(vertices: np.ndarray, faces: np.ndarray) -> Symmetry:
+    """``find_symmetry`` of a template, found once per process (the key: its vertices' and faces' bytes)."""
+    import hashlib
+
+    v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+    key = hashlib.blake2b(v.tobytes() + b"|" + f.tobytes(), digest_size=16).digest()
+    if key not in _CACHE:
+        _CACHE[key] = find_symmetry(v, f)
+    return _CACHE[key]
+
+
+def stabiliser(sym: Symmetry, up=(0.0, -1.0, 0.0)) -> int:
+    """How many of the finite rotations keep ``up`` (template frame) where it is: the turns about it that the
+    template allows (1 for none; a box 2, a square table 4)."""
+    u = np.asarray(up, np.float64)
+    return int(sum(np.allclose(s @ u, u, atol=1e-6) for s in sym.rotations))
+
+
+def tilt_turns(sym: Symmetry, turns: int = 12) -> np.ndarray:
+    """[K, 3, 3]: rotations S whose r S's up axis covers every direction an equivalent of r's can point (for the
+    upright prior's least tilt): the finite ones, and with an axis of any turn, ``turns`` of those too."""
+    s = sym.rotations
+    if sym.axis is not None:
+        s = np.concatenate([s @ axis_rotation(sym.axis, 360.0 * k / turns) for k in range(turns)])
+    return s
