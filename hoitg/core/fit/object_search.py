@@ -15,7 +15,9 @@ photo agrees with it.
    request's ``object_box``, the person's pixels inside the box count as the object's for this.
 2. **Hypotheses**: rotations covering SO(3) (a seeded uniform set: 240; ``thorough`` 1,000), the object
    upright (its -y axis) along the camera's and the person's vertical with 24 turns each (36), and the
-   network's own. Each is put on the object mask's ray at the depth of the touching parts (else of the
+   network's own; for a template with symmetries (``hoitg.core.bundle.symmetry``: a box turned over is the
+   same box) one pose of each look-alike set, as densely, and the answer is the look-alike pose nearest the
+   network's rotation. Each is put on the object mask's ray at the depth of the touching parts (else of the
    person's surface next to the object), so its size in the photo follows from the template's metric
    size; its place in the image is the best 2D shift of its silhouette (splatted surface points) against
    the mask (one FFT correlation over an object-centred grid of COARSE_PX, occlusion-aware: the person's
