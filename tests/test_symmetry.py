@@ -49,3 +49,39 @@ def test_look_alike_poses_are_no_rotation_error_and_the_nearest_is_kept():
     r2, t2 = sym.nearest(r, t, flipped @ axis_rotation([0, 0, 1], 3))
     np.testing.assert_allclose(r2, flipped, atol=1e-9)
     np.testing.assert_allclose((v @ r2.T + t2).mean(0), (v @ r.T + t).mean(0), atol=1e-9)  # the same place
+
+
+def test_a_catalog_may_declare_a_templates_symmetry_instead(tmp_path):
+    """An ``_info.json`` entry's ``"symmetry"`` replaces the one found (a near-symmetric object whose orientation
+    matters declares "none"); Catalog.save writes it back; a malformed one is refused naming the object."""
+    import json
+
+    import pytest
+
+    from hoitg.core.bundle.catalog import Catalog, CatalogError, ObjectTemplate, keypoint_adjacency
+    from hoitg.core.bundle.symmetry import template_symmetry
+
+    def template(name, extents, shift):
+        v, f = _mesh(trimesh.creation.box(extents, trimesh.transformations.translation_matrix(shift)))
+        kps = np.random.default_rng(0).normal(0, 0.1, (64, 3))
+        return ObjectTemplate(name, v, f, kps, keypoint_adjacency(kps))
+
+    a, b = template("crate", (0.5, 0.3, 0.2), [0, 0, 0]), template("plank", (0.9, 0.05, 0.3), [0.01, 0, 0])
+    folder = Catalog([a, b]).save(tmp_path / "cat")
+    info = json.loads((folder / "_info.json").read_text())
+    info["crate"]["symmetry"] = "none"
+    info["plank"]["symmetry"] = {"turns": [[[0, 1, 0], 180]]}
+    (folder / "_info.json").write_text(json.dumps(info))
+    cat = Catalog.load(folder)
+    assert template_symmetry(cat["crate"].vertices, cat["crate"].faces).trivial  # found: 4 rotations
+    assert len(find_symmetry(cat["crate"].vertices, cat["crate"].faces).rotations) == 4
+    plank = template_symmetry(cat["plank"].vertices, cat["plank"].faces)
+    assert len(plank.rotations) == 2 and np.allclose(plank.rotations[1], axis_rotation([0, 1, 0], 180), atol=1e-9)
+    # written back as declared, read back the same
+    again = Catalog.load(cat.save(tmp_path / "again"))
+    assert np.allclose(again["plank"].symmetry.rotations, plank.rotations, atol=1e-9)
+    assert np.allclose(again["plank"].symmetry.centre, plank.centre, atol=1e-9)
+    info["plank"]["symmetry"] = {"turns": [[[0, 1], 180]]}
+    (folder / "_info.json").write_text(json.dumps(info))
+    with pytest.raises(CatalogError, match="'plank'.*symmetry"):
+        Catalog.load(folder)

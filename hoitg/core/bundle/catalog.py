@@ -2,7 +2,9 @@
 
 Reads and writes the reference code's ``_info.json`` format,
 ``{name: {"path": mesh file, "kps": 64x3, "graph": 64x64}}``, names in file order =
-object ids, so a user's BEHAVE/InterCap template folder can replace ours. Torch-free.
+object ids, so a user's BEHAVE/InterCap template folder can replace ours; an entry may add ``"symmetry"``
+(``hoitg.core.bundle.symmetry.parse_declared``), else the template's symmetries are found from its surface.
+Torch-free.
 """
 from __future__ import annotations
 
@@ -66,6 +68,7 @@ class ObjectTemplate:
     keypoints: np.ndarray  # [64,3]
     graph: np.ndarray  # [64,64]
     mesh_file: str = ""
+    symmetry: object = None  # hoitg.core.bundle.symmetry.Symmetry where the catalog declares it (else found on use)
 
     @property
     def extents(self) -> list[float]:
@@ -177,8 +180,17 @@ class Catalog:
                     raise CatalogError(f"{info_path}: mesh {mesh_file!r} of {name!r} not found")
                 mesh_path = alt
             mesh = trimesh.load(mesh_path, force="mesh", process=False)
-            objects.append(ObjectTemplate(name, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
-                                          kps, graph, str(mesh_path.relative_to(folder)) if mesh_path.is_relative_to(folder) else str(mesh_path)))
+            obj = ObjectTemplate(name, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), kps, graph,
+                                 str(mesh_path.relative_to(folder)) if mesh_path.is_relative_to(folder) else str(mesh_path))
+            if "symmetry" in entry:  # declared: used instead of the one found from the surface
+                from hoitg.core.bundle.symmetry import declare, parse_declared
+
+                try:
+                    obj.symmetry = parse_declared(entry["symmetry"], obj.vertices, obj.faces)
+                except ValueError as e:
+                    raise CatalogError(f"{info_path}: {name!r}: {e}") from None
+                declare(obj.vertices, obj.faces, obj.symmetry)
+            objects.append(obj)
         return cls(objects, folder)
 
     def save(self, folder: str | Path) -> Path:
@@ -192,6 +204,10 @@ class Catalog:
             trimesh.Trimesh(o.vertices, o.faces, process=False).export(folder / mesh_file)
             info[o.name] = {"path": mesh_file, "kps": np.asarray(o.keypoints).tolist(),
                             "graph": np.asarray(o.graph).tolist()}
+            if o.symmetry is not None:
+                from hoitg.core.bundle.symmetry import to_declared
+
+                info[o.name]["symmetry"] = to_declared(o.symmetry)
         (folder / "_info.json").write_text(json.dumps(info))
         return folder
 

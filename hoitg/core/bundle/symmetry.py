@@ -6,7 +6,9 @@ the upright prior asks whether any of them stands, the answer's rotation is the 
 (the same request and its near copies give the same R, not its turned twin), and the evaluation's rotation error
 is the least over them. Torch-free.
 
-Found, not declared by hand: a user's catalog (BEHAVE's or InterCap's templates) gets them too. A rotation counts
+Found, not declared by hand: a user's catalog (BEHAVE's or InterCap's templates) gets them too; a catalog entry
+may declare its own instead (``"symmetry"`` in ``_info.json``, ``parse_declared``: "none" where a near-symmetric
+object's orientation matters). A rotation counts
 where the template's surface samples, turned, lie no farther from the surface (20 times as many other samples of it) than
 unturned ones do, within SYMMETRY_TOL of the template's diameter on average and SYMMETRY_MAX_TOL at the farthest: tight enough that a keyboard's keys or a suitcase's
 handle break it. Candidates: half and quarter turns about the template's own x, y and z axes (catalog templates
@@ -147,13 +149,11 @@ _CACHE: dict = {}
 
 
 def template_symmetry(vertices: np.ndarray, faces: np.ndarray) -> Symmetry:
-    """``find_symmetry`` of a template, found once per process (the key: its vertices' and faces' bytes)."""
-    import hashlib
-
-    v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
-    key = hashlib.blake2b(v.tobytes() + b"|" + f.tobytes(), digest_size=16).digest()
+    """The template's symmetry: the one its catalog declares (``declare``), else ``find_symmetry``'s, found once
+    per process (the key: its vertices' and faces' bytes)."""
+    key = _key(vertices, faces)
     if key not in _CACHE:
-        _CACHE[key] = find_symmetry(v, f)
+        _CACHE[key] = find_symmetry(vertices, faces)
     return _CACHE[key]
 
 
@@ -171,3 +171,71 @@ def tilt_turns(sym: Symmetry, turns: int = 12) -> np.ndarray:
     if sym.axis is not None:
         s = np.concatenate([s @ axis_rotation(sym.axis, 360.0 * k / turns) for k in range(turns)])
     return s
+
+
+def parse_declared(value, vertices: np.ndarray, faces: np.ndarray) -> Symmetry:
+    """A catalog entry's ``"symmetry"`` -> Symmetry: ``"none"``, ``"sphere"``, or ``{"turns": [[axis, degrees],
+    ...], "axis": [x, y, z] (any turn about it; optional), "centre": [x, y, z] (optional: the surface's centroid)}``
+    (the template frame; the group the turns generate). ValueError saying what is wrong."""
+    centre = _centroid(vertices, faces)
+    if value in ("none", None):
+        return Symmetry(centre)
+    if value == "sphere":
+        return Symmetry(centre, sphere=True)
+    if not isinstance(value, dict) or not set(value) <= {"turns", "axis", "centre"}:
+        raise ValueError('"symmetry" must be "none", "sphere" or {"turns": [[axis, degrees], ...], "axis": [x, y, z], '
+                         f'"centre": [x, y, z]}}, not {value!r}')
+    try:
+        turns = [axis_rotation(np.asarray(ax, np.float64).reshape(3), float(deg)) for ax, deg in value.get("turns", [])]
+        axis = value.get("axis")
+        axis = None if axis is None else np.asarray(axis, np.float64).reshape(3)
+        if "centre" in value:
+            centre = np.asarray(value["centre"], np.float64).reshape(3)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f'"symmetry": {e} (a turn is [[x, y, z], degrees]; axis and centre are [x, y, z])') from None
+    if axis is not None:
+        if not np.isfinite(axis).all() or np.linalg.norm(axis) < 1e-9:
+            raise ValueError('"symmetry": "axis" must be a nonzero [x, y, z]')
+        axis = axis / np.linalg.norm(axis)
+    group = _closure(turns)
+    if len(group) >= 48:
+        raise ValueError('"symmetry": the turns generate more than 48 rotations (not a finite group of a solid); '
+                         'use "sphere" or an "axis"')
+    return Symmetry(centre, group, axis)
+
+
+def to_declared(sym: Symmetry):
+    """The catalog entry's ``"symmetry"`` that ``parse_declared`` reads back as ``sym``."""
+    if sym.sphere:
+        return "sphere"
+    if sym.trivial:
+        return "none"
+    from scipy.spatial.transform import Rotation
+
+    turns = []
+    for s in sym.rotations[1:]:
+        rv = Rotation.from_matrix(s).as_rotvec()
+        turns.append([(rv / np.linalg.norm(rv)).round(9).tolist(), round(float(np.degrees(np.linalg.norm(rv))), 6)])
+    out = {"turns": turns, "centre": np.asarray(sym.centre).round(9).tolist()}
+    if sym.axis is not None:
+        out["axis"] = np.asarray(sym.axis).round(9).tolist()
+    return out
+
+
+def declare(vertices: np.ndarray, faces: np.ndarray, sym: Symmetry) -> None:
+    """Use ``sym`` for this template (a catalog that declares it) instead of finding it."""
+    _CACHE[_key(vertices, faces)] = sym
+
+
+def _centroid(vertices, faces) -> np.ndarray:
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return (area[:, None] * tri.mean(1)).sum(0) / area.sum() if len(f) and area.sum() > 0 else v.mean(0)
+
+
+def _key(vertices, faces) -> bytes:
+    import hashlib
+
+    v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+    return hashlib.blake2b(v.tobytes() + b"|" + f.tobytes(), digest_size=16).digest()
