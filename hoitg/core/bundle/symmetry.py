@@ -117,9 +117,16 @@ def find_symmetry(vertices: np.ndarray, faces: np.ndarray, n: int = 1500, seed: 
     base = tree.query(q)[0]
     base_mean, base_max = float(base.mean()), float(base.max())
 
+    bound = base_max + SYMMETRY_MAX_TOL * diam
+
     def holds(rot) -> bool:
-        d = tree.query(q @ np.asarray(rot).T)[0]
-        return float(d.mean()) < base_mean + SYMMETRY_TOL * diam and float(d.max()) < base_max + SYMMETRY_MAX_TOL * diam
+        # a sample beyond the bound fails the rotation (the farthest test): the search stops at the bound, and a
+        # few samples first, so that a rotation far off costs little
+        turned = q @ np.asarray(rot).T
+        if not np.isfinite(tree.query(turned[:100], distance_upper_bound=bound)[0]).all():
+            return False
+        d = tree.query(turned, distance_upper_bound=bound)[0]
+        return bool(np.isfinite(d).all()) and float(d.mean()) < base_mean + SYMMETRY_TOL * diam
 
     if all(holds(axis_rotation(rng.normal(size=3), ang)) for ang in _ODD_ANGLES):
         return Symmetry(centre, sphere=True)
