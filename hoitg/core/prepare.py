@@ -160,7 +160,8 @@ def _photo_and_masks(st, pool, data, header, hm_bytes, om_bytes, instances, obje
     scale (hoitg.core.decode.work_scale), first read at twice the scale a crop box of half the photo's shorter
     side would allow (at least 2, at most 8); with files, a large JPEG then decodes in the DCT domain at that
     guessed scale (where the masks choose a larger one, the decoded photo is averaged down further; a smaller
-    one decodes it again)."""
+    one decodes it again). A large JPEG with restart markers decodes on both cores (``jpeg_bands``): then the two
+    mask files are read first, side by side, and the photo decodes at the scale they chose."""
     kind, (sw, sh), orient = header[:3]
     guess = choose_scale(SPECULATED_CROP * min(shape[:2]), None, pre.crop_px, 0)
     both_files = hm_bytes is not None and om_bytes is not None
