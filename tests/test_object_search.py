@@ -307,6 +307,7 @@ def test_the_upright_penalty_grows_with_the_tilt_from_the_nearer_vertical():
 
     scene = Scene.__new__(Scene)  # only the verticals matter here
     scene.up_dirs, scene.sphere = [np.array([0.0, -1.0, 0.0]), np.array([np.sin(0.5), -np.cos(0.5), 0.0])], False
+    scene.tilt_turns = None  # a template without symmetry
     tilts = np.radians([0.0, UPRIGHT_TOL_DEG, 60.0, 90.0, 180.0])
     rots = np.stack([rotation_from_vector(np.array([0.0, 0.0, -a])) for a in tilts])  # turned away from both
     pen = scene.upright_penalty(rots)

@@ -100,8 +100,7 @@ def object_tilt_deg(object_name: str, rotation, joints, template=None) -> float 
     sym = template_symmetry(*template) if template is not None else None
     if object_name in SPHERES or (sym is not None and sym.sphere):
         return None
-    turns = tilt_turns(sym) if sym is not None else np.eye(3)[None]
-    return round(float(tilt_deg(np.asarray(rotation, np.float64) @ turns, vertical_dirs(joints)).min()), 1)
+    return round(float(tilt_deg(rotation, vertical_dirs(joints), tilt_turns(sym) if sym is not None else None)[0]), 1)
 
 
 def _pose_scores(res) -> dict:

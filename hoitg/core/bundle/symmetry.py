@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hoitg.core.common.geometry import axis_angle_to_matrix
+from hoitg.core.common.work_grid import surface_samples
+
 SYMMETRY_TOL = 0.005  # of the diameter: how much farther the turned samples lie from the surface, on average
 SYMMETRY_MAX_TOL = 0.015  # ... and at the farthest (a suitcase's handle turned under it: 2%)
 _ODD_ANGLES = (37.0, 101.0, 163.0, 229.0)  # degrees: a turn about an axis by all of these holds -> any turn does
@@ -28,10 +31,9 @@ _AXES = np.eye(3)
 
 
 def axis_rotation(axis, degrees: float) -> np.ndarray:
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    t = math.radians(degrees)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(t) * k + (1 - math.cos(t)) * k @ k
+    """The turn by ``degrees`` about ``axis`` (any length)."""
+    a = np.asarray(axis, np.float64)
+    return axis_angle_to_matrix(a / np.linalg.norm(a) * math.radians(degrees))
 
 
 @dataclass(frozen=True)
@@ -46,27 +48,19 @@ class Symmetry:
     sphere: bool = False
 
     @property
-    def order(self) -> int:
-        """How many distinct poses one hypothesis stands for (a continuous turn counts as 24)."""
-        return len(self.rotations) * (24 if self.axis is not None else 1)
-
-    @property
     def trivial(self) -> bool:
         return len(self.rotations) == 1 and self.axis is None and not self.sphere
 
-    def describe(self) -> str:
-        if self.sphere:
-            return "sphere"
-        parts = [f"any turn about {'xyz'[int(np.argmax(np.abs(self.axis)))]}"] if self.axis is not None else []
-        if len(self.rotations) > 1:
-            parts.append(f"{len(self.rotations)} rotations")
-        return ", ".join(parts) or "none"
+    def with_turns(self, turns: int) -> np.ndarray:
+        """[K, 3, 3]: the finite rotations, and with an axis of any turn, each followed by ``turns`` even turns
+        about it."""
+        if self.axis is None:
+            return self.rotations
+        return np.concatenate([self.rotations @ axis_rotation(self.axis, 360.0 * k / turns) for k in range(turns)])
 
     def equivalents(self, r: np.ndarray, t: np.ndarray, turns: int = 72):
         """The poses (R [N, 3, 3], T [N, 3]) that put the template where (r, t) puts it: r S, t + r (c - S c)."""
-        s = self.rotations
-        if self.axis is not None:
-            s = np.concatenate([s @ axis_rotation(self.axis, 360.0 * k / turns) for k in range(turns)])
+        s = self.with_turns(turns)
         rr = np.einsum("ab,nbc->nac", np.asarray(r, np.float64), s)
         tt = np.asarray(t, np.float64) + (self.centre - np.einsum("nab,b->na", s, self.centre)) @ np.asarray(r).T
         return rr, tt
@@ -96,21 +90,11 @@ def find_symmetry(vertices: np.ndarray, faces: np.ndarray, n: int = 1500, seed: 
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if len(f) == 0 or area.sum() <= 0:
-        return Symmetry(v.mean(0) if len(v) else np.zeros(3))
-    rng = np.random.default_rng(seed)
-
-    def sample(m):
-        pick = rng.choice(len(f), m, p=area / area.sum())
-        a, b = rng.random((2, m, 1))
-        flip = (a + b) > 1
-        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-        return tri[pick, 0] + a * (tri[pick, 1] - tri[pick, 0]) + b * (tri[pick, 2] - tri[pick, 0])
-
-    centre = (area[:, None] * tri.mean(1)).sum(0) / area.sum()
-    ref, q = sample(20 * n) - centre, sample(n) - centre
+    centre = _centroid(v, f)
+    if len(f) == 0 or not _areas(v, f).sum() > 0:
+        return Symmetry(centre)
+    rng = np.random.default_rng(seed)  # the sphere test's axes
+    ref, q = surface_samples(v, f, 20 * n, seed) - centre, surface_samples(v, f, n, seed + 1) - centre
     tree = cKDTree(ref)
     diam = float(np.linalg.norm(ref, axis=1).max() * 2) or 1.0
     # the samples' own spacing: how far unturned samples lie from the reference ones
@@ -174,10 +158,7 @@ def stabiliser(sym: Symmetry, up=(0.0, -1.0, 0.0)) -> int:
 def tilt_turns(sym: Symmetry, turns: int = 12) -> np.ndarray:
     """[K, 3, 3]: rotations S whose r S's up axis covers every direction an equivalent of r's can point (for the
     upright prior's least tilt): the finite ones, and with an axis of any turn, ``turns`` of those too."""
-    s = sym.rotations
-    if sym.axis is not None:
-        s = np.concatenate([s @ axis_rotation(sym.axis, 360.0 * k / turns) for k in range(turns)])
-    return s
+    return sym.with_turns(turns)
 
 
 def parse_declared(value, vertices: np.ndarray, faces: np.ndarray) -> Symmetry:
@@ -234,11 +215,18 @@ def declare(vertices: np.ndarray, faces: np.ndarray, sym: Symmetry) -> None:
     _CACHE[_key(vertices, faces)] = sym
 
 
-def _centroid(vertices, faces) -> np.ndarray:
-    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+def _areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return (area[:, None] * tri.mean(1)).sum(0) / area.sum() if len(f) and area.sum() > 0 else v.mean(0)
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def _centroid(vertices, faces) -> np.ndarray:
+    """The surface's area-weighted centroid (the vertices' mean for a surface without area)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    area = _areas(v, f)
+    if not len(f) or not area.sum() > 0:
+        return v.mean(0) if len(v) else np.zeros(3)
+    return (area[:, None] * v[f].mean(1)).sum(0) / area.sum()
 
 
 def _key(vertices, faces) -> bytes:

@@ -133,11 +133,17 @@ def _cut_row(lay: Layout) -> int | None:
     return None
 
 
+def _cut_for(lay: Layout | None, reduce: int) -> int | None:
+    """Where a file of this layout decoded at 1/``reduce`` is cut (``_cut_row``), or None where it is not."""
+    if (lay is None or lay.width * lay.height < MIN_PIXELS or lay.mcu_h % reduce
+            or lay.width * lay.height > MAX_OUT_PIXELS * reduce * reduce):
+        return None
+    return _cut_row(lay)
+
+
 def can_cut(data: bytes) -> bool:
     """Whether ``decode_in_bands`` will cut this file (at 1/2 or less of its size): a quick look at its header."""
-    lay = layout(data)
-    return (lay is not None and MIN_PIXELS <= lay.width * lay.height <= 4 * MAX_OUT_PIXELS
-            and _cut_row(lay) is not None)
+    return _cut_for(layout(data), 2) is not None
 
 
 def decode_in_bands(data: bytes, decode, reduce: int = 1):
@@ -145,10 +151,7 @@ def decode_in_bands(data: bytes, decode, reduce: int = 1):
     it cannot be cut (see the module's docstring). ``decode(jpeg_bytes, min_width)``: libjpeg-turbo's decode
     (simplejpeg's), at the DCT scale that keeps ``min_width``; it must raise on a damaged band (then None)."""
     lay = layout(data)
-    if (lay is None or lay.width * lay.height < MIN_PIXELS or lay.mcu_h % reduce
-            or lay.width * lay.height > MAX_OUT_PIXELS * reduce * reduce):
-        return None
-    rb = _cut_row(lay)
+    rb = _cut_for(lay, reduce)
     if rb is None:
         return None
     cut = rb + 1  # rows before it from the first band, from it on from the second

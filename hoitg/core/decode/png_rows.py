@@ -149,10 +149,10 @@ def _sparse_running_sums(sel: np.ndarray, nz: np.ndarray, kinds: np.ndarray, col
     r, q = np.divmod(nz, sel.shape[1])
     keep = (q > 0) & (kinds[r] == 1)
     r, q = r[keep], q[keep]
-    raw, p = sel, q - 1
+    p = q - 1  # the byte's place in the row's pixels
     j0 = np.searchsorted(cols, p // c)  # the first wanted column the byte's pixel reaches
-    steps = np.zeros((raw.shape[0], len(cols) + 1, c), np.uint8)
-    np.add.at(steps, (r, j0, p % c), raw[r, q])
+    steps = np.zeros((sel.shape[0], len(cols) + 1, c), np.uint8)
+    np.add.at(steps, (r, j0, p % c), sel[r, q])
     return np.cumsum(steps[:, :-1], axis=1, dtype=np.uint8)
 
 

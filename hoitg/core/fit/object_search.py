@@ -375,12 +375,7 @@ class Scene:
         rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
         if not self.up_dirs or self.sphere:
             return np.zeros(len(rots))
-        if getattr(self, "tilt_turns", None) is None:
-            tilt = tilt_deg(rots, self.up_dirs)
-        else:
-            turned = np.einsum("nab,kbc->nkac", rots, self.tilt_turns).reshape(-1, 3, 3)
-            tilt = tilt_deg(turned, self.up_dirs).reshape(len(rots), -1).min(1)
-        excess = (tilt - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
+        excess = (tilt_deg(rots, self.up_dirs, self.tilt_turns) - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
         return W_UPRIGHT * np.clip(excess, 0.0, 1.0)
 
     def upright(self, r) -> float:
@@ -474,10 +469,15 @@ def vertical_dirs(joints) -> list:
     return [camera, up_person / np.linalg.norm(up_person)]
 
 
-def tilt_deg(rots, up_dirs) -> np.ndarray:
+def tilt_deg(rots, up_dirs, turns=None) -> np.ndarray:
     """[N] the angle (degrees) of each rotation's [N, 3, 3] up axis (the template's -y) from the nearer of
-    ``up_dirs`` (unit vectors)."""
-    up = -np.asarray(rots, np.float64).reshape(-1, 3, 3)[:, :, 1]  # R @ (0, -1, 0)
+    ``up_dirs`` (unit vectors); with ``turns`` [K, 3, 3] (``hoitg.core.bundle.symmetry.tilt_turns``), the least
+    over each rotation's look-alike poses r S."""
+    rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
+    if turns is not None:
+        every = np.einsum("nab,kbc->nkac", rots, turns).reshape(-1, 3, 3)
+        return tilt_deg(every, up_dirs).reshape(len(rots), -1).min(1)
+    up = -rots[:, :, 1]  # R @ (0, -1, 0)
     cos = np.max([up @ u for u in up_dirs], axis=0)
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
