@@ -182,3 +182,21 @@ def test_adds_in_the_photos_camera_differs_from_the_pelvis_relative_one_by_the_p
     assert 0.0 <= scene["object_adds_abs_recall"] <= 1.0
     for k in ("object_adds_recall_true_depth", "object_adds_recall_true_offset"):  # the same in either camera
         assert 0.0 <= virtual[k] <= 1.0 and virtual[k] == scene[k]
+
+
+def test_evaluate_scores_the_landmarks_it_was_given_against_the_scenes_true_joints(tiny_data):
+    """``person_landmark_error_px``: the landmarks the fits were given against the scene's true 2D joints. The
+    simulated person (``--landmarks simulated``) puts each at its joint with 2 px of Gaussian noise per axis, so the
+    mean distance is 2 * sqrt(pi / 2) = 2.51 px (about 70 landmarks over 4 scenes: within 1.6-3.6 px with a wide
+    margin), not the fit's error (0 for a fit to exact landmarks) and not the network's; where no landmarks were
+    sought, nothing is reported."""
+    from hoitg.model.training.evaluate import evaluate
+    from hoitg.service.settings import default_export_dir
+
+    sim = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, refine="pose",
+                   landmarks="simulated", limit=4)
+    assert sim["person_found"] == 1.0
+    assert 1.6 < sim["person_landmark_error_px"] < 3.6
+    assert sim["person_landmark_error_px_median"] > 1.0
+    none = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, limit=2)
+    assert "person_found" not in none and "person_landmark_error_px" not in none

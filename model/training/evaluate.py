@@ -80,11 +80,14 @@ def aggregate(rows: list[dict]) -> dict:
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
               "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
               "object_translation_error_abs_cm", "object_translation_error_depth_cm",
-              "object_translation_error_lateral_cm", "object_adds_cm", "object_adds_abs_cm"):
+              "object_translation_error_lateral_cm", "object_adds_cm", "object_adds_abs_cm", "person_found",
+              "person_landmark_error_px"):
         vals = [r[k] for r in rows if r.get(k) is not None]
-        if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_")):
+        if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_", "person_")):
             continue
         out[k] = float(np.mean(vals)) if vals else None
+        if k == "person_landmark_error_px" and vals:  # a few scenes with the sides exchanged weigh on the mean
+            out[k + "_median"] = float(np.median(vals))
         if k.startswith("contact"):
             out[k + "_images"] = len(vals)
     return out
@@ -215,6 +218,20 @@ def rotation_error_deg(r1: np.ndarray, r2: np.ndarray, template=None) -> float:
 
 
 LANDMARKS = ("auto", "person", "simulated", "none")
+
+
+def person_landmark_scores(lms, gt: dict) -> dict:
+    """The landmarks the fits were given ([(joint, x, y, weight)]: the person model's, or simulated) against the
+    scene's true 2D joints: ``person_found`` (1.0 where there were any) and ``person_landmark_error_px``, the
+    mean distance over those of weight >= 0.5, sides as labelled (the pose stage's left/right check comes later),
+    None without landmarks. What the person model is worth on these images, apart from the fits."""
+    from hoitg.core.fit.pose import mean_landmark_error
+
+    if not lms:
+        return {"person_found": 0.0, "person_landmark_error_px": None}
+    truth = np.asarray(gt["joints_2d"], np.float64)[[j for j, _, _, _ in lms]]
+    return {"person_found": 1.0, "person_landmark_error_px": mean_landmark_error(
+        truth, [(x, y) for _, x, y, _ in lms], [w for _, _, _, w in lms])}
 SIM_NOISE_PX, SIM_NOISE_M, SIM_DROPOUT = 2.0, 0.02, 0.2
 
 
@@ -297,6 +314,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
         t_ref.append(res.timings_ms["refine"] / 1000)
         rows.append(_score_scene(res, gt, out, seen, body, bundle, lms, i, contact_on, camera))
+        if person_model is not None or landmarks == "simulated":  # the landmarks were sought
+            rows[-1].update(person_landmark_scores(lms, gt))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
     if masks == "predicted":
@@ -494,7 +513,9 @@ def evaluate_arguments(p) -> None:
     p.add_argument("--landmarks", default="auto", choices=["auto", "person", "simulated", "none"],
                    help="the 2D landmarks for the human and pose fits and for landmark_error_px: auto (the person "
                         "model's where the refinement uses landmarks, as the service), person (run it always), simulated (the scene's "
-                        "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s)")
+                        "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s); "
+                        "wherever landmarks are sought, person_found and person_landmark_error_px (mean and _median) "
+                        "score them against the scene's true 2D joints")
     p.add_argument("--start", default="network", choices=["network", "random"],
                    help="with --refine: start the refinement from the network's object pose, or from a wrong one "
                         "(a random rotation, the translation moved 30 cm: how well the object fit recovers; "
