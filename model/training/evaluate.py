@@ -218,6 +218,7 @@ def rotation_error_deg(r1: np.ndarray, r2: np.ndarray, template=None) -> float:
 
 
 LANDMARKS = ("auto", "person", "simulated", "none")
+SIM_NOISE_PX, SIM_NOISE_M, SIM_DROPOUT = 2.0, 0.02, 0.2
 
 
 def person_landmark_scores(lms, gt: dict) -> dict:
@@ -232,7 +233,6 @@ def person_landmark_scores(lms, gt: dict) -> dict:
     truth = np.asarray(gt["joints_2d"], np.float64)[[j for j, _, _, _ in lms]]
     return {"person_found": 1.0, "person_landmark_error_px": mean_landmark_error(
         truth, [(x, y) for _, x, y, _ in lms], [w for _, _, _, w in lms])}
-SIM_NOISE_PX, SIM_NOISE_M, SIM_DROPOUT = 2.0, 0.02, 0.2
 
 
 def simulated_person(gt: dict, seed: int) -> dict:
@@ -273,6 +273,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
 
     landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
+    # with predicted masks the mask chain's person model finds the landmarks (scored where it has one)
+    psum_sought = landmarks in ("auto", "person") and any(s.source == "person_model" for s in chain.segmenters)
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
     rec = Reconstructor(bundle, runtime, chain, refine)  # the service's two halves, the network between
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
@@ -314,7 +316,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
         t_ref.append(res.timings_ms["refine"] / 1000)
         rows.append(_score_scene(res, gt, out, seen, body, bundle, lms, i, contact_on, camera))
-        if person_model is not None or landmarks == "simulated":  # the landmarks were sought
+        if person_model is not None or landmarks == "simulated" or (masks == "predicted" and psum_sought):
             rows[-1].update(person_landmark_scores(lms, gt))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
