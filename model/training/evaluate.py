@@ -273,8 +273,11 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
 
 
     landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
-    # with predicted masks the mask chain's person model finds the landmarks (scored where it has one)
-    psum_sought = landmarks in ("auto", "person") and any(s.source == "person_model" for s in chain.segmenters)
+    # whether landmarks are sought (their scores reported): the person model's, the simulated ones, or with
+    # predicted masks the mask chain's person model's
+    sought = person_model is not None or landmarks == "simulated" or (
+        masks == "predicted" and landmarks in ("auto", "person")
+        and any(s.source == "person_model" for s in chain.segmenters))
     rows, ious, t_seg, t_net, t_ref = [], {"human": [], "object": []}, [], [], []
     rec = Reconstructor(bundle, runtime, chain, refine)  # the service's two halves, the network between
     for i in tqdm(range(len(ds)), desc=f"evaluate (masks {masks})", unit="img"):
@@ -316,7 +319,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
         t_ref.append(res.timings_ms["refine"] / 1000)
         rows.append(_score_scene(res, gt, out, seen, body, bundle, lms, i, contact_on, camera))
-        if person_model is not None or landmarks == "simulated" or (masks == "predicted" and psum_sought):
+        if sought:
             rows[-1].update(person_landmark_scores(lms, gt))
     extra = {"hoi_network_ms": float(np.mean(t_net) * 1000), "batch": 1, "refine": refine,
              "refine_ms_median": float(np.median(t_ref) * 1000)}
