@@ -3,11 +3,16 @@
 network answers it and as every fit refines it, must give what tests/data/recorded_answers.json holds.
 
 Re-record only for a change that is meant to move answers (a new bundle, a changed fit), and say so in
-the commit: ``.venv/bin/python tests/test_regression.py --record``.
+the commit: ``.venv/bin/python tests/test_regression.py --record``, on each CPU kind (it replaces the record of
+the kind it runs on).
 
-Tolerances: the network's answer to 2e-5 (m, and for R), the refined ones to 2e-4: onnxruntime's
-kernels differ in the last bits between CPU kinds (AVX2, AVX-512), and a fit amplifies that a little;
-a real change moves answers by millimetres to centimetres.
+Tolerances: the network's answer to 2e-5 (m, and for R), the refined ones to 2e-4; a real change moves answers
+by millimetres to centimetres. One record per CPU kind (``cpu_kind``: the vector width onnxruntime's and
+OpenBLAS's kernels are chosen by): between kinds the network's outputs differ by ~1e-6 m, which its answer
+meets at 2e-5 against either kind's record, but the fits amplify it (the mirrored sample's pose fit lands 2 cm
+away and the object search then picks another rotation: docs/SERVICE.md, "Reproducibility"), so the refined
+answers are held to the record made on the kind the test runs on. On one kind the same inputs give the same
+answer to the bit.
 """
 from __future__ import annotations
 
@@ -23,6 +28,23 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "docs" / "sample"
 RECORD = ROOT / "tests" / "data" / "recorded_answers.json"
 TOL = {"none": 2e-5, "refined": 2e-4}
+
+
+def cpu_kind(info: dict) -> str:
+    """The CPU kind a record was made on: AVX-512 or AVX2 (what onnxruntime's and OpenBLAS's kernels follow)."""
+    isa = set(info.get("isa", ()))
+    return "avx512" if "avx512f" in isa else "avx2" if "avx2" in isa else "other"
+
+
+def records() -> dict:
+    """CPU kind -> its record {"recorded_on": cpu_info(), "answers": {name: summary}}."""
+    return {cpu_kind(r["recorded_on"]): r for r in json.loads(RECORD.read_text())["records"]}
+
+
+def this_kind() -> str:
+    from hoitg.core.runtime.machine import cpu_info
+
+    return cpu_kind(cpu_info())
 
 
 def _flipped(name: str) -> bytes:
@@ -92,10 +114,20 @@ def now():
 
 @pytest.mark.parametrize("name", list(cases()))
 def test_the_served_path_gives_the_recorded_answer(now, name):
-    want = json.loads(RECORD.read_text())["answers"][name]
-    tol = TOL["none"] if name.endswith("_none") else TOL["refined"]
+    recs, kind = records(), this_kind()
+    if name.endswith("_none"):  # the network's answer: the same on every kind, within its tolerance
+        for rec in recs.values():
+            _assert_close(now[name], rec["answers"][name], name, TOL["none"])
+        return
+    if kind not in recs:
+        pytest.skip(f"no answers recorded on this CPU kind ({kind}; recorded: {sorted(recs)}): "
+                    "record them with `python tests/test_regression.py --record`")
+    _assert_close(now[name], recs[kind]["answers"][name], name, TOL["refined"])
+
+
+def _assert_close(got_summary: dict, want: dict, name: str, tol: float) -> None:
     for key, value in want.items():
-        got = np.asarray(now[name][key], np.float64)
+        got = np.asarray(got_summary[key], np.float64)
         ref = np.asarray(value, np.float64)
         assert got.shape == ref.shape, key
         # pixels (the camera) scale with the photo: relative there, metres elsewhere
@@ -133,6 +165,9 @@ if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
     from hoitg.core.runtime.machine import cpu_info
 
+    # this kind's record replaced, the other kinds' kept (record on each kind after a meant change)
+    recs = records() if RECORD.exists() else {}
+    recs[this_kind()] = {"recorded_on": cpu_info(), "answers": answers()}
     RECORD.parent.mkdir(parents=True, exist_ok=True)
-    RECORD.write_text(json.dumps({"recorded_on": cpu_info(), "answers": answers()}, indent=1) + "\n")
-    print(f"wrote {RECORD}")
+    RECORD.write_text(json.dumps({"records": [recs[k] for k in sorted(recs)]}, indent=1) + "\n")
+    print(f"wrote {RECORD} ({this_kind()}; kinds recorded: {sorted(recs)})")
