@@ -7,8 +7,8 @@ Between CPU kinds (AVX2, AVX-512) onnxruntime's kernels give the same photo netw
 is and ``--runs`` times with every float output of the network multiplied by (1 + N(0, noise)), seeded per run,
 the same masks and landmarks. Per case: each score of ``hoitg evaluate --photos`` (the object's and the person's
 mesh-vs-mask IoU, the touching parts' distance, the penetration) as its mean, least and largest over the runs, and
-how many nudged runs put the object elsewhere (its rotation more than 5 degrees or its translation more than 2 cm
-from the un-nudged answer's: "jumps"). A stable fit has no jumps; the mean over runs is what a user on another
+how many nudged runs put the object elsewhere (its rotation more than 5 degrees, modulo the template's symmetry,
+or its translation more than 2 cm from the un-nudged answer's: "jumps"). A stable fit has no jumps; the mean over runs is what a user on another
 machine can expect, where one run is one draw. Prints the CPU; about 5 s a case a run on 2 cores.
 """
 from __future__ import annotations
@@ -36,13 +36,12 @@ def nudged(outputs: dict, noise: float, seed: int) -> dict:
             else v for k, v in outputs.items()}
 
 
-def angle_deg(r1: np.ndarray, r2: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(r1.T @ r2) - 1) / 2, -1, 1))))
-
-
 def jitter_case(rec, case: Path, runs: int, noise: float) -> dict:
+    from types import SimpleNamespace
+
     from hoitg.core.fit.scoring import score_answer
     from hoitg.core.request.request import Request
+    from hoitg.model.training.evaluate import rotation_error_deg
     from hoitg.model.training.photos import _mask
 
     spec = json.loads((case / "case.json").read_text())
@@ -59,7 +58,9 @@ def jitter_case(rec, case: Path, runs: int, noise: float) -> dict:
         score = score_answer(res, hm, om, spec.get("contact", []))
         r, tr = np.asarray(res.rotation, np.float64), np.asarray(res.translation, np.float64)
         base = base or (r, tr)
-        jump = angle_deg(r, base[0]) > JUMP_DEG or float(np.abs(tr - base[1]).max()) > JUMP_M
+        # the least angle over the poses that look alike by the template's symmetry (a box turned over is no jump)
+        tmpl = SimpleNamespace(vertices=res.object_template_vertices, faces=res.object_faces)
+        jump = rotation_error_deg(r, base[0], tmpl) > JUMP_DEG or float(np.abs(tr - base[1]).max()) > JUMP_M
         rows.append({**{k: score.get(k) for k in SCORES}, "jump": bool(jump and seed > 0), "ms": round(ms, 1)})
     summary = {}
     for k in SCORES:
