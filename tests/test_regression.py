@@ -112,9 +112,14 @@ def now():
     return answers(FULL)
 
 
+@pytest.fixture(scope="module")
+def recorded():
+    return records()
+
+
 @pytest.mark.parametrize("name", list(cases()))
-def test_the_served_path_gives_the_recorded_answer(now, name):
-    recs, kind = records(), this_kind()
+def test_the_served_path_gives_the_recorded_answer(now, recorded, name):
+    recs, kind = recorded, this_kind()
     if name.endswith("_none"):  # the network's answer: the same on every kind, within its tolerance
         for rec in recs.values():
             _assert_close(now[name], rec["answers"][name], name, TOL["none"])
