@@ -54,6 +54,33 @@ def test_info_json_round_trip_is_identical(tmp_path):
         assert np.array_equal(o.keypoints, p.keypoints) and np.array_equal(o.graph, p.graph)
 
 
+def test_the_chairs_declare_their_front_away_from_the_back_and_it_round_trips(tmp_path):
+    """The shipped chairs' "front" (the way a sitter faces) points away from the back: the template's top (the
+    backrest, y down) lies at the other end of the seat; the procedural builder makes the same; saved and loaded
+    it stays; objects without a sitting side declare none; a malformed one is a CatalogError naming the entry."""
+    from hoitg.core.bundle.catalog import CatalogError
+    from hoitg.model.data.procedural_objects import build_object
+
+    cat = load_catalog()
+    for name in ("chairblack", "chairwood"):
+        o = cat[name]
+        assert o.front is not None and np.isclose(np.linalg.norm(o.front), 1.0)
+        v = o.vertices
+        top = v[v[:, 1] < v[:, 1].min() + 0.1]  # the backrest's upper part
+        seat_mid = (v[:, 2].min() + v[:, 2].max()) / 2
+        assert (top[:, 2] - seat_mid) @ np.ones(len(top)) * o.front[2] < 0  # the back behind, the front ahead
+        assert np.array_equal(build_object(name).front, o.front)
+    assert all(o.front is None for o in cat.objects if not o.name.startswith("chair"))
+    Catalog([cat["chairwood"], cat["stool"]]).save(tmp_path)
+    back = Catalog.load(tmp_path)
+    assert np.array_equal(back["chairwood"].front, cat["chairwood"].front) and back["stool"].front is None
+    info = json.loads((tmp_path / "_info.json").read_text())
+    info["stool"]["front"] = [0, 0, 0]
+    (tmp_path / "_info.json").write_text(json.dumps(info))
+    with pytest.raises(CatalogError, match="'stool'.*'front' must be a non-zero"):
+        Catalog.load(tmp_path)
+
+
 def test_reference_style_info_without_graph_and_with_foreign_paths(tmp_path):
     cat = load_catalog()
     o = cat["boxsmall"]

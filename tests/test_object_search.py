@@ -379,3 +379,80 @@ def test_of_a_symmetric_objects_look_alike_poses_the_answer_is_the_one_nearest_t
     box = rotation_hypotheses("boxmedium", np.eye(3), ups, Budget(), 0, (), sym)
     plain = rotation_hypotheses("chairblack", np.eye(3), ups, Budget(), 0, (), None)
     assert len(plain) == 1 + 24 + 240 and len(box) == 1 + 12 + 60
+
+
+def test_the_facing_penalty_grows_as_a_seat_turns_from_the_way_its_sitter_faces(sitter):
+    """A chair's catalog front (+z: the seat away from its back) turned about the person's vertical: none up to
+    FACING_TOL_DEG from the way the person faces, then growing to W_FACING at 180 degrees; none where the person
+    neither sits on it nor leans back against it, and none for an object without a declared front."""
+    from hoitg.core.fit.object_search import FACING_TOL_DEG, W_FACING, Scene
+    from hoitg.core.fit.scoring import body_axes
+
+    _, joints, _, catalog = sitter
+    up, _, forward = body_axes(joints)
+    assert forward[2] < -0.99  # the fixture's person faces the camera (-z)
+    front = catalog["chairblack"].front
+    assert front is not None and np.allclose(front, [0, 0, 1])
+    scene = Scene.__new__(Scene)
+    scene.facing = (front, up, forward)
+    # turned about the vertical by a from facing the camera (the chair turned 180 degrees about y faces it)
+    angles = np.radians([0.0, FACING_TOL_DEG - 5, 90.0, 135.0, 180.0])
+    rots = np.stack([rotation_from_vector(np.array([0.0, np.pi + a, 0.0])) for a in angles])
+    pen = scene.facing_penalty(rots)
+    assert pen[0] == 0 and pen[1] == 0
+    assert np.isclose(pen[2], W_FACING * (90 - FACING_TOL_DEG) / (180 - FACING_TOL_DEG))
+    assert np.isclose(pen[3], W_FACING * (135 - FACING_TOL_DEG) / (180 - FACING_TOL_DEG))
+    assert np.isclose(pen[4], W_FACING)
+    # a front turned up to the vertical (the chair on its back): counted as 90 degrees off
+    lying = rotation_from_vector(np.array([np.pi / 2, 0.0, 0.0])) @ rots[0]
+    assert np.isclose(scene.facing_penalty(lying)[0], pen[2])
+    scene.facing = None
+    assert not scene.facing_penalty(rots).any()
+
+
+@pytest.fixture(scope="module")
+def sitter():
+    """The shipped body sitting (hips and knees bent 90 degrees), upright and facing the camera 2.6 m away (the
+    body model's own frame is the camera's way round: y down, facing -z)."""
+    from hoitg.core.common.body import body_for_bundle
+    from hoitg.core.common.geometry import axis_angle_to_matrix
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.model.body.joints import SMPLH_JOINT_NAMES
+
+    bundle = Bundle.load("exports/default")
+    body, why = body_for_bundle(bundle)
+    assert body is not None, why
+    rot = np.tile(np.eye(3), (52, 1, 1))
+    for side in ("left", "right"):
+        rot[SMPLH_JOINT_NAMES.index(f"{side}_hip")] = axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0]))
+        rot[SMPLH_JOINT_NAMES.index(f"{side}_knee")] = axis_angle_to_matrix(np.array([np.pi / 2, 0.0, 0.0]))
+    v, j = body.forward(np.zeros(10), rot)
+    at = np.array([-0.1, -0.1, 2.6])
+    return v + at, j + at, bundle.faces, bundle.catalog
+
+
+def test_a_chair_under_a_sitter_ends_facing_the_way_the_sitter_faces(sitter):
+    """A person sitting on a chair, both facing the camera: seen from the front the person hides the chair's back,
+    and a chair turned 180 degrees (its back in front of the person, hidden where the photo shows the person) has
+    nearly the same outline. From the network's start turned that way, with the pelvis touching, the search
+    ends facing the sitter's way (the facing prior, the catalog's front), the chair where it was rendered (ADD-S
+    3.8% of its diameter). Without the front (no prior) it keeps the network's chair, facing away (8.3%)."""
+    human_v, joints, faces, catalog = sitter
+    tmpl = catalog["chairblack"]
+    r_true = rotation_from_vector(np.array([0.0, np.pi, 0.0]))  # its front (+z) towards the camera
+    # the seat (in the template: the parts in front of the back, at -z) under the thighs, its rear under the
+    # buttocks (y down: the body's lowest point over the seat), its top touching them
+    tv = tmpl.vertices
+    seat = tv[tv[:, 2] > -0.1]
+    seat_top = seat[:, 1].min()
+    centre = np.array([(seat[:, 0].min() + seat[:, 0].max()) / 2, seat_top, (seat[:, 2].min() + seat[:, 2].max()) / 2])
+    pelvis = joints[0]
+    under = human_v[(np.abs(human_v[:, 0] - pelvis[0]) < 0.2) & (np.abs(human_v[:, 2] - pelvis[2]) < 0.1)]
+    buttocks = under[:, 1].max()
+    t_true = np.array([pelvis[0], buttocks + 0.005, pelvis[2] - 0.12]) - r_true @ centre
+    r_net = rotation_from_vector(np.array([0.0, 0.0, 0.0]))  # the network's: its back towards the camera
+    fit, tmpl, obj_v, om, hm = search(catalog, "chairblack", r_true, t_true, r_net, t_true, human_v, faces, joints,
+                                      contact=["pelvis"], front=tmpl.front)
+    facing = fit.rotation @ tmpl.front
+    assert facing[2] < -np.cos(np.radians(30)), facing  # towards the camera, as the person
+    assert adds(tmpl.vertices @ fit.rotation.T + fit.translation, obj_v) < 0.06 * diameter(tmpl.vertices)

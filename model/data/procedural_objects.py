@@ -94,6 +94,10 @@ def _builders():
     }
 
 
+# the way a person sitting on it faces (object frame; the back is at -z): the catalog's "front"
+FRONTS = {"chairblack": (0.0, 0.0, 1.0), "chairwood": (0.0, 0.0, 1.0)}
+
+
 def build_object(name: str, seed: int = 0, n_samples: int = 6000) -> ObjectTemplate:
     mesh = trimesh.util.concatenate(_builders()[name]())
     # even vertex density (the object-vertex loss and the Chamfer samples use vertices)
@@ -106,7 +110,8 @@ def build_object(name: str, seed: int = 0, n_samples: int = 6000) -> ObjectTempl
     centre = kps.mean(0)
     verts = np.asarray(mesh.vertices) - centre
     kps = kps - centre
-    return ObjectTemplate(name, verts, np.asarray(mesh.faces), kps, keypoint_adjacency(kps), f"{name}.obj")
+    front = np.asarray(FRONTS[name], np.float64) if name in FRONTS else None
+    return ObjectTemplate(name, verts, np.asarray(mesh.faces), kps, keypoint_adjacency(kps), f"{name}.obj", front=front)
 
 
 def build_catalog(seed: int = 0) -> Catalog:

@@ -87,6 +87,7 @@ class Result:
     agreement_network: dict | None = None
     human_fit: dict = field(default_factory=dict)  # refine_translation_m, pose_source, landmark_error_px
     timings_ms: dict = field(default_factory=dict)
+    object_front: np.ndarray | None = None  # the template's "front" where its catalog declares one (the facing prior)
 
     def to_answer(self, vertices: bool = False, masks_png: dict | None = None, timings_ms: dict | None = None,
                   glb_base64: str | None = None) -> dict:
@@ -195,7 +196,7 @@ def build_result(bundle, prep, out: dict, object_id: int, mask_info: dict) -> Re
     return Result(template.name, int(object_id), rot, trans, joints, human_v, bundle.faces, obj_v, template.faces,
                   template.vertices, camera, {k: v for k, v in mask_info.items() if k not in NOT_MASK_FACTS},
                   np.asarray(prep.crop_box, np.float64), model_info(bundle), list(mask_info.get("warnings", [])),
-                  mask_info.get("person"), network_pose)
+                  mask_info.get("person"), network_pose, object_front=template.front)
 
 
 # glTF's frame: +Y up, +Z toward the viewer, a camera looking down -Z. The answer's OpenCV camera frame

@@ -3,8 +3,9 @@
 Reads and writes the reference code's ``_info.json`` format,
 ``{name: {"path": mesh file, "kps": 64x3, "graph": 64x64}}``, names in file order =
 object ids, so a user's BEHAVE/InterCap template folder can replace ours; an entry may add ``"symmetry"``
-(``hoitg.core.bundle.symmetry.parse_declared``), else the template's symmetries are found from its surface.
-Torch-free.
+(``hoitg.core.bundle.symmetry.parse_declared``), else the template's symmetries are found from its surface,
+and ``"front"`` ([x, y, z] in the object's frame: the way a person sitting on it or leaning back against it
+faces, e.g. a chair's seat away from its back; ``hoitg.core.fit.object_search``'s facing prior). Torch-free.
 """
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ class ObjectTemplate:
     graph: np.ndarray  # [64,64]
     mesh_file: str = ""
     symmetry: object = None  # hoitg.core.bundle.symmetry.Symmetry where the catalog declares it (else found on use)
+    front: np.ndarray | None = None  # [3] unit, object frame: the way its sitter faces (a chair's); None: no such side
 
     @property
     def extents(self) -> list[float]:
@@ -190,6 +192,11 @@ class Catalog:
                 except ValueError as e:
                     raise CatalogError(f"{info_path}: {name!r}: {e}") from None
                 declare(obj.vertices, obj.faces, obj.symmetry)
+            if "front" in entry:
+                try:
+                    obj.front = parse_front(entry["front"])
+                except ValueError as e:
+                    raise CatalogError(f"{info_path}: {name!r}: {e}") from None
             objects.append(obj)
         return cls(objects, folder)
 
@@ -208,8 +215,21 @@ class Catalog:
                 from hoitg.core.bundle.symmetry import to_declared
 
                 info[o.name]["symmetry"] = to_declared(o.symmetry)
+            if o.front is not None:
+                info[o.name]["front"] = [float(v) for v in o.front]
         (folder / "_info.json").write_text(json.dumps(info))
         return folder
+
+
+def parse_front(value) -> np.ndarray:
+    """A catalog entry's ``"front"`` -> a unit [3] vector; ValueError saying what is wrong."""
+    try:
+        v = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-6:
+        raise ValueError(f"'front' must be a non-zero [x, y, z] direction in the object's frame, not {value!r}")
+    return v / np.linalg.norm(v)
 
 
 def default_catalog_dir() -> Path:

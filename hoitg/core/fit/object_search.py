@@ -39,7 +39,12 @@ photo agrees with it.
    the tilt being its up axis' angle from the nearer of the camera's and the person's vertical (spheres
    excepted): of two poses whose outlines look alike (a box or a backpack upside down, a stool on its side)
    the one standing wins; it is small (0.05), so the photo still decides where the outlines differ. The
-   coarse ranking of the hypotheses pays it too, so that upright ones reach the refinement. The best score is
+   coarse ranking of the hypotheses pays it too, so that upright ones reach the refinement. Where the person sits
+   on the object or leans back against it (pelvis or back contact) and its catalog declares a ``front`` (a chair's:
+   the way its sitter faces, away from the back), the facing prior costs ``W_FACING * min(1, the front's angle
+   from the person's forward about the person's vertical, over 45 degrees / 135 degrees)``: seen from the front,
+   a chair whose back the person hides and the same chair turned round (its back in front of the person, where
+   the photo shows the person) have nearly the same outline. The best score is
    the answer; where it sinks into the body it is pushed out (along the body's normals, or
    along its viewing ray, which keeps its outline) if that does not lower its score, and what still sinks in
    is fitted once more against the body as a wall (``_wall_fit``: silhouette, contact, depth order, every
@@ -59,7 +64,7 @@ from scipy.spatial import cKDTree
 
 from hoitg.core.bundle.symmetry import Symmetry, stabiliser, template_symmetry, tilt_turns
 from hoitg.core.common.joints import JOINT_NAMES
-from hoitg.core.fit.scoring import HAND_JOINTS, contact_points
+from hoitg.core.fit.scoring import HAND_JOINTS, body_axes, contact_points
 from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, pair_sq_dist,
                                   rotation_from_vector, rotation_vector, sample_bilinear, silhouette, surface_samples,
                                   vertex_normals)
@@ -82,6 +87,11 @@ TRUST_FROM, TRUST_FULL = 0.5, 0.8
 # further than UPRIGHT_TOL_DEG from both the camera's and the person's vertical costs W_UPRIGHT * (the excess / the
 # rest of the way to 90 degrees, capped at 1)
 W_UPRIGHT, UPRIGHT_TOL_DEG = 0.05, 25.0
+# the facing prior (the module's docstring, point 4): where the person sits on or leans back against an object whose
+# catalog declares its front (a chair: the seat away from the back), that front turned (about the person's vertical)
+# further than FACING_TOL_DEG from the way the person faces costs W_FACING * (the excess / the rest of the way to 180)
+W_FACING, FACING_TOL_DEG = 0.1, 45.0
+FACING_PARTS = ("pelvis", "back")
 CONTACT_TOL_M = 0.02
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
@@ -328,7 +338,7 @@ class Scene:
 
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
                  seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None,
-                 sym: Symmetry | None = None):
+                 sym: Symmetry | None = None, front=None):
         self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
@@ -346,6 +356,11 @@ class Scene:
         # the upright prior asks whether any look-alike pose stands (a box upside down stands as well)
         self.tilt_turns = tilt_turns(sym) if sym is not None and not sym.trivial else None
         self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
+        # the facing prior: (the template's front, the person's up and forward) where it applies
+        self.facing = None
+        if front is not None and any(p in FACING_PARTS for p in parts):
+            up, _, forward = body_axes(joints)
+            self.facing = (np.asarray(front, np.float64) / np.linalg.norm(front), up, forward)
         self.grids = {}
         for name, g in (("coarse", self.coarse), ("fine", self.fine)):
             o, h = g.to_work(om), g.to_work(hm) if hm is not None else np.zeros((g.size, g.size), bool)
@@ -378,9 +393,29 @@ class Scene:
         excess = (tilt_deg(rots, self.up_dirs, self.tilt_turns) - UPRIGHT_TOL_DEG) / (90.0 - UPRIGHT_TOL_DEG)
         return W_UPRIGHT * np.clip(excess, 0.0, 1.0)
 
-    def upright(self, r) -> float:
-        """``upright_penalty`` of one rotation."""
-        return float(self.upright_penalty(r)[0])
+    def facing_penalty(self, rots: np.ndarray) -> np.ndarray:
+        """[N] the score's cost of each rotation [N, 3, 3] turning the template's front away from the way the person
+        sitting on it (or leaning back against it) faces, about the person's vertical; none where the prior does
+        not apply (no declared front, no pelvis or back contact). A front turned near the vertical counts as 90
+        degrees off (the upright prior is the one that judges such a pose)."""
+        rots = np.asarray(rots, np.float64).reshape(-1, 3, 3)
+        if self.facing is None:
+            return np.zeros(len(rots))
+        front, up, forward = self.facing
+        f = rots @ front
+        f = f - np.outer(f @ up, up)
+        n = np.linalg.norm(f, axis=1)
+        cos = np.where(n > 0.3, (f @ forward) / np.maximum(n, 1e-9), 0.0)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        return W_FACING * np.clip((angle - FACING_TOL_DEG) / (180.0 - FACING_TOL_DEG), 0.0, 1.0)
+
+    def prior_penalty(self, rots: np.ndarray) -> np.ndarray:
+        """[N] the rotation priors' cost: upright (``upright_penalty``) and facing (``facing_penalty``)."""
+        return self.upright_penalty(rots) + self.facing_penalty(rots)
+
+    def prior(self, r) -> float:
+        """``prior_penalty`` of one rotation."""
+        return float(self.prior_penalty(r)[0])
 
     def _zbuf(self, g: View) -> np.ndarray:
         """The person's nearest depth per grid pixel (inf where the mesh does not project)."""
@@ -644,11 +679,11 @@ def penetration_penalty(pen: float, tol: float = PENETRATION_TOL_M) -> float:
     return W_PENETRATION * min(1.0, max(0.0, pen - tol) / 0.10)
 
 
-def network_score(iou: float, trust: float, pen: float, upright: float = 0.0) -> float:
-    """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in and
-    upright (``upright``: ``Scene.upright_penalty``); the contact the photo suggests is not held against it (it
-    carries the interaction it predicted)."""
-    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - upright
+def network_score(iou: float, trust: float, pen: float, prior: float = 0.0) -> float:
+    """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in and the
+    rotation priors (``prior``: ``Scene.prior_penalty``: upright, facing); the contact the photo suggests is not
+    held against it (it carries the interaction it predicted)."""
+    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - prior
 
 
 def score_pose(scene: Scene, r, t, beat: float | None = None):
@@ -663,14 +698,14 @@ def _unsunk(scene: Scene, r, t):
     penetration's cost is >= 0, and subtracting it too cannot raise the rounded result)."""
     iou = _fine_iou(scene, r, t)
     c = scene.contact_m(scene.pts @ r.T + t)
-    return iou - contact_penalty(c) - scene.upright(r), iou, c
+    return iou - contact_penalty(c) - scene.prior(r), iou, c
 
 
 def _penetrated(scene: Scene, r, t, bound, iou, c, beat=None):
     if beat is not None and bound <= beat:
         return None, iou, c, None
     pen = scene.sunk_m(r, t)
-    return iou - contact_penalty(c) - penetration_penalty(pen) - scene.upright(r), iou, c, pen
+    return iou - contact_penalty(c) - penetration_penalty(pen) - scene.prior(r), iou, c, pen
 
 
 def _best_scored(scene: Scene, cands: list, ks, n: int):
@@ -691,16 +726,18 @@ def _best_scored(scene: Scene, cands: list, ks, n: int):
 def rescore(scene: Scene, fit: ObjectFit, r, t):
     """``score_pose`` of ``fit`` moved to (r, t), scored as its kind is (the network's candidate as the network's)."""
     s, iou, c, pen = score_pose(scene, r, t)
-    return (network_score(iou, fit.trust, pen, scene.upright(r)) if fit.source == "network" else s), iou, c, pen
+    return (network_score(iou, fit.trust, pen, scene.prior(r)) if fit.source == "network" else s), iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
                   joints, contact=None, mode: str = "all", seed: int = 0, landmarks_px=(), local=None,
-                  human_shift_cost=None, object_box=None, extra_rotations=(), human_normals=None) -> ObjectFit | None:
+                  human_shift_cost=None, object_box=None, extra_rotations=(), human_normals=None,
+                  front=None) -> ObjectFit | None:
     """The object's R, T from a global search (module docstring); None without an object mask.
     ``human_shift_cost(d) -> how much the person's mask agreement falls with the person moved by d``: where
     the chosen pose still sinks into the body, the person may move a little out of it (``separate``).
-    ``human_normals``: the body's vertex normals where the caller has them."""
+    ``human_normals``: the body's vertex normals where the caller has them. ``front``: the template's front where
+    its catalog declares one (``hoitg.core.bundle.catalog``; the facing prior)."""
     if om is None or om.sum() < 12:
         return None
     budget = Budget.for_mode(mode)
@@ -713,7 +750,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     sym = template_symmetry(tmpl_v, tmpl_f)
     scene = Scene(tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, j, parts, seed,
                   contact_all=source == "request", up_dirs=up_dirs, sphere=name in SPHERES, human_normals=human_normals,
-                  sym=sym)
+                  sym=sym, front=front)
     r_net = np.asarray(r_net, np.float64)
     t_net = np.asarray(t_net, np.float64)
     rots = rotation_hypotheses(name, r_net, up_dirs, budget, seed, extra_rotations, sym)
@@ -726,8 +763,8 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     uv = scene.coarse.project(p3)
     sil = _splat(uv, scene.coarse.size)
     shifts, ious = _best_shifts(sil, g["om"], g["region"], scene.coarse.size // 3)
-    upright = scene.upright_penalty(rots)
-    order = np.argsort(-(ious - upright), kind="stable")[: budget.depth_candidates]
+    prior = scene.prior_penalty(rots)
+    order = np.argsort(-(ious - prior), kind="stable")[: budget.depth_candidates]
     cands = []
     steps = np.linspace(-0.8, 0.8, 41)
     for h in order:
@@ -736,7 +773,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
         t = _place_depth(scene, rots[h], t, steps)
         cands.append((rots[h], t))
     # ranked by the coarse IoU less the contact's excess (the fine score is for the few refined ones)
-    pre = [ious[h] - upright[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t))
+    pre = [ious[h] - prior[h] - contact_penalty(scene.contact_m(scene.pts_coarse @ r.T + t))
            for (r, t), h in zip(cands, order)]
     first = sorted(range(len(cands)), key=lambda k: -pre[k])[: budget.fine_candidates]
     cands_scored, scored = _best_scored(scene, cands, first, budget.refine_top)
@@ -747,7 +784,7 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     trust = trust_in_network(iou_nl)
     p3 = scene.pts @ r_nl.T + t_nl
     pen_nl = scene.sunk_m(r_nl, t_nl)
-    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl, scene.upright(r_nl)), iou_nl,
+    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl, scene.prior(r_nl)), iou_nl,
                      scene.contact_m(p3), pen_nl, "network", parts, source, len(rots), trust)
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the

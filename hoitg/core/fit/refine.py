@@ -250,12 +250,13 @@ class Refined:
 
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
            image_hw, landmarks_px=None, pose_ctx: dict | None = None, contact=None, object_name: str = "",
-           object_box=None) -> Refined:
+           object_box=None, object_front=None) -> Refined:
     """Refine one answer. hm/om: the photo-sized bool masks used (or None); landmarks_px: [(joint index, x, y,
     weight)] in photo px. The human's translation carries the object with it; the object's own fit starts from
     there. ``pose_ctx`` ({body, betas, pose6d, bones}): what the pose stage needs (``hoitg.core.fit.pose``). ``contact``:
     the touching parts (a request's), else found from the photo (``hoitg.core.fit.object_search``, with ``object_box``
-    where the object's mask was cut from it)."""
+    where the object's mask was cut from it). ``object_front``: the template's front (its catalog's), for the search's
+    facing prior."""
     if mode not in MODES:
         raise ValueError(f"refine must be one of {'|'.join(MODES)}, not {mode!r}")
     view = View.from_answer(crop_box, focal, principal)
@@ -309,7 +310,8 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
 
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
-                            human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned, human_normals=hn)
+                            human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned, human_normals=hn,
+                            front=object_front)
         if fit is not None and fit.human_shift is not None:  # the joint step moved the person out of the object
             d = d + fit.human_shift
             used["human"] = True
@@ -452,7 +454,8 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     try:
         ref = refine(mode, result.human_vertices, result.human_faces, joints, r0, t0, tmpl_v, result.object_faces,
                      masks[0], masks[1], prep.crop_box, result.camera.focal_px, result.camera.principal_px, (h, w),
-                     landmarks if needs_landmarks(mode) else None, ctx, contact, result.object_name, object_box)
+                     landmarks if needs_landmarks(mode) else None, ctx, contact, result.object_name, object_box,
+                     result.object_front)
     except Exception as e:  # noqa: BLE001 - a fit must never fail a request that passed validation
         log.warning("refinement failed (%s: %s); answering with the network's pose", type(e).__name__, e,
                     exc_info=True)
