@@ -109,3 +109,56 @@ def test_work_grid_distances_match_known_values_and_the_broadcast_forms_to_the_b
         ref = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
                + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy) + np.linalg.norm(p - q, axis=1)
         assert np.array_equal(sample_bilinear(dt, p), ref)
+
+
+def _central(f, x, h=1e-6):
+    """Central differences of f: R^n -> R^m at x -> [m, n]."""
+    cols = []
+    for c in range(len(x)):
+        e = np.zeros(len(x))
+        e[c] = h
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, -1)
+
+
+def test_the_fits_analytic_gradients_match_central_differences(rng):
+    """The gradients the local fits' Jacobians are built from (hoitg.core.common.work_grid), each against central
+    differences at random points away from kinks: a bilinear distance map's (inside and beyond the map: the added
+    distance), a polygon's outline distance with respect to its vertices, a rigid point's with respect to the
+    pose's axis-angle change (SO(3)'s left Jacobian) and translation, and the projection's."""
+    from hoitg.core.common.work_grid import (View, dist_to_polygon, dist_to_polygon_grad, left_jacobian,
+                                             point_jacobian, rotation_from_vector, sample_bilinear,
+                                             sample_bilinear_grad)
+
+    dt = rng.random((20, 20)) * 5
+    pts = np.r_[rng.uniform(1, 18, (30, 2)), [[-2.3, 4.6], [25.2, 7.3], [5.4, 30.6]]]
+    g = sample_bilinear_grad(dt, pts)
+    for k, p in enumerate(pts):
+        num = _central(lambda q: sample_bilinear(dt, q[None])[0], p)
+        assert np.allclose(g[k], num, atol=1e-5), (p, g[k], num)
+
+    poly = np.array([[0.0, 0.0], [10.0, 1.0], [12.0, 9.0], [2.0, 11.0]])
+    q = rng.uniform(-3, 15, (40, 2))
+    d, seg, t, u = dist_to_polygon_grad(q, poly)
+    assert np.allclose(d, dist_to_polygon(q, poly), atol=1e-12)
+    for k in range(len(q)):
+        num = _central(lambda v: dist_to_polygon(q[k:k + 1], v.reshape(4, 2))[0], poly.ravel()).reshape(4, 2)
+        want = np.zeros((4, 2))
+        want[seg[k]] -= (1 - t[k]) * u[k]
+        want[(seg[k] + 1) % 4] -= t[k] * u[k]
+        assert np.allclose(want, num, atol=1e-5), k
+
+    r0 = rotation_from_vector(np.array([0.4, -1.1, 0.3]))
+    t0 = np.array([0.1, -0.2, 2.5])
+    tmpl = rng.normal(0, 0.3, (5, 3))
+    x = np.array([0.2, -0.1, 0.3, 0.02, -0.01, 0.05])
+
+    def place(xx):
+        return tmpl @ (rotation_from_vector(xx[:3]) @ r0).T + t0 + xx[3:]
+
+    p3 = place(x)
+    jp = point_jacobian(p3, t0 + x[3:], left_jacobian(x[:3]))
+    assert np.allclose(jp, _central(lambda xx: place(xx), x), atol=1e-6)
+    view = View(0.0, 0.0, 1.0, 600.0, 610.0, 64.0, 60.0, 128)
+    assert np.allclose(view.project_jacobian(p3), _central(lambda pp: view.project(pp.reshape(5, 3)), p3.ravel())
+                       .reshape(5, 2, 5, 3)[np.arange(5), :, np.arange(5)], atol=1e-5)

@@ -456,3 +456,36 @@ def test_a_chair_under_a_sitter_ends_facing_the_way_the_sitter_faces(sitter):
     facing = fit.rotation @ tmpl.front
     assert facing[2] < -np.cos(np.radians(30)), facing  # towards the camera, as the person
     assert adds(tmpl.vertices @ fit.rotation.T + fit.translation, obj_v) < 0.06 * diameter(tmpl.vertices)
+
+
+@pytest.mark.parametrize("name,parts", [("chairblack", ["pelvis"]), ("boxmedium", ["hands"]),
+                                        ("stool", ["left_hand", "pelvis"])])
+def test_the_local_fits_jacobian_is_the_derivative_of_its_residuals(sitter, name, parts):
+    """The search's local fit solves with the residuals' analytic Jacobian (``_local_terms``: silhouette, the
+    mask's outline on the projected hull, contact, penetration, depth order): at random poses near a rendered
+    object beside a sitting person, every row matches central differences (to 1e-3 of the largest entry)."""
+    from hoitg.core.fit.object_search import Scene, _local_terms
+
+    human_v, joints, faces, catalog = sitter
+    tmpl = catalog[name]
+    r_true = rotation_from_vector(np.array([0.1, np.pi * 0.8, 0.05]))
+    t_true = joints[0] + np.array([0.05, 0.25, -0.1])
+    hm, om = render(human_v, faces), render(tmpl.vertices @ r_true.T + t_true, tmpl.faces)
+    om &= ~hm
+    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, parts,
+                  contact_all=len(parts) == 1)
+    r0 = rotation_from_vector(np.array([0.05, np.pi * 0.75, 0.0]))
+    t0 = t_true + np.array([0.03, -0.02, 0.05])
+    pts, px_per_m = scene.pts[::3], float(scene.fine.fx / t0[2])
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        x = rng.normal(0, 0.05, 6)
+        res, jac = _local_terms(scene, x, r0, t0, pts, px_per_m)
+        num = np.zeros_like(jac)
+        for c in range(6):
+            e = np.zeros(6)
+            e[c] = 1e-6
+            num[:, c] = (_local_terms(scene, x + e, r0, t0, pts, px_per_m)[0]
+                         - _local_terms(scene, x - e, r0, t0, pts, px_per_m)[0]) / 2e-6
+        assert np.abs(jac - num).max() <= 1e-3 * np.abs(num).max(), np.abs(jac - num).max()
+        assert np.count_nonzero(jac.any(1)) >= 50  # not a trivial zero: the outline rows all carry one

@@ -4,7 +4,8 @@ network answers it and as every fit refines it, must give what tests/data/record
 
 Re-record only for a change that is meant to move answers (a new bundle, a changed fit), and say so in
 the commit: ``.venv/bin/python tests/test_regression.py --record``, on each CPU kind (it replaces the record of
-the kind it runs on).
+the kind it runs on); where another kind cannot be reached, ``--record --drop-refined-elsewhere`` leaves that
+kind its network answers only, and its refined cases skip (saying how to record them) until recorded there.
 
 Tolerances: the network's answer to 2e-5 (m, and for R), the refined ones to 2e-4; a real change moves answers
 by millimetres to centimetres. One record per CPU kind (``cpu_kind``: the vector width onnxruntime's and
@@ -124,9 +125,10 @@ def test_the_served_path_gives_the_recorded_answer(now, recorded, name):
         for rec in recs.values():
             _assert_close(now[name], rec["answers"][name], name, TOL["none"])
         return
-    if kind not in recs:
-        pytest.skip(f"no answers recorded on this CPU kind ({kind}; recorded: {sorted(recs)}): "
-                    "record them with `python tests/test_regression.py --record`")
+    if kind not in recs or name not in recs[kind]["answers"]:
+        pytest.skip(f"no refined answers recorded on this CPU kind ({kind}; recorded: {sorted(recs)}; a change meant "
+                    "to move them dropped them where it could not record): record them with "
+                    "`python tests/test_regression.py --record`")
     _assert_close(now[name], recs[kind]["answers"][name], name, TOL["refined"])
 
 
@@ -165,13 +167,19 @@ def test_the_recording_would_catch_a_real_change(now):
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--record"]:
-        sys.exit("usage: python tests/test_regression.py --record   (writes tests/data/recorded_answers.json)")
+    if sys.argv[1:] not in (["--record"], ["--record", "--drop-refined-elsewhere"]):
+        sys.exit("usage: python tests/test_regression.py --record [--drop-refined-elsewhere]\n"
+                 "  writes tests/data/recorded_answers.json: this CPU kind's record replaced, the other kinds' kept;\n"
+                 "  --drop-refined-elsewhere: the other kinds keep only the network's answers (a change meant to\n"
+                 "  move the refined ones, made where those kinds cannot be recorded: they skip until recorded)")
     sys.path.insert(0, str(ROOT))
     from hoitg.core.runtime.machine import cpu_info
 
     # this kind's record replaced, the other kinds' kept (record on each kind after a meant change)
     recs = records() if RECORD.exists() else {}
+    if "--drop-refined-elsewhere" in sys.argv:
+        for rec in recs.values():
+            rec["answers"] = {k: v for k, v in rec["answers"].items() if k.endswith("_none")}
     recs[this_kind()] = {"recorded_on": cpu_info(), "answers": answers()}
     RECORD.parent.mkdir(parents=True, exist_ok=True)
     RECORD.write_text(json.dumps({"records": [recs[k] for k in sorted(recs)]}, indent=1) + "\n")

@@ -38,6 +38,14 @@ class View:
         z = np.maximum(p[..., 2:3], 1e-3)
         return p[..., :2] / z * np.array([self.fx, self.fy]) + np.array([self.cx, self.cy])
 
+    def project_jacobian(self, p: np.ndarray) -> np.ndarray:
+        """d project / d p [N, 2, 3] at camera-frame points p [N, 3]."""
+        z = np.maximum(p[:, 2], 1e-3)
+        out = np.zeros((len(p), 2, 3))
+        out[:, 0, 0], out[:, 1, 1] = self.fx / z, self.fy / z
+        out[:, 0, 2], out[:, 1, 2] = -self.fx * p[:, 0] / z ** 2, -self.fy * p[:, 1] / z ** 2
+        return out
+
     def ray(self, u: np.ndarray) -> np.ndarray:
         """The viewing ray (z = 1) through work pixel u."""
         return np.array([(u[0] - self.cx) / self.fx, (u[1] - self.cy) / self.fy, 1.0])
@@ -220,6 +228,72 @@ def rotation_from_vector(w: np.ndarray) -> np.ndarray:
     k = w / a
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def left_jacobian(w: np.ndarray) -> np.ndarray:
+    """SO(3)'s left Jacobian at the axis-angle w: exp(w + dw) = exp(J_l(w) dw) exp(w) to first order."""
+    a = float(np.linalg.norm(w))
+    k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    if a < 1e-6:
+        return np.eye(3) + 0.5 * k
+    return np.eye(3) + (1 - math.cos(a)) / a ** 2 * k + (a - math.sin(a)) / a ** 3 * k @ k
+
+
+def point_jacobian(p3: np.ndarray, t: np.ndarray, jl: np.ndarray) -> np.ndarray:
+    """d p3 / d x [N, 3, 6] of points p3 = exp(w) r0 q + t0 + d, x = (w, d): -[p3 - t]_x J_l(w), then I."""
+    w = p3 - t
+    cross = np.zeros((len(p3), 3, 3))
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    out = np.empty((len(p3), 3, 6))
+    out[:, :, :3] = -cross @ jl
+    out[:, :, 3:] = np.eye(3)
+    return out
+
+
+def sample_bilinear_grad(dt: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """d sample_bilinear(dt, p) / d p [N, 2] (within a cell; outside the map, the added distance's)."""
+    s = dt.shape[0]
+    q = np.clip(p, 0, s - 1.001)
+    x0, y0 = np.floor(q[:, 0]).astype(int), np.floor(q[:, 1]).astype(int)
+    fx, fy = q[:, 0] - x0, q[:, 1] - y0
+    flat, i, w = dt.reshape(-1), y0 * dt.shape[1] + x0, dt.shape[1]
+    i00, i10, i01, i11 = flat.take(i), flat.take(i + 1), flat.take(i + w), flat.take(i + w + 1)
+    g = np.stack([(i10 - i00) * (1 - fy) + (i11 - i01) * fy, (i01 - i00) * (1 - fx) + (i11 - i10) * fx], 1)
+    g *= (p == q)
+    d = p - q
+    n = np.sqrt((d * d).sum(1))
+    return g + np.where(n[:, None] > 0, d / np.maximum(n, 1e-12)[:, None], 0.0)
+
+
+def dist_to_polygon_grad(p: np.ndarray, poly: np.ndarray):
+    """Distance of points p [N, 2] to a closed polygon's outline [M, 2] (``dist_to_polygon``) and its gradient
+    with respect to the polygon's vertices: -> (d [N], segment index [N], t [N] along it, unit (p - nearest) [N, 2]);
+    d d / d poly[k] = -(1 - t) u, d d / d poly[k + 1] = -t u."""
+    a, b = poly, np.roll(poly, -1, 0)
+    ab = b - a
+    t = ((p[:, None, 0] - a[None, :, 0]) * ab[None, :, 0] + (p[:, None, 1] - a[None, :, 1]) * ab[None, :, 1])
+    t = np.clip(t / np.maximum((ab * ab).sum(1), 1e-12)[None], 0, 1)
+    dx = p[:, None, 0] - (a[None, :, 0] + t * ab[None, :, 0])
+    dy = p[:, None, 1] - (a[None, :, 1] + t * ab[None, :, 1])
+    d2 = dx * dx + dy * dy
+    seg = d2.argmin(1)
+    rows = np.arange(len(p))
+    d = np.sqrt(d2[rows, seg])
+    u = np.stack([dx[rows, seg], dy[rows, seg]], 1) / np.maximum(d, 1e-12)[:, None]
+    return d, seg, t[rows, seg], u
+
+
+def hull_outline_terms(edge: np.ndarray, uv: np.ndarray, duv: np.ndarray):
+    """The fits' coverage residuals: each of the mask's free outline points ``edge`` [M, 2] at its distance to the
+    convex hull of the projected points ``uv`` [N, 2] (over sqrt(M)), and their Jacobian [M, 6] from the points'
+    ``duv`` [N, 2, 6] (each distance moves with the hull's two vertices of its nearest side)."""
+    hull = cv2.convexHull(uv.astype(np.float32), returnPoints=False)[:, 0]
+    d, seg, t, u = dist_to_polygon_grad(edge, uv[hull])
+    m = math.sqrt(len(edge))
+    ja = np.einsum("na,nac->nc", u, duv[hull[seg]])
+    jb = np.einsum("na,nac->nc", u, duv[hull[(seg + 1) % len(hull)]])
+    return d / m, -((1 - t)[:, None] * ja + t[:, None] * jb) / m
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:

@@ -28,3 +28,21 @@ def _blas_threads() -> int:
 
 
 threadpool_limits(_blas_threads(), user_api="blas")
+
+
+def solve_terms(terms, n: int, **least_squares_kw):
+    """scipy's ``least_squares`` from zeros(n) on ``terms(x) -> (residuals, Jacobian)``, each x evaluated once
+    (the solver asks for the residuals and then the Jacobian at the same x); -> its result."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    last = {}
+
+    def at(x):
+        key = x.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = terms(x)
+        return last[key]
+
+    return least_squares(lambda x: at(x)[0], np.zeros(n), jac=lambda x: at(x)[1], **least_squares_kw)

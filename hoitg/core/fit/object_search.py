@@ -59,15 +59,15 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
+from hoitg.core.fit import solve_terms
 from hoitg.core.bundle.symmetry import Symmetry, stabiliser, template_symmetry, tilt_turns
 from hoitg.core.common.joints import JOINT_NAMES
 from hoitg.core.fit.scoring import HAND_JOINTS, body_axes, contact_points
-from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, pair_sq_dist,
-                                  rotation_from_vector, rotation_vector, sample_bilinear, silhouette, surface_samples,
-                                  vertex_normals)
+from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, hull_outline_terms,
+                                  left_jacobian, pair_sq_dist, point_jacobian, rotation_from_vector, rotation_vector,
+                                  sample_bilinear, sample_bilinear_grad, silhouette, surface_samples, vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
@@ -624,34 +624,96 @@ def _outline_and_contact(scene: Scene, p3: np.ndarray, px_per_m: float) -> list:
 
 
 def _refine_local(scene: Scene, r0, t0, max_nfev: int):
-    """6-DoF least squares from (r0, t0) on the fine grid; -> (R, T)."""
+    """6-DoF least squares from (r0, t0) on the fine grid, with the residuals' analytic Jacobian
+    (``_local_terms``); -> (R, T)."""
     px_per_m = float(scene.fine.fx / max(t0[2], 0.2))
     pts = scene.pts[::3]
-
-    def pose(x):
-        return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
-
-    def residuals(xs) -> list:
-        """The residuals of each pose in ``xs``; the penetration's nearest-vertex pairs and the depth order
-        of all of them at once (one tree query: per point the same floats as one pose at a time)."""
-        p3s = [pts @ r.T + t for r, t in map(pose, xs)]
-        few = [p3[::3] for p3 in p3s]
-        every = np.concatenate(few)
-        pen, order = scene.penetration(every), scene.order(every)
-        out = []
-        for k, p3 in enumerate(p3s):
-            res = _outline_and_contact(scene, p3, px_per_m)
-            n = len(few[k])
-            res.append(pen[k * n:(k + 1) * n] * px_per_m / math.sqrt(n) * 2)
-            res.append(order[k * n:(k + 1) * n] * px_per_m / math.sqrt(n))
-            out.append(np.concatenate(res))
-        return out
-
     lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
-    # scipy's finite differences (its own steps) evaluated as one batch through ``workers``
-    sol = least_squares(lambda x: residuals([x])[0], np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3,
-                        max_nfev=max_nfev, bounds=(-lim, lim), workers=lambda _f, xs: residuals(list(xs)))
-    return pose(sol.x)
+    sol = solve_terms(lambda x: _local_terms(scene, x, r0, t0, pts, px_per_m), 6, loss="soft_l1", f_scale=2.0,
+                      max_nfev=max_nfev, bounds=(-lim, lim))
+    return rotation_from_vector(sol.x[:3]) @ r0, t0 + sol.x[3:]
+
+
+def _moved(x: np.ndarray, r0, t0, pts: np.ndarray):
+    """Points ``pts`` (template frame) at the pose changed by x (rotation change w, translation change d) and
+    their derivative: -> (p3 [N, 3], d p3 / d x [N, 3, 6])."""
+    r = rotation_from_vector(x[:3]) @ r0
+    t = t0 + x[3:]
+    p3 = pts @ r.T + t
+    return p3, point_jacobian(p3, t, left_jacobian(x[:3]))
+
+
+def _outline_contact_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray, px_per_m: float):
+    """``_outline_and_contact``'s residuals of the points p3 and their Jacobian (dp: d p3 / d x): -> (residuals,
+    Jacobians), lists of arrays."""
+    uv = scene.fine.project(p3)
+    duv = np.einsum("nab,nbc->nac", scene.fine.project_jacobian(p3), dp)  # [N, 2, 6]
+    res, jac = [], []
+    g = scene.grids["fine"]["dt_allowed"]
+    n = math.sqrt(len(uv))
+    res.append(sample_bilinear(g, uv) / n)
+    jac.append(np.einsum("na,nac->nc", sample_bilinear_grad(g, uv), duv) / n)
+    if len(scene.edge):
+        v, j = hull_outline_terms(scene.edge, uv, duv)
+        res.append(v)
+        jac.append(j)
+    if scene.contact_sets:
+        dists, grads = [], []
+        for cs in scene.contact_sets:
+            d2 = pair_sq_dist(cs, p3)
+            k, i = np.unravel_index(int(d2.argmin()), d2.shape)
+            dk = math.sqrt(float(d2[k, i]))
+            dists.append(dk)
+            grads.append((p3[i] - cs[k]) / max(dk, 1e-12) @ dp[i])
+        dists, grads = np.array(dists), np.array(grads)
+        if scene.contact_all:
+            c, gc = dists.mean(), grads.mean(0)
+        else:
+            hands = [k for k, h in enumerate(scene.hand_set) if h]
+            parts = [(dists[k], grads[k]) for k, h in enumerate(scene.hand_set) if not h]
+            if hands:
+                kmin = hands[int(np.argmin(dists[hands]))]
+                parts.append((dists[kmin], grads[kmin]))
+            c, gc = float(np.mean([v for v, _ in parts])), np.mean([gr for _, gr in parts], 0)
+        over = c - CONTACT_TOL_M
+        res.append(np.array([max(0.0, over) * px_per_m]))
+        jac.append((gc * px_per_m if over > 0 else np.zeros(6))[None])
+    return res, jac
+
+
+def _sunk_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray, offset: float = 0.0):
+    """Each point's depth inside the body by its nearest body vertex, less ``offset`` (0 where not deeper), and
+    its Jacobian: -> (depth [N], [N, 6])."""
+    if scene.near is None:
+        return np.zeros(len(p3)), np.zeros((len(p3), 6))
+    hit, qi = scene.body_pairs(p3)
+    depth = np.where(hit, -((p3 - scene.hv[qi]) * scene.hn[qi]).sum(1), 0.0) - offset
+    grad = np.einsum("na,nac->nc", -scene.hn[qi], dp)
+    return np.maximum(0.0, depth), np.where((hit & (depth > 0))[:, None], grad, 0.0)
+
+
+def _order_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray):
+    """``Scene.order`` of the points and its Jacobian: -> (how far in front [N], [N, 6])."""
+    ij = np.clip(np.round(scene.fine.project(p3)).astype(int), 0, scene.fine.size - 1)
+    zb = scene.grids["fine"]["z_behind"][ij[:, 1], ij[:, 0]]
+    ahead = np.where(np.isfinite(zb), zb - ORDER_TOL_M - p3[:, 2], -1.0)
+    return np.maximum(0.0, ahead), np.where((ahead > 0)[:, None], -dp[:, 2], 0.0)
+
+
+def _local_terms(scene: Scene, x: np.ndarray, r0, t0, pts: np.ndarray, px_per_m: float):
+    """The local fit's residuals at x (rotation change w, translation change d) and their Jacobian [R, 6]: the
+    points inside the mask or where the person may hide it (the allowed pixels' distance map, bilinear), the
+    mask's free outline on the projected outline (the hull of the projected points), the touching parts'
+    excess, each point's depth inside the body (by its nearest body vertex) and in front of the person where
+    the photo shows the person (every third point)."""
+    p3, dp = _moved(x, r0, t0, pts)
+    res, jac = _outline_contact_terms(scene, p3, dp, px_per_m)
+    few, dfew = p3[::3], dp[::3]
+    nf = math.sqrt(len(few))
+    for (v, j), w in ((_sunk_terms(scene, few, dfew), 2.0), (_order_terms(scene, few, dfew), 1.0)):
+        res.append(v * px_per_m / nf * w)
+        jac.append(j * px_per_m / nf * w)
+    return np.concatenate(res), np.concatenate(jac)
 
 
 def _rounded(r, t, step: float = 1e-3):
@@ -869,26 +931,21 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
     def pose(x):
         return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
 
-    pairs = {}
+    def terms(x):
+        """Silhouette, outline and contact, the depth order (every third point), and each dense sample's depth
+        inside the body beyond half the tolerance; with their Jacobian."""
+        p3, dp = _moved(x, r0, t0, pts)
+        res, jac = _outline_contact_terms(scene, p3, dp, px_per_m)
+        few = math.sqrt(len(p3[::3]))
+        v, j = _order_terms(scene, p3[::3], dp[::3])
+        res.append(v * px_per_m / few)
+        jac.append(j * px_per_m / few)
+        v, j = _sunk_terms(scene, *_moved(x, r0, t0, dense), 0.5 * PENETRATION_TOL_M)
+        res.append(v * px_per_m * WALL_PX_PER_M)
+        jac.append(j * px_per_m * WALL_PX_PER_M)
+        return np.concatenate(res), np.concatenate(jac)
 
-    def sunk(x, p3):
-        """Each sample's depth inside the body by its nearest body vertex, the pairs found again only where x
-        moved beyond a finite-difference step (the Jacobian's columns keep them, as in ICP)."""
-        if "x" not in pairs or np.abs(x - pairs["x"]).max() > 2.5e-3:
-            pairs.update(x=x.copy(), at=scene.body_pairs(p3))
-        return scene.depth_at(p3, *pairs["at"])
-
-    def fun(x):
-        r, t = pose(x)
-        p3 = pts @ r.T + t
-        res = _outline_and_contact(scene, p3, px_per_m)
-        few = p3[::3]
-        res.append(scene.order(few) * px_per_m / math.sqrt(len(few)))
-        depth = np.maximum(0.0, sunk(x, dense @ r.T + t) - 0.5 * PENETRATION_TOL_M)
-        res.append(depth * px_per_m * WALL_PX_PER_M)
-        return np.concatenate(res)
-
-    sol = least_squares(fun, np.zeros(6), loss="linear", diff_step=1e-3, max_nfev=max_nfev, bounds=(-lim, lim))
+    sol = solve_terms(terms, 6, loss="linear", max_nfev=max_nfev, bounds=(-lim, lim))
     r, t = pose(sol.x)
     s, iou, c, pen = rescore(scene, fit, r, t)
     if pen >= fit.penetration_m or s < fit.score:

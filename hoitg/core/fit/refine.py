@@ -32,9 +32,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
-from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, mask_boundary,
-                                  masked_iou, rotation_from_vector, rotation_vector, sample_bilinear, silhouette,
-                                  surface_samples, vertex_normals)
+from hoitg.core.fit import solve_terms
+from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, hull_outline_terms,
+                                  left_jacobian, mask_boundary, masked_iou, point_jacobian, rotation_from_vector,
+                                  sample_bilinear, sample_bilinear_grad, silhouette, surface_samples,
+                                  vertex_normals)
 
 
 class RefineMode(str, Enum):
@@ -192,32 +194,10 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
         tree_h = cKDTree(human_verts[near_h]) if len(near_h) else None
     contact_idx = np.asarray(contact_idx if contact_idx is not None else [], int)
 
-    def pose(x):
-        return rotation_from_vector(x[:3]) @ r0, t0 + x[3:]
+    body = (human_verts, human_normals, tree_h, near_h, contact_idx, contact_d0)
 
-    def fun(x):
-        r, t = pose(x)
-        p3 = pts @ r.T + t
-        uv = view.project(p3)
-        res = [sample_bilinear(dt_allowed, uv) / math.sqrt(len(uv))]
-        if len(m_pts):
-            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-            res.append(dist_to_polygon(m_pts, hull) / math.sqrt(len(m_pts)))
-        p3 = p3[::max(1, len(p3) // 300)]  # contact and interpenetration: 300 points are plenty
-        # prior: toward the network's rotation (of the start) and translation
-        res.append(3.0 * rotation_vector(r @ r0.T))
-        res.append(0.02 * px_per_m * x[3:])
-        if len(contact_idx):
-            d_now = cKDTree(p3).query(human_verts[contact_idx])[0]
-            res.append(np.maximum(0.0, d_now - contact_d0 - 0.01) * px_per_m / math.sqrt(len(contact_idx)))
-        if tree_h is not None:
-            dist, q = tree_h.query(p3, distance_upper_bound=0.05)
-            hit = np.isfinite(dist)
-            inside = np.zeros(len(p3))
-            qi = near_h[q[hit]]
-            inside[hit] = np.maximum(0.0, -((p3[hit] - human_verts[qi]) * human_normals[qi]).sum(1))
-            res.append(inside * px_per_m / math.sqrt(len(p3)))
-        return np.concatenate(res)
+    def terms(x):
+        return _object_terms(x, r0, t0, pts, view, dt_allowed, m_pts, px_per_m, body)
 
     # Changes are bounded: rotation 10 degrees a component (with a prior toward the network's), 25 cm
     # sideways, 1% of the depth. The answer's camera is the crop's virtual one (focal 1000 px at 256,
@@ -228,9 +208,53 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # and made the held-out rotation error worse (docs/SERVICE.md, "Refinement"): the outline of a
     # symmetric object cannot tell its look-alike poses apart, so the network's choice is kept.
     lim = np.array([0.17, 0.17, 0.17, 0.25, 0.25, 0.01 * z])
-    sol = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=2.0, diff_step=1e-3, max_nfev=max_nfev,
-                        bounds=(-lim, lim))
-    return pose(sol.x)
+    sol = solve_terms(terms, 6, loss="soft_l1", f_scale=2.0, max_nfev=max_nfev, bounds=(-lim, lim))
+    return rotation_from_vector(sol.x[:3]) @ r0, t0 + sol.x[3:]
+
+
+def _object_terms(x, r0, t0, pts, view: View, dt_allowed, m_pts, px_per_m: float, body):
+    """``fit_object``'s residuals at x (rotation change, translation change) and their Jacobian [R, 6] (analytic:
+    ``hoitg.core.common.work_grid``'s gradients): points inside the allowed pixels, the mask's free outline on
+    the projected hull, the priors toward the start, the contacts the network predicted, no point inside the
+    body. ``body``: (human vertices, normals, tree over the near ones, their indices, contact vertices, their
+    distances at the start)."""
+    human_verts, human_normals, tree_h, near_h, contact_idx, contact_d0 = body
+    t = t0 + x[3:]
+    p3 = pts @ (rotation_from_vector(x[:3]) @ r0).T + t
+    dp = point_jacobian(p3, t, left_jacobian(x[:3]))
+    uv = view.project(p3)
+    duv = np.einsum("nab,nbc->nac", view.project_jacobian(p3), dp)
+    n = math.sqrt(len(uv))
+    res = [sample_bilinear(dt_allowed, uv) / n]
+    jac = [np.einsum("na,nac->nc", sample_bilinear_grad(dt_allowed, uv), duv) / n]
+    if len(m_pts):
+        v, j = hull_outline_terms(m_pts, uv, duv)
+        res.append(v)
+        jac.append(j)
+    step = max(1, len(p3) // 300)
+    p3, dp = p3[::step], dp[::step]  # contact and interpenetration: 300 points are plenty
+    # prior: toward the network's rotation (of the start) and translation
+    res += [3.0 * x[:3], 0.02 * px_per_m * x[3:]]
+    jac.append(np.c_[3.0 * np.eye(3), np.zeros((3, 3))])
+    jac.append(np.c_[np.zeros((3, 3)), 0.02 * px_per_m * np.eye(3)])
+    if len(contact_idx):
+        hv = human_verts[contact_idx]
+        d_now, qi = cKDTree(p3).query(hv)
+        k = math.sqrt(len(contact_idx))
+        over = d_now - contact_d0 - 0.01
+        g = (p3[qi] - hv) / np.maximum(d_now, 1e-12)[:, None]
+        res.append(np.maximum(0.0, over) * px_per_m / k)
+        jac.append(np.where((over > 0)[:, None], np.einsum("na,nac->nc", g, dp[qi]), 0.0) * px_per_m / k)
+    if tree_h is not None:
+        dist, q = tree_h.query(p3, distance_upper_bound=0.05)
+        hit = np.isfinite(dist)
+        qi = near_h[np.where(hit, q, 0)]
+        depth = np.where(hit, -((p3 - human_verts[qi]) * human_normals[qi]).sum(1), 0.0)
+        k = math.sqrt(len(p3))
+        res.append(np.maximum(0.0, depth) * px_per_m / k)
+        jac.append(np.where((depth > 0)[:, None], np.einsum("na,nac->nc", -human_normals[qi], dp), 0.0)
+                   * px_per_m / k)
+    return np.concatenate(res), np.concatenate(jac)
 
 
 # ------------------------------------------------------------------ the stage
@@ -322,12 +346,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             used["object"] = not (np.array_equal(fit.rotation, r) and np.array_equal(fit.translation, t))
             r, t = fit.rotation, fit.translation
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
-            object_report = {"chosen": fit.source, "score": round(fit.score, 4), "trust_in_network": round(fit.trust, 3),
-                             "contact_parts": fit.contact_parts, "contact_source": fit.contact_source,
-                             "contact_cm": None if fit.contact_m is None else round(fit.contact_m * 100, 2),
-                             "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses,
-                             "human_shift_cm": None if fit.human_shift is None else
-                             [round(float(v) * 100, 2) for v in fit.human_shift]}
+            object_report = _object_report(fit)
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
                    object_report)
 
@@ -345,6 +364,15 @@ def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, v
     if (masked_iou(o_new, ow, hw, valid) or 0) > (masked_iou(o_sil, ow, hw, valid) or 0) + 0.01:
         return r1, t1
     return r, t
+
+
+def _object_report(fit) -> dict:
+    """The answer's ``refine.object_fit``: what the object search chose and why (its score's terms)."""
+    return {"chosen": fit.source, "score": round(fit.score, 4), "trust_in_network": round(fit.trust, 3),
+            "contact_parts": fit.contact_parts, "contact_source": fit.contact_source,
+            "contact_cm": None if fit.contact_m is None else round(fit.contact_m * 100, 2),
+            "penetration_cm": round(fit.penetration_m * 100, 2), "hypotheses": fit.hypotheses,
+            "human_shift_cm": None if fit.human_shift is None else [round(float(v) * 100, 2) for v in fit.human_shift]}
 
 
 def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float = LANDMARK_MARGIN):
