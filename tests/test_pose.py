@@ -357,3 +357,32 @@ def test_the_sides_are_judged_from_the_bodys_shape_not_from_where_the_network_pu
     assert swapped and back == moved
     same, swapped = resolve_left_right(moved, j, F, C)
     assert not swapped and same == moved
+
+
+def test_the_pose_fits_jacobian_is_the_derivative_of_its_residuals(body):
+    """The pose fit solves with its residuals' analytic Jacobian for the joints' rotations and the placement
+    (``_PoseProblem.jacobian``: each fitted joint turns what it carries about its posed place; landmarks, the
+    world bones' and the depth prior's unit directions, the priors, the person's mask and outline): at random
+    changes of a perturbed scene with the person's mask, every entry matches central differences (to 1e-6 of
+    the largest); the shape's columns are forward differences (to 1e-3)."""
+    from hoitg.core.common.work_grid import View, silhouette
+    from hoitg.core.fit.pose import _PoseProblem, SilhouetteTarget
+
+    rng = np.random.default_rng(5)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=True)
+    view = View.from_answer((0.0, 0.0, 640.0), F, C, size=192)
+    hw = silhouette(v, body.faces, view)
+    target = SilhouetteTarget.from_masks(hw, None, view.valid((480, 640)), view.x0, view.y0, view.k)
+    lm = [(jj, x, y, w) for jj, x, y, w in lms if w > 0.3]
+    pb = _PoseProblem(body, betas, to6d(rot_net), v, j, lm, F, C, bones, target)
+    n, npose = pb.n, 3 * pb.nf + 3
+    for _ in range(2):
+        x = np.r_[rng.normal(0, 0.05, npose), rng.normal(0, 0.1, n - npose)]
+        jac = pb.jacobian(x, np.arange(n))
+        h = 1e-6
+        res = pb.residuals(np.concatenate([x[None] + h * np.eye(n), x[None] - h * np.eye(n)]))
+        num = ((res[:n] - res[n:]) / (2 * h)).T
+        scale = np.abs(num).max()
+        assert np.abs(jac[:, :npose] - num[:, :npose]).max() <= 1e-6 * scale
+        assert np.abs(jac[:, npose:] - num[:, npose:]).max() <= 1e-3 * scale
+        assert np.count_nonzero(jac[:, :npose].any(1)) > len(jac) // 2

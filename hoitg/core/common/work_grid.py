@@ -231,12 +231,18 @@ def rotation_from_vector(w: np.ndarray) -> np.ndarray:
 
 
 def left_jacobian(w: np.ndarray) -> np.ndarray:
-    """SO(3)'s left Jacobian at the axis-angle w: exp(w + dw) = exp(J_l(w) dw) exp(w) to first order."""
-    a = float(np.linalg.norm(w))
-    k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    if a < 1e-6:
-        return np.eye(3) + 0.5 * k
-    return np.eye(3) + (1 - math.cos(a)) / a ** 2 * k + (a - math.sin(a)) / a ** 3 * k @ k
+    """SO(3)'s left Jacobian at the axis-angle w [..., 3] -> [..., 3, 3]: exp(w + dw) = exp(J_l(w) dw) exp(w) to
+    first order."""
+    w = np.asarray(w, np.float64)
+    a = np.linalg.norm(w, axis=-1)[..., None, None]
+    z = np.zeros(w.shape[:-1])
+    k = np.stack([z, -w[..., 2], w[..., 1], w[..., 2], z, -w[..., 0], -w[..., 1], w[..., 0], z], -1)
+    k = k.reshape(w.shape[:-1] + (3, 3))
+    small = a < 1e-6
+    safe = np.where(small, 1.0, a)
+    c1 = np.where(small, 0.5, (1 - np.cos(safe)) / safe ** 2)
+    c2 = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe ** 3)
+    return np.eye(3) + c1 * k + c2 * (k @ k)
 
 
 def point_jacobian(p3: np.ndarray, t: np.ndarray, jl: np.ndarray) -> np.ndarray:

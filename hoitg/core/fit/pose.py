@@ -25,8 +25,13 @@ BlazePose now and then exchanges left and right (a back view taken for a front v
 world landmarks are then left out.
 
 Landmarks move with the joint they are attached to (a joint with its parent's bone; the face and
-foot keypoints with the head and feet), so one evaluation is forward kinematics over 22 joints,
-batched over all the finite-difference steps of the Jacobian at once.
+foot keypoints with the head and feet), so one evaluation is forward kinematics over 22 joints. The
+Jacobian is analytic for the joints' rotations and the placement (``_PoseProblem.jacobian``: a change of a
+joint's rotation turns every point it carries about the joint's posed place; through the projection, the
+bones' unit directions, the priors, the mask's distance map and outline pairs), forward differences (one
+batched evaluation) for the shape: with differences for all (session 20 and before) a 1e-6 change of the
+network's outputs moved fits across the distance maps' pixel cells and answers elsewhere (docs/SERVICE.md,
+"Reproducibility").
 
 Then, where the landmarks still disagree by more than their noise, the body's 10 shape coefficients
 are fitted with the joints (a prior toward the network's shape; kept only where that lowers the
@@ -52,7 +57,8 @@ import numpy as np
 from hoitg.core.common.body import BodyLBS
 from hoitg.core.common.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
 from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
-from hoitg.core.common.work_grid import dist_transform_to, mask_boundary, pair_sq_dist, sample_bilinear
+from hoitg.core.common.work_grid import (dist_transform_to, left_jacobian, mask_boundary, pair_sq_dist, sample_bilinear,
+                                         sample_bilinear_grad)
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
@@ -259,10 +265,11 @@ def landmark_error_px(joints_cam, landmarks, focal, principal) -> float | None:
 
 
 def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_scale: float = F_SCALE_PX,
-               eps: float = 1e-4) -> np.ndarray:
+               eps: float = 1e-4, jacobian=None) -> np.ndarray:
     """Levenberg-Marquardt with soft-L1 weights (IRLS) over the parameters ``active`` of ``x_start`` (the
     others held), each kept within [lo, hi] (arrays over ``active``). ``residuals(X [P, n]) -> [P, m]``
-    evaluates P parameter vectors at once, so the forward-difference Jacobian is one batched call. Small
+    evaluates P parameter vectors at once, so the forward-difference Jacobian is one batched call;
+    ``jacobian(x [n], active) -> [m, len(active)]``, where given, is used instead. Small
     and dense (the pose fit has at most 61 unknowns): the damped normal equations are solved directly;
     stops after ``iters`` steps, when no damping lowers the cost, or when a step is under 1e-5."""
     active = np.asarray(active)
@@ -282,8 +289,11 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
     c = cost(r)
     lam = 1e-3
     for _ in range(iters):
-        R = residuals(at(np.concatenate([y[None], y[None] + eps * np.eye(k)])))
-        J = ((R[1:] - R[0]) / eps).T
+        if jacobian is not None:
+            J = jacobian(at(y[None])[0], active)
+        else:
+            R = residuals(at(np.concatenate([y[None], y[None] + eps * np.eye(k)])))
+            J = ((R[1:] - R[0]) / eps).T
         w = 1 / np.sqrt(1 + (r / fs) ** 2)
         A = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
@@ -430,7 +440,118 @@ class _PoseProblem:
         return mean_landmark_error(uv, self.obs, self.wts)
 
     def solve(self, active, x_start, iters):
-        return soft_l1_lm(self.residuals, x_start, active, -self.lim[active], self.lim[active], iters)
+        return soft_l1_lm(self.residuals, x_start, active, -self.lim[active], self.lim[active], iters,
+                          jacobian=self.jacobian)
+
+    def _point_jacobian(self, x):
+        """The tracked points at x [K, 3] and their derivative with respect to the joints' rotation changes and
+        the placement [K, 3, 3 nf + 3]: a change of joint j's rotation turns every point it carries about j's
+        posed position, by G_parent(j) J_l(w_j) dw_j in the camera's axes."""
+        nf = self.nf
+        rot = self.rot_net[:BODY_JOINTS].copy()
+        w = x[:3 * nf].reshape(nf, 3)
+        rot[FIT_JOINTS] = axis_angle_to_matrix(w) @ self.rot_net[FIT_JOINTS]
+        db = x[3 * nf + 3:]
+        jr, qs = self.j_rest[:BODY_JOINTS], self.q
+        if np.any(db):
+            jr, qs = jr + (db @ self.j_dirs_t).reshape(BODY_JOINTS, 3), qs + (db @ self.pt_dirs_t).reshape(-1, 3)
+        g_rot, g_t = self.body.global_transforms(rot, jr)
+        centre = g_t - jr[0] + x[3 * nf:3 * nf + 3] + self.pelvis  # each joint's posed place, camera frame
+        # the tracked points as ``points`` places them (one pose)
+        p = (g_rot[self.b_of] @ (qs - jr[self.b_of])[..., None])[..., 0] + centre[self.b_of]
+        fj = np.asarray(FIT_JOINTS)
+        parent_rot = np.where((fj > 0)[:, None, None], g_rot[np.maximum(self._parents_of_fit, 0)], np.eye(3))
+        axes = parent_rot @ left_jacobian(w)  # [nf, 3, 3]: columns = world axes
+        v = p[None] - centre[fj][:, None]  # [nf, K, 3]
+        a = np.broadcast_to(np.swapaxes(axes, 1, 2)[:, :, None, :], (nf, 3, len(p), 3))  # [nf, c, K, 3]
+        cols = np.cross(a, v[:, None])  # A[:, c] x v = -[v]_x A[:, c]
+        cols *= self.carried[:, self.b_of][:, None, :, None]
+        dp = np.zeros((len(p), 3, 3 * nf + 3))
+        dp[:, :, :3 * nf] = cols.transpose(2, 3, 0, 1).reshape(len(p), 3, 3 * nf)
+        dp[:, :, 3 * nf:] = np.eye(3)
+        return p, dp
+
+    @property
+    def _parents_of_fit(self) -> np.ndarray:
+        return np.array([self.body.parents[j] for j in FIT_JOINTS])
+
+    @property
+    def carried(self) -> np.ndarray:
+        """[nf, BODY_JOINTS] bool: which joints' frames each fitted joint carries (itself and below)."""
+        if getattr(self, "_carried", None) is None:
+            par = self.body.parents
+            out = np.zeros((self.nf, BODY_JOINTS), bool)
+            for k, j in enumerate(FIT_JOINTS):
+                for b in range(BODY_JOINTS):
+                    a = b
+                    while a >= 0 and a != j:
+                        a = par[a] if a > 0 else -1
+                    out[k, b] = a == j
+            self._carried = out
+        return self._carried
+
+    def jacobian(self, x, active) -> np.ndarray:
+        """d residuals / d x[active] [m, len(active)] at x: analytic for the joints' rotations and the placement
+        (the points' motion through the projection, the bones' unit directions, the priors, the silhouette's
+        distance map and outline pairs, as ``residuals`` pairs them), forward differences for the shape."""
+        nf, n = self.nf, self.n
+        p, dp = self._point_jacobian(x)
+        z = np.maximum(p[:, 2], 1e-3)
+        dproj = np.zeros((len(p), 2, 3))
+        dproj[:, 0, 0], dproj[:, 1, 1] = self.f[0] / z, self.f[1] / z
+        dproj[:, 0, 2], dproj[:, 1, 2] = -self.f[0] * p[:, 0] / z ** 2, -self.f[1] * p[:, 1] / z ** 2
+        duv = np.einsum("kab,kbc->kac", dproj, dp)  # [K, 2, np]
+        uv = p[:, :2] / z[:, None] * self.f + self.c
+        rows = [(duv[self.lm_slots] * self.sw[:, :, None]).reshape(-1, duv.shape[-1])]
+        bone_a, bone_b, bone_d, bone_w = self.bones
+
+        def unit_jac(a_idx, b_idx):
+            v = p[b_idx] - p[a_idx]
+            ln = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+            u = v / ln[:, None]
+            proj = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / ln[:, None, None]
+            return u, np.einsum("kab,kbc->kac", proj, dp[b_idx] - dp[a_idx])
+
+        if len(bone_a):
+            _, ju = unit_jac(bone_a, bone_b)
+            rows.append((ju * bone_w[:, :, None] * WORLD_PX).reshape(-1, ju.shape[-1]))
+        if DEPTH_PRIOR_PX:
+            _, ju = unit_jac(self.dep_a, self.dep_b)
+            rows.append(ju[:, 2] * DEPTH_PRIOR_PX)
+        prior = np.zeros((3 * nf + 3, dp.shape[-1]))
+        prior[np.arange(3 * nf), np.arange(3 * nf)] = np.repeat(self.prior, 3)
+        prior[3 * nf + np.arange(3), 3 * nf + np.arange(3)] = 0.05 * self.f[0] / self.z0
+        rows.append(prior)
+        nb = n - 3 * nf - 3
+        rows.append(np.zeros((nb, dp.shape[-1])))  # the shape's prior: no pose column
+        if self.silhouette is not None:
+            sil = self.silhouette
+            uv_v, duv_v = uv[self.n_joint_pts:], duv[self.n_joint_pts:]
+            w_ = (uv_v - np.array([sil.x0, sil.y0])) * sil.k
+            g = sample_bilinear_grad(sil.outside, w_)
+            if sil.image_wh is not None:
+                off = (uv_v[:, 0] < 0) | (uv_v[:, 1] < 0) | (uv_v[:, 0] >= sil.image_wh[0]) | (uv_v[:, 1] >= sil.image_wh[1])
+                g = np.where(off[:, None], 0.0, g)
+            rows.append(np.einsum("ka,kac->kc", g, duv_v) * self.sil_w_in)
+            o = sil.outline
+            near = np.argmin(pair_sq_dist(o, uv_v), 1)
+            d = uv_v[near] - o
+            ln = np.linalg.norm(d, axis=-1)
+            gd = np.where((ln - self.spacing > 0)[:, None], d / np.maximum(ln, 1e-12)[:, None], 0.0)
+            rows.append(np.einsum("ka,kac->kc", gd, duv_v[near]) * self.sil_w_cov)
+        jp = np.concatenate(rows)  # [m, 3 nf + 3]
+        out = np.zeros((len(jp), len(active)))
+        pose_cols = [c for c in range(len(active)) if active[c] < 3 * nf + 3]
+        out[:, pose_cols] = jp[:, np.asarray(active)[pose_cols]]
+        shape_cols = [c for c in range(len(active)) if active[c] >= 3 * nf + 3]
+        if shape_cols:
+            eps = 1e-4
+            X = np.repeat(x[None], len(shape_cols) + 1, 0)
+            for i, c in enumerate(shape_cols):
+                X[i + 1, active[c]] += eps
+            R = self.residuals(X)
+            out[:, shape_cols] = ((R[1:] - R[0]) / eps).T
+        return out
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
