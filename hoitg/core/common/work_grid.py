@@ -40,11 +40,7 @@ class View:
 
     def project_jacobian(self, p: np.ndarray) -> np.ndarray:
         """d project / d p [N, 2, 3] at camera-frame points p [N, 3]."""
-        z = np.maximum(p[:, 2], 1e-3)
-        out = np.zeros((len(p), 2, 3))
-        out[:, 0, 0], out[:, 1, 1] = self.fx / z, self.fy / z
-        out[:, 0, 2], out[:, 1, 2] = -self.fx * p[:, 0] / z ** 2, -self.fy * p[:, 1] / z ** 2
-        return out
+        return pinhole_jacobian(p, self.fx, self.fy)
 
     def ray(self, u: np.ndarray) -> np.ndarray:
         """The viewing ray (z = 1) through work pixel u."""
@@ -77,6 +73,16 @@ class View:
         ys, xs = np.mgrid[0:self.size, 0:self.size]
         u, v = xs / self.k + self.x0, ys / self.k + self.y0
         return (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+def pinhole_jacobian(p: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """d (x / z * fx + cx, y / z * fy + cy) / d p [N, 2, 3] at camera-frame points p [N, 3] (depths clamped at 1 mm,
+    as the projections clamp them)."""
+    z = np.maximum(p[:, 2], 1e-3)
+    out = np.zeros((len(p), 2, 3))
+    out[:, 0, 0], out[:, 1, 1] = fx / z, fy / z
+    out[:, 0, 2], out[:, 1, 2] = -fx * p[:, 0] / z ** 2, -fy * p[:, 1] / z ** 2
+    return out
 
 
 def silhouette(verts: np.ndarray, faces: np.ndarray, view: View) -> np.ndarray:

@@ -609,20 +609,6 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
     return t + steps[int(np.argmin(cost))] * ray
 
 
-def _outline_and_contact(scene: Scene, p3: np.ndarray, px_per_m: float) -> list:
-    """The local fits' residuals (fine grid px) for the object's points p3: each point inside the mask or where
-    the person may hide it, the mask's free outline on the projected outline, the touching parts' excess."""
-    uv = scene.fine.project(p3)
-    res = [sample_bilinear(scene.grids["fine"]["dt_allowed"], uv) / math.sqrt(len(uv))]
-    if len(scene.edge):
-        hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-        res.append(dist_to_polygon(scene.edge, hull) / math.sqrt(len(scene.edge)))
-    c = scene.contact_m(p3)
-    if c is not None:
-        res.append(np.array([max(0.0, c - CONTACT_TOL_M) * px_per_m]))
-    return res
-
-
 def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     """6-DoF least squares from (r0, t0) on the fine grid, with the residuals' analytic Jacobian
     (``_local_terms``); -> (R, T)."""
@@ -644,8 +630,9 @@ def _moved(x: np.ndarray, r0, t0, pts: np.ndarray):
 
 
 def _outline_contact_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray, px_per_m: float):
-    """``_outline_and_contact``'s residuals of the points p3 and their Jacobian (dp: d p3 / d x): -> (residuals,
-    Jacobians), lists of arrays."""
+    """The local fits' residuals (fine grid px) for the object's points p3 and their Jacobian (dp: d p3 / d x): each
+    point inside the mask or where the person may hide it, the mask's free outline on the projected outline, the
+    touching parts' excess; -> (residuals, Jacobians), lists of arrays."""
     uv = scene.fine.project(p3)
     duv = np.einsum("nab,nbc->nac", scene.fine.project_jacobian(p3), dp)  # [N, 2, 6]
     res, jac = [], []
@@ -687,17 +674,14 @@ def _sunk_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray, offset: float = 0.
     if scene.near is None:
         return np.zeros(len(p3)), np.zeros((len(p3), 6))
     hit, qi = scene.body_pairs(p3)
-    depth = np.where(hit, -((p3 - scene.hv[qi]) * scene.hn[qi]).sum(1), 0.0) - offset
-    grad = np.einsum("na,nac->nc", -scene.hn[qi], dp)
-    return np.maximum(0.0, depth), np.where((hit & (depth > 0))[:, None], grad, 0.0)
+    depth = np.maximum(0.0, scene.depth_at(p3, hit, qi) - offset)
+    return depth, np.where((depth > 0)[:, None], np.einsum("na,nac->nc", -scene.hn[qi], dp), 0.0)
 
 
 def _order_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray):
     """``Scene.order`` of the points and its Jacobian: -> (how far in front [N], [N, 6])."""
-    ij = np.clip(np.round(scene.fine.project(p3)).astype(int), 0, scene.fine.size - 1)
-    zb = scene.grids["fine"]["z_behind"][ij[:, 1], ij[:, 0]]
-    ahead = np.where(np.isfinite(zb), zb - ORDER_TOL_M - p3[:, 2], -1.0)
-    return np.maximum(0.0, ahead), np.where((ahead > 0)[:, None], -dp[:, 2], 0.0)
+    ahead = scene.order(p3)
+    return ahead, np.where((ahead > 0)[:, None], -dp[:, 2], 0.0)
 
 
 def _local_terms(scene: Scene, x: np.ndarray, r0, t0, pts: np.ndarray, px_per_m: float):
@@ -936,10 +920,10 @@ def _wall_fit(scene: Scene, fit: ObjectFit, max_nfev: int = 12) -> ObjectFit:
         inside the body beyond half the tolerance; with their Jacobian."""
         p3, dp = _moved(x, r0, t0, pts)
         res, jac = _outline_contact_terms(scene, p3, dp, px_per_m)
-        few = math.sqrt(len(p3[::3]))
+        nf = math.sqrt(len(p3[::3]))
         v, j = _order_terms(scene, p3[::3], dp[::3])
-        res.append(v * px_per_m / few)
-        jac.append(j * px_per_m / few)
+        res.append(v * px_per_m / nf)
+        jac.append(j * px_per_m / nf)
         v, j = _sunk_terms(scene, *_moved(x, r0, t0, dense), 0.5 * PENETRATION_TOL_M)
         res.append(v * px_per_m * WALL_PX_PER_M)
         jac.append(j * px_per_m * WALL_PX_PER_M)

@@ -51,14 +51,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from hoitg.core.common.body import BodyLBS
 from hoitg.core.common.geometry import apply_similarity, axis_angle_to_matrix, procrustes, project_points, rot6d_to_matrix
 from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, SMPLH_JOINT_NAMES, TO_JOINT
-from hoitg.core.common.work_grid import (dist_transform_to, left_jacobian, mask_boundary, pair_sq_dist, sample_bilinear,
-                                         sample_bilinear_grad)
+from hoitg.core.common.work_grid import (dist_transform_to, left_jacobian, mask_boundary, pair_sq_dist, pinhole_jacobian,
+                                         sample_bilinear, sample_bilinear_grad)
 
 FIT_JOINTS = [SMPLH_JOINT_NAMES.index(n) for n in (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle",
@@ -471,24 +472,22 @@ class _PoseProblem:
         dp[:, :, 3 * nf:] = np.eye(3)
         return p, dp
 
-    @property
+    @cached_property
     def _parents_of_fit(self) -> np.ndarray:
         return np.array([self.body.parents[j] for j in FIT_JOINTS])
 
-    @property
+    @cached_property
     def carried(self) -> np.ndarray:
         """[nf, BODY_JOINTS] bool: which joints' frames each fitted joint carries (itself and below)."""
-        if getattr(self, "_carried", None) is None:
-            par = self.body.parents
-            out = np.zeros((self.nf, BODY_JOINTS), bool)
-            for k, j in enumerate(FIT_JOINTS):
-                for b in range(BODY_JOINTS):
-                    a = b
-                    while a >= 0 and a != j:
-                        a = par[a] if a > 0 else -1
-                    out[k, b] = a == j
-            self._carried = out
-        return self._carried
+        par = self.body.parents
+        out = np.zeros((self.nf, BODY_JOINTS), bool)
+        for k, j in enumerate(FIT_JOINTS):
+            for b in range(BODY_JOINTS):
+                a = b
+                while a > 0 and a != j:
+                    a = par[a]
+                out[k, b] = a == j
+        return out
 
     def jacobian(self, x, active) -> np.ndarray:
         """d residuals / d x[active] [m, len(active)] at x: analytic for the joints' rotations and the placement
@@ -496,27 +495,23 @@ class _PoseProblem:
         distance map and outline pairs, as ``residuals`` pairs them), forward differences for the shape."""
         nf, n = self.nf, self.n
         p, dp = self._point_jacobian(x)
-        z = np.maximum(p[:, 2], 1e-3)
-        dproj = np.zeros((len(p), 2, 3))
-        dproj[:, 0, 0], dproj[:, 1, 1] = self.f[0] / z, self.f[1] / z
-        dproj[:, 0, 2], dproj[:, 1, 2] = -self.f[0] * p[:, 0] / z ** 2, -self.f[1] * p[:, 1] / z ** 2
-        duv = np.einsum("kab,kbc->kac", dproj, dp)  # [K, 2, np]
-        uv = p[:, :2] / z[:, None] * self.f + self.c
+        duv = np.einsum("kab,kbc->kac", pinhole_jacobian(p, self.f[0], self.f[1]), dp)  # [K, 2, np]
+        uv = project_points(p, self.f, self.c)
         rows = [(duv[self.lm_slots] * self.sw[:, :, None]).reshape(-1, duv.shape[-1])]
         bone_a, bone_b, bone_d, bone_w = self.bones
 
-        def unit_jac(a_idx, b_idx):
+        def unit_jac(a_idx, b_idx):  # d (p_b - p_a) / |p_b - p_a| / d x
             v = p[b_idx] - p[a_idx]
             ln = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
             u = v / ln[:, None]
             proj = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / ln[:, None, None]
-            return u, np.einsum("kab,kbc->kac", proj, dp[b_idx] - dp[a_idx])
+            return np.einsum("kab,kbc->kac", proj, dp[b_idx] - dp[a_idx])
 
         if len(bone_a):
-            _, ju = unit_jac(bone_a, bone_b)
+            ju = unit_jac(bone_a, bone_b)
             rows.append((ju * bone_w[:, :, None] * WORLD_PX).reshape(-1, ju.shape[-1]))
         if DEPTH_PRIOR_PX:
-            _, ju = unit_jac(self.dep_a, self.dep_b)
+            ju = unit_jac(self.dep_a, self.dep_b)
             rows.append(ju[:, 2] * DEPTH_PRIOR_PX)
         prior = np.zeros((3 * nf + 3, dp.shape[-1]))
         prior[np.arange(3 * nf), np.arange(3 * nf)] = np.repeat(self.prior, 3)
