@@ -162,3 +162,26 @@ def test_the_fits_analytic_gradients_match_central_differences(rng):
     view = View(0.0, 0.0, 1.0, 600.0, 610.0, 64.0, 60.0, 128)
     assert np.allclose(view.project_jacobian(p3), _central(lambda pp: view.project(pp.reshape(5, 3)), p3.ravel())
                        .reshape(5, 2, 5, 3)[np.arange(5), :, np.arange(5)], atol=1e-5)
+
+
+def test_sample_points_are_spread_along_their_order_and_follow_a_change_by_little():
+    """``spread`` keeps the ends and evenly spaced items between; ``contour_points`` spread along a disc's
+    outline: the same disc gives the same points, and one pixel more on the outline moves every chosen point by
+    at most a couple of pixels (a random choice drew another set: the fits' samples followed float noise)."""
+    from hoitg.core.common.work_grid import contour_points, spread
+
+    assert spread(np.arange(10), 20).tolist() == list(range(10))
+    assert spread(np.arange(101), 5).tolist() == [0, 25, 50, 75, 100]
+    yy, xx = np.mgrid[:200, :200]
+    disc = (xx - 100) ** 2 + (yy - 100) ** 2 < 70 ** 2
+    a = contour_points(disc, 100)
+    assert len(a) == 100 and np.array_equal(a, contour_points(disc.copy(), 100))
+    assert np.all(np.abs(np.hypot(a[:, 0] - 100, a[:, 1] - 100) - 70) < 1.5)  # on the outline
+    gaps = np.linalg.norm(np.diff(a, axis=0), axis=1)
+    assert gaps.max() < 2.5 * np.median(gaps)  # spread along it, no clumps
+    bumped = disc.copy()
+    bumped[100, 170] = True  # one pixel more on the outline
+    b = contour_points(bumped, 100)
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(a).query(b)[0].max() < 3.0

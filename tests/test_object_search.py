@@ -489,3 +489,41 @@ def test_the_local_fits_jacobian_is_the_derivative_of_its_residuals(sitter, name
                          - _local_terms(scene, x - e, r0, t0, pts, px_per_m)[0]) / 2e-6
         assert np.abs(jac - num).max() <= 1e-3 * np.abs(num).max(), np.abs(jac - num).max()
         assert np.count_nonzero(jac.any(1)) >= 50  # not a trivial zero: the outline rows all carry one
+
+
+def test_the_answer_is_chosen_among_the_contenders_once_each_is_settled(person):
+    """Of two contenders for a box on the belly, one pushed 4.5 cm into the body scores below one 1 cm to the
+    side and turned (no penetration), but once settled (out of the body) it scores above: the chosen answer is
+    the settled one (choosing first, then settling the winner, took the turned box); a contender that could not
+    win even with all its penetration's cost taken back is not settled at all."""
+    from hoitg.core.fit.object_search import ObjectFit, Scene, _settled_best, score_pose, settle
+    from hoitg.core.common.joints import JOINT_NAMES
+    import hoitg.core.fit.object_search as OS
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["boxmedium"]
+    belly = joints[JOINT_NAMES.index("spine1")]
+    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
+    t_true = np.array([belly[0], belly[1], front - float(np.ptp(tmpl.vertices[:, 2])) / 2 - 0.005])
+    om = render(tmpl.vertices + t_true, tmpl.faces)
+    hm = render(human_v, faces) & ~om
+    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+
+    def fit_at(r, t):
+        s, iou, c, pen = score_pose(scene, r, t)
+        return ObjectFit(r, t, s, iou, c, pen, "search", ["hands"], "request")
+
+    sunk = fit_at(np.eye(3), t_true + [0.0, 0.0, 0.045])
+    turned = fit_at(rotation_from_vector(np.array([0.0, 0.0, 0.1])), t_true + [0.01, 0.0, -0.01])
+    far = fit_at(rotation_from_vector(np.array([0.0, 0.0, 0.6])), t_true + [0.08, 0.0, -0.01])
+    assert sunk.score < turned.score < settle(scene, sunk).score and turned.penetration_m == 0
+    settled = []
+    real = OS.settle
+    try:
+        OS.settle = lambda sc, f: settled.append(f) or real(sc, f)
+        best = _settled_best(scene, [far, sunk, turned])
+    finally:
+        OS.settle = real
+    assert best.score == settle(scene, sunk).score and best.penetration_m < sunk.penetration_m
+    assert np.linalg.norm(best.translation[:2] - t_true[:2]) < 0.01
+    assert not any(f is far for f in settled) and any(f is sunk for f in settled)

@@ -136,11 +136,12 @@ def test_the_pose_follows_her_landmarks_on_the_real_photo(default_url):
     stage = a["refine"]["pose_stage"]
     assert a["human"]["pose_source"] == "landmarks" and stage["accepted"], stage
     assert stage["landmark_error_px"]["network"] > 30  # the generic pose is far off (measured 70 px)
-    # the bar, her upper body under 10 px: measured 3.4 px with the shape fitted (12 px with the
-    # pose alone, the face off by 13-15 px; docs/SERVICE.md, "Pose")
+    # the bar, her upper body under 10 px: measured 7.4 px, fitted with her mask's outline too (which
+    # it meets better: 25 -> 11 px); the landmarks alone 3.6 px with her shape (docs/SERVICE.md, "Pose")
     assert a["human"]["landmark_error_px"] < 10 and a["human"]["landmark_error_px"] < 0.3 * stage[
         "landmark_error_px"]["network"]
-    assert stage["largest_shape_change"] > 0  # it took her proportions
+    sil = stage["terms"]["silhouette_px"]
+    assert sil[1] < 0.6 * sil[0], sil  # and her outline
     # independently: project the answer's joints with its camera onto the person model's landmarks
     from hoitg.core.common.joints import BLAZEPOSE_NAMES, landmark_joint_pairs
 

@@ -386,3 +386,52 @@ def test_the_pose_fits_jacobian_is_the_derivative_of_its_residuals(body):
         assert np.abs(jac[:, :npose] - num[:, :npose]).max() <= 1e-6 * scale
         assert np.abs(jac[:, npose:] - num[:, npose:]).max() <= 1e-3 * scale
         assert np.count_nonzero(jac[:, :npose].any(1)) > len(jac) // 2
+
+
+def test_the_solver_raises_its_damping_until_a_step_lowers_the_cost():
+    """soft_l1_lm on Rosenbrock's valley (residuals 10 (y - x^2), 1 - x; its least (1, 1)) from (0, 0), where the
+    Gauss-Newton step overshoots a hundredfold: the damping grows until a step lowers the cost, and the solver
+    walks the curved valley to its end. (Giving up after a fixed few raises left it at its start: a fit that
+    stopped there, and where float noise decided how far a fit got.)"""
+    from hoitg.core.fit.pose import soft_l1_lm
+
+    def residuals(X):
+        return np.stack([10 * (X[:, 1] - X[:, 0] ** 2), 1 - X[:, 0]], 1)
+
+    for start in ([0.0, 0.0], [-1.2, 1.0], [2.0, -1.0]):
+        got = soft_l1_lm(residuals, np.array(start), np.arange(2), np.full(2, -5.0), np.full(2, 5.0), 100,
+                         f_scale=1e3)
+        assert np.allclose(got, [1.0, 1.0], atol=1e-4), (start, got)
+
+
+def test_the_shape_gate_takes_its_fit_in_gradually_at_its_edge(body):
+    """At the edge of the shape's gate (the shape refit lowering the landmark error by just the ratio asked) a
+    change of the ratio by 1e-4 moves the answer by a little, not by the whole refit (a hard gate: the body with
+    or without its new shape, centimetres apart); ``soft_gate`` is 0 at the edge and all of the fit one band
+    beyond."""
+    import hoitg.core.fit.pose as P
+
+    assert P.soft_gate(-0.3) == 0.0 and P.soft_gate(0.0) == 0.0 and P.soft_gate(1.0) == 1.0
+    assert P.soft_gate(P.SOFT_GATE_BAND / 2) == pytest.approx(0.5)
+    rng = np.random.default_rng(11)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=True)
+    off = np.zeros(10)
+    off[:3] = [1.2, -1.2, 1.2]
+    v_n, j_n = body.forward(betas + off, rot_net)
+    v_n, j_n = v_n + j[0], j_n + j[0]
+
+    def fit_with(ratio):
+        keep = P.SHAPE_GATE_RATIO
+        try:
+            P.SHAPE_GATE_RATIO = ratio
+            return fit_pose(body, betas + off, to6d(rot_net), v_n, j_n, lms, F, C, bones)
+        finally:
+            P.SHAPE_GATE_RATIO = keep
+
+    pose_only, full = fit_with(-1.0), fit_with(1e9)
+    assert pose_only.shape_change == 0 and full.shape_change > 0.3
+    assert np.linalg.norm(full.joints[:22] - pose_only.joints[:22], axis=1).max() > 0.01
+    edge = full.error_fit_px / pose_only.error_fit_px  # the ratio the refit just meets
+    below, above = fit_with(edge - 1e-4), fit_with(edge + 1e-4)
+    for f in (below, above):
+        assert np.linalg.norm(f.joints[:22] - pose_only.joints[:22], axis=1).max() < 0.002

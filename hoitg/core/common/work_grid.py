@@ -122,14 +122,22 @@ def masked_iou(sil: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None, val
     return float(((sil & mask) & region).sum() / union) if union else None
 
 
-def contour_points(mask: np.ndarray, max_n: int, rng) -> np.ndarray:
+def spread(items: np.ndarray, max_n: int) -> np.ndarray:
+    """At most ``max_n`` of ``items`` (along the first axis), evenly spaced in their order. Deterministic, and
+    one item more or fewer moves the choice by a fraction of its spacing, where a random subset would be
+    another draw: a fit's sample points must not follow float noise of its inputs (an outline a pixel
+    longer)."""
+    if len(items) <= max_n:
+        return items
+    return items[np.round(np.linspace(0, len(items) - 1, max_n)).astype(np.int64)]
+
+
+def contour_points(mask: np.ndarray, max_n: int) -> np.ndarray:
+    """At most ``max_n`` points of the outer contours of ``mask`` (pixel corners' coordinates), spread along them."""
     cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cs:
         return np.zeros((0, 2))
-    p = np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64)
-    if len(p) > max_n:
-        p = p[rng.choice(len(p), max_n, replace=False)]
-    return p
+    return spread(np.concatenate([c[:, 0, :] for c in cs]).astype(np.float64), max_n)
 
 
 def dist_transform_to(mask: np.ndarray) -> np.ndarray:

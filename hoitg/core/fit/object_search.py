@@ -609,6 +609,12 @@ def _place_depth(scene: Scene, r, t, steps) -> np.ndarray:
     return t + steps[int(np.argmin(cost))] * ray
 
 
+# the local fit's first step (its trust region in these units: rad, rad, rad, m, m, m): its objective is rough (hull
+# outlines, nearest body points), and unscaled steps of 0.5 rad from a pose sent it to another basin at random (a
+# 1e-5 change of the start, 18 degrees apart after 10 steps); scaled, it stays the local fit it is meant to be
+LOCAL_STEP_SCALE = np.array([0.1, 0.1, 0.1, 0.05, 0.05, 0.05])
+
+
 def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     """6-DoF least squares from (r0, t0) on the fine grid, with the residuals' analytic Jacobian
     (``_local_terms``); -> (R, T)."""
@@ -616,7 +622,7 @@ def _refine_local(scene: Scene, r0, t0, max_nfev: int):
     pts = scene.pts[::3]
     lim = np.array([0.6, 0.6, 0.6, 0.4, 0.4, 0.6])
     sol = solve_terms(lambda x: _local_terms(scene, x, r0, t0, pts, px_per_m), 6, loss="soft_l1", f_scale=2.0,
-                      max_nfev=max_nfev, bounds=(-lim, lim))
+                      max_nfev=max_nfev, bounds=(-lim, lim), x_scale=LOCAL_STEP_SCALE)
     return rotation_from_vector(sol.x[:3]) @ r0, t0 + sol.x[3:]
 
 
@@ -835,14 +841,17 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
+    contenders = [best]
     for _, k in cands_scored:
         r, t = cands[k]
         for i, (rr, tt) in enumerate(((r, t), _refine_local(scene, *_rounded(r, t), budget.max_nfev))):
             # as placed: scored already; refined: its penetration only where it could still win
             s, iou, c, pen = scored[k] if i == 0 else score_pose(scene, rr, tt, beat=best.score + 1e-9)
-            if s is not None and s > best.score + 1e-9:
-                best = ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust)
-    best = settle(scene, best)
+            if s is not None:
+                contenders.append(ObjectFit(rr, tt, s, iou, c, pen, "search", parts, source, len(rots), trust))
+                if s > best.score + 1e-9:
+                    best = contenders[-1]
+    best = _settled_best(scene, contenders)
     if human_shift_cost is not None:
         best = separate(scene, best, human_shift_cost)
     # of the look-alike poses, the one nearest the network's rotation: near copies of a request give the same R
@@ -882,6 +891,26 @@ def separate(scene: Scene, fit: ObjectFit, human_shift_cost) -> ObjectFit:
         return fit
     d, pen = best
     return replace(fit, contact_m=scene.contact_m(p3 - d), penetration_m=pen, human_shift=d)
+
+
+def _settled_best(scene: Scene, contenders: list) -> ObjectFit:
+    """-> the best of the contenders once settled (``settle``: out of the body), each settled only where it could
+    still win: its score with its penetration's cost taken back (what settling can regain at most) above the
+    best settled score so far. Choosing after settling compares like with like: a pose that sinks in a
+    centimetre more than another loses nothing once pushed out, where choosing first made near ties a coin
+    flip on float noise."""
+    def regain(f):
+        return penetration_penalty(f.penetration_m, NETWORK_PENETRATION_TOL_M if f.source == "network" else
+                                   PENETRATION_TOL_M)
+
+    best = None
+    for f in sorted(contenders, key=lambda f: -f.score):  # stable: the network's first of equal scores
+        if best is not None and f.score + regain(f) <= best.score + 1e-9:
+            continue
+        f = settle(scene, f)
+        if best is None or f.score > best.score + 1e-9:
+            best = f
+    return best
 
 
 def settle(scene: Scene, fit: ObjectFit) -> ObjectFit:

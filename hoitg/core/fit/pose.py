@@ -70,6 +70,7 @@ LIMB_PRIOR_PX_PER_RAD = 8.0
 WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
 DEPTH_PRIOR_PX = 30.0  # weight of a change of a bone's depth component (unit direction) from the network's, px
 BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
+LM_MAX_DAMPING = 1e4
 F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
 GATE_RATIO = 0.8
 GATE_HEIGHT_FRACTION = 0.015  # above the landmarks' own noise (~1% of the person's height)
@@ -77,6 +78,7 @@ GATE_IOU_DROP = 0.02
 SHAPE_PX_PER_UNIT = 12.0  # prior toward the network's shape: px of residual per unit of each coefficient
 SHAPE_GATE_RATIO = 0.9  # the shape is refitted only where that lowers the landmark error by 10% more
 SHAPE_LIMIT = 1.5  # the largest change of a shape coefficient
+SOFT_GATE_BAND = 0.2  # a gate cleared by less than this share of its threshold takes its fit in part (``soft_gate``)
 BONES = [("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
          ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
          ("right_hip", "right_knee"), ("right_knee", "right_ankle"), ("left_shoulder", "right_shoulder"),
@@ -299,14 +301,14 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
         A = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
         d_a = np.diag(A).copy() + 1e-9
-        for _ in range(6):
+        while True:
             y_new = np.clip(y - np.linalg.solve(A + lam * np.diag(d_a), g), lo, hi)
             r_new = residuals(at(y_new[None]))[0]
             c_new = cost(r_new)
-            if c_new < c:
+            if c_new < c or lam > LM_MAX_DAMPING:
                 break
             lam *= 4
-        else:
+        if not c_new < c:
             break
         step = np.abs(y_new - y).max()
         y, r, c, lam = y_new, r_new, c_new, max(lam / 3, 1e-7)
@@ -591,10 +593,18 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
         # the error is still above the landmarks' noise, kept only where it lowers it by a further 10%
         x_shape = pb.solve(np.arange(n), x, 10)  # with the joints and the placement
         e_shape, s_shape = err(x_shape), pb.sil_error(x_shape)
-        if e_shape is not None and e_shape <= SHAPE_GATE_RATIO * e_fit and (
-                s_shape is None or s_shape <= s_fit / SHAPE_GATE_RATIO):
-            x, e_fit, s_fit = x_shape, e_shape, s_shape
-            shape_change = float(np.abs(x[3 * nf + 3:]).max())
+        if e_shape is not None:
+            # how far it clears the gate (relative), taken in over a band: at the gate's edge the shape's fit
+            # is blended in from nothing, so that float noise at the edge moves the answer a little, not by
+            # the whole refit (a wider body 30 cm nearer or not)
+            margin = (SHAPE_GATE_RATIO * e_fit - e_shape) / max(e_fit, 1e-9)
+            if s_shape is not None:
+                margin = min(margin, (s_fit / SHAPE_GATE_RATIO - s_shape) / max(s_fit, 1e-9))
+            w = soft_gate(margin) * soft_gate(e_fit / (GATE_HEIGHT_FRACTION * height) - 1)
+            if w > 0:
+                x = x + w * (x_shape - x)
+                e_fit, s_fit = (e_shape, s_shape) if w == 1 else (err(x), pb.sil_error(x))
+                shape_change = float(np.abs(x[3 * nf + 3:]).max())
     terms["landmarks_px"][1] = round(e_fit, 2)
     terms["silhouette_px"][1] = None if s_fit is None else round(s_fit, 2)
     verts, joints = deform(body, betas, pb.rot_net, x, verts_cam, joints_cam, pb.att)
@@ -606,6 +616,13 @@ def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, foc
     # the pelvis joint's rotation change, in the camera frame: G_fit[0] G_net[0]^T = R(w0)
     return PoseFit(True, "", e_net, e_fit, verts, joints, change, axis_angle_to_matrix(x[:3]), pb.pelvis,
                    x[3 * nf:3 * nf + 3].copy(), kind, shape_change, terms, x.copy())
+
+
+def soft_gate(margin: float, band: float = SOFT_GATE_BAND) -> float:
+    """-> how much of a gated fit to take (0..1), from the margin by which it clears the gate (relative to the
+    gate's threshold; <= 0: not cleared): nothing at the edge, all of it ``band`` beyond. A hard gate turns float
+    noise at its edge (1e-5 of the network's outputs) into the whole fit or none; this one into a little of it."""
+    return float(np.clip(margin / band, 0.0, 1.0))
 
 
 def deform(body: BodyLBS, betas, rot_net, x, verts_cam, joints_cam, att=None):

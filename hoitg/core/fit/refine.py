@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 from hoitg.core.fit import solve_terms
-from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, hull_outline_terms,
+from hoitg.core.common.work_grid import (View, contour_points, spread, dist_to_polygon, dist_transform_to, hull_outline_terms,
                                   left_jacobian, mask_boundary, masked_iou, point_jacobian, rotation_from_vector,
                                   sample_bilinear, sample_bilinear_grad, silhouette, surface_samples,
                                   vertex_normals)
@@ -83,11 +83,10 @@ def agreement(h_sil, o_sil, hm, om, valid) -> dict:
 
 
 # ------------------------------------------------------------------ human
-def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, rng=None, s0=None):
+def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, s0=None):
     """-> (d, silhouette): the translation d [3] (metres) of the human mesh that best matches the
     person mask (and the landmarks: [(joint index, x_work, y_work, weight)]), zeros where nothing
     improves, and the mesh's silhouette there. ``s0``: its silhouette as it is, when known."""
-    rng = rng or np.random.default_rng(0)
     s0 = silhouette(verts, faces, view) if s0 is None else s0
     z = max(float(np.median(verts[:, 2])), 0.05)  # bounds need z > 0 (a scene behind the camera is refused earlier)
     c = np.array([view.cx, view.cy])
@@ -97,10 +96,10 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
     if not have_mask and len(lm) < 3:
         return np.zeros(3), s0
     if have_mask:
-        p_s = contour_points(s0, 300, rng)
+        p_s = contour_points(s0, 300)
         dt_m = dist_transform_to(mask_boundary(hm))
         near_obj = cv2.dilate(om.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) if om is not None else None
-        p_m = contour_points(hm, 300, rng)
+        p_m = contour_points(hm, 300)
         keep = valid[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
         if near_obj is not None:  # the person's contour against the object is the object's, not the person's
             keep &= ~near_obj[p_m[:, 1].astype(int), p_m[:, 0].astype(int)]
@@ -145,10 +144,10 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, r
 # ------------------------------------------------------------------ object
 
 
-def _free_outline(om, occluder, valid, rng, n: int = 100) -> np.ndarray:
+def _free_outline(om, occluder, valid, n: int = 100) -> np.ndarray:
     """Up to ``n`` points (pixel centres) of the object mask's outline on its convex hull, away from the
     ``occluder`` and inside the photo: where the projected object's outline must lie."""
-    edge = contour_points(om, 600, rng)
+    edge = contour_points(om, 600)
     if len(edge) >= 3:
         hull_m = cv2.convexHull(edge.astype(np.float32))[:, 0, :].astype(np.float64)
         edge = edge[dist_to_polygon(edge, hull_m) < 1.5]
@@ -157,22 +156,18 @@ def _free_outline(om, occluder, valid, rng, n: int = 100) -> np.ndarray:
         edge = edge[~near[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
     if len(edge):
         edge = edge[valid[edge[:, 1].astype(int), edge[:, 0].astype(int)]]
-    if len(edge) > n:
-        edge = edge[rng.choice(len(edge), n, replace=False)]
-    return edge + 0.5
+    return spread(edge, n) + 0.5
 
 
 def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, human_verts=None,
-               human_normals=None, contact_idx=None, contact_d0=None, rng=None, max_nfev: int = 20):
+               human_normals=None, contact_idx=None, contact_d0=None, max_nfev: int = 20):
     """R, T of the object that best match its mask (``occluder``: pixels where the person may hide it)."""
-    rng = rng or np.random.default_rng(0)
     # the template's convex-hull corners (so the projected outline is exact) and surface samples
     try:
         corners = tmpl_verts[ConvexHull(tmpl_verts).vertices]
     except Exception:  # a flat or degenerate template
         corners = tmpl_verts[:: max(1, len(tmpl_verts) // 150)]
-    if len(corners) > 300:
-        corners = corners[rng.choice(len(corners), 300, replace=False)]
+    corners = spread(corners, 300)
     pts = np.concatenate([surface_samples(tmpl_verts, tmpl_faces, 250), corners])
     allowed = om | (occluder if occluder is not None else False) | ~valid
     dt_allowed = dist_transform_to(allowed)
@@ -182,7 +177,7 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # coverage: the mask's outline where nothing hides it (the points of its contour on its convex
     # hull, away from the person) must lie on the outline of the projected object (the convex hull
     # of its projected points): both hulls, so a silhouette neither too large nor too small wins
-    m_pts = _free_outline(om, occluder, valid, rng)
+    m_pts = _free_outline(om, occluder, valid)
     z = max(float(t0[2]), 0.2)
     px_per_m = view.fx / z
     tree_h, near_h = None, None
@@ -356,8 +351,7 @@ def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, v
     kept), kept where it raises the mask IoU: the network's candidate in the object search."""
     d0, _ = cKDTree(obj_v0).query(human_v, distance_upper_bound=CONTACT_M)
     contact = np.nonzero(np.isfinite(d0))[0]
-    if len(contact) > 60:
-        contact = contact[np.random.default_rng(0).choice(len(contact), 60, replace=False)]
+    contact = spread(contact, 60)
     occluder = hw if hw is not None else h_sil
     r1, t1 = fit_object(r, t, tmpl_v, tmpl_f, ow, occluder, valid, view, hv, hn, contact, d0[contact], max_nfev=8)
     o_new = silhouette(tmpl_v @ r1.T + t1, tmpl_f, view)
@@ -432,7 +426,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             # started where the landmarks put the body (a few steps), kept only where the landmarks agree with
             # it at least as well: the mask refines their pose, it does not move it
             warm = fit_from(max_nfev=WARM_STEPS, silhouette=target, start=fit.x)
-            if warm.accepted and warm.error_fit_px <= fit.error_fit_px:
+            if agrees(warm):
                 with_mask = warm
         if agrees(with_mask):
             fit = with_mask
