@@ -527,3 +527,41 @@ def test_the_answer_is_chosen_among_the_contenders_once_each_is_settled(person):
     assert best.score == settle(scene, sunk).score and best.penetration_m < sunk.penetration_m
     assert np.linalg.norm(best.translation[:2] - t_true[:2]) < 0.01
     assert not any(f is far for f in settled) and any(f is sunk for f in settled)
+
+
+def test_the_grids_see_a_pose_stick_out_of_a_mostly_hidden_objects_mask(person):
+    """A chair whose upper 80% the person hides (the photo's mask: its legs, 13% of it): poses moved 15-35 cm
+    sideways stick out of the visible mask's box. The search's IoU on its grid, which reaches half the object's
+    projected size beyond the mask's side, stays near the photo's own IoU (the full-resolution render), where a
+    grid of 1.8x the mask's side alone overstated them by 0.07 on average (0.19 for a true 0.10)."""
+    import hoitg.core.fit.object_search as OS
+    from hoitg.core.fit.object_search import Scene, _fine_iou
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["chairblack"]
+    tv = tmpl.vertices
+    r = rotation_from_vector(np.array([0.0, np.pi, 0.0]))
+    t = np.array([0.0, 0.2, 3.0]) - r @ tv.mean(0)
+    whole = render(tv @ r.T + t, tmpl.faces)
+    ys, _ = np.nonzero(whole)
+    low = np.arange(H)[:, None] >= ys.min() + 0.8 * np.ptp(ys)
+    om, hm = whole & low, render(human_v, faces) | (whole & ~low)
+    assert 0.08 < om.sum() / whole.sum() < 0.2
+    moves = [[0.15, 0, 0], [0.2, 0, 0], [0.25, 0, 0], [0.3, 0, 0], [0.35, 0, 0], [-0.2, 0, 0], [-0.3, 0, 0]]
+    region = ~(hm & ~om)
+    photo = []
+    for m in moves:
+        sil = render(tv @ r.T + t + m, tmpl.faces)
+        photo.append(float((sil & om & region).sum() / ((sil | om) & region).sum()))
+
+    def overstated(share):
+        keep = OS.OBJECT_EXTENT_SHARE
+        try:
+            OS.OBJECT_EXTENT_SHARE = share
+            scene = Scene(tv, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+        finally:
+            OS.OBJECT_EXTENT_SHARE = keep
+        return np.mean([_fine_iou(scene, r, t + m) - p for m, p in zip(moves, photo)])
+
+    now, mask_only = overstated(OS.OBJECT_EXTENT_SHARE), overstated(0.0)
+    assert now < 0.05 and now < 0.7 * mask_only, (now, mask_only)

@@ -76,6 +76,11 @@ SPHERES = ("basketball", "yogaball")
 # (2 of the 3 dimensions), so 1/AXIS_COVER_SHARE as many; never fewer than MIN_COVER
 MIN_COVER, AXIS_COVER_SHARE = 24, 8
 COARSE_PX, FINE_PX = 64, 128
+# the grids reach this share of the object's projected size (its template's diameter at the person's depth) beyond
+# the visible mask's side: a pose that sticks out of what the photo shows must be seen to (a chair mostly hidden by
+# its sitter, fitted with its back out in the open beside him, scored 0.54 on the grid and 0.27 in the photo);
+# more (0.75, 1.0) loses the grid's resolution on small masks (a stool under its sitter 0.79 -> 0.29 at 1.0)
+OBJECT_EXTENT_SHARE = 0.5
 # the selection's score (the module's docstring, point 4): a search candidate's IoU - W_CONTACT * contact
 # excess / 10 cm - W_PENETRATION * penetration / 10 cm (each capped at 1); the network's IoU + W_NETWORK * trust
 W_CONTACT, W_PENETRATION, W_NETWORK = 0.4, 0.4, 0.25
@@ -135,11 +140,12 @@ def mask_pixels(mask: np.ndarray):
     return xs + bx, ys + by
 
 
-def object_views(om: np.ndarray, focal, principal):
-    """The coarse and fine grids over the object mask's box (1.8x its larger side, at least 24 px)."""
+def object_views(om: np.ndarray, focal, principal, object_px: float = 0.0):
+    """The coarse and fine grids over the object mask's box: 1.8x its larger side, at least 24 px, and at least
+    that side plus ``OBJECT_EXTENT_SHARE`` of ``object_px`` (the object's projected size where it stands)."""
     xs, ys = mask_pixels(om)
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
-    side = max(24.0, 1.8 * max(x1 - x0, y1 - y0))
+    side = max(24.0, 1.8 * max(x1 - x0, y1 - y0), max(x1 - x0, y1 - y0) + OBJECT_EXTENT_SHARE * object_px)
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     return [View.from_answer((cx - side / 2, cy - side / 2, side), focal, principal, s) for s in (COARSE_PX, FINE_PX)]
 
@@ -339,8 +345,10 @@ class Scene:
     def __init__(self, tmpl_v, tmpl_f, om, hm, image_hw, focal, principal, human_v, human_f, joints, parts,
                  seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None,
                  sym: Symmetry | None = None, front=None):
-        self.coarse, self.fine = object_views(om, focal, principal)
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
+        z = float(np.median(np.asarray(human_v, np.float64)[:, 2]))
+        diameter_px = 2 * float(np.linalg.norm(self.tmpl_v, axis=1).max()) * float(np.mean(focal)) / max(z, 0.2)
+        self.coarse, self.fine = object_views(om, focal, principal, diameter_px)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]

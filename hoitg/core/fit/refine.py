@@ -33,6 +33,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import ConvexHull, cKDTree
 
 from hoitg.core.fit import solve_terms
+from hoitg.core.fit.object_search import LOCAL_STEP_SCALE
 from hoitg.core.common.work_grid import (View, contour_points, spread, dist_to_polygon, dist_transform_to, hull_outline_terms,
                                   left_jacobian, mask_boundary, masked_iou, point_jacobian, rotation_from_vector,
                                   sample_bilinear, sample_bilinear_grad, silhouette, surface_samples,
@@ -203,7 +204,9 @@ def fit_object(r0, t0, tmpl_verts, tmpl_faces, om, occluder, valid, view: View, 
     # and made the held-out rotation error worse (docs/SERVICE.md, "Refinement"): the outline of a
     # symmetric object cannot tell its look-alike poses apart, so the network's choice is kept.
     lim = np.array([0.17, 0.17, 0.17, 0.25, 0.25, 0.01 * z])
-    sol = solve_terms(terms, 6, loss="soft_l1", f_scale=2.0, max_nfev=max_nfev, bounds=(-lim, lim))
+    # its first step scaled as the search's local fit's (``LOCAL_STEP_SCALE``), within these bounds
+    sol = solve_terms(terms, 6, loss="soft_l1", f_scale=2.0, max_nfev=max_nfev, bounds=(-lim, lim),
+                      x_scale=np.minimum(LOCAL_STEP_SCALE, lim))
     return rotation_from_vector(sol.x[:3]) @ r0, t0 + sol.x[3:]
 
 
