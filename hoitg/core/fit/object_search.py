@@ -993,13 +993,13 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
             t = t0 + (t - t0) * limit_m / np.linalg.norm(t - t0)
             break
     # or moved along its viewing ray only (its outline stays): the nearest depth where it no longer sinks in
+    # (every depth step's penetration in one query of the body's tree: the same pairs as one query a step)
     ray = t0 / t0[2]
-    for dz in sorted(np.arange(-0.15, 0.151, 0.01), key=abs)[1:]:
-        if float(scene.penetration(pts @ fit.rotation.T + t0 + dz * ray).max()) <= PENETRATION_TOL_M:
-            t_ray = t0 + dz * ray
-            break
-    else:
-        t_ray = None
+    dzs = np.array(sorted(np.arange(-0.15, 0.151, 0.01), key=abs)[1:])
+    p0 = pts @ fit.rotation.T + t0
+    pen = scene.penetration((p0[None] + dzs[:, None, None] * ray).reshape(-1, 3)).reshape(len(dzs), -1).max(1)
+    out = np.nonzero(pen <= PENETRATION_TOL_M)[0]
+    t_ray = t0 + dzs[out[0]] * ray if len(out) else None
     best = None
     for cand in (t, t_ray):
         if cand is None:
