@@ -51,6 +51,23 @@ def render(verts, faces):
     return project_silhouette(verts, faces, FOCAL, PRINCIPAL, (H, W))
 
 
+def belly_box_scene(person):
+    """-> (the search's Scene, the template, its true T) of a box held against the belly, its back face 5 mm in
+    front of the skin, its mask in front of the person, touched by the hands."""
+    from hoitg.core.fit.object_search import Scene
+    from hoitg.core.common.joints import JOINT_NAMES
+
+    human_v, joints, faces, catalog = person
+    tmpl = catalog["boxmedium"]
+    belly = joints[JOINT_NAMES.index("spine1")]
+    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
+    t_true = np.array([belly[0], belly[1], front - float(np.ptp(tmpl.vertices[:, 2])) / 2 - 0.005])
+    om = render(tmpl.vertices + t_true, tmpl.faces)
+    hm = render(human_v, faces) & ~om
+    return Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"]), \
+        tmpl, t_true
+
+
 def search(catalog, name, r_true, t_true, r_start, t_start, human_v, human_f, joints, **kw):
     tmpl = catalog[name]
     obj_v = tmpl.vertices @ r_true.T + t_true
@@ -325,17 +342,9 @@ def test_the_refined_few_are_the_best_scored_though_most_penetrations_are_never_
     in front of the belly placed at 24 depths and offsets, some sunk deep into the body, its best n are those of
     scoring every candidate in full (the same scores to the bit, the same order), with fewer penetrations
     computed; ``score_pose(beat=)`` skips only candidates whose score could not exceed ``beat``."""
-    from hoitg.core.fit.object_search import W_PENETRATION, Scene, _best_scored, score_pose
-    from hoitg.core.common.joints import JOINT_NAMES
+    from hoitg.core.fit.object_search import W_PENETRATION, _best_scored, score_pose
 
-    human_v, joints, faces, catalog = person
-    tmpl = catalog["boxmedium"]
-    belly = joints[JOINT_NAMES.index("spine1")]
-    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
-    t_true = np.array([belly[0], belly[1], front - float(np.ptp(tmpl.vertices[:, 2])) / 2 - 0.005])
-    om = render(tmpl.vertices + t_true, tmpl.faces)
-    hm = render(human_v, faces) & ~om
-    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+    scene, tmpl, t_true = belly_box_scene(person)
     rng = np.random.default_rng(3)
     cands = [(rotation_from_vector(rng.normal(size=3) * 0.1), t_true + np.r_[rng.normal(size=2) * 0.03, dz])
              for dz in np.linspace(-0.04, 0.12, 24)]
@@ -496,18 +505,10 @@ def test_the_answer_is_chosen_among_the_contenders_once_each_is_settled(person):
     side and turned (no penetration), but once settled (out of the body) it scores above: the chosen answer is
     the settled one (choosing first, then settling the winner, took the turned box); a contender that could not
     win even with all its penetration's cost taken back is not settled at all."""
-    from hoitg.core.fit.object_search import ObjectFit, Scene, _settled_best, score_pose, settle
-    from hoitg.core.common.joints import JOINT_NAMES
+    from hoitg.core.fit.object_search import ObjectFit, _settled_best, score_pose, settle
     import hoitg.core.fit.object_search as OS
 
-    human_v, joints, faces, catalog = person
-    tmpl = catalog["boxmedium"]
-    belly = joints[JOINT_NAMES.index("spine1")]
-    front = float(human_v[np.linalg.norm(human_v[:, :2] - belly[:2], axis=1) < 0.05][:, 2].min())
-    t_true = np.array([belly[0], belly[1], front - float(np.ptp(tmpl.vertices[:, 2])) / 2 - 0.005])
-    om = render(tmpl.vertices + t_true, tmpl.faces)
-    hm = render(human_v, faces) & ~om
-    scene = Scene(tmpl.vertices, tmpl.faces, om, hm, (H, W), FOCAL, PRINCIPAL, human_v, faces, joints, ["hands"])
+    scene, tmpl, t_true = belly_box_scene(person)
 
     def fit_at(r, t):
         s, iou, c, pen = score_pose(scene, r, t)
