@@ -993,13 +993,18 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
             t = t0 + (t - t0) * limit_m / np.linalg.norm(t - t0)
             break
     # or moved along its viewing ray only (its outline stays): the nearest depth where it no longer sinks in
-    # (every depth step's penetration in one query of the body's tree: the same pairs as one query a step)
+    # (the depth steps' penetrations in two queries of the body's tree, the nearest six first: the same pairs as
+    # one query a step, and the same first step out)
     ray = t0 / t0[2]
     dzs = np.array(sorted(np.arange(-0.15, 0.151, 0.01), key=abs)[1:])
     p0 = pts @ fit.rotation.T + t0
-    pen = scene.penetration((p0[None] + dzs[:, None, None] * ray).reshape(-1, 3)).reshape(len(dzs), -1).max(1)
-    out = np.nonzero(pen <= PENETRATION_TOL_M)[0]
-    t_ray = t0 + dzs[out[0]] * ray if len(out) else None
+    t_ray = None
+    for chunk in (dzs[:6], dzs[6:]):  # the nearest depths first: most poses come out within 3 cm
+        pen = scene.penetration((p0[None] + chunk[:, None, None] * ray).reshape(-1, 3)).reshape(len(chunk), -1)
+        out = np.nonzero(pen.max(1) <= PENETRATION_TOL_M)[0]
+        if len(out):
+            t_ray = t0 + chunk[out[0]] * ray
+            break
     best = None
     for cand in (t, t_ray):
         if cand is None:
@@ -1016,9 +1021,11 @@ def _push_out(scene: Scene, fit: ObjectFit, steps: int = 6, limit_m: float = 0.0
 def _sunk_normal(scene: Scene, p3: np.ndarray) -> np.ndarray | None:
     """The body's outward normals at the object points sunk into it (beyond 2 mm), weighted by how deep
     and averaged; None where none is."""
-    depth = scene.penetration(p3)
+    if scene.near is None:
+        return None
+    hit, qi = scene.body_pairs(p3)  # a sunk point's pair is its nearest body vertex (within 15 cm: it is sunk)
+    depth = scene.depth_at(p3, hit, qi)
     sunk = depth > 0.002
     if not sunk.any():
         return None
-    _, q = scene.tree_h.query(p3[sunk])
-    return (scene.hn[scene.near[q]] * depth[sunk, None]).mean(0)
+    return (scene.hn[qi[sunk]] * depth[sunk, None]).mean(0)
