@@ -346,14 +346,15 @@ class Scene:
                  seed: int = 0, contact_all: bool = True, up_dirs=(), sphere: bool = False, human_normals=None,
                  sym: Symmetry | None = None, front=None):
         self.tmpl_v, self.tmpl_f = np.asarray(tmpl_v, np.float64), np.asarray(tmpl_f)
-        z = float(np.median(np.asarray(human_v, np.float64)[:, 2]))
-        diameter_px = 2 * float(np.linalg.norm(self.tmpl_v, axis=1).max()) * float(np.mean(focal)) / max(z, 0.2)
+        self.hv = np.asarray(human_v, np.float64)
+        self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
+        # the grids: the object's projected size taken where the person stands (their median depth)
+        diameter_px = 2 * self.radius * float(np.mean(focal)) / max(float(np.median(self.hv[:, 2])), 0.2)
         self.coarse, self.fine = object_views(om, focal, principal, diameter_px)
         self.sil_v, self.sil_f = coarse_mesh(self.tmpl_v, self.tmpl_f)
         self.pts = surface_samples(tmpl_v, tmpl_f, 500, seed)
         self.pts_coarse = self.pts[:400]
         self.pts_dense = surface_samples(tmpl_v, tmpl_f, 2000, seed + 1)
-        self.hv = np.asarray(human_v, np.float64)
         self.hn = vertex_normals(self.hv, human_f) if human_normals is None else np.asarray(human_normals, np.float64)
         self.contact_sets = _contact_sets(joints, parts)
         # which of the point sets is a hand (both_hands/hands give one set per hand)
@@ -363,7 +364,6 @@ class Scene:
         self.sphere = sphere or (sym is not None and sym.sphere)
         # the upright prior asks whether any look-alike pose stands (a box upside down stands as well)
         self.tilt_turns = tilt_turns(sym) if sym is not None and not sym.trivial else None
-        self.radius = float(np.linalg.norm(tmpl_v, axis=1).max())
         # the facing prior: (the template's front, the person's up and forward) where it applies
         self.facing = None
         if front is not None and any(p in FACING_PARTS for p in parts):

@@ -70,7 +70,7 @@ LIMB_PRIOR_PX_PER_RAD = 8.0
 WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
 DEPTH_PRIOR_PX = 30.0  # weight of a change of a bone's depth component (unit direction) from the network's, px
 BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
-LM_MAX_DAMPING = 1e4
+LM_MAX_DAMPING = 1e4  # soft_l1_lm raises a step's damping (times the normal equations' diagonal) up to this
 F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
 GATE_RATIO = 0.8
 GATE_HEIGHT_FRACTION = 0.015  # above the landmarks' own noise (~1% of the person's height)
@@ -274,7 +274,8 @@ def soft_l1_lm(residuals, x_start: np.ndarray, active, lo, hi, iters: int, f_sca
     evaluates P parameter vectors at once, so the forward-difference Jacobian is one batched call;
     ``jacobian(x [n], active) -> [m, len(active)]``, where given, is used instead. Small
     and dense (the pose fit has at most 61 unknowns): the damped normal equations are solved directly;
-    stops after ``iters`` steps, when no damping lowers the cost, or when a step is under 1e-5."""
+    stops after ``iters`` steps, when no damping up to ``LM_MAX_DAMPING`` lowers the cost, or when a step is
+    under 1e-5."""
     active = np.asarray(active)
     k = len(active)
     fs = float(f_scale)

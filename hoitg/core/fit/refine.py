@@ -34,9 +34,9 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from hoitg.core.fit import solve_terms
 from hoitg.core.fit.object_search import LOCAL_STEP_SCALE
-from hoitg.core.common.work_grid import (View, contour_points, spread, dist_to_polygon, dist_transform_to, hull_outline_terms,
+from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, hull_outline_terms,
                                   left_jacobian, mask_boundary, masked_iou, point_jacobian, rotation_from_vector,
-                                  sample_bilinear, sample_bilinear_grad, silhouette, surface_samples,
+                                  sample_bilinear, sample_bilinear_grad, silhouette, spread, surface_samples,
                                   vertex_normals)
 
 
@@ -427,7 +427,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
         if not agrees(with_mask) and fit.accepted:
             # the silhouette led the fit from the network's pose into another basin than the landmarks':
             # started where the landmarks put the body (a few steps), kept only where the landmarks agree with
-            # it at least as well: the mask refines their pose, it does not move it
+            # it within their noise, as above: the mask refines their pose, it does not move it
             warm = fit_from(max_nfev=WARM_STEPS, silhouette=target, start=fit.x)
             if agrees(warm):
                 with_mask = warm
