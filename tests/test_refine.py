@@ -117,7 +117,7 @@ def test_refine_none_is_the_networks_answer(lite_bundle, tiny_data):
     n = answers["none"]
     assert n["object"]["rotation"] == bare["object"]["rotation"] and n["object"]["translation"] == bare["object"]["translation"]
     assert n["human"]["joints"] == bare["human"]["joints"] and n["human"]["refine_translation_m"] == [0, 0, 0]
-    assert n["refine"] == {"mode": "none", "human": False, "object": False, "pose": False}
+    assert n["refine"] == {"mode": "none", "human": False, "object": False, "pose": False, "clothes": False}
     assert n["human"]["pose_source"] == "network"
     a = answers["all"]
     assert a["object"]["network"]["rotation"] == bare["object"]["rotation"]

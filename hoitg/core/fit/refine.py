@@ -64,7 +64,7 @@ class RefineMode(str, Enum):
 MODES = tuple(m.value for m in RefineMode)
 # what each mode fits: ``thorough`` is ``all`` with the object search's larger budget (batch work)
 FITS = {"none": (), "object": ("object",), "human": ("human",), "pose": ("pose",),
-        "all": ("human", "pose", "object"), "thorough": ("human", "pose", "object")}
+        "all": ("human", "pose", "object", "clothes"), "thorough": ("human", "pose", "object", "clothes")}
 
 
 def needs_landmarks(mode: str) -> bool:
@@ -268,6 +268,7 @@ class Refined:
     human_joints: np.ndarray | None = None
     pose: dict | None = None  # the pose stage's report
     object_fit: dict | None = None  # the object search's report
+    clothes: dict | None = None  # the clothes stage's report
 
 
 def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm, om, crop_box, focal, principal,
@@ -292,7 +293,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     h_sil0, o_sil0 = silhouette(human_v, human_f, view), silhouette(obj_v0, tmpl_f, view)
     before = agreement(h_sil0, o_sil0, hw, ow, valid)
     d, r, t = np.zeros(3), obj_r, obj_t
-    used = {"human": False, "object": False, "pose": False}
+    used = {"human": False, "object": False, "pose": False, "clothes": False}
     h_sil, o_sil = h_sil0, o_sil0
     new_v, new_j, pose_report, turned = None, None, None, ()
     if "human" in FITS[mode]:
@@ -311,7 +312,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             h_sil = fit_sil if fit_sil is not None else silhouette(new_v, human_f, view)
             turned, (r, t) = (fit.turned_rotation(r),), fit.move_object(r, t)  # the turned R: a hypothesis
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
-    object_report = None
+    object_report, hn = None, None
     if "object" in FITS[mode] and ow is not None and ow.any():
         from hoitg.core.fit.object_search import search_object
 
@@ -345,8 +346,39 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
             r, t = fit.rotation, fit.translation
             o_sil = silhouette(tmpl_v @ r.T + t, tmpl_f, view)
             object_report = _object_report(fit)
+    clothes_report = None
+    if "clothes" in FITS[mode] and hw is not None and hw.any():
+        hv = human_v + d if new_v is None else new_v
+        clothes_report, clothed, c_sil = _clothes_stage((pose_ctx or {}).get("body"), hv, human_f, hw, ow, valid, view,
+                                                       h_sil, surface_samples(tmpl_v @ r.T + t, tmpl_f, 5000), hn)
+        if clothed is not None:
+            new_v, h_sil = clothed, c_sil
+            new_j = joints + d if new_j is None else new_j
+            used["clothes"] = True
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
-                   object_report)
+                   object_report, clothes_report)
+
+
+def _clothes_stage(body, hv, faces, hw, ow, valid, view, h_sil, obj_pts=None, normals=None):
+    """-> (report, the clothed vertices or None, their silhouette or None): the body's surface moved out to the
+    person's mask (``hoitg.core.fit.clothes``), kept where the mesh's agreement with the mask rises."""
+    from hoitg.core.fit.clothes import fit_clothes, part_weights, pressed
+
+    if body is None or len(body.lbs_weights) != len(hv):
+        return {"ran": False, "reason": "the bundle's network gives no body model to clothe"}, None, None
+    normals = vertex_normals(hv, faces) if normals is None else normals  # the object stage's: the same body, moved
+    c = fit_clothes(hv, normals, part_weights(body), h_sil, hw, ow, valid, view)
+    if not c.per_vertex_m.any():
+        return {"ran": True, "accepted": False, "reason": "no margin beyond the body's outline"}, None, None
+    off = c.per_vertex_m if obj_pts is None else pressed(c.per_vertex_m, hv, normals, obj_pts)
+    clothed = hv + off[:, None] * normals
+    sil = silhouette(clothed, faces, view)
+    before, after = masked_iou(h_sil, hw, ow, valid), masked_iou(sil, hw, ow, valid)
+    ok = before is not None and after is not None and after > before
+    report = {"ran": True, "accepted": bool(ok), "iou": [round(before or 0, 4), round(after or 0, 4)],
+              "largest_offset_cm": round(float(c.offsets_m.max()) * 100, 2),
+              "mean_offset_cm": round(float(off.mean()) * 100, 2), "votes": c.votes}
+    return report, (clothed if ok else None), (sil if ok else None)
 
 
 def _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, hn):
@@ -484,14 +516,14 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
     except Exception as e:  # noqa: BLE001 - a fit must never fail a request that passed validation
         log.warning("refinement failed (%s: %s); answering with the network's pose", type(e).__name__, e,
                     exc_info=True)
-        result.refine = {"mode": mode, "human": False, "object": False, "pose": False,
+        result.refine = {"mode": mode, "human": False, "object": False, "pose": False, "clothes": False,
                          "error": f"{type(e).__name__}: {str(e)[:200]}"}
         result.warnings.append(
             f"the refinement failed on this input ({type(e).__name__}); the answer is the network's own pose. "
             "Please report it with the photo and masks if you can")
         return None
     _record(result, ref, mode)
-    if ref.used["pose"]:
+    if ref.used["pose"] or ref.used["clothes"]:
         result.human_vertices, result.joints = ref.human_vertices, np.asarray(ref.human_joints, np.float64)
     elif ref.used["human"]:
         result.human_vertices = result.human_vertices + ref.human_translation
@@ -504,7 +536,7 @@ def refine_result(result, prep, masks, mode: str, landmarks=None, person: dict |
 
 def _record(result, ref, mode: str) -> None:
     """What the refinement did, in the Result's report fields (and the warning of a low object agreement)."""
-    result.refine = {"mode": mode, "human": ref.used["human"], "object": ref.used["object"], "pose": ref.used["pose"]}
+    result.refine = {"mode": mode, **ref.used}
     articulated = ref.used["pose"] and (ref.pose or {}).get("kind") == "articulated"
     fit = result.human_fit
     fit["pose_source"] = "landmarks" if articulated else "network"
@@ -515,6 +547,8 @@ def _record(result, ref, mode: str) -> None:
             fit["landmark_error_px"] = err["fitted"] if ref.used["pose"] else err["network"]
     if ref.object_fit is not None:
         result.refine["object_fit"] = ref.object_fit
+    if ref.clothes is not None:
+        result.refine["clothes"] = ref.clothes
     fit["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
     result.agreement, result.agreement_network = rnd(ref.agreement), rnd(ref.agreement_network)
