@@ -320,17 +320,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
         jv = joints + d if new_j is None else new_j
         hn = vertex_normals(hv, human_f)  # the fits' body surface: the network candidate's and the search's
         r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, hn)
-        h_now = h_sil
-        iou_now = masked_iou(h_now, hw, ow, valid) if hw is not None else None
-        z_h = float(np.median(hv[:, 2]))
-
-        def human_shift_cost(dv):  # the person's mask agreement lost by moving it by dv (its outline shifted)
-            if iou_now is None:
-                return 0.0
-            a = np.float32([[1, 0, view.fx * dv[0] / z_h], [0, 1, view.fy * dv[1] / z_h]])
-            moved = cv2.warpAffine(h_now.astype(np.uint8), a, (view.size, view.size), flags=cv2.INTER_NEAREST) > 0
-            return iou_now - (masked_iou(moved, hw, ow, valid) or 0.0)
-
+        human_shift_cost = partial(_human_shift_cost, h_sil, hw, ow, valid, view, float(np.median(hv[:, 2])))
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
                             human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned, human_normals=hn,
@@ -352,11 +342,19 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
         clothes_report, clothed, c_sil = _clothes_stage((pose_ctx or {}).get("body"), hv, human_f, hw, ow, valid, view,
                                                        h_sil, surface_samples(tmpl_v @ r.T + t, tmpl_f, 5000), hn)
         if clothed is not None:
-            new_v, h_sil = clothed, c_sil
+            new_v, h_sil, used["clothes"] = clothed, c_sil, True
             new_j = joints + d if new_j is None else new_j
-            used["clothes"] = True
     return Refined(d, r, t, agreement(h_sil, o_sil, hw, ow, valid), before, used, new_v, new_j, pose_report,
                    object_report, clothes_report)
+
+
+def _human_shift_cost(h_sil, hw, ow, valid, view: View, z_h: float, dv) -> float:
+    """The person's mask agreement lost by moving the person by dv (its outline ``h_sil`` shifted, at depth z_h)."""
+    if hw is None:
+        return 0.0
+    a = np.float32([[1, 0, view.fx * dv[0] / z_h], [0, 1, view.fy * dv[1] / z_h]])
+    moved = cv2.warpAffine(h_sil.astype(np.uint8), a, (view.size, view.size), flags=cv2.INTER_NEAREST) > 0
+    return (masked_iou(h_sil, hw, ow, valid) or 0.0) - (masked_iou(moved, hw, ow, valid) or 0.0)
 
 
 def _clothes_stage(body, hv, faces, hw, ow, valid, view, h_sil, obj_pts=None, normals=None):
