@@ -102,9 +102,10 @@ def fit_clothes(verts, normals, weights, sil, hw, ow, valid, view: View) -> Clot
 
 def pressed(offsets: np.ndarray, verts: np.ndarray, normals: np.ndarray, obj_pts: np.ndarray) -> np.ndarray:
     """The per-vertex ``offsets`` [V] where the object (its surface samples ``obj_pts``) presses on the garment:
-    a body vertex moves out at most to ``CLOTHES_CLEARANCE_M`` from the object, and not at all near an object
-    point that already lies inside the body (behind its nearest vertex's surface): within that point's depth plus
-    the largest offset, so that the clothed surface does not close over it (which would make it sink deeper)."""
+    a body vertex moves out at most to ``CLOTHES_CLEARANCE_M`` from the object, and not at all near the object
+    where it already lies inside the body (a vertex whose nearest object point is behind its surface): within
+    that point's depth plus the largest offset, so that the clothed surface does not close over it (which would
+    make it sink deeper)."""
     near = offsets > 0
     if not near.any() or not len(obj_pts):
         return offsets
@@ -112,28 +113,24 @@ def pressed(offsets: np.ndarray, verts: np.ndarray, normals: np.ndarray, obj_pts
 
     out = offsets.copy()
     reach = CLOTHES_MAX_M + CLOTHES_CLEARANCE_M
-    lo, hi = verts.min(0) - 4 * reach, verts.max(0) + 4 * reach  # only what lies near the body counts
+    lo, hi = verts.min(0) - reach, verts.max(0) + reach  # only what lies near the body counts
     pts = obj_pts[np.all((obj_pts > lo) & (obj_pts < hi), 1)]
     if not len(pts):
         return out
-    lo, hi = pts.min(0) - 4 * reach, pts.max(0) + 4 * reach
-    body = np.nonzero(np.all((verts > lo) & (verts < hi), 1))[0]
-    if not len(body):
+    lo, hi = pts.min(0) - reach, pts.max(0) + reach
+    moved = np.nonzero(near & np.all((verts > lo) & (verts < hi), 1))[0]  # the vertices that may reach it
+    if not len(moved):
         return out
-    dist, idx = cKDTree(verts[body]).query(pts, distance_upper_bound=reach)
-    close = np.isfinite(dist)
-    pts, idx = pts[close], body[idx[close]]
-    moved = body[near[body]]  # the vertices that may move and lie near the object
-    if not len(pts) or not len(moved):
-        return out
-    gap = cKDTree(pts).query(verts[moved], distance_upper_bound=reach)[0]
-    out[moved] = np.minimum(out[moved], np.maximum(gap - CLOTHES_CLEARANCE_M, 0.0))
-    depth = -((pts - verts[idx]) * normals[idx]).sum(1)
+    gap, idx = cKDTree(pts).query(verts[moved], distance_upper_bound=reach)
+    hit = np.isfinite(gap)
+    out[moved[hit]] = np.minimum(out[moved[hit]], np.maximum(gap[hit] - CLOTHES_CLEARANCE_M, 0.0))
+    depth = np.zeros(len(moved))
+    depth[hit] = -((pts[idx[hit]] - verts[moved[hit]]) * normals[moved[hit]]).sum(1)
     sunk = depth > 0
-    if sunk.any():
-        g_in, j = cKDTree(pts[sunk]).query(verts[moved], distance_upper_bound=depth[sunk].max() + reach)
-        hit = np.isfinite(g_in)
-        stay = np.zeros(len(g_in), bool)
-        stay[hit] = g_in[hit] < depth[sunk][j[hit]] + reach
+    if sunk.any():  # the object's points inside the body, and how deep: no vertex within depth + reach moves
+        g_in, j = cKDTree(pts[idx[sunk]]).query(verts[moved], distance_upper_bound=depth[sunk].max() + reach)
+        close = np.isfinite(g_in)
+        stay = np.zeros(len(moved), bool)
+        stay[close] = g_in[close] < depth[sunk][j[close]] + reach
         out[moved[stay]] = 0.0
     return out
