@@ -119,3 +119,40 @@ def test_a_garment_is_pressed_flat_where_an_object_touches_or_sinks_into_the_bod
     depth_after = np.linalg.norm(v + out[:, None] * n - sunk, axis=1).min()
     assert depth_after <= depth_before + 1e-9
     assert np.all(out[np.linalg.norm(v - sunk, axis=1) < 0.01 + CLOTHES_MAX_M] == 0.0)
+
+
+def test_the_served_answer_is_clothed_after_the_object_is_placed(monkeypatch):
+    """The shipped sample (a person on a stool, both masks) through the served path with ``refine=all``, with and
+    without the clothes stage: the object's answer and the joints are the same to the bit (the garment is
+    fitted after the object, and pressed flat under it), the person's mesh agrees better with its mask, and the
+    report says by how much."""
+    from pathlib import Path
+
+    import hoitg.core.fit.refine as refine_mod
+    from hoitg.core.bundle.bundle import Bundle
+    from hoitg.core.reconstructor import Reconstructor
+    from hoitg.core.request.request import Request
+    from hoitg.service.settings import default_export_dir
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    fields = dict(image=(sample / "photo.jpg").read_bytes(), object="stool",
+                  human_mask=(sample / "human_mask.png").read_bytes(),
+                  object_mask=(sample / "object_mask.png").read_bytes(), refine="all")
+    rec = Reconstructor.open(Bundle.load(default_export_dir()), threads=2)
+    try:
+        clothed = rec(Request(**fields))
+        bare_fits = tuple(f for f in refine_mod.FITS["all"] if f != "clothes")
+        monkeypatch.setitem(refine_mod.FITS, "all", bare_fits)
+        bare = rec(Request(**fields))
+    finally:
+        rec.close()
+    report = clothed.refine["clothes_stage"]
+    assert report["accepted"] and clothed.refine["clothes"] is True
+    assert bare.refine["clothes"] is False and "clothes_stage" not in bare.refine
+    assert np.array_equal(clothed.rotation, bare.rotation) and np.array_equal(clothed.translation, bare.translation)
+    assert np.array_equal(clothed.joints, bare.joints)
+    moved = np.linalg.norm(clothed.human_vertices - bare.human_vertices, axis=1)
+    assert 0.0 < moved.max() <= CLOTHES_MAX_M + 1e-9  # along the normals, at most the largest garment
+    assert clothed.agreement["human_mask_iou"] > bare.agreement["human_mask_iou"]
+    assert report["iou"][1] > report["iou"][0]
+    assert clothed.agreement["object_mask_iou"] == bare.agreement["object_mask_iou"]

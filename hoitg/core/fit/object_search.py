@@ -297,12 +297,14 @@ def _splat(uv: np.ndarray, size: int) -> np.ndarray:
     hh = np.broadcast_to(np.arange(h)[:, None], ij.shape[:2])
     out[hh[ok], ij[..., 1][ok] + 1, ij[..., 0][ok] + 1] = True
 
-    def grow(a, op):  # 3x3 dilation (np.logical_or) or erosion (np.logical_and), the border kept
+    def grow(a, op):  # 3x3 dilation (np.logical_or) or erosion (np.logical_and), the border kept; separable:
+        # a row of three, then a column of three of those (the same cells as the 3x3 square, in 4 passes, not 8)
+        row = a.copy()
+        op(a[:, :, :-2], a[:, :, 1:-1], out=row[:, :, 1:-1])
+        op(row[:, :, 1:-1], a[:, :, 2:], out=row[:, :, 1:-1])
         b = a.copy()
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    op(b[:, 1:-1, 1:-1], a[:, 1 + dy:size + 1 + dy, 1 + dx:size + 1 + dx], out=b[:, 1:-1, 1:-1])
+        op(row[:, :-2, 1:-1], row[:, 1:-1, 1:-1], out=b[:, 1:-1, 1:-1])
+        op(b[:, 1:-1, 1:-1], row[:, 2:, 1:-1], out=b[:, 1:-1, 1:-1])
         return b
     out = grow(grow(grow(out, np.logical_or), np.logical_or), np.logical_and)
     return out[:, 1:-1, 1:-1]

@@ -546,7 +546,7 @@ def _record(result, ref, mode: str) -> None:
     if ref.object_fit is not None:
         result.refine["object_fit"] = ref.object_fit
     if ref.clothes is not None:
-        result.refine["clothes"] = ref.clothes
+        result.refine["clothes_stage"] = ref.clothes
     fit["refine_translation_m"] = [round(float(v), 5) for v in ref.human_translation]
     rnd = lambda d: {k: (None if v is None else round(v, 4)) for k, v in d.items()}  # noqa: E731
     result.agreement, result.agreement_network = rnd(ref.agreement), rnd(ref.agreement_network)
