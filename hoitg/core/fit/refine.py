@@ -110,6 +110,11 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, s
             p_s = p_s[~near_obj[p_s[:, 1].astype(int), p_s[:, 0].astype(int)]]
         dt_s = dist_transform_to(mask_boundary(s0))
     jz = np.array([joints[j] for j, _, _ in lm]) if lm else np.zeros((0, 3))
+    if lm:  # the landmarks' places and weights, once (the same floats as per evaluation)
+        lm_w = np.array([math.sqrt(w) for _, _, w in lm])[:, None]
+        lm_p = np.array([p for _, p, _ in lm])
+    if have_mask:
+        s_rel, m_rel = p_s - c, p_m - c
 
     def fun(d):
         scale = z / (z + d[2])
@@ -117,14 +122,13 @@ def fit_human(verts, faces, joints, hm, om, valid, view: View, landmarks=None, s
         r = []
         if have_mask:
             if len(p_s):
-                r.append(sample_bilinear(dt_m, c + (p_s - c + shift) * scale) / math.sqrt(len(p_s)))
+                r.append(sample_bilinear(dt_m, c + (s_rel + shift) * scale) / math.sqrt(len(p_s)))
             if len(p_m):
-                back = c + (p_m - c) / scale - shift
+                back = c + m_rel / scale - shift
                 r.append(sample_bilinear(dt_s, back) * scale / math.sqrt(len(p_m)))
         if lm:
             proj = view.project(jz + d)
-            w = np.array([math.sqrt(w) for _, _, w in lm])[:, None]
-            r.append(((proj - np.array([p for _, p, _ in lm])) * w).ravel() / math.sqrt(len(lm)) * 0.7)
+            r.append(((proj - lm_p) * lm_w).ravel() / math.sqrt(len(lm)) * 0.7)
         # a weak pull toward the network's placement (the object moves with the human, so depth
         # changes here do not change their interaction)
         r.append(0.05 * f[0] * d / z)
