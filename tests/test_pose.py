@@ -435,3 +435,34 @@ def test_the_shape_gate_takes_its_fit_in_gradually_at_its_edge(body):
     below, above = fit_with(edge - 1e-4), fit_with(edge + 1e-4)
     for f in (below, above):
         assert np.linalg.norm(f.joints[:22] - pose_only.joints[:22], axis=1).max() < 0.002
+
+
+def _world_landmarks(knee_bend_deg: float) -> dict:
+    """A person model's answer whose world landmarks (hips-centred, metres, y down) stand upright with both knees
+    bent by ``knee_bend_deg`` (the shins swung forward, toward the camera), every landmark fully visible."""
+    wl = np.zeros((33, 3))
+    ix = {n: BLAZEPOSE_NAMES.index(n) for n in BLAZEPOSE_NAMES}
+    b = np.radians(knee_bend_deg)
+    for side, x in (("left", 0.1), ("right", -0.1)):
+        wl[ix[f"{side}_hip"]] = [x, 0.0, 0.0]
+        wl[ix[f"{side}_shoulder"]] = [x * 1.6, -0.5, 0.02]
+        wl[ix[f"{side}_knee"]] = [x, 0.45, 0.0]
+        wl[ix[f"{side}_ankle"]] = [x, 0.45 + 0.42 * np.cos(b), -0.42 * np.sin(b)]
+        wl[ix[f"{side}_elbow"]] = [x * 2.2, -0.25, 0.0]
+        wl[ix[f"{side}_wrist"]] = [x * 2.4, 0.0, 0.0]
+    return {"world_landmarks_m": wl.tolist(), "landmarks_px": [[0.0, 0.0, 0.99]] * 33}
+
+
+def test_a_standing_persons_torso_weighs_more_than_a_seated_ones():
+    from hoitg.core.fit.pose import STANDING_TORSO_WEIGHT, TORSO_BONES, standing, world_bones
+
+    for bend, up in ((5.0, True), (30.0, True), (60.0, False), (95.0, False)):
+        p = _world_landmarks(bend)
+        assert standing(np.asarray(p["world_landmarks_m"])) is up, bend
+    torso = {(JOINT_NAMES.index(a), JOINT_NAMES.index(b)) for a, b in TORSO_BONES}
+    for bend, k in ((5.0, STANDING_TORSO_WEIGHT), (95.0, 1.0)):
+        bones = world_bones(_world_landmarks(bend))
+        assert len(bones) == 12
+        for a, b, d, w in bones:
+            assert w == pytest.approx(0.99 * (k if (a, b) in torso else 1.0)), (bend, a, b)
+            assert np.linalg.norm(d) == pytest.approx(1.0)

@@ -8,7 +8,7 @@ shoulders, elbows) and a translation of the whole body. Terms (Levenberg-Marquar
 - the visible landmarks' reprojection with the answer's camera (px, weighted by visibility);
 - with the person model's metric "world" landmarks, the directions of 12 bones (upper and lower
   arms and legs, shoulders, hips, both sides of the torso) in the camera's axes: they carry the
-  depth that one view lacks;
+  depth that one view lacks (a standing person's torso bones three times: ``standing``);
 - with the person's mask (``SilhouetteTarget``, from the refinement's work grid), two silhouette terms
   over 180 body vertices (each carried by the joint that skins it most) and 100 points of the mask's
   outline: vertices that project off the person's pixels (the object's pixels count as the person's:
@@ -78,6 +78,11 @@ GATE_IOU_DROP = 0.02
 SHAPE_PX_PER_UNIT = 12.0  # prior toward the network's shape: px of residual per unit of each coefficient
 SHAPE_GATE_RATIO = 0.9  # the shape is refitted only where that lowers the landmark error by 10% more
 SHAPE_LIMIT = 1.5  # the largest change of a shape coefficient
+# a person standing (knees bent under STANDING_KNEE_DEG in the world landmarks): the torso's lean in depth is what
+# the world landmarks tell best and one view least; their torso bones weigh STANDING_TORSO_WEIGHT times more
+STANDING_KNEE_DEG = 40.0
+STANDING_TORSO_WEIGHT = 3.0
+TORSO_BONES = {("left_shoulder", "left_hip"), ("right_shoulder", "right_hip")}
 SOFT_GATE_BAND = 0.2  # a gate cleared by less than this share of its threshold takes its fit in part (``soft_gate``)
 BONES = [("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
          ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
@@ -111,12 +116,28 @@ def within_fit(body: BodyLBS, att: np.ndarray) -> np.ndarray:
     return out
 
 
+def standing(wl: np.ndarray) -> bool:
+    """Whether the person model's world landmarks ``wl`` [33, 3] show a person standing: each knee bent by less
+    than ``STANDING_KNEE_DEG`` (a seated person's bend is 60-130 degrees on the development photos, a standing
+    one's 3-27). The legs' world landmarks are the model's whole-body guess even where the legs are hidden (their
+    visibility then low), and that guess still tells sitting from standing."""
+    for side in ("left", "right"):
+        hip, knee, ankle = (BLAZEPOSE_NAMES.index(f"{side}_{n}") for n in ("hip", "knee", "ankle"))
+        thigh, shin = wl[knee] - wl[hip], wl[ankle] - wl[knee]
+        cos = thigh @ shin / max(np.linalg.norm(thigh) * np.linalg.norm(shin), 1e-9)
+        if np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= STANDING_KNEE_DEG:
+            return False
+    return True
+
+
 def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
-    """[(joint a, joint b, unit direction [3], weight)] from the person model's world landmarks."""
+    """[(joint a, joint b, unit direction [3], weight)] from the person model's world landmarks; for a person
+    standing (``standing``) the torso's two bones weigh ``STANDING_TORSO_WEIGHT`` times more."""
     if not person or "world_landmarks_m" not in person:
         return []
     wl = np.asarray(person["world_landmarks_m"], np.float64)
     vis = np.asarray([r[2] for r in person["landmarks_px"]], np.float64)
+    torso_k = STANDING_TORSO_WEIGHT if standing(wl) else 1.0
     out = []
     for a, b in BONES:
         ia, ib = BLAZEPOSE_NAMES.index(a), BLAZEPOSE_NAMES.index(b)
@@ -124,7 +145,8 @@ def world_bones(person: dict | None, min_visibility: float = 0.5) -> list:
         d = wl[ib] - wl[ia]
         n = np.linalg.norm(d)
         if v >= min_visibility and n > 0.02:
-            out.append((JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b]), d / n, float(v)))
+            k = torso_k if (a, b) in TORSO_BONES else 1.0
+            out.append((JOINT_NAMES.index(TO_JOINT[a]), JOINT_NAMES.index(TO_JOINT[b]), d / n, float(v) * k))
     return out
 
 
