@@ -25,12 +25,12 @@ from functools import lru_cache
 import numpy as np
 
 from hoitg.core.common.work_grid import View, dist_transform_to, sample_bilinear
+from hoitg.core.fit.pose import BODY_JOINTS, within_fit
 
 CLOTHES_MAX_M = 0.03  # the most a garment adds to the body's surface (a coat, hair)
 CLOTHES_QUANTILE = 0.4  # a part's offset: this quantile of its outline vertices' margins
 CLOTHES_MIN_VOTES = 12  # a part with fewer outline vertices that tell takes the other parts' median
 CLOTHES_CLEARANCE_M = 0.005  # a garment ends this far from the object it touches (pressed flat under it)
-N_BODY_JOINTS = 22  # the hands' joints count as their wrist's part
 
 
 @dataclass
@@ -43,13 +43,11 @@ class Clothes:
 @lru_cache(maxsize=4)
 def part_weights(body) -> np.ndarray:
     """[V, 22]: the body model's skinning weights with every joint beyond the body's 22 (the fingers) folded into
-    the body joint it hangs from (its wrist), normalised (once per body model)."""
-    w, parents = np.asarray(body.lbs_weights, np.float64), body.parents
-    out = w[:, :N_BODY_JOINTS].copy()
-    for j in range(N_BODY_JOINTS, w.shape[1]):
-        a = j
-        while a >= N_BODY_JOINTS:
-            a = parents[a]
+    the body joint it hangs from (its wrist: ``pose.within_fit``, as the pose fit carries them), normalised (once
+    per body model)."""
+    w = np.asarray(body.lbs_weights, np.float64)
+    out = np.zeros((len(w), BODY_JOINTS))
+    for j, a in enumerate(within_fit(body, np.arange(w.shape[1]))):
         out[:, a] += w[:, j]
     return out / np.maximum(out.sum(1, keepdims=True), 1e-12)
 
@@ -92,8 +90,8 @@ def fit_clothes(verts, normals, weights, sil, hw, ow, valid, view: View) -> Clot
         if len(v) >= CLOTHES_MIN_VOTES:
             x = CLOTHES_QUANTILE * (len(v) - 1)  # numpy's default (linear) quantile
             i = int(x)
-            q = v[i] + (x - i) * (v[min(i + 1, len(v) - 1)] - v[i])
-            offsets[j] = float(np.clip(q, 0.0, CLOTHES_MAX_M))
+            at = v[i] + (x - i) * (v[min(i + 1, len(v) - 1)] - v[i])
+            offsets[j] = float(np.clip(at, 0.0, CLOTHES_MAX_M))
     seen = np.isfinite(offsets)
     # a part the photo does not show (hidden, out of the photo, or inside the outline) wears what the others do
     offsets[~seen] = float(np.median(offsets[seen])) if seen.any() else 0.0

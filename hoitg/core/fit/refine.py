@@ -324,7 +324,8 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
         jv = joints + d if new_j is None else new_j
         hn = vertex_normals(hv, human_f)  # the fits' body surface: the network candidate's and the search's
         r_loc, t_loc = _object_local(r, t, obj_v0, human_v, tmpl_v, tmpl_f, ow, hw, h_sil, o_sil, valid, view, hv, hn)
-        human_shift_cost = partial(_human_shift_cost, h_sil, hw, ow, valid, view, float(np.median(hv[:, 2])))
+        iou_now = masked_iou(h_sil, hw, ow, valid) if hw is not None else None
+        human_shift_cost = partial(_human_shift_cost, h_sil, iou_now, hw, ow, valid, view, float(np.median(hv[:, 2])))
         fit = search_object(object_name, tmpl_v, tmpl_f, r, t, om, hm, image_hw, focal, principal, hv, human_f, jv,
                             contact=contact, mode=mode, landmarks_px=landmarks_px, local=(r_loc, t_loc),
                             human_shift_cost=human_shift_cost, object_box=object_box, extra_rotations=turned, human_normals=hn,
@@ -344,7 +345,7 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
     if "clothes" in FITS[mode] and hw is not None and hw.any():
         hv = human_v + d if new_v is None else new_v
         clothes_report, clothed, c_sil = _clothes_stage((pose_ctx or {}).get("body"), hv, human_f, hw, ow, valid, view,
-                                                       h_sil, surface_samples(tmpl_v @ r.T + t, tmpl_f, 5000), hn)
+                                                       h_sil, (tmpl_v @ r.T + t, tmpl_f), hn)
         if clothed is not None:
             new_v, h_sil, used["clothes"] = clothed, c_sil, True
             new_j = joints + d if new_j is None else new_j
@@ -352,18 +353,20 @@ def refine(mode: str, human_v, human_f, joints, obj_r, obj_t, tmpl_v, tmpl_f, hm
                    object_report, clothes_report)
 
 
-def _human_shift_cost(h_sil, hw, ow, valid, view: View, z_h: float, dv) -> float:
-    """The person's mask agreement lost by moving the person by dv (its outline ``h_sil`` shifted, at depth z_h)."""
-    if hw is None:
+def _human_shift_cost(h_sil, iou_now, hw, ow, valid, view: View, z_h: float, dv) -> float:
+    """The person's mask agreement lost by moving the person by dv (its outline ``h_sil``, whose agreement is
+    ``iou_now``, shifted at depth z_h); none where there is no agreement to lose."""
+    if iou_now is None:
         return 0.0
     a = np.float32([[1, 0, view.fx * dv[0] / z_h], [0, 1, view.fy * dv[1] / z_h]])
     moved = cv2.warpAffine(h_sil.astype(np.uint8), a, (view.size, view.size), flags=cv2.INTER_NEAREST) > 0
-    return (masked_iou(h_sil, hw, ow, valid) or 0.0) - (masked_iou(moved, hw, ow, valid) or 0.0)
+    return iou_now - (masked_iou(moved, hw, ow, valid) or 0.0)
 
 
-def _clothes_stage(body, hv, faces, hw, ow, valid, view, h_sil, obj_pts=None, normals=None):
+def _clothes_stage(body, hv, faces, hw, ow, valid, view, h_sil, obj_mesh=None, normals=None):
     """-> (report, the clothed vertices or None, their silhouette or None): the body's surface moved out to the
-    person's mask (``hoitg.core.fit.clothes``), kept where the mesh's agreement with the mask rises."""
+    person's mask (``hoitg.core.fit.clothes``), pressed flat under the object (``obj_mesh``: its placed vertices
+    and faces), kept where the mesh's agreement with the mask rises."""
     from hoitg.core.fit.clothes import fit_clothes, part_weights, pressed
 
     if body is None or len(body.lbs_weights) != len(hv):
@@ -372,7 +375,7 @@ def _clothes_stage(body, hv, faces, hw, ow, valid, view, h_sil, obj_pts=None, no
     c = fit_clothes(hv, normals, part_weights(body), h_sil, hw, ow, valid, view)
     if not c.per_vertex_m.any():
         return {"ran": True, "accepted": False, "reason": "no margin beyond the body's outline"}, None, None
-    off = c.per_vertex_m if obj_pts is None else pressed(c.per_vertex_m, hv, normals, obj_pts)
+    off = c.per_vertex_m if obj_mesh is None else pressed(c.per_vertex_m, hv, normals, surface_samples(*obj_mesh, 5000))
     clothed = hv + off[:, None] * normals
     sil = silhouette(clothed, faces, view)
     before, after = masked_iou(h_sil, hw, ow, valid), masked_iou(sil, hw, ow, valid)
