@@ -319,6 +319,21 @@ def test_of_two_look_alike_poses_the_upright_one_is_chosen(person):
     assert fit.iou > 0.85
 
 
+def test_an_untrusted_network_candidate_pays_for_lying_far_from_the_touching_parts():
+    """The network's candidate carries the interaction it predicted only as far as it is trusted: lost (it agrees
+    with the mask under TRUST_FROM), a pose far from every touching part pays what a search candidate would
+    (beyond a wider tolerance, NETWORK_CONTACT_TOL_M); trusted, nothing."""
+    from hoitg.core.fit.object_search import NETWORK_CONTACT_TOL_M, W_CONTACT, W_NETWORK, network_score
+
+    assert NETWORK_CONTACT_TOL_M == pytest.approx(0.10)
+    assert network_score(0.6, 0.0, 0.0, 0.0, 0.30) == pytest.approx(0.6 - W_CONTACT)  # 20 cm over: the whole cost
+    assert network_score(0.6, 0.0, 0.0, 0.0, 0.09) == pytest.approx(0.6)  # within 10 cm: none
+    # half trusted, 15 cm away: half of the cost of 5 cm over the tolerance (W_CONTACT * 5/10)
+    assert network_score(0.65, 0.5, 0.0, 0.0, 0.15) == pytest.approx(0.65 + 0.5 * W_NETWORK - 0.5 * W_CONTACT * 0.5)
+    assert network_score(0.8, 1.0, 0.0, 0.0, 0.50) == pytest.approx(0.8 + W_NETWORK)  # trusted: none
+    assert network_score(0.6, 0.0, 0.0, 0.0, None) == pytest.approx(0.6)  # no touching parts
+
+
 def test_the_upright_penalty_grows_with_the_tilt_from_the_nearer_vertical():
     from hoitg.core.fit.object_search import UPRIGHT_TOL_DEG, W_UPRIGHT, Scene
 

@@ -2,6 +2,7 @@
 answers whose values are known: the landmark error over the person model's surest landmarks, the torso's
 lean in depth."""
 import numpy as np
+import pytest
 
 from hoitg.core.common.geometry import project_points
 from hoitg.core.common.joints import BLAZEPOSE_NAMES, JOINT_NAMES, landmark_joint_pairs
@@ -74,3 +75,41 @@ def test_the_object_tilt_is_its_up_axis_from_the_nearer_vertical():
     assert abs(object_tilt_deg("chairblack", np.eye(3), joints) - 0.0) < 0.05  # and the camera's still counts
     assert abs(object_tilt_deg("chairblack", turned, joints) - 40.0) < 0.05  # 40 from the camera's, 70 from his
     assert object_tilt_deg("basketball", upside_down, joints) is None  # a sphere has no up
+
+
+def test_photos_evaluated_from_a_wrong_start(tmp_path):
+    """``hoitg evaluate --photos DIR --start random``: the masks-given request starts from a wrong object pose. On the
+    shipped sample (a render, as a made-up case) the network's answer scored as it is loses its object when the start
+    is wrong; with the fits the object comes back onto its mask and to the hand, as from the network's start."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    import cv2
+
+    from hoitg.model.training.photos import evaluate_photos
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "sample"
+    case = tmp_path / "sample"
+    case.mkdir()
+    for f in ("photo.jpg", "human_mask.png", "object_mask.png"):
+        shutil.copy(sample / f, case / f)
+    ys, xs = np.nonzero(cv2.imread(str(sample / "object_mask.png"), cv2.IMREAD_GRAYSCALE) > 127)
+    box = [int(xs.min()), int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1]
+    (case / "case.json").write_text(json.dumps({"object": "stool", "object_box": box, "contact": ["any_hand"]}))
+    got = {}
+    for refine in ("none", "all"):
+        for start in ("network", "random"):
+            res = evaluate_photos(tmp_path, Path("exports/default"), refine=refine, box_only=False, progress=False,
+                                  start=start)
+            assert res["start"] == start
+            got[refine, start] = res["cases"][0]
+    # refine=none is the start itself: the network's object overlaps its mask, the wrong start's barely
+    assert got["none", "network"]["object_mesh_iou"] > 0.25
+    assert got["none", "random"]["object_mesh_iou"] < got["none", "network"]["object_mesh_iou"] - 0.15
+    assert got["none", "random"]["contact_cm"] > 15
+    # the fits recover it: within 0.05 of the answer from the network's start, at the hand
+    assert abs(got["all", "random"]["object_mesh_iou"] - got["all", "network"]["object_mesh_iou"]) < 0.05
+    assert got["all", "random"]["contact_cm"] < 5
+    with pytest.raises(ValueError, match=r"start must be one of network\|random"):
+        evaluate_photos(tmp_path, Path("exports/default"), start="elsewhere", box_only=False, progress=False)

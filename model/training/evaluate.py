@@ -523,7 +523,8 @@ def evaluate_arguments(p) -> None:
                         "score them against the scene's true 2D joints")
     p.add_argument("--start", default="network", choices=["network", "random"],
                    help="with --refine: start the refinement from the network's object pose, or from a wrong one "
-                        "(a random rotation, the translation moved 30 cm: how well the object fit recovers; "
+                        "(a random rotation, the translation moved 30 cm, seeded per scene or photo case: how well the "
+                        "object fit recovers; with --photos, for each case's masks-given request; "
                         "object_adds_recall says in how many scenes the object ends correct by ADD-S < 10%% of "
                         "its diameter; object_adds_recall_true_depth and _true_offset, in how many it would with "
                         "its depth, or its whole offset, relative to the pelvis the truth's: where misses come from)")
@@ -546,7 +547,7 @@ def evaluate_cli(args) -> int:
         if not args.export:
             raise SystemExit("error: --photos needs --export (a bundle)")
         res = evaluate_photos(Path(args.photos), Path(args.export), refine=args.refine, threads=args.threads,
-                              pictures=Path(args.pictures) if args.pictures else None)
+                              pictures=Path(args.pictures) if args.pictures else None, start=args.start)
         print(json.dumps(res, indent=2)) if args.json else print_table(res)
         return 0
     if not args.data:

@@ -17,7 +17,9 @@ is the mean |masks.confidence - IoU| over all of them. ``torso_lean_deg``: the a
 person model's world landmarks, seen from the side; ``object_tilt_deg``: the object's up axis against the nearer
 vertical (the camera's, the person's); ``landmark_error_px``: the answer's joints projected with its
 camera against the person model's landmarks of visibility >= 0.9. With ``--pictures DIR`` each case gets a picture:
-the meshes' outlines over the photo and a side view of both meshes (depth visible).
+the meshes' outlines over the photo and a side view of both meshes (depth visible). With ``--start random`` the
+masks-given request of each case starts its fits from a wrong object pose (as ``--data`` scenes do): how far the
+answer depends on where the network put the object.
 
 Nothing here needs torch: the bundle runs on onnxruntime through the service's own path
 (``hoitg.core.reconstructor``).
@@ -125,8 +127,11 @@ def _confidence_gaps(masks: dict, used, truth) -> list:
 
 
 def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: int = 0, runtime: str = "ort",
-                    pictures: Path | None = None, box_only: bool = True, progress: bool = True) -> dict:
-    """-> {"cases": [per case], "mean": {...}, "median": {...}} (see the module's docstring)."""
+                    pictures: Path | None = None, box_only: bool = True, progress: bool = True,
+                    start: str = "network") -> dict:
+    """-> {"cases": [per case], "mean": {...}, "median": {...}} (see the module's docstring). ``start="random"``:
+    each case's masks-given request starts its fits from a wrong object pose (``hoitg evaluate --start random``: a
+    random rotation and the translation moved 30 cm, seeded by the case's place in the folder), the others as sent."""
     import cv2
     from tqdm import tqdm
 
@@ -134,6 +139,8 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
 
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {'|'.join(STARTS)}, not {start!r}")
     bundle = Bundle.load(export)
     rec = Reconstructor.open(bundle, threads=threads, runtime=runtime, refine=refine)
     rows = []
@@ -144,7 +151,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         req = Request(image=photo, object=spec["object"], human_mask=(case / "human_mask.png").read_bytes(),
                       object_mask=(case / "object_mask.png").read_bytes())
         t = time.perf_counter()
-        res = rec(req)
+        res = rec(req) if start == "network" else _from_wrong_start(rec, req, len(rows))
         dt = time.perf_counter() - t
         img = cv2.cvtColor(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
@@ -178,13 +185,26 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     by_source = {}
     for src, c, i in made:
         by_source.setdefault(src, []).append(abs(c - i))
-    return {"photos": str(photos), "export": str(export), "refine": refine, "cases": rows,
+    return {"photos": str(photos), "export": str(export), "refine": refine, "start": start, "cases": rows,
             "mean": stat(np.mean), "median": stat(np.median),
             "min_object_mesh_iou": min(r["object_mesh_iou"] for r in rows),
             # over every mask the service made: |its confidence - its IoU| (masks.confidence calibration)
             "mask_confidence_gap": round(float(np.mean([abs(c - i) for _, c, i in made])), 4) if made else None,
             "mask_confidence_gap_by_source": {k: round(float(np.mean(v)), 4) for k, v in by_source.items()},
             "masks_made": len(made)}
+
+
+STARTS = ("network", "random")
+
+
+def _from_wrong_start(rec, req, seed: int):
+    """The request answered as the service would, its network's object pose replaced by a wrong one before the fits
+    (``hoitg.model.training.evaluate.wrong_start``)."""
+    from hoitg.model.training.evaluate import wrong_start
+
+    p = rec.prepare(req)
+    out = rec.runtime.run(p.prep.crop[None], np.array([p.object_id]))
+    return rec.finish(p, {k: v[0] for k, v in out.items()}, start=lambda res: wrong_start(res, seed))
 
 
 def _made_masks(rec, row: dict, spec: dict, photo: bytes, hm_bytes: bytes, hm, om) -> list:
@@ -223,6 +243,8 @@ def print_table(res: dict) -> None:
         print(" | ".join(fmt(r.get(k), f) for k, _, f in cols))
     for what in ("mean", "median"):
         print(" | ".join([what, ""] + [fmt(res[what].get(k), f) for k, _, f in cols[2:]]))
+    if res.get("start") == "random":
+        print("the masks-given requests started from a wrong object pose (a random rotation, moved 30 cm)")
     if res.get("mask_confidence_gap") is not None:
         print(f"masks the service made: {res['masks_made']}; mean |confidence - IoU| {res['mask_confidence_gap']:.3f} "
               f"({', '.join(f'{k} {v:.3f}' for k, v in res['mask_confidence_gap_by_source'].items())})")

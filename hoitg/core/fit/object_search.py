@@ -32,7 +32,8 @@ photo agrees with it.
    contact it predicted kept: ``hoitg.core.fit.refine.fit_object``); it scores its IoU plus
    ``W_NETWORK * trust``, where the trust (0..1) grows with that IoU from TRUST_FROM to TRUST_FULL (in its
    own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
-   agrees at 0.1-0.5). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
+   agrees at 0.1-0.5), less ``(1 - trust)`` times the contact's cost beyond NETWORK_CONTACT_TOL_M (10 cm: a lost
+   network's pose far from every touching part does not win for want of that cost). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
    min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)`` (the
    penetration on 2,000 surface samples, ``Scene.sunk_m``: as densely as a user's check). Every candidate,
    the network's too, also pays the upright prior, ``W_UPRIGHT * min(1, tilt over 25 degrees / 65 degrees)``,
@@ -98,6 +99,8 @@ W_UPRIGHT, UPRIGHT_TOL_DEG = 0.05, 25.0
 W_FACING, FACING_TOL_DEG = 0.1, 45.0
 FACING_PARTS = ("pelvis", "back")
 CONTACT_TOL_M = 0.02
+# the network's candidate pays the contact's cost only beyond this, and times (1 - its trust) (``network_score``)
+NETWORK_CONTACT_TOL_M = 0.10
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
 
@@ -732,20 +735,24 @@ def trust_in_network(iou_network: float) -> float:
     return float(np.clip((iou_network - TRUST_FROM) / (TRUST_FULL - TRUST_FROM), 0.0, 1.0))
 
 
-def contact_penalty(c: float | None) -> float:
-    """The score's cost of touching parts further than the tolerance from the object (0 without parts)."""
-    return 0.0 if c is None else W_CONTACT * min(1.0, max(0.0, c - CONTACT_TOL_M) / 0.10)
+def contact_penalty(c: float | None, tol: float = CONTACT_TOL_M) -> float:
+    """The score's cost of touching parts further than ``tol`` from the object (0 without parts)."""
+    return 0.0 if c is None else W_CONTACT * min(1.0, max(0.0, c - tol) / 0.10)
 
 
 def penetration_penalty(pen: float, tol: float = PENETRATION_TOL_M) -> float:
     return W_PENETRATION * min(1.0, max(0.0, pen - tol) / 0.10)
 
 
-def network_score(iou: float, trust: float, pen: float, prior: float = 0.0) -> float:
+def network_score(iou: float, trust: float, pen: float, prior: float = 0.0, contact: float | None = None) -> float:
     """The network's candidate: its IoU, the prior toward it, and (as for every candidate) no sinking in and the
-    rotation priors (``prior``: ``Scene.prior_penalty``: upright, facing); the contact the photo suggests is not
-    held against it (it carries the interaction it predicted)."""
-    return iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - prior
+    rotation priors (``prior``: ``Scene.prior_penalty``: upright, facing). The contact the photo suggests
+    (``contact``, m: the touching parts' distance) is held against it only beyond NETWORK_CONTACT_TOL_M and only as
+    far as it is not trusted: trusted, it carries the interaction it predicted; lost (a render-trained network on a
+    photo, or a wrong start), a pose that agrees with the mask but lies far from every touching part must not win
+    for want of that cost."""
+    return (iou + W_NETWORK * trust - penetration_penalty(pen, NETWORK_PENETRATION_TOL_M) - prior
+            - (1.0 - trust) * contact_penalty(contact, NETWORK_CONTACT_TOL_M))
 
 
 def score_pose(scene: Scene, r, t, beat: float | None = None):
@@ -788,7 +795,7 @@ def _best_scored(scene: Scene, cands: list, ks, n: int):
 def rescore(scene: Scene, fit: ObjectFit, r, t):
     """``score_pose`` of ``fit`` moved to (r, t), scored as its kind is (the network's candidate as the network's)."""
     s, iou, c, pen = score_pose(scene, r, t)
-    return (network_score(iou, fit.trust, pen, scene.prior(r)) if fit.source == "network" else s), iou, c, pen
+    return (network_score(iou, fit.trust, pen, scene.prior(r), c) if fit.source == "network" else s), iou, c, pen
 
 
 def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, principal, human_v, human_f,
@@ -844,10 +851,10 @@ def search_object(name, tmpl_v, tmpl_f, r_net, t_net, om, hm, image_hw, focal, p
     r_nl, t_nl = local if local is not None else (r_net, t_net)
     iou_nl = _fine_iou(scene, r_nl, t_nl)
     trust = trust_in_network(iou_nl)
-    p3 = scene.pts @ r_nl.T + t_nl
+    c_nl = scene.contact_m(scene.pts @ r_nl.T + t_nl)
     pen_nl = scene.sunk_m(r_nl, t_nl)
-    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl, scene.prior(r_nl)), iou_nl,
-                     scene.contact_m(p3), pen_nl, "network", parts, source, len(rots), trust)
+    best = ObjectFit(r_nl, t_nl, network_score(iou_nl, trust, pen_nl, scene.prior(r_nl), c_nl), iou_nl,
+                     c_nl, pen_nl, "network", parts, source, len(rots), trust)
     # the search's candidates, each as placed and refined (the local fit trades silhouette for contact). The
     # local fits start from poses rounded to 1 mm / 1 mrad: the answer must not follow float noise of the
     # network's outputs (a non-smooth objective can amplify a 1e-5 change into another optimum)
