@@ -185,3 +185,33 @@ def test_sample_points_are_spread_along_their_order_and_follow_a_change_by_littl
     from scipy.spatial import cKDTree
 
     assert cKDTree(a).query(b)[0].max() < 3.0
+
+
+def test_the_depth_behind_a_paired_vertex_and_its_derivative():
+    """``work_grid.depth_behind``: a point 2 cm behind its vertex's tangent plane is 2 cm deep (1.5 cm beyond a 5 mm
+    offset), one in front or unpaired is not; ``depth_behind_jacobian`` is its derivative under a rigid motion."""
+    from hoitg.core.common.work_grid import (depth_behind, depth_behind_jacobian, left_jacobian, point_jacobian,
+                                             rotation_from_vector)
+
+    verts = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0]])
+    normals = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])  # facing the camera
+    p3 = np.array([[0.01, 0.0, 1.02], [0.3, 0.01, 0.99], [0.0, 0.0, 1.05]])
+    hit, qi = np.array([True, True, False]), np.array([0, 1, 0])
+    assert depth_behind(p3, hit, qi, verts, normals) == pytest.approx([0.02, 0.0, 0.0])
+    assert depth_behind(p3, hit, qi, verts, normals, 0.005) == pytest.approx([0.015, 0.0, 0.0])
+    # a rigid motion x (rotation vector, translation) of the points about t: central differences
+    t, x0 = np.array([0.1, 0.0, 1.0]), np.array([0.01, -0.02, 0.03, 0.001, 0.002, 0.003])
+
+    def moved(x):
+        return (p3 - t) @ rotation_from_vector(x[:3]).T + t + x[3:]
+
+    p = moved(x0)
+    dp = point_jacobian(p, t + x0[3:], left_jacobian(x0[:3]))
+    jac = depth_behind_jacobian(depth_behind(p, hit, qi, verts, normals), qi, normals, dp)
+    eps, num = 1e-6, np.zeros((3, 6))
+    for c in range(6):
+        e = np.eye(6)[c] * eps
+        num[:, c] = (depth_behind(moved(x0 + e), hit, qi, verts, normals) -
+                     depth_behind(moved(x0 - e), hit, qi, verts, normals)) / (2 * eps)
+    assert np.allclose(jac, num, atol=1e-6)
+    assert np.abs(jac[0]).max() > 0.1 and not jac[1:].any()  # only the sunk point moves its depth

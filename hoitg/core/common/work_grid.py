@@ -195,6 +195,20 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
 
+def depth_behind(p3: np.ndarray, hit: np.ndarray, qi: np.ndarray, verts: np.ndarray, normals: np.ndarray,
+                 offset: float = 0.0) -> np.ndarray:
+    """How deep each point [N, 3] lies behind the tangent plane of its paired body vertex (``verts[qi]``, outward
+    ``normals[qi]``), less ``offset`` (m; 0 where not deeper, and where ``hit`` says it has no pair): how far it has
+    sunk into the body."""
+    return np.where(hit, np.maximum(0.0, -((p3 - verts[qi]) * normals[qi]).sum(1) - offset), 0.0)
+
+
+def depth_behind_jacobian(depth: np.ndarray, qi: np.ndarray, normals: np.ndarray, dp: np.ndarray) -> np.ndarray:
+    """``depth_behind``'s derivative [N, 6] with respect to a rigid motion whose points move by ``dp`` [N, 3, 6]:
+    along the paired vertex's inward normal where the point is sunk, 0 elsewhere."""
+    return np.where((depth > 0)[:, None], np.einsum("na,nac->nc", -normals[qi], dp), 0.0)
+
+
 def pair_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Squared distances [N, M] between points a [N, D] and b [M, D], summed coordinate by coordinate in
     the order ``((a[:, None] - b[None]) ** 2).sum(-1)`` sums them (the same floats, to the bit) without

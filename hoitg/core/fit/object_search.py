@@ -66,9 +66,10 @@ from hoitg.core.fit import solve_terms
 from hoitg.core.bundle.symmetry import Symmetry, stabiliser, template_symmetry, tilt_turns
 from hoitg.core.common.joints import JOINT_NAMES
 from hoitg.core.fit.scoring import HAND_JOINTS, body_axes, contact_points
-from hoitg.core.common.work_grid import (View, box_pixels, dist_to_polygon, dist_transform_to, hull_outline_terms,
-                                  left_jacobian, pair_sq_dist, point_jacobian, rotation_from_vector, rotation_vector,
-                                  sample_bilinear, sample_bilinear_grad, silhouette, surface_samples, vertex_normals)
+from hoitg.core.common.work_grid import (View, box_pixels, depth_behind, depth_behind_jacobian, dist_to_polygon,
+                                  dist_transform_to, hull_outline_terms, left_jacobian, pair_sq_dist, point_jacobian,
+                                  rotation_from_vector, rotation_vector, sample_bilinear, sample_bilinear_grad,
+                                  silhouette, surface_samples, vertex_normals)
 
 CONTACT_PARTS = ("hands", "left_hand", "right_hand", "pelvis", "back", "feet")
 # objects whose outline is the same from every side: one rotation is enough
@@ -485,9 +486,10 @@ class Scene:
         hit = np.isfinite(d)
         return hit, self.near[np.where(hit, q, 0)]
 
-    def depth_at(self, p3: np.ndarray, hit: np.ndarray, qi: np.ndarray) -> np.ndarray:
-        """How deep each point lies behind its paired body vertex's surface (m, 0 outside or unpaired)."""
-        return np.where(hit, np.maximum(0.0, -((p3 - self.hv[qi]) * self.hn[qi]).sum(1)), 0.0)
+    def depth_at(self, p3: np.ndarray, hit: np.ndarray, qi: np.ndarray, offset: float = 0.0) -> np.ndarray:
+        """How deep each point lies behind its paired body vertex's surface, less ``offset`` (m, 0 outside or
+        unpaired; ``work_grid.depth_behind``)."""
+        return depth_behind(p3, hit, qi, self.hv, self.hn, offset)
 
     def sunk_m(self, r, t) -> float:
         """How deep the object at (r, t) sinks into the body at most (m), on its 2,000 dense surface samples:
@@ -693,8 +695,8 @@ def _sunk_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray, offset: float = 0.
     if scene.near is None:
         return np.zeros(len(p3)), np.zeros((len(p3), 6))
     hit, qi = scene.body_pairs(p3)
-    depth = np.maximum(0.0, scene.depth_at(p3, hit, qi) - offset)
-    return depth, np.where((depth > 0)[:, None], np.einsum("na,nac->nc", -scene.hn[qi], dp), 0.0)
+    depth = scene.depth_at(p3, hit, qi, offset)
+    return depth, depth_behind_jacobian(depth, qi, scene.hn, dp)
 
 
 def _order_terms(scene: Scene, p3: np.ndarray, dp: np.ndarray):

@@ -34,10 +34,10 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from hoitg.core.fit import solve_terms
 from hoitg.core.fit.object_search import LOCAL_STEP_SCALE
-from hoitg.core.common.work_grid import (View, contour_points, dist_to_polygon, dist_transform_to, hull_outline_terms,
-                                  left_jacobian, mask_boundary, masked_iou, point_jacobian, rotation_from_vector,
-                                  sample_bilinear, sample_bilinear_grad, silhouette, spread, surface_samples,
-                                  vertex_normals)
+from hoitg.core.common.work_grid import (View, contour_points, depth_behind, depth_behind_jacobian, dist_to_polygon,
+                                  dist_transform_to, hull_outline_terms, left_jacobian, mask_boundary, masked_iou,
+                                  point_jacobian, rotation_from_vector, sample_bilinear, sample_bilinear_grad,
+                                  silhouette, spread, surface_samples, vertex_normals)
 
 
 class RefineMode(str, Enum):
@@ -251,11 +251,10 @@ def _object_terms(x, r0, t0, pts, view: View, dt_allowed, m_pts, px_per_m: float
         dist, q = tree_h.query(p3, distance_upper_bound=0.05)
         hit = np.isfinite(dist)
         qi = near_h[np.where(hit, q, 0)]
-        depth = np.where(hit, -((p3 - human_verts[qi]) * human_normals[qi]).sum(1), 0.0)
+        depth = depth_behind(p3, hit, qi, human_verts, human_normals)
         k = math.sqrt(len(p3))
-        res.append(np.maximum(0.0, depth) * px_per_m / k)
-        jac.append(np.where((depth > 0)[:, None], np.einsum("na,nac->nc", -human_normals[qi], dp), 0.0)
-                   * px_per_m / k)
+        res.append(depth * px_per_m / k)
+        jac.append(depth_behind_jacobian(depth, qi, human_normals, dp) * px_per_m / k)
     return np.concatenate(res), np.concatenate(jac)
 
 
