@@ -270,6 +270,7 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.fit.refine import landmarks_for_fit
     from hoitg.core.masks.segment import MaskState
+    from hoitg.model.training.starts import wrong_start
 
 
     landmarks, person_model, chain = _landmarks_and_chain(bundle, masks, landmarks, refine, threads, seg_options)
@@ -425,19 +426,6 @@ def _truth(body, bundle, gt: dict):
     return gv, go, tmpl, np.unpackbits(gt["contacts"], count=body.num_vertices).astype(bool)
 
 
-def wrong_start(res, seed: int, shift_m: float = 0.30) -> None:
-    """The network's object pose in ``res`` replaced by a wrong one (``--start random``): a uniformly random
-    rotation and the translation moved ``shift_m`` in a random direction (both seeded by ``seed``)."""
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng([seed, 29])
-    r = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
-    d = rng.normal(size=3)
-    t = np.asarray(res.translation, np.float64) + shift_m * d / np.linalg.norm(d)
-    res.rotation, res.translation = r, t
-    res.object_vertices = res.object_template_vertices @ r.T + t
-
-
 def adds_parts(tmpl_v, r_pred, rel_pred, gt_v, rel_err):
     """-> the ADD-S (m) of the answer (the template at ``r_pred``, ``rel_pred``: relative to the pelvis) against
     the true object ``gt_v`` (relative to the true pelvis), and the same with the answer's offset from the pelvis
@@ -493,6 +481,7 @@ def evaluate_arguments(p) -> None:
     """``hoitg evaluate``'s flags (hoitg/cli.py lists the command)."""
     from hoitg.core.fit.refine import MODES as REFINE_MODES
     from hoitg.core.common.cli_args import seg_args
+    from hoitg.model.training.starts import STARTS
 
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--export", help="a bundle, run with onnxruntime")
@@ -521,7 +510,7 @@ def evaluate_arguments(p) -> None:
                         "ground-truth joints, 2D with 2 px and 3D with 2 cm noise, 20%% dropped), none (default: %(default)s); "
                         "wherever landmarks are sought, person_found and person_landmark_error_px (mean and _median) "
                         "score them against the scene's true 2D joints")
-    p.add_argument("--start", default="network", choices=["network", "random"],
+    p.add_argument("--start", default="network", choices=list(STARTS),
                    help="with --refine: start the refinement from the network's object pose, or from a wrong one "
                         "(a random rotation, the translation moved 30 cm, seeded per scene or photo case: how well the "
                         "object fit recovers; with --photos, for each case's masks-given request; "

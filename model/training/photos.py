@@ -139,6 +139,8 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
 
+    from hoitg.model.training.starts import STARTS
+
     if start not in STARTS:
         raise ValueError(f"start must be one of {'|'.join(STARTS)}, not {start!r}")
     bundle = Bundle.load(export)
@@ -194,13 +196,10 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             "masks_made": len(made)}
 
 
-STARTS = ("network", "random")
-
-
 def _from_wrong_start(rec, req, seed: int):
     """The request answered as the service would, its network's object pose replaced by a wrong one before the fits
-    (``hoitg.model.training.evaluate.wrong_start``)."""
-    from hoitg.model.training.evaluate import wrong_start
+    (``hoitg.model.training.starts.wrong_start``)."""
+    from hoitg.model.training.starts import wrong_start
 
     p = rec.prepare(req)
     out = rec.runtime.run(p.prep.crop[None], np.array([p.object_id]))
