@@ -138,7 +138,6 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     from hoitg.core.bundle.bundle import Bundle
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
-
     from hoitg.model.training.starts import STARTS
 
     if start not in STARTS:
