@@ -108,10 +108,11 @@ class Reconstructor:
         res.to_photo_pixels(p.prep.scale)
         return res
 
-    def __call__(self, req: Request, return_masks: bool = False):
+    def __call__(self, req: Request, return_masks: bool = False, start=None):
+        """The request's answer (with the masks it was worked with); ``start``: as ``finish``'s."""
         p = self.prepare(req)
         out = self.runtime.run(p.prep.crop[None], np.array([p.object_id]))
-        res = self.finish(p, {k: v[0] for k, v in out.items()})
+        res = self.finish(p, {k: v[0] for k, v in out.items()}, start=start)
         return (res, photo_masks(p)) if return_masks else res
 
 

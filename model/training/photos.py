@@ -138,7 +138,7 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
     from hoitg.core.bundle.bundle import Bundle
     from hoitg.core.reconstructor import Reconstructor
     from hoitg.core.request.request import Request
-    from hoitg.model.training.starts import STARTS
+    from hoitg.model.training.starts import STARTS, wrong_start
 
     if start not in STARTS:
         raise ValueError(f"start must be one of {'|'.join(STARTS)}, not {start!r}")
@@ -152,7 +152,8 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
         req = Request(image=photo, object=spec["object"], human_mask=(case / "human_mask.png").read_bytes(),
                       object_mask=(case / "object_mask.png").read_bytes())
         t = time.perf_counter()
-        res = rec(req) if start == "network" else _from_wrong_start(rec, req, len(rows))
+        seed = len(rows)  # the case's place in the folder
+        res = rec(req, start=None if start == "network" else (lambda r: wrong_start(r, seed)))
         dt = time.perf_counter() - t
         img = cv2.cvtColor(cv2.imdecode(np.frombuffer(photo, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         row = {"case": case.name, "object": spec["object"], "contact_parts": spec.get("contact", []),
@@ -193,16 +194,6 @@ def evaluate_photos(photos: Path, export: Path, refine: str = "all", threads: in
             "mask_confidence_gap": round(float(np.mean([abs(c - i) for _, c, i in made])), 4) if made else None,
             "mask_confidence_gap_by_source": {k: round(float(np.mean(v)), 4) for k, v in by_source.items()},
             "masks_made": len(made)}
-
-
-def _from_wrong_start(rec, req, seed: int):
-    """The request answered as the service would, its network's object pose replaced by a wrong one before the fits
-    (``hoitg.model.training.starts.wrong_start``)."""
-    from hoitg.model.training.starts import wrong_start
-
-    p = rec.prepare(req)
-    out = rec.runtime.run(p.prep.crop[None], np.array([p.object_id]))
-    return rec.finish(p, {k: v[0] for k, v in out.items()}, start=lambda res: wrong_start(res, seed))
 
 
 def _made_masks(rec, row: dict, spec: dict, photo: bytes, hm_bytes: bytes, hm, om) -> list:

@@ -24,7 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from hoitg.core.common.work_grid import View, dist_transform_to, sample_bilinear
+from hoitg.core.common.work_grid import View, depth_behind, dist_transform_to, sample_bilinear
 from hoitg.core.fit.pose import BODY_JOINTS, within_fit
 
 CLOTHES_MAX_M = 0.03  # the most a garment adds to the body's surface (a coat, hair)
@@ -122,8 +122,8 @@ def pressed(offsets: np.ndarray, verts: np.ndarray, normals: np.ndarray, obj_pts
     gap, idx = cKDTree(pts).query(verts[moved], distance_upper_bound=reach)
     hit = np.isfinite(gap)
     out[moved[hit]] = np.minimum(out[moved[hit]], np.maximum(gap[hit] - CLOTHES_CLEARANCE_M, 0.0))
-    depth = np.zeros(len(moved))
-    depth[hit] = -((pts[idx[hit]] - verts[moved[hit]]) * normals[moved[hit]]).sum(1)
+    # how deep each vertex's nearest object point lies behind the vertex's surface (0 where none is near)
+    depth = depth_behind(pts[np.where(hit, idx, 0)], hit, moved, verts, normals)
     sunk = depth > 0
     if sunk.any():  # the object's points inside the body, and how deep: no vertex within depth + reach moves
         g_in, j = cKDTree(pts[idx[sunk]]).query(verts[moved], distance_upper_bound=depth[sunk].max() + reach)

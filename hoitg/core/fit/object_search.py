@@ -33,8 +33,9 @@ photo agrees with it.
    ``W_NETWORK * trust``, where the trust (0..1) grows with that IoU from TRUST_FROM to TRUST_FULL (in its
    own distribution the network agrees at 0.6-0.95 and its depth is the better guess; where it is lost it
    agrees at 0.1-0.5), less ``(1 - trust)`` times the contact's cost beyond NETWORK_CONTACT_TOL_M (10 cm: a lost
-   network's pose far from every touching part does not win for want of that cost). Every search candidate, as placed and as refined, scores ``IoU - W_CONTACT *
-   min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION * min(1, penetration over 1 cm / 10 cm)`` (the
+   network's pose far from every touching part does not win for want of that cost). Every search candidate, as
+   placed and as refined, scores ``IoU - W_CONTACT * min(1, contact excess over 2 cm / 10 cm) - W_PENETRATION *
+   min(1, penetration over 1 cm / 10 cm)`` (the
    penetration on 2,000 surface samples, ``Scene.sunk_m``: as densely as a user's check). Every candidate,
    the network's too, also pays the upright prior, ``W_UPRIGHT * min(1, tilt over 25 degrees / 65 degrees)``,
    the tilt being its up axis' angle from the nearer of the camera's and the person's vertical (spheres
