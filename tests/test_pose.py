@@ -200,6 +200,36 @@ def test_landmarks_with_left_and_right_exchanged_are_put_back_on_their_sides(bod
     assert not fit.accepted
 
 
+def test_one_pair_of_limbs_with_its_sides_exchanged_is_put_back(body):
+    """A person model that labels the rest of the body right but the legs the other way round (a child kicking
+    a ball seen from the side): the legs' labels are put back and said so; the arms and correct labels stay; a
+    pair that only sits somewhat nearer the other side's joints (the network wrong about one knee) is not
+    exchanged."""
+    from hoitg.core.fit.pose import MIRROR, limb_joints, resolve_limb_sides
+
+    rng = np.random.default_rng(3)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=False)
+    same, limbs = resolve_limb_sides(lms, j, F, C)
+    assert limbs == [] and same == lms
+    legs = limb_joints("legs")
+    assert sum(jj in legs for jj, *_ in lms) >= 4  # the test means something: both legs are seen
+    crossed = [(int(MIRROR[jj]) if jj in legs else jj, x, y, w) for jj, x, y, w in lms]
+    back, limbs = resolve_limb_sides(crossed, j, F, C)
+    assert limbs == ["legs"] and back == lms
+    # the fit to the put-back landmarks leaves the right pose alone (no legs crossed through each other)
+    fit = fit_pose(body, betas, to6d(rot_net), v, j, back, F, C, bones)
+    assert not fit.accepted
+    # the left leg's landmarks moved 40% of the way to the right leg's joints: nearer, not exchanged
+    from hoitg.core.fit.pose import project_points
+
+    uv = project_points(j, F, C)
+    left = {jj for jj in legs if "left" in JOINT_NAMES[jj]}
+    nearer = [(jj, *(np.array([x, y]) + 0.4 * (uv[MIRROR[jj]] - uv[jj])), w) if jj in left else (jj, x, y, w)
+              for jj, x, y, w in lms]
+    kept, limbs = resolve_limb_sides(nearer, j, F, C)
+    assert limbs == [] and kept == nearer
+
+
 def test_a_landmark_off_the_persons_mask_loses_its_weight():
     from hoitg.core.fit.refine import landmarks_on_person
     from hoitg.core.common.work_grid import View

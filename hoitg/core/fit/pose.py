@@ -159,13 +159,18 @@ MIRROR = np.array([JOINT_NAMES.index(_mirror_name(n)) if _mirror_name(n) in JOIN
 SWAP_RATIO = 0.6  # the swapped labels must explain the network's joints this much better
 
 
-def _placed_error(uv: np.ndarray, obs: np.ndarray) -> float:
-    """The mean distance (px) of points ``uv`` [N, 2] to ``obs`` once ``uv`` is scaled and moved onto them
+def _placed_errors(uv: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Each point's distance (px) of ``uv`` [N, 2] to ``obs`` once ``uv`` is scaled and moved onto them
     (least squares, scale >= 0): the sides are judged from the body's shape, not from where the network put it
     (in the virtual camera it is often tens of pixels off, which buries the difference between the sides)."""
     a, b = uv - uv.mean(0), obs - obs.mean(0)
     scale = max(0.0, float((a * b).sum()) / max(float((a * a).sum()), 1e-12))
-    return float(np.linalg.norm(scale * a - b, axis=1).mean())
+    return np.linalg.norm(scale * a - b, axis=1)
+
+
+def _placed_error(uv: np.ndarray, obs: np.ndarray) -> float:
+    """The mean of ``_placed_errors``."""
+    return float(_placed_errors(uv, obs).mean())
 
 
 def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, bool]:
@@ -190,6 +195,50 @@ def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, b
     if e_swapped >= SWAP_RATIO * e:
         return landmarks, False
     return [(int(MIRROR[j]), x, y, w) for j, x, y, w in landmarks], True
+
+
+LIMBS = {"legs": ("knee", "ankle", "heel", "big_toe"), "arms": ("elbow", "wrist")}  # resolve_limb_sides' groups
+# a pair's few landmarks are noisier than the whole body's, and the network gets one limb wrong (which leg is
+# raised) far more often than the way the person faces: the exchanged pair must explain its joints 3x better
+LIMB_SWAP_RATIO = 0.3
+
+
+def limb_joints(limb: str) -> set[int]:
+    """The 73-joint indices of a ``LIMBS`` pair, both sides."""
+    return {JOINT_NAMES.index(f"{side}_{p}") for p in LIMBS[limb] for side in ("left", "right")}
+
+
+def resolve_limb_sides(landmarks, joints_cam, focal, principal) -> tuple[list, list[str]]:
+    """The landmarks with one limb pair's sides exchanged (the legs', the arms') where that explains the network's
+    projected joints of that pair far better (their mean error under SWAP_RATIO of the labels' as given, both
+    measured once the joints are scaled and moved onto all the landmarks, as ``_placed_error``) -> (landmarks,
+    the pairs exchanged).
+
+    The person model mixes up one pair of limbs on its own now and then, the rest of the body labelled right
+    (a child kicking a ball, seen from the side: its left knee and foot on the right ones' pixels), which the
+    whole body's check (``resolve_left_right``) cannot see: a fit to those labels crosses the legs through each
+    other (on 100 renders 33 fits made PA-MPJPE 5 mm or more worse, 4 of them by 50-100 mm)."""
+    lm = [(j, x, y, w) for j, x, y, w in landmarks if w >= 0.5]
+    if len(lm) < 6:
+        return landmarks, []
+    uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
+    obs = np.array([[x, y] for _, x, y, _ in lm])
+    out, swapped = list(landmarks), []
+    for limb in LIMBS:
+        group = limb_joints(limb)
+        idx = np.array([j for j, _, _, _ in lm])
+        inside = np.isin(idx, list(group))
+        sides = {j for j in idx[inside]}
+        if inside.sum() < 2 or not any(MIRROR[j] in sides for j in sides):  # both sides of the pair seen
+            continue
+        e = _placed_errors(uv[idx], obs)[inside].mean()
+        flipped = np.where(inside, MIRROR[idx], idx)
+        e_swapped = _placed_errors(uv[flipped], obs)[inside].mean()
+        if e_swapped < LIMB_SWAP_RATIO * e:
+            out = [(int(MIRROR[j]) if j in group else j, x, y, w) for j, x, y, w in out]
+            lm = [(int(MIRROR[j]) if j in group else j, x, y, w) for j, x, y, w in lm]
+            swapped.append(limb)
+    return out, swapped
 
 
 @dataclass

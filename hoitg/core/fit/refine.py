@@ -431,7 +431,8 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now,
                 image_hw=None):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.fit.pose import GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, resolve_left_right
+    from hoitg.core.fit.pose import (GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, limb_joints, resolve_left_right,
+                                     resolve_limb_sides)
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -440,6 +441,12 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
         return {"ran": False, "reason": "no landmarks (the person model found none; or send keypoints)"}, None, None
     landmarks_px, swapped = resolve_left_right(landmarks_px, joints, focal, principal)
     bones = () if swapped else ctx.get("bones", ())  # the world landmarks' depths belong to the other facing
+    limbs = []
+    if not swapped:  # one pair of limbs labelled the other way round: its world bones too
+        landmarks_px, limbs = resolve_limb_sides(landmarks_px, joints, focal, principal)
+        if limbs:
+            moved = {j for limb in limbs for j in limb_joints(limb)}
+            bones = tuple(b for b in bones if b[0] not in moved and b[1] not in moved)
     iou, sils = None, {}
     if hw is not None and hw.any():
         def iou(v):  # the gate's person-mask agreement; the current mesh's silhouette is known
@@ -475,6 +482,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
               "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None,
               "largest_shape_change": rnd(fit.shape_change), "left_right_swapped": swapped,
+              "limb_sides_swapped": limbs,
               "terms": fit.terms}
     return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
