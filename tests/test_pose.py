@@ -230,6 +230,49 @@ def test_one_pair_of_limbs_with_its_sides_exchanged_is_put_back(body):
     assert limbs == [] and kept == nearer
 
 
+def test_the_networks_pose_is_trusted_as_far_as_its_joints_agree_with_the_landmarks(body):
+    """``network_pose_trust``: 1 where the network's joints, once scaled and moved, lie on the landmarks (wherever
+    the network put the body), 0 where the landmarks hold another pose, and in between along the band (the mean
+    placed error computed here by numpy's least squares); and a trusted network's pose bends less."""
+    from hoitg.core.fit.pose import TRUST_FULL, TRUST_NONE, network_pose_trust, project_points
+
+    rng = np.random.default_rng(5)
+    betas, rot_net, v, j, j_gt, lms, bones = scene(body, rng, perturb=True)
+    uv = project_points(j, F, C)
+    ids = [jj for jj, *_ in lms]
+    on = [(jj, *(0.8 * uv[jj] + [40.0, -25.0]), 0.9) for jj in ids]  # the network's own pose, smaller and aside
+    assert network_pose_trust(on, j, F, C) == pytest.approx(1.0)
+
+    def placed(obs):  # independently: the least-squares scale and shift of the joints onto obs
+        a = np.c_[uv[ids].reshape(-1, 1), np.tile(np.eye(2), (len(ids), 1))]
+        sol = np.linalg.lstsq(a, obs.reshape(-1), rcond=None)[0]
+        return np.linalg.norm((a @ sol).reshape(-1, 2) - obs, axis=1).mean() / np.ptp(obs[:, 1])
+
+    obs = np.array([[x, y] for _, x, y, _ in lms])  # the true pose's landmarks: the network's is perturbed
+    e = placed(obs)
+    expected = np.clip((TRUST_NONE - e) / (TRUST_NONE - TRUST_FULL), 0, 1)
+    assert network_pose_trust(lms, j, F, C) == pytest.approx(expected, abs=0.02)
+    far = [(jj, x + (60.0 if k % 2 else -60.0), y, w) for k, (jj, x, y, w) in enumerate(lms)]
+    assert placed(np.array([[x, y] for _, x, y, _ in far])) > TRUST_NONE
+    assert network_pose_trust(far, j, F, C) == 0.0
+    # mid-band: landmarks between the network's joints and the far ones whose placed error is half way (bisection
+    # on the independent measure), so half the trust
+    far_obs = np.array([[x, y] for _, x, y, _ in far])
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        t = (lo + hi) / 2
+        lo, hi = (t, hi) if placed(uv[ids] + t * (far_obs - uv[ids])) < (TRUST_FULL + TRUST_NONE) / 2 else (lo, t)
+    half = [(jj, *(uv[jj] + t * (far_obs[k] - uv[jj])), 0.9) for k, jj in enumerate(ids)]
+    assert network_pose_trust(half, j, F, C) == pytest.approx(0.5, abs=1e-3)
+    # the pose priors weighed more bend the joints less toward the same landmarks: the articulation (joints after
+    # the best similarity) stays nearer the network's, the landmarks further
+    loose = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones)
+    held = fit_pose(body, betas, to6d(rot_net), v, j, lms, F, C, bones, prior_scale=9.0)
+    assert loose.accepted and held.accepted
+    assert pa_mpjpe(held.joints[:22], j[:22]) < 0.85 * pa_mpjpe(loose.joints[:22], j[:22])
+    assert held.error_fit_px > 2 * loose.error_fit_px
+
+
 def test_a_landmark_off_the_persons_mask_loses_its_weight():
     from hoitg.core.fit.refine import landmarks_on_person
     from hoitg.core.common.work_grid import View

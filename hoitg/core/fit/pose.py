@@ -69,6 +69,10 @@ PRIOR_PX_PER_RAD = {"pelvis": 20.0, "spine1": 15.0, "spine2": 15.0, "spine3": 15
 LIMB_PRIOR_PX_PER_RAD = 8.0
 WORLD_PX = 40.0  # weight of a unit bone-direction error, in px
 DEPTH_PRIOR_PX = 30.0  # weight of a change of a bone's depth component (unit direction) from the network's, px
+# the network's pose trusted (``network_pose_trust``) where its joints, scaled and moved onto the landmarks, lie within
+# TRUST_FULL of the person's height of them, none from TRUST_NONE; its pose priors (per radian and the bones'
+# depths) then weigh up to 1 + TRUST_GAIN times as much
+TRUST_FULL, TRUST_NONE, TRUST_GAIN = 0.03, 0.06, 8.0
 BODY_JOINTS = 22  # forward kinematics during the fit stops at the wrists
 LM_MAX_DAMPING = 1e4  # soft_l1_lm raises a step's damping (times the normal equations' diagonal) up to this
 F_SCALE_PX = 3.0  # residuals beyond ~3 px count less and less (soft L1)
@@ -241,6 +245,29 @@ def resolve_limb_sides(landmarks, joints_cam, focal, principal) -> tuple[list, l
     return out, swapped
 
 
+def network_pose_trust(landmarks, joints_cam, focal, principal) -> float:
+    """How far the network's articulated pose can be trusted (0..1), from how well its projected joints, scaled and
+    moved onto the landmarks (``_placed_errors``: where the network put the body does not count), agree with them:
+    1 within TRUST_FULL of the landmarks' height, 0 from TRUST_NONE.
+
+    Within the landmarks' own noise the network's pose holds what they hold, and its depths (which a view lacks)
+    besides: bending the joints toward that noise moves limbs through depth. On 100 renders (the network in its
+    own distribution) the person model's landmarks lie 4% of the person's height off the true joints (median) and
+    the network's placed joints 4.2% off the landmarks (median; 2.8% p10, 8% p90); on the six development photos
+    (a generic pose) 7.4% (median), none under 4.8%."""
+    lm = [(j, x, y) for j, x, y, w in landmarks if w >= 0.5]
+    if len(lm) < 6:
+        return 0.0
+    idx = np.array([j for j, _, _ in lm])
+    obs = np.array([[x, y] for _, x, y in lm])
+    height = float(np.ptp(obs[:, 1]))
+    if height <= 0:
+        return 0.0
+    uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
+    e = _placed_error(uv[idx], obs) / height
+    return float(np.clip((TRUST_NONE - e) / (TRUST_NONE - TRUST_FULL), 0.0, 1.0))
+
+
 @dataclass
 class PoseFit:
     accepted: bool
@@ -396,7 +423,8 @@ class _PoseProblem:
     bone ends and, with the person's mask, body vertices) carried rigidly by their joints, x = [a rotation
     change per fitted joint (axis-angle), a placement change, shape coefficients]."""
 
-    def __init__(self, body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette):
+    def __init__(self, body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette,
+                 prior_scale: float = 1.0):
         self.f, self.c = np.asarray(focal, np.float64), np.asarray(principal, np.float64)
         self.pelvis = np.asarray(joints_cam[0], np.float64)
         self.body, self.silhouette = body, silhouette
@@ -432,7 +460,9 @@ class _PoseProblem:
         self.j_dirs_t = body.j_shapedirs[:BODY_JOINTS].reshape(-1, nb).T
         self.height = float(np.ptp(self.obs[:, 1])) or 1.0
         self.nf = nf = len(FIT_JOINTS)
-        self.prior = np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD) for j in FIT_JOINTS])
+        self.prior = prior_scale * np.array([PRIOR_PX_PER_RAD.get(SMPLH_JOINT_NAMES[j], LIMB_PRIOR_PX_PER_RAD)
+                                             for j in FIT_JOINTS])
+        self.depth_prior = prior_scale * DEPTH_PRIOR_PX
         self.sw = np.sqrt(self.wts)[:, None]
         self.lm_slots = np.array([slot[int(j)] for j in li])
         self.bones = [np.array([slot[a] for a, _, _, _ in bones], int), np.array([slot[b] for _, b, _, _ in bones], int),
@@ -480,10 +510,10 @@ class _PoseProblem:
             d = p[:, bone_b] - p[:, bone_a]
             d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
             r.append(((d - bone_d) * bone_w * WORLD_PX).reshape(len(X), -1))
-        if DEPTH_PRIOR_PX:  # the bones' depth components stay the network's unless the evidence moves them
+        if self.depth_prior:  # the bones' depth components stay the network's unless the evidence moves them
             d = p[:, self.dep_b] - p[:, self.dep_a]
             d = d[..., 2] / np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
-            r.append((d - self.dep_net) * DEPTH_PRIOR_PX)
+            r.append((d - self.dep_net) * self.depth_prior)
         r.append((X[:, :3 * nf].reshape(len(X), nf, 3) * self.prior[:, None]).reshape(len(X), -1))
         r.append(X[:, 3 * nf:3 * nf + 3] * (0.05 * self.f[0] / self.z0))  # a weak pull on the placement
         r.append(X[:, 3 * nf + 3:] * SHAPE_PX_PER_UNIT)
@@ -584,9 +614,9 @@ class _PoseProblem:
         if len(bone_a):
             ju = unit_jac(bone_a, bone_b)
             rows.append((ju * bone_w[:, :, None] * WORLD_PX).reshape(-1, ju.shape[-1]))
-        if DEPTH_PRIOR_PX:
+        if self.depth_prior:
             ju = unit_jac(self.dep_a, self.dep_b)
-            rows.append(ju[:, 2] * DEPTH_PRIOR_PX)
+            rows.append(ju[:, 2] * self.depth_prior)
         prior = np.zeros((3 * nf + 3, dp.shape[-1]))
         prior[np.arange(3 * nf), np.arange(3 * nf)] = np.repeat(self.prior, 3)
         prior[3 * nf + np.arange(3), 3 * nf + np.arange(3)] = 0.05 * self.f[0] / self.z0
@@ -624,14 +654,16 @@ class _PoseProblem:
 
 
 def fit_pose(body: BodyLBS, betas, pose6d, verts_cam, joints_cam, landmarks, focal, principal, bones=(),
-             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None):
+             silhouette_iou=None, max_nfev: int = 40, silhouette: SilhouetteTarget | None = None, start=None,
+             prior_scale: float = 1.0):
     """Fit the pose to ``landmarks`` [(joint index, x px, y px, weight)]; see the module's docstring. ``silhouette``:
     the person's mask (``SilhouetteTarget``); without it, ``silhouette_iou(verts) -> IoU or None`` gates the fit.
-    ``start``: another fit's ``PoseFit.x``, where the joints' fit starts (else at the rigid fit; gates as ever)."""
+    ``start``: another fit's ``PoseFit.x``, where the joints' fit starts (else at the rigid fit; gates as ever).
+    ``prior_scale``: the pose priors' weight, times (``network_pose_trust``)."""
     lm = [(j, x, y, w) for j, x, y, w in landmarks if w > 0.3]
     if len(lm) < 6:
         return PoseFit(False, f"too few landmarks ({len(lm)} with score > 0.3; 6 needed)", None, None)
-    pb = _PoseProblem(body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette)
+    pb = _PoseProblem(body, betas, pose6d, verts_cam, joints_cam, lm, focal, principal, bones, silhouette, prior_scale)
     nf, n, height, err = pb.nf, pb.n, pb.height, pb.landmark_error
     x0 = np.zeros(n)
     # first the body as a whole (pelvis rotation and placement: where the network's camera and the

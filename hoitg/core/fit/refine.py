@@ -431,8 +431,8 @@ def landmarks_on_person(landmarks_px, hw, ow, valid, view: View, margin: float =
 def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, ow, valid, view, sil_now,
                 image_hw=None):
     """-> (report for the answer, PoseFit or None, the fitted mesh's silhouette or None)."""
-    from hoitg.core.fit.pose import (GATE_HEIGHT_FRACTION, SilhouetteTarget, fit_pose, limb_joints, resolve_left_right,
-                                     resolve_limb_sides)
+    from hoitg.core.fit.pose import (GATE_HEIGHT_FRACTION, TRUST_GAIN, SilhouetteTarget, fit_pose, limb_joints,
+                                     network_pose_trust, resolve_left_right, resolve_limb_sides)
 
     if ctx is None or ctx.get("body") is None:
         why = (ctx or {}).get("why") or "the bundle's network gives no pose to fit"
@@ -454,8 +454,10 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             sils["last"] = sil
             return masked_iou(sil, hw, ow, valid)
     target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw)
+    trust = network_pose_trust(landmarks_px, joints, focal, principal)
     fit_from = partial(fit_pose, ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                       principal, bones, iou)  # the three fits below differ in the silhouette and the start
+                       principal, bones, iou, prior_scale=1.0 + TRUST_GAIN * trust)  # the three fits below differ
+    # in the silhouette and the start
     fit = fit_from()
     if target is not None:
         # with the person's mask too; kept where the landmarks still agree with it (within their noise): a mask
@@ -482,7 +484,7 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
               "landmark_error_px": {"network": rnd(fit.error_network_px), "fitted": rnd(fit.error_fit_px)},
               "largest_joint_change_deg": rnd(fit.pose_change_deg), "kind": fit.kind or None,
               "largest_shape_change": rnd(fit.shape_change), "left_right_swapped": swapped,
-              "limb_sides_swapped": limbs,
+              "limb_sides_swapped": limbs, "network_pose_trust": round(trust, 3),
               "terms": fit.terms}
     return report, (fit if fit.accepted else None), (sils.get("last") if fit.accepted else None)
 
