@@ -215,6 +215,18 @@ def test_overload_answers_503_at_once(lite_bundle, scene):
         proc.wait(10)
 
 
+def wait_in_flight(url: str, n: int, timeout_s: float = 30.0) -> None:
+    """Until the server counts ``n`` requests in flight besides the /metrics request asking
+    (``hoitg_requests_in_flight``)."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        for line in httpx.get(url + "/metrics", timeout=5).text.splitlines():
+            if line.startswith("hoitg_requests_in_flight ") and float(line.split()[1]) >= n + 1:
+                return
+        time.sleep(0.01)
+    raise AssertionError(f"fewer than {n} requests in flight after {timeout_s} s")
+
+
 def test_listens_at_once_ready_after_warm_up_and_drains_on_sigterm(lite_bundle, scene):
     import os
 
@@ -247,7 +259,7 @@ def test_listens_at_once_ready_after_warm_up_and_drains_on_sigterm(lite_bundle, 
                  "object_mask": ("o.png", png(om), "image/png")}
         with ThreadPoolExecutor(3) as ex:
             futs = [ex.submit(post, url, files, {"object": "stool"}) for _ in range(3)]
-            time.sleep(0.15)  # the requests are in flight
+            wait_in_flight(url, 3)  # the requests are in flight (a fixed wait lost one on a loaded machine)
             proc.send_signal(signal.SIGTERM)
             codes = [f.result().status_code for f in futs]
         assert codes == [200, 200, 200]
