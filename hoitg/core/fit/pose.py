@@ -177,6 +177,18 @@ def _placed_error(uv: np.ndarray, obs: np.ndarray) -> float:
     return float(_placed_errors(uv, obs).mean())
 
 
+def _confident(landmarks) -> tuple[np.ndarray, np.ndarray]:
+    """The joints [K] and places [K, 2] of the landmarks of weight >= 0.5 (those the side checks and the trust
+    judge by)."""
+    lm = [(j, x, y) for j, x, y, w in landmarks if w >= 0.5]
+    return np.array([j for j, _, _ in lm], int), np.array([[x, y] for _, x, y in lm], np.float64).reshape(-1, 2)
+
+
+def _exchanged(landmarks, joints=None) -> list:
+    """The landmarks with left and right exchanged in their labels: all of them, or those of ``joints``."""
+    return [(int(MIRROR[j]) if joints is None or j in joints else j, x, y, w) for j, x, y, w in landmarks]
+
+
 def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, bool]:
     """The landmarks with their left and right exchanged where that explains the network's projected joints
     far better (error under SWAP_RATIO of the labels as given) -> (landmarks, swapped).
@@ -188,17 +200,14 @@ def resolve_left_right(landmarks, joints_cam, focal, principal) -> tuple[list, b
     network's joints are scaled and moved onto the landmarks (``_placed_error``): on a render where the network's
     person sat tens of pixels off, the raw errors (78.9 px as labelled, 48.4 swapped: a ratio of 0.61) hid a
     swap that the shapes show (52.0 and 21.6 px)."""
-    lm = [(j, x, y, w) for j, x, y, w in landmarks if w >= 0.5]
-    sided = [k for k, (j, _, _, _) in enumerate(lm) if MIRROR[j] != j]
-    if len(sided) < 4:
+    idx, obs = _confident(landmarks)
+    if (MIRROR[idx] != idx).sum() < 4:  # too few landmarks with a side
         return landmarks, False
-    idx = np.array([j for j, _, _, _ in lm])
-    obs = np.array([[x, y] for _, x, y, _ in lm])
     uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
     e, e_swapped = _placed_error(uv[idx], obs), _placed_error(uv[MIRROR[idx]], obs)
     if e_swapped >= SWAP_RATIO * e:
         return landmarks, False
-    return [(int(MIRROR[j]), x, y, w) for j, x, y, w in landmarks], True
+    return _exchanged(landmarks), True
 
 
 LIMBS = {"legs": ("knee", "ankle", "heel", "big_toe"), "arms": ("elbow", "wrist")}  # resolve_limb_sides' groups
@@ -222,25 +231,22 @@ def resolve_limb_sides(landmarks, joints_cam, focal, principal) -> tuple[list, l
     (a child kicking a ball, seen from the side: its left knee and foot on the right ones' pixels), which the
     whole body's check (``resolve_left_right``) cannot see: a fit to those labels crosses the legs through each
     other (on 100 renders 33 fits made PA-MPJPE 5 mm or more worse, 4 of them by 50-100 mm)."""
-    lm = [(j, x, y, w) for j, x, y, w in landmarks if w >= 0.5]
-    if len(lm) < 6:
+    idx, obs = _confident(landmarks)
+    if len(idx) < 6:
         return landmarks, []
     uv = project_points(np.asarray(joints_cam, np.float64), focal, principal)
-    obs = np.array([[x, y] for _, x, y, _ in lm])
     out, swapped = list(landmarks), []
-    for limb in LIMBS:
+    for limb in LIMBS:  # the pairs share no joint: each is judged on the labels the others left
         group = limb_joints(limb)
-        idx = np.array([j for j, _, _, _ in lm])
         inside = np.isin(idx, list(group))
-        sides = {j for j in idx[inside]}
-        if inside.sum() < 2 or not any(MIRROR[j] in sides for j in sides):  # both sides of the pair seen
+        seen = set(idx[inside].tolist())
+        if not any(MIRROR[j] in seen for j in seen):  # both sides of the pair seen
             continue
-        e = _placed_errors(uv[idx], obs)[inside].mean()
         flipped = np.where(inside, MIRROR[idx], idx)
+        e = _placed_errors(uv[idx], obs)[inside].mean()
         e_swapped = _placed_errors(uv[flipped], obs)[inside].mean()
         if e_swapped < LIMB_SWAP_RATIO * e:
-            out = [(int(MIRROR[j]) if j in group else j, x, y, w) for j, x, y, w in out]
-            lm = [(int(MIRROR[j]) if j in group else j, x, y, w) for j, x, y, w in lm]
+            out, idx = _exchanged(out, group), flipped
             swapped.append(limb)
     return out, swapped
 
@@ -255,11 +261,9 @@ def network_pose_trust(landmarks, joints_cam, focal, principal) -> float:
     own distribution) the person model's landmarks lie 4% of the person's height off the true joints (median) and
     the network's placed joints 4.2% off the landmarks (median; 2.8% p10, 8% p90); on the six development photos
     (a generic pose) 7.4% (median), none under 4.8%."""
-    lm = [(j, x, y) for j, x, y, w in landmarks if w >= 0.5]
-    if len(lm) < 6:
+    idx, obs = _confident(landmarks)
+    if len(idx) < 6:
         return 0.0
-    idx = np.array([j for j, _, _ in lm])
-    obs = np.array([[x, y] for _, x, y in lm])
     height = float(np.ptp(obs[:, 1]))
     if height <= 0:
         return 0.0

@@ -455,9 +455,9 @@ def _pose_stage(ctx, verts, joints, landmarks_px, focal, principal, faces, hw, o
             return masked_iou(sil, hw, ow, valid)
     target = SilhouetteTarget.from_masks(hw, ow, valid, view.x0, view.y0, view.k, image_hw)
     trust = network_pose_trust(landmarks_px, joints, focal, principal)
+    # the three fits below differ in the silhouette and the start
     fit_from = partial(fit_pose, ctx["body"], ctx["betas"], ctx["pose6d"], verts, joints, landmarks_px, focal,
-                       principal, bones, iou, prior_scale=1.0 + TRUST_GAIN * trust)  # the three fits below differ
-    # in the silhouette and the start
+                       principal, bones, iou, prior_scale=1.0 + TRUST_GAIN * trust)
     fit = fit_from()
     if target is not None:
         # with the person's mask too; kept where the landmarks still agree with it (within their noise): a mask
