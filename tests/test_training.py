@@ -200,3 +200,25 @@ def test_evaluate_scores_the_landmarks_it_was_given_against_the_scenes_true_join
     assert sim["person_landmark_error_px_median"] > 1.0
     none = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, limit=2)
     assert "person_found" not in none and "person_landmark_error_px" not in none
+
+
+def test_evaluate_scores_the_start_and_splits_the_recall_by_the_chosen_candidate(tiny_data):
+    """``object_adds_recall_start`` scores the pose the fits began from: without fits it is the answer itself (the
+    same recall, no chosen candidate); with the object fit from the network's start it is the network's own recall
+    as a run without fits measures it, and ``object_adds_recall_by_chosen`` splits the scenes by the candidate
+    the fit chose, every scene counted once, each part's start recall the network's on those scenes."""
+    from hoitg.model.training.evaluate import evaluate
+    from hoitg.service.settings import default_export_dir
+
+    none = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, limit=4)
+    assert none["object_adds_recall_start"] == none["object_adds_recall"]
+    assert list(none["object_adds_recall_by_chosen"]) == ["none"]
+    fit = evaluate(tiny_data, export=default_export_dir(), masks="gt", threads=2, limit=4, refine="object")
+    assert fit["object_adds_recall_start"] == none["object_adds_recall"]
+    assert none["object_adds_start_cm"] == pytest.approx(none["object_adds_cm"], abs=1e-9)
+    assert fit["object_adds_start_cm"] == pytest.approx(none["object_adds_cm"], abs=1e-9)
+    assert fit["object_adds_cm"] != pytest.approx(none["object_adds_cm"], abs=0.1)  # the fit moved the object
+    parts = fit["object_adds_recall_by_chosen"]
+    assert set(parts) <= {"network", "search", "none"} and sum(p["n"] for p in parts.values()) == fit["n"] == 4
+    assert sum(p["n"] * p["recall"] for p in parts.values()) == pytest.approx(4 * fit["object_adds_recall"])
+    assert sum(p["n"] * p["recall_start"] for p in parts.values()) == pytest.approx(4 * none["object_adds_recall"])

@@ -80,8 +80,8 @@ def aggregate(rows: list[dict]) -> dict:
               "silhouette_iou_human_network", "silhouette_iou_object_network", "landmark_error_px",
               "landmark_error_px_network", "pa_mpjpe_mm", "pose_fitted", "pelvis_error_cm",
               "object_translation_error_abs_cm", "object_translation_error_depth_cm",
-              "object_translation_error_lateral_cm", "object_adds_cm", "object_adds_abs_cm", "person_found",
-              "person_landmark_error_px"):
+              "object_translation_error_lateral_cm", "object_adds_cm", "object_adds_start_cm", "object_adds_abs_cm",
+              "person_found", "person_landmark_error_px"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         if not vals and k.startswith(("object_", "silhouette_", "landmark_", "pa_mpjpe", "pose_", "pelvis_", "person_")):
             continue
@@ -153,6 +153,8 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
         # the recall were the object's depth relative to the pelvis, or its whole offset from it, the truth's
         for k in ("true_depth", "true_offset"):
             res[f"object_adds_recall_{k}"] = float(np.mean([r[f"object_adds_{k}_correct"] for r in rows]))
+    if rows and "object_adds_start_correct" in rows[0]:
+        res.update(adds_by_chosen(rows))
     if rows and "object_adds_abs_correct" in rows[0]:  # --camera scene: the same in the photo's camera
         res["object_adds_abs_recall"] = float(np.mean([r["object_adds_abs_correct"] for r in rows]))
     res.update(extra, start=start)
@@ -162,6 +164,20 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
                 "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, "
                                     f"5 cm contact to the object's {contact_on}", "contact_on": contact_on})
     return res
+
+
+def adds_by_chosen(rows: list[dict]) -> dict:
+    """The start's ADD-S recall (the pose the fits began from: the network's, or ``--start random``'s) and, by the
+    candidate the object fit chose (``network``, ``search``; ``none`` where no object fit ran), how many scenes,
+    the recall after the fits and the start's recall on the same scenes: where the fits gain or lose."""
+    by = {}
+    for r in rows:
+        by.setdefault(r.get("object_fit_chosen") or "none", []).append(r)
+    return {"object_adds_recall_start": float(np.mean([r["object_adds_start_correct"] for r in rows])),
+            "object_adds_recall_by_chosen": {
+                k: {"n": len(v), "recall": float(np.mean([r["object_adds_correct"] for r in v])),
+                    "recall_start": float(np.mean([r["object_adds_start_correct"] for r in v]))}
+                for k, v in sorted(by.items())}}
 
 
 def _evaluate_batches(ds, body, cat, faces_h, masks, base, net, batch_size, contact_on="vertices") -> list[dict]:
@@ -316,6 +332,8 @@ def _evaluate_chain(ds, body, bundle, runtime, masks, threads, seg_options=None,
             if start == "random":
                 wrong_start(res, i)
             seen["camera"], seen["joints"] = res.camera, np.asarray(res.joints, np.float64)
+            seen["rotation"], seen["translation"] = (np.array(res.rotation, np.float64),
+                                                     np.array(res.translation, np.float64))
 
         res = rec.finish(prepared, {k: v[0] for k, v in out.items()}, start=start_from)
         t_ref.append(res.timings_ms["refine"] / 1000)
@@ -359,6 +377,11 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     pelvis_gt = np.asarray(gt["pelvis_cam"], np.float64)
     adds, adds_true_depth, adds_true_offset = adds_parts(tv, pr, rel, go - pelvis_gt, t_vec)  # go: in the camera
     diameter = object_diameter(tv)
+    # the object's pose the fits started from (the network's, or the wrong start), relative to the network's pelvis
+    rel_start = seen["translation"] - (np.asarray(out["camera_translation"][0], np.float64) + moved)
+    adds_start = adds_m(tv @ seen["rotation"].T + rel_start, go - pelvis_gt)
+    row.update(object_adds_start_cm=adds_start * 100, object_adds_start_correct=float(adds_start < 0.1 * diameter),
+               object_fit_chosen=((res.refine or {}).get("object_fit") or {}).get("chosen"))
     row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
                object_adds_true_depth_correct=float(adds_true_depth < 0.1 * diameter),
                object_adds_true_offset_correct=float(adds_true_offset < 0.1 * diameter),
@@ -516,7 +539,9 @@ def evaluate_arguments(p) -> None:
                         "object fit recovers; with --photos, for each case's masks-given request; "
                         "object_adds_recall says in how many scenes the object ends correct by ADD-S < 10%% of "
                         "its diameter; object_adds_recall_true_depth and _true_offset, in how many it would with "
-                        "its depth, or its whole offset, relative to the pelvis the truth's: where misses come from)")
+                        "its depth, or its whole offset, relative to the pelvis the truth's: where misses come from; "
+                        "object_adds_recall_start, the pose the fits started from; object_adds_recall_by_chosen, by "
+                        "the object fit's chosen candidate (network, search), the scenes, the recall and the start's)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
