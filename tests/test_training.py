@@ -222,3 +222,8 @@ def test_evaluate_scores_the_start_and_splits_the_recall_by_the_chosen_candidate
     assert set(parts) <= {"network", "search", "none"} and sum(p["n"] for p in parts.values()) == fit["n"] == 4
     assert sum(p["n"] * p["recall"] for p in parts.values()) == pytest.approx(4 * fit["object_adds_recall"])
     assert sum(p["n"] * p["recall_start"] for p in parts.values()) == pytest.approx(4 * none["object_adds_recall"])
+    # the touching parts the object fit assumed, scored against the truth: none without an object fit
+    assert "contact_assumed_scenes" not in none
+    if "contact_assumed_scenes" in fit:
+        assert 1 <= fit["contact_assumed_scenes"] <= 4 and fit["contact_assumed_true_cm_median"] > 0
+        assert fit["contact_assumed_real"] * fit["contact_assumed_scenes"] in range(fit["contact_assumed_scenes"] + 1)

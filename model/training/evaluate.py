@@ -155,6 +155,11 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
             res[f"object_adds_recall_{k}"] = float(np.mean([r[f"object_adds_{k}_correct"] for r in rows]))
     if rows and "object_adds_start_correct" in rows[0]:
         res.update(adds_by_chosen(rows))
+    assumed = [r for r in rows if r.get("contact_assumed_true_cm") is not None]
+    if assumed:  # the touching parts the object fit assumed (the request's, else found in the photo), in the truth
+        res.update(contact_assumed_scenes=len(assumed),
+                   contact_assumed_true_cm_median=float(np.median([r["contact_assumed_true_cm"] for r in assumed])),
+                   contact_assumed_real=float(np.mean([r["contact_assumed_real"] for r in assumed])))
     if rows and "object_adds_abs_correct" in rows[0]:  # --camera scene: the same in the photo's camera
         res["object_adds_abs_recall"] = float(np.mean([r["object_adds_abs_correct"] for r in rows]))
     res.update(extra, start=start)
@@ -164,6 +169,9 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
                 "baseline": baseline, "protocol": "similarity Procrustes on concatenated meshes, 6000 samples, "
                                     f"5 cm contact to the object's {contact_on}", "contact_on": contact_on})
     return res
+
+
+CONTACT_REAL_CM = 5.0  # a part this near the true object touches it (the contact metric's 5 cm)
 
 
 def adds_by_chosen(rows: list[dict]) -> dict:
@@ -380,8 +388,15 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     # the object's pose the fits started from (the network's, or the wrong start), relative to the network's pelvis
     rel_start = seen["translation"] - (np.asarray(out["camera_translation"][0], np.float64) + moved)
     adds_start = adds_m(tv @ seen["rotation"].T + rel_start, go - pelvis_gt)
+    object_fit = (res.refine or {}).get("object_fit") or {}
     row.update(object_adds_start_cm=adds_start * 100, object_adds_start_correct=float(adds_start < 0.1 * diameter),
-               object_fit_chosen=((res.refine or {}).get("object_fit") or {}).get("chosen"))
+               object_fit_chosen=object_fit.get("chosen"))
+    if object_fit.get("contact_parts"):  # the parts the object fit held to the object: do they touch in the truth?
+        from hoitg.core.fit.scoring import contact_cm
+
+        true_cm = contact_cm(np.asarray(gt["joints_cam"], np.float64), go, tmpl.faces,
+                             object_fit["contact_parts"])["contact_cm"]
+        row.update(contact_assumed_true_cm=true_cm, contact_assumed_real=float(true_cm <= CONTACT_REAL_CM))
     row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
                object_adds_true_depth_correct=float(adds_true_depth < 0.1 * diameter),
                object_adds_true_offset_correct=float(adds_true_offset < 0.1 * diameter),
@@ -541,7 +556,9 @@ def evaluate_arguments(p) -> None:
                         "its diameter; object_adds_recall_true_depth and _true_offset, in how many it would with "
                         "its depth, or its whole offset, relative to the pelvis the truth's: where misses come from; "
                         "object_adds_recall_start, the pose the fits started from; object_adds_recall_by_chosen, by "
-                        "the object fit's chosen candidate (network, search), the scenes, the recall and the start's)")
+                        "the object fit's chosen candidate (network, search), the scenes, the recall and the start's; "
+                        "contact_assumed_*: the parts the object fit held to the object, their true distance to the "
+                        "true object (median cm) and in how many scenes they touch it, within 5 cm)")
     p.add_argument("--baseline", choices=["mean"], help="score the bundle's mean human mesh and object pose instead")
     p.add_argument("--masks", default="gt", choices=["gt", "predicted", "none"],
                    help="ground-truth masks, the segmenter's (the bundle's or --segmenter), or none; with --export "
