@@ -171,9 +171,6 @@ def evaluate(data: Path, export: Path | None = None, checkpoint: Path | None = N
     return res
 
 
-CONTACT_REAL_CM = 5.0  # a part this near the true object touches it (the contact metric's 5 cm)
-
-
 def adds_by_chosen(rows: list[dict]) -> dict:
     """The start's ADD-S recall (the pose the fits began from: the network's, or ``--start random``'s) and, by the
     candidate the object fit chose (``network``, ``search``; ``none`` where no object fit ran), how many scenes,
@@ -372,7 +369,8 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     # (the network's own pelvis-relative translation is T minus its camera translation)
     # (the pelvis: the network's camera translation, moved as the refinement moved joint 0)
     moved = np.asarray(res.camera.moved_from_virtual_m or [0.0, 0.0, 0.0], np.float64)  # real intrinsics
-    rel = pt - (np.asarray(out["camera_translation"][0], np.float64) + moved + joints_final[0] - joints_network[0])
+    pelvis_network = np.asarray(out["camera_translation"][0], np.float64) + moved
+    rel = pt - (pelvis_network + joints_final[0] - joints_network[0])
     # its parts: along the camera's z axis (depth: what an outline tells least) and across it
     t_vec = rel - (np.asarray(gt["object_translation"], np.float64) - gt["pelvis_cam"])
     t_err = float(np.linalg.norm(t_vec) * 100)
@@ -386,7 +384,7 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
     adds, adds_true_depth, adds_true_offset = adds_parts(tv, pr, rel, go - pelvis_gt, t_vec)  # go: in the camera
     diameter = object_diameter(tv)
     # the object's pose the fits started from (the network's, or the wrong start), relative to the network's pelvis
-    rel_start = seen["translation"] - (np.asarray(out["camera_translation"][0], np.float64) + moved)
+    rel_start = seen["translation"] - pelvis_network
     adds_start = adds_m(tv @ seen["rotation"].T + rel_start, go - pelvis_gt)
     object_fit = (res.refine or {}).get("object_fit") or {}
     row.update(object_adds_start_cm=adds_start * 100, object_adds_start_correct=float(adds_start < 0.1 * diameter),
@@ -396,7 +394,8 @@ def _score_scene(res, gt, out, seen: dict, body, bundle, lms, i: int, contact_on
 
         true_cm = contact_cm(np.asarray(gt["joints_cam"], np.float64), go, tmpl.faces,
                              object_fit["contact_parts"])["contact_cm"]
-        row.update(contact_assumed_true_cm=true_cm, contact_assumed_real=float(true_cm <= CONTACT_REAL_CM))
+        # within the contact metric's distance
+        row.update(contact_assumed_true_cm=true_cm, contact_assumed_real=float(true_cm <= CONTACT_M * 100))
     row.update(object_adds_cm=adds * 100, object_adds_correct=float(adds < 0.1 * diameter),
                object_adds_true_depth_correct=float(adds_true_depth < 0.1 * diameter),
                object_adds_true_offset_correct=float(adds_true_offset < 0.1 * diameter),
